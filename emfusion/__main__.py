@@ -1,0 +1,5 @@
+import sys
+
+from emfusion.cli import main
+
+sys.exit(main())

@@ -1,0 +1,17 @@
+"""Exception hierarchy: the CLI turns any EmfusionError into a one-line message."""
+
+
+class EmfusionError(Exception):
+    """Base class of every error emfusion raises on purpose."""
+
+
+class ConfigError(EmfusionError):
+    """A configuration file is missing, malformed or has an invalid value (names file and key)."""
+
+
+class DiveError(EmfusionError):
+    """A dive file cannot be read or a message in it is invalid (names file, topic and stamp)."""
+
+
+class EstimationError(EmfusionError):
+    """An estimator cannot run on the given input (e.g. no handshake possible)."""

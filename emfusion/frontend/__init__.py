@@ -1,0 +1,1 @@
+"""Signal front end: band-pass, lock-in amplifiers, frequency tracking, sign logic, ArUco."""

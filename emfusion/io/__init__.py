@@ -1,0 +1,1 @@
+"""Dive and estimate I/O: ROS 2 MCAP files and TUM trajectories."""

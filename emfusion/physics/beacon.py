@@ -1,0 +1,53 @@
+"""Field of the three-coil beacon in the dock frame D, for the configured field model.
+
+``coil_fields(r, beacon)`` returns the peak field vector of every coil, B_i(r) (N, n, 3)
+[T], at magnetometer positions r (N, 3) [m] in D; the instantaneous field of coil i is
+B_i(r) sin(w_i t + phi_i). ``coil_field_jacobians`` returns dB_i/dr (N, n, 3, 3) [T/m].
+Model "dipole" is the paper's Eq. 1; "loop" is the exact field of a circular current loop
+of the core's diameter carrying N I (see :mod:`emfusion.physics.loop`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from emfusion.config import Beacon
+from emfusion.physics.dipole import dipole_field, dipole_jacobian
+from emfusion.physics.loop import loop_field, loop_jacobian
+
+MODELS = ("dipole", "loop")
+
+
+def _check_model(model: str) -> None:
+    if model not in MODELS:
+        raise ValueError(f"unknown field model {model!r}; use one of {MODELS}")
+
+
+def coil_fields(r: np.ndarray, beacon: Beacon, model: str | None = None) -> np.ndarray:
+    """Peak field of each coil (N, n_coils, 3) [T] at points r (N, 3) [m] in the dock frame."""
+    model = model or beacon.model
+    _check_model(model)
+    r = np.atleast_2d(np.asarray(r, dtype=float))
+    out = np.empty((len(r), len(beacon.coils), 3))
+    for i, c in enumerate(beacon.coils):
+        axis = np.asarray(c.axis)
+        if model == "dipole":
+            out[:, i] = dipole_field(r, c.moment * axis, beacon.mu_r)
+        else:
+            out[:, i] = loop_field(r, axis, c.radius_m, c.moment / (np.pi * c.radius_m**2), beacon.mu_r)
+    return out
+
+
+def coil_field_jacobians(r: np.ndarray, beacon: Beacon, model: str | None = None) -> np.ndarray:
+    """dB_i/dr (N, n_coils, 3, 3) [T/m] at points r (N, 3) [m] in the dock frame."""
+    model = model or beacon.model
+    _check_model(model)
+    r = np.atleast_2d(np.asarray(r, dtype=float))
+    out = np.empty((len(r), len(beacon.coils), 3, 3))
+    for i, c in enumerate(beacon.coils):
+        axis = np.asarray(c.axis)
+        if model == "dipole":
+            out[:, i] = dipole_jacobian(r, c.moment * axis, beacon.mu_r)
+        else:
+            out[:, i] = loop_jacobian(r, axis, c.radius_m, c.moment / (np.pi * c.radius_m**2), beacon.mu_r)
+    return out

@@ -1,0 +1,1 @@
+"""Dive simulator faithful to the paper's tables: scenarios, sensors, camera, truth."""
