@@ -1,0 +1,181 @@
+"""Exact field of a circular current loop (complete elliptic integrals) and its Jacobian.
+
+The loop of radius a [m] carries the ampere-turns N I [A]; it is centred at the origin
+in the plane perpendicular to the unit vector ``axis`` (positive current circulates
+right-handed about ``axis``, so the field at the centre points along ``axis``). Far from
+the loop the field equals a dipole of moment pi a^2 N I ``axis`` [A m^2].
+
+In local cylindrical coordinates (rho, z) about the axis, with C = mu N I / pi,
+alpha^2 = (a - rho)^2 + z^2, beta^2 = (a + rho)^2 + z^2 and parameter m = k^2 = 4 a rho / beta^2
+(SciPy's ``ellipk(m)``/``ellipe(m)`` convention)::
+
+    B_z   = C / (2 alpha^2 beta) [(a^2 - r^2) E(m) + alpha^2 K(m)]
+    B_rho = C z / (2 alpha^2 beta rho) [(a^2 + r^2) E(m) - alpha^2 K(m)]
+
+The Jacobian uses dK/dm = (E - (1 - m) K) / (2 m (1 - m)), dE/dm = (E - K) / (2 m) for
+dB_z/drho and dB_z/dz; curl B = 0 gives dB_rho/dz = dB_z/drho and div B = 0 gives
+dB_rho/drho = -B_rho/rho - dB_z/dz. Two cancellations are avoided: the B_rho bracket is
+beta^2 g(m) with g = (1 - m/2) E - (1 - m) K = O(m^2), summed from its power series for
+m < 0.1; and within rho < 1e-3 sqrt(a^2 + z^2) of the axis (including rho = 0) the
+off-axis expansion of the on-axis field to O(rho^3) is used (truncation ~ 1e-12).
+Against 40-digit mpmath the field agrees to ~1e-12 and the Jacobian to ~2e-11 (relative)
+for 0.1 m < |r| < 3 m and a = 0.06 m.
+The field is singular on the wire itself (rho = a, z = 0).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.special import ellipe, ellipk
+
+from emfusion.config import MU0
+
+# Use the near-axis series where rho / sqrt(a^2 + z^2) is below this (see module docstring).
+_SERIES_RHO = 1e-3
+# Below this m, g(m) = (1 - m/2) E - (1 - m) K = O(m^2) is summed from its power series.
+_SERIES_M = 0.1
+_N_TERMS = 24
+
+
+def _g_coefficients(n_terms: int) -> np.ndarray:
+    """Power-series coefficients of g(m) = (1 - m/2) E(m) - (1 - m) K(m) (g_0 = g_1 = 0)."""
+    c = np.ones(n_terms + 1)
+    for n in range(1, n_terms + 1):
+        c[n] = c[n - 1] * (2 * n - 1) / (2 * n)
+    k = 0.5 * np.pi * c**2
+    e = -k / (2.0 * np.arange(n_terms + 1) - 1.0)
+    g = e - k
+    g[1:] += k[:-1] - 0.5 * e[:-1]
+    g[:2] = 0.0  # cancel exactly
+    return g
+
+
+_G = _g_coefficients(_N_TERMS)
+
+
+def _g(m: np.ndarray, K: np.ndarray, E: np.ndarray) -> np.ndarray:
+    """g(m) without the O(1) cancellation of the closed form at small m."""
+    out = (1.0 - 0.5 * m) * E - (1.0 - m) * K
+    small = m < _SERIES_M
+    if small.any():
+        ms = m[small]
+        out[small] = np.polynomial.polynomial.polyval(ms, _G)
+    return out
+
+
+def _basis(axis: np.ndarray) -> np.ndarray:
+    """Orthonormal basis U (3, 3), columns (e1, e2, n): local loop frame expressed in D."""
+    n = np.asarray(axis, dtype=float)
+    nn = np.linalg.norm(n)
+    if not np.isfinite(nn) or nn == 0.0:
+        raise ValueError(f"loop axis must be a non-zero vector, got {axis!r}")
+    n = n / nn
+    helper = np.eye(3)[int(np.argmin(np.abs(n)))]
+    e1 = np.cross(helper, n)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(n, e1)
+    return np.column_stack([e1, e2, n])
+
+
+def _cylindrical(r: np.ndarray, axis: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    U = _basis(axis)
+    rl = np.atleast_2d(np.asarray(r, dtype=float)) @ U  # local coordinates (N, 3)
+    rho = np.hypot(rl[:, 0], rl[:, 1])
+    return U, rl, rho, rl[:, 2]
+
+
+def _onaxis_derivatives(a: float, z: np.ndarray) -> tuple[np.ndarray, ...]:
+    """f = (a^2+z^2)^(-3/2) and its first four z-derivatives (on-axis field shape)."""
+    q = a * a + z * z
+    f0 = q**-1.5
+    f1 = -3.0 * z * q**-2.5
+    f2 = 3.0 * (4.0 * z * z - a * a) * q**-3.5
+    f3 = 15.0 * z * (3.0 * a * a - 4.0 * z * z) * q**-4.5
+    f4 = 45.0 * (a**4 - 12.0 * a * a * z * z + 8.0 * z**4) * q**-5.5
+    return f0, f1, f2, f3, f4
+
+
+def _local(a: float, rho: np.ndarray, z: np.ndarray, c: float, want_jac: bool) -> dict[str, np.ndarray]:
+    """Local-frame quantities: bz, brho_r (= B_rho / rho) and, if asked, the partials
+    bz_rho_r (= dB_z/drho / rho), bz_z (= dB_z/dz), w (= (dB_rho/drho - B_rho/rho) / rho^2).
+
+    c = mu N I [T m]. Dividing by rho keeps everything finite on the axis.
+    """
+    n = len(rho)
+    out = {k: np.empty(n) for k in ("bz", "brho_r", "bz_rho_r", "bz_z", "w")}
+    near = rho < _SERIES_RHO * np.sqrt(a * a + z * z)
+    far = ~near
+
+    if near.any():  # off-axis expansion of B0(z) = c a^2/2 f(z)
+        rs, zs = rho[near], z[near]
+        f0, f1, f2, f3, f4 = _onaxis_derivatives(a, zs)
+        k0 = 0.5 * c * a * a
+        r2 = rs * rs
+        out["bz"][near] = k0 * (f0 - 0.25 * r2 * f2)
+        out["brho_r"][near] = k0 * (-0.5 * f1 + r2 / 16.0 * f3)
+        out["bz_rho_r"][near] = k0 * (-0.5 * f2 + r2 / 16.0 * f4)
+        out["bz_z"][near] = k0 * (f1 - 0.25 * r2 * f3)
+        out["w"][near] = k0 * f3 / 8.0
+
+    if far.any():
+        rf, zf = rho[far], z[far]
+        C = c / np.pi
+        r2 = rf * rf + zf * zf
+        al2 = (a - rf) ** 2 + zf * zf
+        be2 = (a + rf) ** 2 + zf * zf
+        be = np.sqrt(be2)
+        m = 4.0 * a * rf / be2
+        K, E = ellipk(m), ellipe(m)
+        P = (a * a - r2) * E + al2 * K  # B_z = C P / Q
+        Q = 2.0 * al2 * be
+        S = be2 * _g(m, K, E)  # = (a^2 + r^2) E - alpha^2 K; B_rho = C z S / (Q rho)
+        out["bz"][far] = C * P / Q
+        out["brho_r"][far] = C * zf * S / (Q * rf * rf)
+        if want_jac:
+            dK = (E - (1.0 - m) * K) / (2.0 * m * (1.0 - m))
+            dE = (E - K) / (2.0 * m)
+            m_rho = 4.0 * a * (a * a - rf * rf + zf * zf) / (be2 * be2)
+            m_z = -8.0 * a * rf * zf / (be2 * be2)
+            al2_rho, al2_z = -2.0 * (a - rf), 2.0 * zf
+            be_rho, be_z = (a + rf) / be, zf / be
+            P_rho = -2.0 * rf * E + (a * a - r2) * dE * m_rho + al2_rho * K + al2 * dK * m_rho
+            P_z = -2.0 * zf * E + (a * a - r2) * dE * m_z + al2_z * K + al2 * dK * m_z
+            Q_rho = 2.0 * (al2_rho * be + al2 * be_rho)
+            Q_z = 2.0 * (al2_z * be + al2 * be_z)
+            bz_rho = C * (P_rho * Q - P * Q_rho) / (Q * Q)
+            bz_z = C * (P_z * Q - P * Q_z) / (Q * Q)
+            out["bz_rho_r"][far] = bz_rho / rf
+            out["bz_z"][far] = bz_z
+            brho_rho = -out["brho_r"][far] - bz_z  # div B = 0
+            out["w"][far] = (brho_rho - out["brho_r"][far]) / (rf * rf)
+    return out
+
+
+def loop_field(
+    r: np.ndarray, axis: np.ndarray, radius_m: float, current_turns_a: float, mu_r: float = 1.0
+) -> np.ndarray:
+    """Field (N, 3) [T] at points r (N, 3) [m] of a loop of radius ``radius_m`` [m]
+    carrying ``current_turns_a`` = N I [A], centred at the origin with normal ``axis``."""
+    U, rl, rho, z = _cylindrical(r, axis)
+    q = _local(float(radius_m), rho, z, MU0 * mu_r * current_turns_a, want_jac=False)
+    b_local = np.column_stack([q["brho_r"] * rl[:, 0], q["brho_r"] * rl[:, 1], q["bz"]])
+    return b_local @ U.T
+
+
+def loop_jacobian(
+    r: np.ndarray, axis: np.ndarray, radius_m: float, current_turns_a: float, mu_r: float = 1.0
+) -> np.ndarray:
+    """dB_a/dr_b (N, 3, 3) [T/m] of :func:`loop_field` (analytic)."""
+    U, rl, rho, z = _cylindrical(r, axis)
+    q = _local(float(radius_m), rho, z, MU0 * mu_r * current_turns_a, want_jac=True)
+    n = len(rho)
+    xy = rl[:, :2]
+    # top-left block = (dBrho/drho - Brho/rho) u u^T + Brho/rho I, with rho^2 u u^T = xy xy^T
+    J = np.zeros((n, 3, 3))
+    J[:, :2, :2] = q["w"][:, None, None] * xy[:, :, None] * xy[:, None, :]
+    J[:, 0, 0] += q["brho_r"]
+    J[:, 1, 1] += q["brho_r"]
+    J[:, :2, 2] = q["bz_rho_r"][:, None] * xy  # dB_rho/dz u = dB_z/drho u (curl B = 0)
+    J[:, 2, :2] = q["bz_rho_r"][:, None] * xy
+    J[:, 2, 2] = q["bz_z"]
+    return np.einsum("ia,nab,jb->nij", U, J, U)
