@@ -158,6 +158,9 @@ class Frontend:
     phase_window: int = 200
     window_s: float = 0.5  # windowed least-squares demodulator window
     track_frequency: bool = True
+    output_rate_hz: float = 20.0  # decimated lock-in output rate for consumers
+    tracker_time_s: float = 30.0  # memory of the carrier phase/frequency tracker
+    ls_poly_order: int = 2  # background polynomial order of the windowed LS demodulator
 
 
 @dataclass(frozen=True)
@@ -184,13 +187,13 @@ _POSITIVE = {
     "rate_hz", "resolution_tesla", "range_tesla", "width", "height", "fx", "fy",
     "water_density", "gravity", "max_speed_m_s", "detection_range_m", "lowpass_hz",
     "bandpass_low_hz", "bandpass_high_hz", "bandpass_order", "lowpass_order", "phase_window",
-    "window_s", "activation_threshold_tesla",
+    "window_s", "activation_threshold_tesla", "output_rate_hz", "tracker_time_s",
 }
 _NON_NEGATIVE = {
     "noise_std_tesla", "noise_density_tesla_rthz", "gyro_noise_density", "accel_noise_density",
     "gyro_bias_random_walk", "accel_bias_random_walk", "gyro_bias_init", "accel_bias_init",
     "noise_std_pa", "atmospheric_pressure_pa", "pixel_noise", "blur_px", "activation_snr",
-    "cx", "cy", "id",
+    "cx", "cy", "id", "ls_poly_order",
 }
 
 
