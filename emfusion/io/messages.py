@@ -258,8 +258,8 @@ class RosMcapReader:
                     if first:
                         raise DiveError(f"{self.path}: not a readable MCAP file ({exc!r})") from exc
                     self.truncated = True
-                    self.issue(f"corrupt record near byte {f.tell()} of {size} ({exc!r}); "
-                               "reading stopped, later messages are lost")
+                    self.issue(f"file ends early or is corrupt near byte {f.tell()} of {size} "
+                               f"({exc!r}); reading stopped, later messages are lost")
                     break
                 first = False
                 if bar is not None:
