@@ -218,7 +218,10 @@ def _coerce(src: str, key: str, value: Any, ftype: Any) -> Any:
     if t.startswith("float"):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise _err(src, key, f"expected a number, got {value!r}")
-        v = float(value)
+        try:
+            v = float(value)
+        except OverflowError:  # an int beyond float range (possible from a dict, not TOML)
+            raise _err(src, key, "number out of range") from None
         if not math.isfinite(v):
             raise _err(src, key, f"must be finite, got {value!r}")
         return v
@@ -231,7 +234,10 @@ def _coerce(src: str, key: str, value: Any, ftype: Any) -> Any:
             isinstance(x, (int, float)) and not isinstance(x, bool) for x in value
         ):
             raise _err(src, key, f"expected a list of numbers, got {value!r}")
-        vals = tuple(float(x) for x in value)
+        try:
+            vals = tuple(float(x) for x in value)
+        except OverflowError:
+            raise _err(src, key, "number out of range") from None
         if not all(math.isfinite(x) for x in vals):
             raise _err(src, key, "values must be finite")
         if "..." not in t and len(vals) != t.count("float"):
@@ -246,7 +252,7 @@ def _build(cls: type, table: Any, src: str, prefix: str) -> Any:
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = set(table) - set(fields)
     if unknown:
-        raise _err(src, f"{prefix}.{sorted(unknown)[0]}", f"unknown key (valid: {', '.join(fields)})")
+        raise _err(src, f"{prefix}.{min(unknown, key=str)}", f"unknown key (valid: {', '.join(fields)})")
     kwargs = {}
     for name, f in fields.items():
         key = f"{prefix}.{name}"
@@ -271,7 +277,7 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> Config:
     known = {f.name for f in dataclasses.fields(Config)} - {"source"}
     unknown = set(data) - known
     if unknown:
-        raise _err(source, sorted(unknown)[0], f"unknown section (valid: {', '.join(sorted(known))})")
+        raise _err(source, min(unknown, key=str), f"unknown section (valid: {', '.join(sorted(known))})")
     for required in ("beacon", "markers"):
         if required not in data:
             raise _err(source, required, "missing section")
@@ -293,7 +299,7 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> Config:
     rest = {k: v for k, v in b.items() if k != "coils"}
     extra = set(rest) - {"model", "mu_r"}
     if extra:
-        raise _err(source, f"beacon.{sorted(extra)[0]}", "unknown key (valid: coils, model, mu_r)")
+        raise _err(source, f"beacon.{min(extra, key=str)}", "unknown key (valid: coils, model, mu_r)")
     model = rest.get("model", "dipole")
     if model not in ("dipole", "loop"):
         raise _err(source, "beacon.model", f"must be 'dipole' or 'loop', got {model!r}")
@@ -315,7 +321,7 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> Config:
     mrest = {k: v for k, v in m.items() if k != "marker"}
     extra = set(mrest) - {"dictionary", "size_m"}
     if extra:
-        raise _err(source, f"markers.{sorted(extra)[0]}", "unknown key (valid: dictionary, size_m, marker)")
+        raise _err(source, f"markers.{min(extra, key=str)}", "unknown key (valid: dictionary, size_m, marker)")
     for key in ("dictionary", "size_m"):
         if key not in mrest:
             raise _err(source, f"markers.{key}", "missing")
