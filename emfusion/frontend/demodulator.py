@@ -1,0 +1,212 @@
+"""Windowed least-squares demodulator: nearly independent measurements with covariance.
+
+The paper's lock-in output at 200 Hz behind a 0.4 Hz low-pass is strongly correlated
+(0.82 independent looks per second) and lags by ~1 s. This demodulator instead fits, on
+non-overlapping windows of ``window_s`` (default 0.5 s) on a fixed grid from t0, per axis
+
+    b(t) = sum_i [X_i sin(theta_i(t)) + Y_i cos(theta_i(t))] + sum_j c_j P_j(u) + e
+
+with theta_i(t) = 2 pi f_i t + psi_i(t) at the actual dive-relative stamps (psi: optional
+tracked carrier phase), P_j Legendre polynomials of u = (t - t_c) / (window / 2) (Earth
+field rotated by vehicle motion, bias; order ``ls_poly_order``), by linear least squares
+on the raw (optionally rotated into H) samples; no band-pass, so no gain correction. The
+output Z_i = X_i + i Y_i matches the lock-in's convention (b = A sin(theta + phi) gives
+Z = A e^{i phi}), stamped at the window centre (the time it represents). Covariance is
+sigma^2 (A^T A)^-1 with sigma^2 the residual variance per axis (or a given noise std);
+windows share no samples, so with white noise consecutive windows are independent.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.polynomial import legendre
+
+from emfusion.config import Config
+from emfusion.errors import DiveError
+
+FLAG_FEW = 1  # fewer than min_fill of the expected samples (gap, NaNs)
+FLAG_SATURATED = 2  # saturated samples in the window (dropped from the fit)
+FLAG_RESIDUAL = 4  # residual std > residual_factor x the expected noise (model mismatch)
+FLAG_DROPPED = 8  # NaN or out-of-order samples were dropped (informational)
+FLAGS = {"few": FLAG_FEW, "saturated": FLAG_SATURATED, "residual": FLAG_RESIDUAL,
+         "dropped": FLAG_DROPPED}
+INVALID = FLAG_FEW | FLAG_SATURATED | FLAG_RESIDUAL
+
+
+@dataclass
+class WindowedDemod:
+    """Per-window results (W windows).
+
+    t_ns (W,) window centre stamps; z (W, nc, 3) complex amplitude per coil and axis [T];
+    cov (W, 3, 2 nc, 2 nc) covariance of (Re z_1, Im z_1, Re z_2, ...) per axis [T^2];
+    sigma (W, 3) residual std per axis [T]; n (W,) samples fitted; flags (W,) uint16.
+    """
+
+    t_ns: np.ndarray
+    z: np.ndarray
+    cov: np.ndarray
+    sigma: np.ndarray
+    n: np.ndarray
+    flags: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.t_ns)
+
+    @property
+    def valid(self) -> np.ndarray:
+        return (self.flags & INVALID) == 0
+
+    @property
+    def cov_coil(self) -> np.ndarray:
+        """(W, nc, 3, 2, 2) covariance of (Re, Im) per coil and axis [T^2]."""
+        W, _, m, _ = self.cov.shape
+        nc = m // 2
+        out = np.empty((W, nc, 3, 2, 2))
+        for i in range(nc):
+            out[:, i] = self.cov[:, :, 2 * i:2 * i + 2, 2 * i:2 * i + 2]
+        return out
+
+    @staticmethod
+    def concatenate(parts: list[WindowedDemod]) -> WindowedDemod:
+        return WindowedDemod(*(np.concatenate([getattr(p, f) for p in parts]) for f in
+                               ("t_ns", "z", "cov", "sigma", "n", "flags")))
+
+
+class WindowedDemodulator:
+    """Streaming windowed LS demodulator; a window is emitted once a later sample arrives.
+
+    Parameters
+    ----------
+    cfg : configuration (coils, ``frontend.window_s``, ``frontend.ls_poly_order``, noise).
+    t0_ns : origin of the window grid and of the references (default first stamp).
+    frequencies_hz : reference frequencies (default the coils' nominal ones).
+    noise_std : if given, covariance uses this per-axis std [T] instead of the residual.
+    min_fill : fraction of the expected samples a window needs to be valid.
+    residual_factor : residual std above this times the expected noise flags the window.
+    """
+
+    def __init__(self, cfg: Config, t0_ns: int | None = None,
+                 frequencies_hz: np.ndarray | None = None, noise_std: float | None = None,
+                 min_fill: float = 0.8, residual_factor: float = 2.0) -> None:
+        fe, mag = cfg.frontend, cfg.magnetometer
+        self.f = np.asarray(cfg.beacon.frequencies_hz if frequencies_hz is None
+                            else frequencies_hz, dtype=float)
+        self.nc = len(self.f)
+        self.t0_ns = None if t0_ns is None else int(t0_ns)
+        self.win_ns = round(fe.window_s * 1e9)
+        self.order = fe.ls_poly_order
+        self.noise_std = noise_std
+        self.expected = fe.window_s * mag.rate_hz
+        self.min_fill = min_fill
+        self.sigma_expected = float(np.hypot(mag.noise_std_tesla, mag.resolution_tesla / 12**0.5))
+        self.residual_factor = residual_factor
+        self.sat_level = mag.range_tesla - 0.5 * mag.resolution_tesla
+        self._buf: list[tuple[np.ndarray, ...]] = []
+        self._t_max: int | None = None
+        self._cur: int | None = None  # window id of the buffered samples
+
+    def push(self, t_ns: np.ndarray, field: np.ndarray, R_HM: np.ndarray | None = None,
+             carrier_phase: np.ndarray | None = None) -> WindowedDemod:
+        """Add samples (t_ns (n,), field (n, 3) [T] in M, R_HM (n, 3, 3), psi (n, nc) [rad]);
+        returns the windows completed by them."""
+        t = np.asarray(t_ns, dtype=np.int64).reshape(-1)
+        x = np.asarray(field, dtype=float).reshape(-1, 3)
+        if len(x) != len(t):
+            raise DiveError(f"demodulator: {len(t)} stamps but field {x.shape}")
+        if len(t) == 0:
+            return self._empty()
+        if self.t0_ns is None:
+            self.t0_ns = int(t[0])
+        if R_HM is not None:
+            x = np.einsum("nij,nj->ni", R_HM, x)
+        psi = np.zeros((len(t), self.nc)) if carrier_phase is None else np.asarray(carrier_phase)
+        prevmax = np.iinfo(np.int64).min if self._t_max is None else self._t_max
+        acc = t > np.maximum.accumulate(np.concatenate([[prevmax], t]))[:-1]
+        self._t_max = int(max(prevmax, t.max()))
+        wid = np.floor_divide(t - self.t0_ns, self.win_ns)
+        # windows follow the running-max stamp: an out-of-order sample is dropped from
+        # (and marks) the current window
+        lo = np.iinfo(np.int64).min if self._cur is None else self._cur
+        wid = np.maximum.accumulate(np.concatenate([[lo], wid]))[1:]
+        starts = np.nonzero(np.diff(wid) > 0)[0] + 1
+        bounds = [0, *starts.tolist(), len(t)]
+        outs = []
+        for a, b in itertools.pairwise(bounds):
+            w = int(wid[a])
+            if self._cur is not None and w != self._cur:
+                outs.append(self._solve())
+            self._cur = w
+            self._buf.append((t[a:b], x[a:b], psi[a:b], acc[a:b]))
+        return WindowedDemod.concatenate(outs) if outs else self._empty()
+
+    def flush(self) -> WindowedDemod:
+        """Emit the buffered (last, possibly partial) window."""
+        return self._solve() if self._buf else self._empty()
+
+    # -------------------------------------------------------------- internals
+    def _empty(self) -> WindowedDemod:
+        m = 2 * self.nc
+        return WindowedDemod(np.zeros(0, np.int64), np.zeros((0, self.nc, 3), complex),
+                             np.zeros((0, 3, m, m)), np.zeros((0, 3)), np.zeros(0, int),
+                             np.zeros(0, np.uint16))
+
+    def _solve(self) -> WindowedDemod:
+        t, x, psi, acc = (np.concatenate(c) for c in zip(*self._buf, strict=True))
+        self._buf = []
+        w = self._cur
+        tc = self.t0_ns + w * self.win_ns + self.win_ns // 2
+        flags = 0
+        finite = np.isfinite(x).all(axis=1)
+        sat = finite & (np.abs(np.where(np.isfinite(x), x, 0.0)) >= self.sat_level).any(axis=1)
+        use = acc & finite & ~sat
+        if (~acc | ~finite).any():
+            flags |= FLAG_DROPPED
+        if sat.any():
+            flags |= FLAG_SATURATED
+        m = 2 * self.nc
+        k = m + self.order + 1
+        n = int(use.sum())
+        z = np.zeros((self.nc, 3), complex)
+        cov = np.zeros((3, m, m))
+        sigma = np.zeros(3)
+        if n < self.min_fill * self.expected or n <= k + 1:
+            flags |= FLAG_FEW
+            if n <= k + 1:
+                return WindowedDemod(np.array([tc]), z[None], cov[None], sigma[None],
+                                     np.array([n]), np.array([flags], np.uint16))
+        tt, xx, pp = t[use], x[use], psi[use]
+        trel = (tt - self.t0_ns).astype(float) * 1e-9
+        theta = 2.0 * np.pi * trel[:, None] * self.f[None, :] + pp
+        u = (tt - tc).astype(float) / (0.5 * self.win_ns)
+        A = np.empty((n, k))
+        A[:, 0:m:2] = np.sin(theta)
+        A[:, 1:m:2] = np.cos(theta)
+        A[:, m:] = legendre.legvander(u, self.order)
+        q, r = np.linalg.qr(A)
+        coef = np.linalg.solve(r, q.T @ xx)  # (k, 3)
+        res = xx - A @ coef
+        s2 = np.sum(res**2, axis=0) / (n - k)
+        sigma = np.sqrt(s2)
+        rinv = np.linalg.inv(r)
+        ata_inv = (rinv @ rinv.T)[:m, :m]
+        var = s2 if self.noise_std is None else np.full(3, self.noise_std**2)
+        cov = var[:, None, None] * ata_inv[None]
+        z = (coef[0:m:2] + 1j * coef[1:m:2])  # (nc, 3)
+        if np.any(sigma > self.residual_factor * self.sigma_expected):
+            flags |= FLAG_RESIDUAL
+        return WindowedDemod(np.array([tc]), z[None], cov[None], sigma[None], np.array([n]),
+                             np.array([flags], np.uint16))
+
+
+def demodulate_windows(cfg: Config, t_ns: np.ndarray, field: np.ndarray,
+                       R_HM: np.ndarray | None = None, *, carrier_phase: np.ndarray | None = None,
+                       t0_ns: int | None = None, frequencies_hz: np.ndarray | None = None,
+                       noise_std: float | None = None) -> WindowedDemod:
+    """Whole-dive windowed LS demodulation; identical to streaming pushes plus ``flush``."""
+    d = WindowedDemodulator(cfg, t0_ns=t0_ns, frequencies_hz=frequencies_hz,
+                            noise_std=noise_std)
+    a = d.push(t_ns, field, R_HM, carrier_phase)
+    return WindowedDemod.concatenate([a, d.flush()])
