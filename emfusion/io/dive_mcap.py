@@ -29,12 +29,12 @@ from emfusion.dive import CameraInfo, Dive, ImageFrame, ImuSamples, MagSamples, 
 from emfusion.errors import DiveError
 from emfusion.io.messages import RawMessage, RosMcapReader, RosMcapWriter, header, stamp_to_ns
 from emfusion.io.records import (
-    _RANK,
     COMPRESSED_FORMATS,
     EXPECTED_TYPES,
     FRAME_IDS,
     KINDS,
     REQUIRED,
+    WRITE_RANK,
     BadMessage,
     ImuMsg,
     MagMsg,
@@ -296,7 +296,8 @@ def _image_msg(f: ImageFrame) -> tuple[str, dict[str, Any]]:
 def write_dive(path: str | Path, dive: Dive, topics: Topics | None = None, *,
                mag_noise_std: float | None = None, gyro_noise_std: float | None = None,
                accel_noise_std: float | None = None, pressure_noise_std: float | None = None,
-               chunk_size: int = 1024 * 1024, progress: bool = False) -> None:
+               chunk_size: int = 1024 * 1024, compression: str = "zstd",
+               enable_crcs: bool = True, progress: bool = False) -> None:
     """Write ``dive`` to an MCAP file of ROS 2 messages, all streams in stamp order.
 
     Noise standard deviations (T, rad/s, m/s^2, Pa) fill the diagonal covariances; left
@@ -305,7 +306,9 @@ def write_dive(path: str | Path, dive: Dive, topics: Topics | None = None, *,
     -1``. CameraInfo is written with every image (same stamp) and once at its own stamp
     when that is not an image stamp, so reading back gives the earliest of them. Compressed
     frames ('jpeg'/'png') become CompressedImage, other formats raw Image with that
-    encoding. The file appears atomically (written to ``<path>.part`` first).
+    encoding. ``chunk_size``, ``compression`` ('zstd', 'lz4', 'none') and ``enable_crcs``
+    go to the MCAP writer; smaller chunks lose less to a truncation. The file appears
+    atomically (written to ``<path>.part`` first).
     """
     topics = topics or Topics()
     path = Path(path)
@@ -331,10 +334,10 @@ def write_dive(path: str | Path, dive: Dive, topics: Topics | None = None, *,
     if dive.pressure is not None:
         streams.append(("pressure", np.asarray(dive.pressure.t_ns, np.int64)))
     t_all = np.concatenate([s for _, s in streams])
-    kind_all = np.concatenate([np.full(len(s), _RANK[k]) for k, s in streams])
+    kind_all = np.concatenate([np.full(len(s), WRITE_RANK[k]) for k, s in streams])
     idx_all = np.concatenate([np.arange(len(s)) for _, s in streams])
     order = np.lexsort((idx_all, kind_all, t_all))
-    by_rank = {_RANK[k]: k for k, _ in streams}
+    by_rank = {WRITE_RANK[k]: k for k, _ in streams}
 
     field, gyro, accel = mag.field.tolist(), imu.gyro.tolist(), imu.accel.tolist()
     q_list = None if orient is None else orient.tolist()
@@ -348,7 +351,7 @@ def write_dive(path: str | Path, dive: Dive, topics: Topics | None = None, *,
 
         bar = tqdm(total=len(order), desc=f"write {path.name}", unit="msg", leave=False)
     try:
-        with RosMcapWriter(tmp, chunk_size=chunk_size) as w:
+        with RosMcapWriter(tmp, chunk_size, compression, enable_crcs) as w:
             for j in order:
                 kind, i, t = by_rank[int(kind_all[j])], int(idx_all[j]), int(t_all[j])
                 if kind == "mag":

@@ -9,7 +9,9 @@ Stamps are integer nanoseconds; a header stamp is ``{'sec': int32, 'nanosec': ui
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import io
 import logging
 import os
 from collections.abc import Callable, Iterator
@@ -75,15 +77,23 @@ class RosMcapWriter:
     Use as a context manager; the file is finalised (summary, footer) on exit.
     """
 
-    def __init__(self, path: str | Path, chunk_size: int = 1024 * 1024) -> None:
+    def __init__(self, path: str | Path, chunk_size: int = 1024 * 1024,
+                 compression: str = "zstd", enable_crcs: bool = True) -> None:
+        from mcap.writer import CompressionType
         from mcap_ros2.writer import Writer
+
+        comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
+                "none": CompressionType.NONE}.get(compression)
+        if comp is None:
+            raise DiveError(f"unknown MCAP compression {compression!r} (zstd, lz4, none)")
 
         self.path = Path(path)
         try:
             self._file = open(self.path, "wb")  # noqa: SIM115 (closed in close())
         except OSError as exc:
             raise DiveError(f"{self.path}: cannot open for writing: {exc}") from exc
-        self._writer = Writer(self._file, chunk_size=chunk_size)
+        self._writer = Writer(self._file, chunk_size=chunk_size, compression=comp,
+                              enable_crcs=enable_crcs)
         self._schemas: dict[str, Any] = {}
         self._topic_types: dict[str, str] = {}
         self.count = 0
@@ -313,10 +323,14 @@ class RosMcapReader:
             return None
         decoder = decoders.get(schema.id)
         if decoder is None:
+            noise = io.StringIO()  # the vendored msg parser prints its complaints
             try:
-                decoder = DecoderFactory().decoder_for("cdr", schema)
+                with contextlib.redirect_stdout(noise), contextlib.redirect_stderr(noise):
+                    decoder = DecoderFactory().decoder_for("cdr", schema)
             except Exception as exc:  # noqa: BLE001 malformed schema text
                 decoder = exc
+            if noise.getvalue():
+                logger.debug("%s: schema %s: %s", self.path, schema.name, noise.getvalue())
             decoders[schema.id] = decoder
         if isinstance(decoder, Exception) or decoder is None:
             self.issue(f"{where}: cannot parse schema {schema.name!r} ({decoder!r}); skipped")

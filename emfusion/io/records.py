@@ -31,7 +31,7 @@ COMPRESSED_FORMATS = ("jpeg", "png")
 _BYTES_PER_PIXEL = {"mono8": 1, "8UC1": 1, "mono16": 2, "16UC1": 2, "bgr8": 3, "rgb8": 3,
                     "8UC3": 3, "bgra8": 4, "rgba8": 4, "8UC4": 4, "32FC1": 4}
 # write order of kinds sharing one stamp: intrinsics before the frame they describe
-_RANK = {"camera_info": 0, "image": 1, "imu": 2, "mag": 3, "pressure": 4}
+WRITE_RANK = {"camera_info": 0, "image": 1, "imu": 2, "mag": 3, "pressure": 4}
 
 
 @dataclass

@@ -1,0 +1,433 @@
+"""Dive MCAP, estimate MCAP and TUM I/O: exact round trips and malformed input."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from emfusion.config import Topics
+from emfusion.dive import CameraInfo, Dive, ImageFrame, ImuSamples, MagSamples, PressureSamples
+from emfusion.errors import DiveError
+from emfusion.geometry import matrix_to_quat, rot_z
+from emfusion.io.dive_mcap import iter_dive, read_dive, write_dive
+from emfusion.io.estimates import (
+    PoseEstimates,
+    gtsam_cov_to_ros,
+    read_estimates,
+    ros_cov_to_gtsam,
+    write_estimates,
+)
+from emfusion.io.messages import RosMcapWriter, header
+from emfusion.io.tum import read_tum, write_tum
+
+T0 = 1_700_000_000_123_456_789  # ns; float64 seconds could not hold this exactly
+TOPICS = Topics()
+
+
+def make_dive(seed: int = 0, orientation: bool = True, raw_images: bool = False) -> Dive:
+    """20 mag samples at 200 Hz, 10 IMU at 100 Hz, 5 pressure, 2 real encoded frames."""
+    rng = np.random.default_rng(seed)
+    t_mag = T0 + np.arange(20, dtype=np.int64) * 5_000_000
+    t_imu = T0 + 1 + np.arange(10, dtype=np.int64) * 10_000_000
+    q = rng.normal(size=(10, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    gray = (rng.random((8, 10)) * 255).astype(np.uint8)
+    if raw_images:
+        frames = [ImageFrame(int(T0 + 20_000_000), "mono8", gray.tobytes(), 10, 8),
+                  ImageFrame(int(T0 + 70_000_000), "mono8", gray[::-1].tobytes(), 10, 8)]
+    else:
+        png = cv2.imencode(".png", gray)[1].tobytes()
+        jpg = cv2.imencode(".jpg", cv2.cvtColor(gray, cv2.COLOR_GRAY2BGR))[1].tobytes()
+        frames = [ImageFrame(int(T0 + 20_000_000), "png", png),
+                  ImageFrame(int(T0 + 70_000_000), "jpeg", jpg)]
+    K = np.array([[512.5, 0.0, 4.75], [0.0, 511.25, 3.5], [0.0, 0.0, 1.0]])
+    info = CameraInfo(int(T0 + 20_000_000), 10, 8, K, np.array([0.1, -0.25, 1e-3, -2e-3, 0.01]))
+    return Dive(
+        mag=MagSamples(t_mag, rng.normal(size=(20, 3)) * 1e-5),
+        imu=ImuSamples(t_imu, rng.normal(size=(10, 3)) * 0.1,
+                       rng.normal(size=(10, 3)) + [0.0, 0.0, 9.81], q if orientation else None),
+        images=frames, camera_info=info,
+        pressure=PressureSamples(t_imu[::2].copy(), 101325.0 + rng.normal(size=5) * 1e3))
+
+
+def assert_dive_equal(a: Dive, b: Dive) -> None:
+    np.testing.assert_array_equal(a.mag.t_ns, b.mag.t_ns)
+    np.testing.assert_array_equal(a.mag.field, b.mag.field)
+    np.testing.assert_array_equal(a.imu.t_ns, b.imu.t_ns)
+    np.testing.assert_array_equal(a.imu.gyro, b.imu.gyro)
+    np.testing.assert_array_equal(a.imu.accel, b.imu.accel)
+    if a.imu.orientation is None or b.imu.orientation is None:
+        assert a.imu.orientation is None and b.imu.orientation is None
+    else:
+        np.testing.assert_array_equal(a.imu.orientation, b.imu.orientation)
+    assert a.images == b.images
+    assert (a.camera_info is None) == (b.camera_info is None)
+    if a.camera_info is not None:
+        for f in ("t_ns", "width", "height", "distortion_model"):
+            assert getattr(a.camera_info, f) == getattr(b.camera_info, f)
+        np.testing.assert_array_equal(a.camera_info.K, b.camera_info.K)
+        np.testing.assert_array_equal(a.camera_info.D, b.camera_info.D)
+    assert (a.pressure is None) == (b.pressure is None)
+    if a.pressure is not None:
+        np.testing.assert_array_equal(a.pressure.t_ns, b.pressure.t_ns)
+        np.testing.assert_array_equal(a.pressure.pressure_pa, b.pressure.pressure_pa)
+
+
+# ------------------------------------------------------------------ round trips
+
+@pytest.mark.parametrize("orientation,raw", [(True, False), (False, True)])
+def test_dive_round_trip_is_exact(tmp_path: Path, orientation: bool, raw: bool) -> None:
+    dive = make_dive(orientation=orientation, raw_images=raw)
+    path = tmp_path / "dive.mcap"
+    write_dive(path, dive, TOPICS, mag_noise_std=2e-7)
+    back = read_dive(path, TOPICS)
+    assert back.skipped == []
+    assert back.source == str(path)
+    assert back.mag.t_ns.dtype == np.int64
+    assert_dive_equal(dive, back)
+    if not raw:  # the bytes are real images
+        assert cv2.imdecode(np.frombuffer(back.images[0].data, np.uint8), 0).shape == (8, 10)
+
+
+def test_plain_mcap_ros2_reader_decodes_everything(tmp_path: Path) -> None:
+    from mcap_ros2.reader import read_ros2_messages
+
+    dive = make_dive(orientation=False)
+    path = tmp_path / "dive.mcap"
+    write_dive(path, dive, TOPICS, mag_noise_std=2e-7)
+    msgs = list(read_ros2_messages(str(path)))
+    by_topic: dict[str, list] = {}
+    for m in msgs:
+        assert re.fullmatch(r"[a-z_]+/msg/[A-Za-z]+", m.schema.name), m.schema.name
+        stamp = m.ros_msg.header.stamp
+        assert m.log_time_ns == m.publish_time_ns == stamp.sec * 10**9 + stamp.nanosec
+        by_topic.setdefault(m.channel.topic, []).append(m)
+    assert {t: len(v) for t, v in by_topic.items()} == {
+        TOPICS.mag: 20, TOPICS.imu: 10, TOPICS.image: 2, TOPICS.camera_info: 2,
+        TOPICS.pressure: 5}
+    stamps = [m.log_time_ns for m in msgs]
+    assert stamps == sorted(stamps)
+    imu = by_topic[TOPICS.imu][0].ros_msg
+    assert imu.orientation_covariance[0] == -1 and imu.header.frame_id == "base_link"
+    mag = by_topic[TOPICS.mag][0].ros_msg
+    assert mag.header.frame_id == "mag"
+    assert mag.magnetic_field_covariance[0] == pytest.approx(4e-14, rel=1e-12)
+    info = by_topic[TOPICS.camera_info][0]
+    assert info.log_time_ns == by_topic[TOPICS.image][0].log_time_ns
+    assert list(info.ros_msg.p) == [512.5, 0, 4.75, 0, 0, 511.25, 3.5, 0, 0, 0, 1, 0]
+    assert by_topic[TOPICS.image][0].ros_msg.format == "png"
+
+
+def test_iter_dive_is_stamp_ordered_and_agrees_with_read_dive(tmp_path: Path) -> None:
+    dive = make_dive()
+    path = tmp_path / "dive.mcap"
+    write_dive(path, dive, TOPICS)
+    it = iter_dive(path, TOPICS)
+    recs = list(it)
+    assert it.skipped == []
+    stamps = [r.t_ns for _, r in recs]
+    assert stamps == sorted(stamps)
+    kinds = [k for k, _ in recs]
+    assert kinds.index("camera_info") < kinds.index("image")  # intrinsics first
+    back = read_dive(path, TOPICS)
+    mags = [r for k, r in recs if k == "mag"]
+    np.testing.assert_array_equal([r.t_ns for r in mags], back.mag.t_ns)
+    np.testing.assert_array_equal([r.field for r in mags], back.mag.field)
+    imus = [r for k, r in recs if k == "imu"]
+    np.testing.assert_array_equal([r.gyro for r in imus], back.imu.gyro)
+    np.testing.assert_array_equal([r.accel for r in imus], back.imu.accel)
+    np.testing.assert_array_equal([r.orientation for r in imus], back.imu.orientation)
+    assert [r for k, r in recs if k == "image"] == back.images
+    np.testing.assert_array_equal([r.pressure_pa for k, r in recs if k == "pressure"],
+                                  back.pressure.pressure_pa)
+
+
+# ------------------------------------------------------------------ hand-made bad files
+
+def write_messages(path: Path, mags: list[tuple[int, list[float]]],
+                   imus: list[int] | None = None, log_time: str = "stamp") -> None:
+    """Mag messages in the given (file) order; IMU messages at the given stamps."""
+    with RosMcapWriter(path) as w:
+        for t, f in mags:
+            w.write(TOPICS.mag, "sensor_msgs/msg/MagneticField", {
+                "header": header(t, "mag"),
+                "magnetic_field": {"x": f[0], "y": f[1], "z": f[2]},
+                "magnetic_field_covariance": [0.0] * 9}, t)
+        for t in imus if imus is not None else [T0 + i for i in range(3)]:
+            w.write(TOPICS.imu, "sensor_msgs/msg/Imu", {
+                "header": header(t, "base_link"),
+                "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
+                "orientation_covariance": [0.0] * 9,
+                "angular_velocity": {"x": 0.0, "y": 0.0, "z": 0.0},
+                "angular_velocity_covariance": [0.0] * 9,
+                "linear_acceleration": {"x": 0.0, "y": 0.0, "z": 9.81},
+                "linear_acceleration_covariance": [0.0] * 9}, t)
+
+
+def test_nan_values_are_dropped_and_reported(tmp_path: Path) -> None:
+    path = tmp_path / "nan.mcap"
+    bad_t = T0 + 10
+    write_messages(path, [(T0, [1.0, 2.0, 3.0]), (bad_t, [np.nan, 0.0, 0.0]),
+                          (T0 + 20, [np.inf, 0.0, 0.0]), (T0 + 30, [4.0, 5.0, 6.0])])
+    dive = read_dive(path, TOPICS)
+    np.testing.assert_array_equal(dive.mag.t_ns, [T0, T0 + 30])
+    assert len(dive.skipped) == 2
+    line = dive.skipped[0]
+    assert str(path) in line and TOPICS.mag in line and str(bad_t) in line and "non-finite" in line
+    it = iter_dive(path, TOPICS)
+    assert [r.t_ns for k, r in it if k == "mag"] == [T0, T0 + 30]
+    assert it.skipped == dive.skipped
+
+
+def test_duplicate_and_out_of_order_stamps(tmp_path: Path) -> None:
+    path = tmp_path / "order.mcap"
+    mags = [(T0, [1.0, 0, 0]), (T0 + 20, [2.0, 0, 0]), (T0 + 10, [3.0, 0, 0]),
+            (T0 + 20, [2.0, 0, 0]), (T0 + 20, [9.0, 0, 0]), (T0 + 30, [4.0, 0, 0])]
+    write_messages(path, mags)
+    dive = read_dive(path, TOPICS)
+    np.testing.assert_array_equal(dive.mag.t_ns, [T0, T0 + 10, T0 + 20, T0 + 30])
+    np.testing.assert_array_equal(dive.mag.field[:, 0], [1.0, 3.0, 2.0, 4.0])  # first kept
+    text = "\n".join(dive.skipped)
+    assert all(str(path) in s and TOPICS.mag in s for s in dive.skipped)
+    assert f"stamp {T0 + 10} ns: arrived after stamp {T0 + 20}" in text
+    assert text.count(f"stamp {T0 + 20} ns: duplicate") == 2
+    assert "identical message" in text and "different values" in text
+    # online replay with a reorder window: same records, same reports
+    it = iter_dive(path, TOPICS)
+    recs = [r for k, r in it if k == "mag"]
+    np.testing.assert_array_equal([r.t_ns for r in recs], dive.mag.t_ns)
+    np.testing.assert_array_equal([r.field for r in recs], dive.mag.field)
+    assert sorted(it.skipped) == sorted(dive.skipped)
+    # without a window the late message cannot be replayed: dropped and reported
+    seen: list[str] = []
+    it0 = iter_dive(path, TOPICS, on_skip=seen.append, reorder_window_ns=0)
+    stamps = [r.t_ns for _, r in it0]
+    assert stamps == sorted(stamps) and T0 + 10 not in stamps
+    assert any(f"stamp {T0 + 10} ns: older than already replayed" in s for s in it0.skipped)
+    assert seen == it0.skipped
+
+
+def test_missing_mag_topic_names_file_topic_and_present_topics(tmp_path: Path) -> None:
+    path = tmp_path / "nomag.mcap"
+    write_messages(path, [])
+    for fn in (lambda: read_dive(path, TOPICS), lambda: list(iter_dive(path, TOPICS))):
+        with pytest.raises(DiveError) as err:
+            fn()
+        msg = str(err.value)
+        assert str(path) in msg and TOPICS.mag in msg and TOPICS.imu in msg
+        assert "sensor_msgs/msg/Imu" in msg
+
+
+def test_wrong_type_on_a_topic_is_a_dive_error(tmp_path: Path) -> None:
+    path = tmp_path / "wrong.mcap"
+    write_messages(path, [(T0, [1.0, 0, 0])])
+    swapped = Topics(mag=TOPICS.imu, imu=TOPICS.mag)
+    with pytest.raises(DiveError, match="carries sensor_msgs/msg/MagneticField"):
+        read_dive(path, swapped)
+
+
+@pytest.mark.parametrize("content", [b"", b"\x00" * 7, b"garbage bytes, not an mcap" * 10,
+                                     b"\x89MCAP0\r\n" + b"\xff" * 40])
+def test_garbage_and_empty_files_raise_dive_error(tmp_path: Path, content: bytes) -> None:
+    path = tmp_path / "bad.mcap"
+    path.write_bytes(content)
+    with pytest.raises(DiveError, match=re.escape(str(path))):
+        read_dive(path, TOPICS)
+    with pytest.raises(DiveError, match=re.escape(str(path))):
+        list(iter_dive(path, TOPICS))
+
+
+def test_missing_file_raises_dive_error(tmp_path: Path) -> None:
+    with pytest.raises(DiveError, match="nothere.mcap"):
+        read_dive(tmp_path / "nothere.mcap", TOPICS)
+
+
+def test_truncated_files_keep_messages_before_the_damage(tmp_path: Path) -> None:
+    dive = make_dive()
+    full = tmp_path / "full.mcap"
+    write_dive(full, dive, TOPICS, chunk_size=256)  # many small chunks
+    data = full.read_bytes()
+    cut_path = tmp_path / "cut.mcap"
+    partial = 0
+    for frac in np.linspace(0.02, 0.999, 23):
+        cut = int(frac * len(data))
+        cut_path.write_bytes(data[:cut])
+        try:
+            back = read_dive(cut_path, TOPICS)
+        except DiveError as exc:
+            assert str(cut_path) in str(exc)
+            continue
+        # whatever survived is an exact prefix-free subset of the original samples
+        idx = np.searchsorted(dive.mag.t_ns, back.mag.t_ns)
+        np.testing.assert_array_equal(dive.mag.t_ns[idx], back.mag.t_ns)
+        np.testing.assert_array_equal(dive.mag.field[idx], back.mag.field)
+        if len(back.mag.t_ns) < len(dive.mag.t_ns):
+            partial += 1
+            assert back.skipped and all(str(cut_path) in s for s in back.skipped)
+            assert any("ends early" in s or "truncated" in s for s in back.skipped)
+    assert partial >= 3  # a cut in the middle still gives the messages before it
+
+
+@pytest.fixture(scope="module")
+def small_mcaps(tmp_path_factory: pytest.TempPathFactory) -> list[bytes]:
+    d = tmp_path_factory.mktemp("fuzz")
+    out = []
+    for opts in ({}, {"compression": "none", "enable_crcs": False, "chunk_size": 400}):
+        p = d / "small.mcap"
+        write_dive(p, make_dive(), TOPICS, **opts)
+        out.append(p.read_bytes())
+    return out
+
+
+@settings(max_examples=150, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(which=st.integers(0, 1), edits=st.lists(st.tuples(st.floats(0, 1, exclude_max=True),
+                                                          st.integers(0, 255)),
+                                                min_size=1, max_size=6),
+       cut=st.one_of(st.none(), st.floats(0, 1)))
+def test_fuzzed_files_give_dive_or_dive_error(small_mcaps: list[bytes], tmp_path: Path,
+                                              which: int, edits: list, cut: float | None) -> None:
+    data = bytearray(small_mcaps[which])
+    for pos, val in edits:
+        data[int(pos * len(data))] = val
+    if cut is not None:
+        data = data[: int(cut * len(data))]
+    path = tmp_path / "fuzz.mcap"
+    path.write_bytes(bytes(data))
+    try:
+        dive = read_dive(path, TOPICS)
+        assert len(dive.mag.t_ns) > 0 and len(dive.imu.t_ns) > 0
+        assert np.all(np.diff(dive.mag.t_ns) > 0)
+    except DiveError as exc:
+        assert str(path) in str(exc)
+    try:
+        stamps = [r.t_ns for _, r in iter_dive(path, TOPICS)]
+        assert stamps == sorted(stamps)
+    except DiveError as exc:
+        assert str(path) in str(exc)
+
+
+# ------------------------------------------------------------------ estimates and TUM
+
+def make_estimates(label: str, n: int, seed: int, extras: bool) -> PoseEstimates:
+    rng = np.random.default_rng(seed)
+    q = rng.normal(size=(n, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    A = rng.normal(size=(n, 6, 6))
+    return PoseEstimates(
+        t_ns=T0 + np.arange(n, dtype=np.int64) * 50_000_000, position=rng.normal(size=(n, 3)),
+        quat_DB=q, cov=A @ np.swapaxes(A, 1, 2), label=label,
+        velocity=rng.normal(size=(n, 3)) if extras else None,
+        dock_z=rng.normal(size=n) if extras else None,
+        valid=np.arange(n) % 4 != 1)
+
+
+def test_estimates_round_trip(tmp_path: Path) -> None:
+    from mcap_ros2.reader import read_ros2_messages
+
+    sets = [make_estimates("smoother", 9, 1, True), make_estimates("baseline", 5, 2, False)]
+    path = tmp_path / "est.mcap"
+    write_estimates(path, sets)
+    for e in sets:
+        back = read_estimates(path, f"/emfusion/{e.label}/pose")
+        v = e.valid
+        assert back.label == e.label and back.valid.all()
+        np.testing.assert_array_equal(back.t_ns, e.t_ns[v])
+        np.testing.assert_array_equal(back.position, e.position[v])
+        np.testing.assert_array_equal(back.quat_DB, e.quat_DB[v])
+        np.testing.assert_array_equal(back.cov, e.cov[v])
+        if e.velocity is None:
+            assert back.velocity is None and back.dock_z is None
+        else:
+            np.testing.assert_array_equal(back.velocity, e.velocity[v])
+            np.testing.assert_array_equal(back.dock_z, e.dock_z[v])
+    frames = {m.channel.topic: (m.schema.name, m.ros_msg.header.frame_id)
+              for m in read_ros2_messages(str(path))}
+    assert frames["/emfusion/smoother/pose"] == (
+        "geometry_msgs/msg/PoseWithCovarianceStamped", "dock")
+    assert frames["/emfusion/smoother/dock"][0] == "geometry_msgs/msg/PointStamped"
+    assert frames["/emfusion/smoother/velocity"][0] == "geometry_msgs/msg/Vector3Stamped"
+    with pytest.raises(DiveError, match="/emfusion/smoother/pose"):
+        read_estimates(path, "/emfusion/nothing/pose")
+
+
+def test_covariance_order_hand_made_example() -> None:
+    # GTSAM order (rot x, rot y, rot z, x, y, z) with one rot-x / y cross term
+    g = np.diag([1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
+    g[0, 4] = g[4, 0] = 0.5
+    ros = gtsam_cov_to_ros(g)
+    expect = np.diag([4.0, 5.0, 6.0, 1.0, 2.0, 3.0])
+    expect[1, 3] = expect[3, 1] = 0.5  # (y, rot x) in ROS order
+    np.testing.assert_array_equal(ros, expect)
+    np.testing.assert_array_equal(ros_cov_to_gtsam(ros), g)
+    # with the body rotated 90 deg about z, body x is dock y: variances swap x<->y
+    R = rot_z(np.pi / 2)
+    ros_d = gtsam_cov_to_ros(np.diag([1.0, 2.0, 3.0, 4.0, 5.0, 6.0]), R)
+    np.testing.assert_allclose(ros_d, np.diag([5.0, 4.0, 6.0, 2.0, 1.0, 3.0]), atol=1e-15)
+    batch = np.stack([g, 2 * g])
+    np.testing.assert_allclose(ros_cov_to_gtsam(gtsam_cov_to_ros(batch, np.stack([R, R.T])),
+                                                np.stack([R, R.T])), batch, atol=1e-14)
+
+
+def test_covariance_rotation_matches_gtsam_retract() -> None:
+    """Body-frame GTSAM tangent noise, pushed through Pose3.retract, gives the dock-frame cov."""
+    gtsam = pytest.importorskip("gtsam")
+    rng = np.random.default_rng(3)
+    R = rot_z(0.7) @ np.array([[1, 0, 0], [0, np.cos(0.3), -np.sin(0.3)],
+                               [0, np.sin(0.3), np.cos(0.3)]])
+    T = gtsam.Pose3(gtsam.Rot3(R), np.array([0.4, -0.2, 1.0]))
+    A = rng.normal(size=(6, 6))
+    sigma_g = 1e-6 * (A @ A.T + np.eye(6))  # small: first-order regime
+    n = 4000
+    xi = rng.multivariate_normal(np.zeros(6), sigma_g, size=n)
+    d = np.empty((n, 6))
+    for k in range(n):
+        Tk = T.retract(xi[k])
+        d[k, :3] = Tk.translation() - T.translation()
+        d[k, 3:] = gtsam.Rot3.Logmap(Tk.rotation().compose(T.rotation().inverse()))
+    emp = np.cov(d.T)
+    pred = gtsam_cov_to_ros(sigma_g, R)
+    # sampling error of a covariance entry: sqrt((s_ii s_jj + s_ij^2) / n); allow 5 sigma
+    s = np.sqrt(np.diag(pred))
+    tol = 5 * np.sqrt((np.outer(s, s) ** 2 + pred**2) / n)
+    assert np.all(np.abs(emp - pred) < tol)
+    # and the plain block swap (no rotation) is measurably wrong here
+    assert np.any(np.abs(emp - gtsam_cov_to_ros(sigma_g)) > tol)
+
+
+def test_tum_round_trip_is_exact(tmp_path: Path) -> None:
+    rng = np.random.default_rng(4)
+    t = T0 + np.arange(6, dtype=np.int64) * 123_456_789
+    p = rng.normal(size=(6, 3))
+    q = np.array([matrix_to_quat(rot_z(a)) for a in rng.normal(size=6)])
+    path = tmp_path / "traj.tum"
+    write_tum(path, t, p, q)
+    lines = path.read_text().splitlines()
+    assert all(len(line.split(" ")) == 8 for line in lines)
+    assert lines[0].startswith("1700000000.123456789 ")
+    t2, p2, q2 = read_tum(path)
+    np.testing.assert_array_equal(t2, t)
+    np.testing.assert_array_equal(p2, p)
+    np.testing.assert_array_equal(q2, q)
+
+
+@pytest.mark.parametrize("bad,what", [("1.0 2 3 4 5 6 7", "8 space-separated"),
+                                      ("1.0 2 3 4 5 6 7 x", "not a number"),
+                                      ("1.0 2 3 4 5 6 7 nan", "non-finite"),
+                                      ("1.0 2 3 4 5 6 7 8 9", "found 9")])
+def test_tum_malformed_line_names_file_and_line(tmp_path: Path, bad: str, what: str) -> None:
+    path = tmp_path / "bad.tum"
+    path.write_text("# t x y z qx qy qz qw\n1.5 0 0 0 0 0 0 1\n" + bad + "\n")
+    with pytest.raises(DiveError, match=re.escape(f"{path}:3:") + ".*" + what):
+        read_tum(path)
+
+
+def test_tum_refuses_non_finite_rows(tmp_path: Path) -> None:
+    with pytest.raises(DiveError, match="row 1"):
+        write_tum(tmp_path / "x.tum", [1, 2], [[0, 0, 0], [np.nan, 0, 0]], [[0, 0, 0, 1]] * 2)
