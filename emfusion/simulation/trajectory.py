@@ -15,7 +15,7 @@ Scenarios (positions in W, metres; choices not fixed by the paper are ours):
   (0.45, 0.30, 0.35), distances 0.49-0.83 m (centre 0.64 m, matching the paper's 3.1 mm
   RMSE at 2 mG noise); visited in snake order, ``dwell_s`` (8 s: 2.7 s lock-in settling
   + 600 solutions at 200 Hz + margin) at each point, 10 cm hops at <= ``speed``.
-- ``dynamic``: straight line from (0.80, 0.35, -0.25) to (-0.20, 0.35, -0.25) at a constant
+- ``dynamic``: straight line from (0.75, 0.35, -0.25) to (-0.20, 0.35, -0.25) at a constant
   0.1 m/s (smooth ramps at the ends), range 0.43-0.87 m; a 5 s hold first; with a longer
   ``duration`` the line is driven back and forth.
 - ``range``: 13 points at 0.3, 0.4, ..., 1.5 m along the ray at azimuth 30 deg, elevation
@@ -41,7 +41,7 @@ SCENARIOS = ("static", "dynamic", "range", "docking")
 _PH = {name: k for k, name in enumerate(PHASES)}
 HOLD, MINJERK, RAMP_UP, CRUISE, RAMP_DOWN = range(5)
 STATIC_CENTRE = (0.45, 0.30, 0.35)
-DYNAMIC_LINE = ((0.80, 0.35, -0.25), (-0.20, 0.35, -0.25))
+DYNAMIC_LINE = ((0.75, 0.35, -0.25), (-0.20, 0.35, -0.25))
 RANGE_AZ_EL_DEG = (30.0, -15.0)
 ACCEL_MAX = 0.05  # m/s^2, peak acceleration of a move (a slow AUV)
 
