@@ -1,0 +1,180 @@
+"""Beacon-field factor: one coil's signed peak field vector against the field model.
+
+Variables: vehicle pose X = T_WB (Pose3), dock pose D = T_WD (Pose3) and optionally a
+coil-moment scale s (Vector1, nominal 1). With r = R_WD^T (t_WB - t_WD) the magnetometer
+position in the dock frame D and B_i(r) the peak field of coil i in D
+(:func:`emfusion.physics.beacon.coil_fields`, model "dipole" = paper Eq. 1 or "loop" =
+finite coil), the prediction is
+
+* frame "M" (default, what the smoother should use): b_M = s R_BM^T R_WB^T R_WD B_i(r),
+  the field in the magnetometer frame; the graph estimates the attitude itself.
+* frame "W": b_W = s R_WD B_i(r), for fields the front end already rotated into the
+  handshake frame H = W with its own attitude (that attitude error is then unmodelled).
+
+The error is prediction - z [T], whitened by the front end's 3x3 covariance; a Huber or
+Cauchy loss on top replaces the baseline's outlier rejection. Jacobians are analytic in
+GTSAM's Pose3 tangent order (rotation, translation; right perturbation T Exp(xi)):
+
+    dr/dX = [0, R_DB],  dr/dD = [[r]x, -I]
+    d b_B/dX = [[b_B]x, R_BD J R_DB],  d b_B/dD = [R_BD (J [r]x - [B]x), -R_BD J]
+
+with J = dB_i/dr, b_B = R_BD B_i, and b_M = R_BM^T b_B.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from functools import partial
+
+import gtsam
+import numpy as np
+
+from emfusion.config import Beacon
+from emfusion.errors import EstimationError
+from emfusion.physics.beacon import MODELS, coil_field_jacobians, coil_fields
+from emfusion.physics.point import dipole_point
+
+ROBUST_DEFAULT_K = {"huber": 1.345, "cauchy": 2.3849}  # 95 % efficiency constants
+
+
+def gaussian_noise(cov: np.ndarray, what: str) -> gtsam.noiseModel.Gaussian:
+    """Full-covariance Gaussian noise model; raises EstimationError if cov is not SPD."""
+    c = np.asarray(cov, dtype=float)
+    n = c.shape[0] if c.ndim == 2 else -1
+    if c.ndim != 2 or c.shape != (n, n) or not np.all(np.isfinite(c)):
+        raise EstimationError(f"{what}: covariance must be a finite square matrix, got shape {c.shape}")
+    if not np.allclose(c, c.T, rtol=1e-9, atol=0.0):
+        raise EstimationError(f"{what}: covariance is not symmetric")
+    try:
+        np.linalg.cholesky(c)
+    except np.linalg.LinAlgError:
+        raise EstimationError(f"{what}: covariance is not positive definite") from None
+    # smart=False: the default "smart" constructor tests diagonality with an absolute
+    # tolerance and silently drops correlations of covariances in T^2 (~1e-14).
+    return gtsam.noiseModel.Gaussian.Covariance(0.5 * (c + c.T), False)
+
+
+def robustify(noise: gtsam.noiseModel.Base, robust: str | None, k: float | None) -> gtsam.noiseModel.Base:
+    """Wrap ``noise`` in a Huber or Cauchy M-estimator (k in whitened units), or return it."""
+    if robust is None:
+        return noise
+    if robust not in ROBUST_DEFAULT_K:
+        raise EstimationError(f"unknown robust loss {robust!r}; use 'huber', 'cauchy' or None")
+    k = ROBUST_DEFAULT_K[robust] if k is None else float(k)
+    if not k > 0:
+        raise EstimationError(f"robust loss constant k must be > 0, got {k}")
+    est = (gtsam.noiseModel.mEstimator.Huber if robust == "huber" else gtsam.noiseModel.mEstimator.Cauchy)
+    return gtsam.noiseModel.Robust.Create(est.Create(k), noise)
+
+
+def coil_model(beacon: Beacon, coil_index: int, model: str | None = None):
+    """Single-coil field function r (3,) -> (B (3,) [T], J (3, 3) [T/m] or None) in D.
+
+    "dipole" uses the scalar fast path :func:`emfusion.physics.point.dipole_point`;
+    other models call the vectorised :mod:`emfusion.physics.beacon` functions on r[None].
+    """
+    if not 0 <= coil_index < len(beacon.coils):
+        raise EstimationError(f"coil_index {coil_index} out of range for {len(beacon.coils)} coils")
+    model = model or beacon.model
+    if model not in MODELS:
+        raise EstimationError(f"unknown field model {model!r}; use one of {MODELS}")
+    coil = beacon.coils[coil_index]
+    if model == "dipole":
+        m = tuple(coil.moment * float(a) for a in coil.axis)
+        mu_r = beacon.mu_r
+        return lambda r, jac: dipole_point(r, m, mu_r, jac)
+    one = dataclasses.replace(beacon, coils=(coil,))
+
+    def field(r: np.ndarray, jac: bool) -> tuple[np.ndarray, np.ndarray | None]:
+        rr = r.reshape(1, 3)
+        B = coil_fields(rr, one, model)[0, 0]
+        return B, (coil_field_jacobians(rr, one, model)[0, 0] if jac else None)
+
+    return field
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    x, y, z = v.tolist()
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+def _error(field, z, R_MB, frame, kx, kd, ks, this, values, jacobians):
+    """CustomFactor callback: prediction - z (3,), Jacobians w.r.t. (X, D[, s])."""
+    TX = values.atPose3(kx).matrix()
+    TD = values.atPose3(kd).matrix()
+    R_WB = TX[:3, :3]
+    R_WD = TD[:3, :3]
+    r = (TX[:3, 3] - TD[:3, 3]) @ R_WD  # R_WD^T (t_WB - t_WD)
+    B, J = field(r, jacobians is not None)
+    if frame == "M":
+        R_AD = R_WB.T @ R_WD  # A = B (body), or M below
+        if R_MB is not None:
+            R_AD = R_MB @ R_AD
+    else:
+        R_AD = R_WD  # A = W
+    b_unit = R_AD @ B
+    if ks is None:
+        s = 1.0
+        b = b_unit
+    else:
+        s = values.atVector(ks)[0]
+        b = s * b_unit
+    if jacobians is not None:
+        JA = R_AD @ J  # d b_A / d r (unscaled)
+        if ks is not None:
+            JA *= s
+        HX = np.zeros((3, 6))
+        HX[:, 3:] = JA @ (R_WD.T @ R_WB)  # dr/dv_X = R_DB
+        Sb = _skew(b)
+        if frame == "M":
+            # rotation of X: b_B -> b_B + [b_B]x w ; with b_M = R_MB b_B: [b_M]x R_MB w
+            HX[:, :3] = Sb if R_MB is None else Sb @ R_MB
+        HD = np.empty((3, 6))
+        HD[:, :3] = JA @ _skew(r) - Sb @ R_AD  # R_AD [B]x = [R_AD B]x R_AD
+        HD[:, 3:] = -JA
+        jacobians[0] = HX
+        jacobians[1] = HD
+        if ks is not None:
+            jacobians[2] = b_unit.reshape(3, 1)
+    return b - z
+
+
+def make_dipole_factor(
+    key_pose: int,
+    key_dock: int,
+    coil_index: int,
+    z: np.ndarray,
+    cov: np.ndarray,
+    beacon: Beacon,
+    model: str | None = "dipole",
+    robust: str | None = "huber",
+    k: float | None = None,
+    R_BM: gtsam.Rot3 | None = None,
+    frame: str = "M",
+    key_scale: int | None = None,
+) -> gtsam.CustomFactor:
+    """Field factor of coil ``coil_index`` on (X = T_WB, D = T_WD[, s]).
+
+    Parameters
+    ----------
+    z : (3,) signed peak field of the coil [T], in frame M (``frame="M"``) or W ("W").
+    cov : (3, 3) its covariance [T^2] from the front end.
+    beacon, model : coil geometry and field model ("dipole", "loop"; None = beacon.model).
+    robust, k : "huber" (k default 1.345), "cauchy" (2.3849) or None; k in sigmas.
+    R_BM : fixed magnetometer misalignment (None = identity); only used for frame "M".
+    key_scale : optional Vector1 key of a coil-moment scale s multiplying the field.
+    """
+    zz = np.asarray(z, dtype=float).reshape(-1)
+    if zz.shape != (3,) or not np.all(np.isfinite(zz)):
+        raise EstimationError(f"coil {coil_index}: field measurement must be 3 finite numbers, got {z!r}")
+    if frame not in ("M", "W"):
+        raise EstimationError(f"frame must be 'M' or 'W', got {frame!r}")
+    noise = robustify(gaussian_noise(cov, f"coil {coil_index} field"), robust, k)
+    R_MB = None
+    if R_BM is not None and frame == "M":
+        R = R_BM.matrix()
+        if not np.allclose(R, np.eye(3), rtol=0.0, atol=1e-15):
+            R_MB = np.ascontiguousarray(R.T)
+    field = coil_model(beacon, coil_index, model)
+    keys = [key_pose, key_dock] + ([key_scale] if key_scale is not None else [])
+    return gtsam.CustomFactor(noise, keys, partial(_error, field, zz, R_MB, frame, key_pose, key_dock, key_scale))
