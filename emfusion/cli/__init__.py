@@ -16,6 +16,7 @@ import sys
 # command -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "simulate": ("emfusion.cli.simulate", "simulate a dive from the paper's scenarios"),
+    "handshake": ("emfusion.cli.handshake", "ArUco (or manual) handshake of a dive as JSON"),
 }
 
 
