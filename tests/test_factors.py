@@ -22,7 +22,7 @@ from gtsam.utils.numerical_derivative import (
 
 from emfusion.config import load_config
 from emfusion.errors import EstimationError
-from emfusion.factors.dipole import make_dipole_factor
+from emfusion.factors.dipole import choose_model, make_dipole_factor
 from emfusion.factors.heave import (
     HeaveParams,
     make_dock_anchor,
@@ -179,6 +179,17 @@ def test_robust_loss_downweights_outlier():
         assert (weight < 0.2) == expect_down
     cau = make_dipole_factor(X_, D_, 0, z + np.array([10 * SIG, 0, 0]), COV, BEACON, robust="cauchy")
     assert cau.noiseModel().robust().weight(10.0) == pytest.approx(1.0 / (1.0 + (10.0 / 2.3849) ** 2))
+
+
+def test_choose_model_uses_loop_only_near_the_beacon():
+    d = np.array([1.0, 1.0, 1.0]) / np.sqrt(3.0)
+    assert choose_model(0.2 * d, BEACON, COV) == "loop"  # dipole ~15 % off, ~1e-5 T
+    assert choose_model(2.0 * d, BEACON, COV) == "dipole"  # model error ~1e-11 T << 2e-8 T
+    # the decision is the stated criterion, evaluated independently
+    for rn in (0.4, 0.6, 0.9):
+        diff = coil_fields(rn * d[None], BEACON, "loop")[0] - coil_fields(rn * d[None], BEACON, "dipole")[0]
+        expect = "loop" if np.linalg.norm(diff, axis=1).max() > 0.1 * SIG else "dipole"
+        assert choose_model(rn * d, BEACON, COV) == expect
 
 
 def test_dipole_factor_bad_input():

@@ -93,6 +93,19 @@ def coil_model(beacon: Beacon, coil_index: int, model: str | None = None):
     return field
 
 
+def choose_model(r_hint: np.ndarray, beacon: Beacon, cov: np.ndarray, ratio: float = 0.1) -> str:
+    """"loop" where the dipole's error at r_hint (3,) [m, in D] matters, else "dipole".
+
+    The finite-coil model costs ~10x more per linearize, so use it only where any coil's
+    |B_loop - B_dipole| exceeds ``ratio`` times the smallest field std of ``cov`` (3, 3).
+    The model error falls as |r|^-5, so this is a sharp, per-factor decision.
+    """
+    rr = np.asarray(r_hint, dtype=float).reshape(1, 3)
+    diff = coil_fields(rr, beacon, "loop")[0] - coil_fields(rr, beacon, "dipole")[0]
+    sigma = float(np.sqrt(np.linalg.eigvalsh(np.asarray(cov, dtype=float))[0]))
+    return "loop" if np.linalg.norm(diff, axis=1).max() > ratio * sigma else "dipole"
+
+
 def _skew(v: np.ndarray) -> np.ndarray:
     x, y, z = v.tolist()
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
@@ -124,7 +137,10 @@ def _error(field, z, R_MB, frame, kx, kd, ks, this, values, jacobians):
         if ks is not None:
             JA *= s
         HX = np.zeros((3, 6))
-        HX[:, 3:] = JA @ (R_WD.T @ R_WB)  # dr/dv_X = R_DB
+        if frame == "M" and R_MB is None:
+            HX[:, 3:] = JA @ R_AD.T  # dr/dv_X = R_DB = R_AD^T here
+        else:
+            HX[:, 3:] = JA @ (R_WD.T @ R_WB)  # dr/dv_X = R_DB
         Sb = _skew(b)
         if frame == "M":
             # rotation of X: b_B -> b_B + [b_B]x w ; with b_M = R_MB b_B: [b_M]x R_MB w

@@ -25,20 +25,18 @@ def dipole_point(r: np.ndarray, m: np.ndarray, mu_r: float = 1.0, jacobian: bool
     r2 = x * x + y * y + z * z
     c = MU0 * mu_r / (4.0 * math.pi) / (r2 * r2 * math.sqrt(r2))  # k / r^5
     mr = mx * x + my * y + mz * z
-    B = np.array([3.0 * mr * x - r2 * mx, 3.0 * mr * y - r2 * my, 3.0 * mr * z - r2 * mz])
-    B *= c
+    t = 3.0 * mr
+    B = np.array([c * (t * x - r2 * mx), c * (t * y - r2 * my), c * (t * z - r2 * mz)])
     if not jacobian:
         return B, None
     q = 15.0 * mr / r2
-    t = 3.0 * mr
     qx, qy, qz = q * x, q * y, q * z
-    xy = 3.0 * (x * my + mx * y) - qx * y
-    xz = 3.0 * (x * mz + mx * z) - qx * z
-    yz = 3.0 * (y * mz + my * z) - qy * z
+    xy = c * (3.0 * (x * my + mx * y) - qx * y)
+    xz = c * (3.0 * (x * mz + mx * z) - qx * z)
+    yz = c * (3.0 * (y * mz + my * z) - qy * z)
     J = np.array([
-        [6.0 * x * mx + t - qx * x, xy, xz],
-        [xy, 6.0 * y * my + t - qy * y, yz],
-        [xz, yz, 6.0 * z * mz + t - qz * z],
+        [c * (6.0 * x * mx + t - qx * x), xy, xz],
+        [xy, c * (6.0 * y * my + t - qy * y), yz],
+        [xz, yz, c * (6.0 * z * mz + t - qz * z)],
     ])
-    J *= c
     return B, J
