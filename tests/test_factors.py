@@ -396,6 +396,7 @@ def test_heave_estimated_from_field():
         init.insert(Wk(k), np.zeros(1))
     res = gtsam.GaussNewtonOptimizer(graph, init).optimize()
     z_est = np.array([res.atPose3(D(k)).translation()[2] for k in range(n)])
-    assert np.sqrt(np.mean((z_est - z_true) ** 2)) < 5e-3  # 5 mm rms of a 5 cm heave
+    rms = np.sqrt(np.mean((z_est - z_true) ** 2))
+    assert rms < 5e-3  # per-state sigma_z ~ sigma_B / (|dB/dz| 3) ~ 1 mm; 1.6 mm seen
     rp = [np.abs(res.atPose3(D(k)).rotation().rpy()[:2]).max() for k in range(n)]
     assert max(rp) < np.radians(1.0)
