@@ -242,10 +242,10 @@ def test_dipole_linearize_timing(record_property):
         f = make_dipole_factor(X_, D_, 1, np.zeros(3), COV, BEACON, model=model)
         lf = f.linearize(v)
         assert lf.jacobian()[0].shape == (3, 12)
-        t0 = time.perf_counter()
+        t0 = time.process_time()  # CPU time: less sensitive to other jobs on the machine
         for _ in range(n):
             f.linearize(v)
-        out[model] = (time.perf_counter() - t0) / n * 1e6
+        out[model] = (time.process_time() - t0) / n * 1e6
         record_property(f"linearize_us_{model}", round(out[model], 1))
     print(f"dipole factor linearize: {out['dipole']:.1f} us (dipole), {out['loop']:.1f} us (loop)")
     assert all(np.isfinite(list(out.values())))
