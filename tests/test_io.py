@@ -431,3 +431,54 @@ def test_tum_malformed_line_names_file_and_line(tmp_path: Path, bad: str, what: 
 def test_tum_refuses_non_finite_rows(tmp_path: Path) -> None:
     with pytest.raises(DiveError, match="row 1"):
         write_tum(tmp_path / "x.tum", [1, 2], [[0, 0, 0], [np.nan, 0, 0]], [[0, 0, 0, 1]] * 2)
+
+
+@pytest.mark.parametrize("frame", ["", "mag", "base_link", "a_frame_of_13"])
+def test_fast_cdr_path_matches_generic_encoder_and_decoder(tmp_path: Path, frame: str) -> None:
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    from emfusion.io.messages import _FLAT_TYPES, decode_flat, header_f64_messages
+
+    rng = np.random.default_rng(5)
+    vals = {"sensor_msgs/msg/MagneticField": rng.normal(size=12),
+            "sensor_msgs/msg/Imu": rng.normal(size=37),
+            "sensor_msgs/msg/FluidPressure": rng.normal(size=2)}
+
+    def as_dict(msgtype: str, v: list[float]) -> dict:
+        ns = _FLAT_TYPES[msgtype][1](tuple(v))
+        return {k: (vars(x) if hasattr(x, "__dict__") else x) for k, x in ns.items()}
+
+    path = tmp_path / "enc.mcap"
+    with RosMcapWriter(path) as w:
+        for msgtype, v in vals.items():
+            w.write("/generic" + msgtype, msgtype,
+                    {"header": header(T0, frame), **as_dict(msgtype, v.tolist())}, T0)
+            w.write_cdr("/fast" + msgtype, msgtype, header_f64_messages([T0], frame, v[None])[0],
+                        T0)
+    raw: dict[str, bytes] = {}
+    schemas = {}
+    with open(path, "rb") as f:
+        for schema, channel, message in make_reader(f).iter_messages():
+            raw[channel.topic] = message.data
+            schemas[schema.name] = schema
+    factory = DecoderFactory()
+    for msgtype, v in vals.items():
+        data = raw["/fast" + msgtype]
+        assert data == raw["/generic" + msgtype]
+        fast = decode_flat(data, *_FLAT_TYPES[msgtype])
+        slow = factory.decoder_for("cdr", schemas[msgtype])(data)
+        assert fast.header.frame_id == slow.header.frame_id == frame
+        assert (fast.header.stamp.sec, fast.header.stamp.nanosec) == (
+            slow.header.stamp.sec, slow.header.stamp.nanosec)
+        for name, value in as_dict(msgtype, v.tolist()).items():
+            got, ref = getattr(fast, name), getattr(slow, name)
+            if isinstance(value, dict):
+                assert vars(got) == {k: getattr(ref, k) for k in value} == value
+            else:
+                assert got == list(ref) == value if isinstance(value, list) else got == ref
+    # anything but little-endian CDR of the exact size falls back to the generic decoder
+    data = raw["/fastsensor_msgs/msg/MagneticField"]
+    assert decode_flat(data[:-8], *_FLAT_TYPES["sensor_msgs/msg/MagneticField"]) is None
+    assert decode_flat(b"\x00\x00" + data[2:], *_FLAT_TYPES["sensor_msgs/msg/MagneticField"]) \
+        is None

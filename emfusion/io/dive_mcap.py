@@ -27,7 +27,14 @@ import numpy as np
 from emfusion.config import Topics
 from emfusion.dive import CameraInfo, Dive, ImageFrame, ImuSamples, MagSamples, PressureSamples
 from emfusion.errors import DiveError
-from emfusion.io.messages import RawMessage, RosMcapReader, RosMcapWriter, header, stamp_to_ns
+from emfusion.io.messages import (
+    RawMessage,
+    RosMcapReader,
+    RosMcapWriter,
+    header,
+    header_f64_messages,
+    stamp_to_ns,
+)
 from emfusion.io.records import (
     COMPRESSED_FORMATS,
     EXPECTED_TYPES,
@@ -265,10 +272,6 @@ def _cov(std: float | None) -> list[float]:
     return [v, 0.0, 0.0, 0.0, v, 0.0, 0.0, 0.0, v]
 
 
-def _xyz(v: list[float]) -> dict[str, float]:
-    return {"x": v[0], "y": v[1], "z": v[2]}
-
-
 def _camera_info_msg(t: int, c: CameraInfo) -> dict[str, Any]:
     K = np.asarray(c.K, dtype=np.float64).reshape(3, 3)
     P = np.hstack([K, np.zeros((3, 1))])
@@ -291,6 +294,34 @@ def _image_msg(f: ImageFrame) -> tuple[str, dict[str, Any]]:
     return "sensor_msgs/msg/Image", {
         "header": hdr, "height": int(f.height), "width": int(f.width), "encoding": f.format,
         "is_bigendian": 0, "step": len(f.data) // f.height, "data": bytes(f.data)}
+
+
+def _float_streams(dive: Dive, orient: np.ndarray | None, mag_std: float | None,
+                   gyro_std: float | None, accel_std: float | None,
+                   p_std: float | None) -> dict[str, tuple[str, list[bytes]]]:
+    """CDR bytes of the mag, IMU and pressure messages (Header + float64 fields)."""
+    mag, imu = dive.mag, dive.imu
+    n = len(imu.t_ns)
+    ones = np.ones((len(mag.t_ns), 1))
+    mag_vals = np.hstack([mag.field, ones * _cov(mag_std)])
+    q = np.zeros((n, 4)) if orient is None else orient.copy()
+    q_cov = np.zeros((n, 9))
+    missing = ~np.all(np.isfinite(q), axis=1) if orient is not None else np.ones(n, bool)
+    q[missing] = 0.0
+    q_cov[missing, 0] = -1.0  # ROS: orientation not provided
+    ones = np.ones((n, 1))
+    imu_vals = np.hstack([q, q_cov, imu.gyro, ones * _cov(gyro_std), imu.accel,
+                          ones * _cov(accel_std)])
+    out = {"mag": ("sensor_msgs/msg/MagneticField",
+                   header_f64_messages(mag.t_ns, FRAME_IDS["mag"], mag_vals)),
+           "imu": ("sensor_msgs/msg/Imu",
+                   header_f64_messages(imu.t_ns, FRAME_IDS["imu"], imu_vals))}
+    if dive.pressure is not None:
+        p = np.asarray(dive.pressure.pressure_pa, dtype=np.float64).reshape(-1, 1)
+        var = 0.0 if p_std is None else float(p_std) ** 2
+        out["pressure"] = ("sensor_msgs/msg/FluidPressure", header_f64_messages(
+            dive.pressure.t_ns, FRAME_IDS["pressure"], np.hstack([p, np.full_like(p, var)])))
+    return out
 
 
 def write_dive(path: str | Path, dive: Dive, topics: Topics | None = None, *,
@@ -339,11 +370,8 @@ def write_dive(path: str | Path, dive: Dive, topics: Topics | None = None, *,
     order = np.lexsort((idx_all, kind_all, t_all))
     by_rank = {WRITE_RANK[k]: k for k, _ in streams}
 
-    field, gyro, accel = mag.field.tolist(), imu.gyro.tolist(), imu.accel.tolist()
-    q_list = None if orient is None else orient.tolist()
-    c_mag, c_gyro, c_acc = _cov(mag_noise_std), _cov(gyro_noise_std), _cov(accel_noise_std)
-    p_var = 0.0 if pressure_noise_std is None else float(pressure_noise_std) ** 2
-    unknown_q = [-1.0] + [0.0] * 8
+    cdr = _float_streams(dive, orient, mag_noise_std, gyro_noise_std, accel_noise_std,
+                         pressure_noise_std)
     tmp = path.with_name(path.name + ".part")
     bar = None
     if progress:
@@ -354,27 +382,9 @@ def write_dive(path: str | Path, dive: Dive, topics: Topics | None = None, *,
         with RosMcapWriter(tmp, chunk_size, compression, enable_crcs) as w:
             for j in order:
                 kind, i, t = by_rank[int(kind_all[j])], int(idx_all[j]), int(t_all[j])
-                if kind == "mag":
-                    w.write(topics.mag, "sensor_msgs/msg/MagneticField", {
-                        "header": header(t, FRAME_IDS["mag"]), "magnetic_field": _xyz(field[i]),
-                        "magnetic_field_covariance": c_mag}, t)
-                elif kind == "imu":
-                    q = None if q_list is None else q_list[i]
-                    if q is not None and not np.all(np.isfinite(q)):
-                        q = None
-                    w.write(topics.imu, "sensor_msgs/msg/Imu", {
-                        "header": header(t, FRAME_IDS["imu"]),
-                        "orientation": ({"x": 0.0, "y": 0.0, "z": 0.0, "w": 0.0} if q is None
-                                        else {"x": q[0], "y": q[1], "z": q[2], "w": q[3]}),
-                        "orientation_covariance": unknown_q if q is None else [0.0] * 9,
-                        "angular_velocity": _xyz(gyro[i]), "angular_velocity_covariance": c_gyro,
-                        "linear_acceleration": _xyz(accel[i]),
-                        "linear_acceleration_covariance": c_acc}, t)
-                elif kind == "pressure":
-                    w.write(topics.pressure, "sensor_msgs/msg/FluidPressure", {
-                        "header": header(t, FRAME_IDS["pressure"]),
-                        "fluid_pressure": float(dive.pressure.pressure_pa[i]),
-                        "variance": p_var}, t)
+                if kind in cdr:
+                    msgtype, data = cdr[kind]
+                    w.write_cdr(getattr(topics, kind), msgtype, data[i], t)
                 elif kind == "image":
                     msgtype, msg = _image_msg(images[i])
                     w.write(kinds["image"], msgtype, msg, t)
