@@ -51,6 +51,8 @@ def rpy_to_matrix_batch(rpy: np.ndarray) -> np.ndarray:
 def matrix_to_rpy(R: np.ndarray) -> np.ndarray:
     """Inverse of :func:`rpy_to_matrix` (pitch in [-pi/2, pi/2])."""
     pitch = -np.arcsin(np.clip(R[2, 0], -1.0, 1.0))
+    if abs(R[2, 0]) > 1.0 - 1e-12:  # gimbal lock: only yaw -+ roll is defined; take roll = 0
+        return np.array([0.0, pitch, np.arctan2(-R[0, 1], R[1, 1])])
     roll = np.arctan2(R[2, 1], R[2, 2])
     yaw = np.arctan2(R[1, 0], R[0, 0])
     return np.array([roll, pitch, yaw])

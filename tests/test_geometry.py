@@ -97,3 +97,10 @@ def test_skew_and_so3_exp():
     np.testing.assert_allclose(skew(a) @ b, np.cross(a, b), atol=1e-15)
     for w in list(RNG.normal(size=(20, 3))) + [np.array([1e-14, 0, 0]), np.zeros(3)]:
         np.testing.assert_allclose(so3_exp(w), Rotation.from_rotvec(w).as_matrix(), atol=1e-13)
+
+
+def test_matrix_to_rpy_at_exact_gimbal_lock():
+    from emfusion.geometry import matrix_to_rpy, rot_z, rpy_to_matrix
+
+    R = rot_z(0.5) @ np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])  # pitch +90 deg
+    np.testing.assert_allclose(rpy_to_matrix(*matrix_to_rpy(R)), R, atol=1e-12)
