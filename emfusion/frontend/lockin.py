@@ -4,9 +4,12 @@ Per magnetometer sample k (stamp t_k, field b_k in M):
 
 1. band-pass (Butterworth, ``bandpass.py``) in M, on the samples in stamp order;
 2. rotation into the handshake frame H: y_k = R_HM(t_k) BP(b)_k (``attitude.py``);
-3. per coil i, references 2 sin(w_i t_k), 2 cos(w_i t_k) at the *actual* dive-relative
-   stamp t_k = (t_ns - t0_ns) 1e-9 (integer arithmetic first; 1 ms of jitter is 9 deg at
-   25 Hz); products low-passed (Butterworth, order 4, 0.4 Hz): X = LPF(2 y sin),
+3. per coil i, references 2 sin(w_i t_k), 2 cos(w_i t_k) at the dive-relative stamp
+   time t_k = (t_ns - t0_ns) 1e-9 (integer arithmetic first), followed through a type-2
+   stamp smoother: rate errors, drift and gaps in the stamps are honoured exactly, while
+   per-sample jitter (1 ms is 9 deg at 25 Hz) is not put into the references, because the
+   uniform-grid band-pass has already smeared it (the LS demodulator, which has no
+   uniform-grid filter, uses every stamp as is); products low-passed (Butterworth, order 4, 0.4 Hz): X = LPF(2 y sin),
    Y = LPF(2 y cos). For b = A sin(w t + phi): X -> A cos phi, Y -> A sin phi;
 4. Z_i = (X + i Y) / H_BP(f_i): the band-pass's complex gain at the coil's (tracked)
    frequency is divided out (at 25 Hz it is 0.707 at -90 deg, a 29 % moment error if left);
@@ -21,7 +24,7 @@ Amplitude |Z| and phase arg Z per component are the paper's Eq. 16 and 17 (``pha
 uses atan2; ``phase_paper`` is the printed tan^-1(Y/X), blind to sign flips).
 
 IIR filters assume uniform sampling at fs (nominal, or the stamps' median spacing in
-:func:`lockin_batch`); jitter only enters through the references, which use the stamps.
+:func:`lockin_batch`); the references follow the (smoothed) stamps.
 Bad input is flagged per sample (``FLAGS``): NaN and saturated samples are replaced by
 the last good value (no NaN spreads); out-of-order / duplicate stamps are dropped and
 their outputs repeat the last one; a gap > ``gap_factor`` sample periods re-initialises
@@ -36,6 +39,7 @@ import logging
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import signal
 
 from emfusion.config import Config
 from emfusion.errors import DiveError
@@ -145,8 +149,9 @@ class LockIn:
 
     def __init__(self, cfg: Config, fs_hz: float | None = None, t0_ns: int | None = None,
                  frequencies_hz: np.ndarray | None = None, track: bool | None = None,
-                 gap_factor: float = 2.5, max_bridge_s: float = 2.0,
-                 jitter_tol: float = 0.25, short_settle_s: float = 0.5) -> None:
+                 gap_factor: float = 1.5, max_bridge_s: float = 2.0,
+                 jitter_tol: float = 0.25, short_settle_s: float = 0.5,
+                 stamp_memory: float = 200.0) -> None:
         fe, mag = cfg.frontend, cfg.magnetometer
         self.fs = float(fs_hz or mag.rate_hz)
         self.f_ref = np.asarray(cfg.beacon.frequencies_hz if frequencies_hz is None
@@ -169,6 +174,10 @@ class LockIn:
                                           self.lp_sos, self.fs)
         gate = cfg.limits.activation_snr * self.noise_std * np.sqrt(2.0)
         self.tracker = CarrierTracker(self.nc, fe.tracker_time_s, self.decim / self.fs, gate)
+        th = 1.0 - 1.0 / stamp_memory
+        g, h = 1.0 - th**2, (1.0 - th) ** 2
+        self._tb, self._ta = np.array([g, h - g]), np.array([1.0, g + h - 2.0, 1.0 - g])
+        self._grid0, self._kgrid, self._tzi = 0, 0, np.zeros(2)
         self._n = 0  # samples pushed
         self._t_max: int | None = None
         self._t_prev: int | None = None
@@ -247,25 +256,28 @@ class LockIn:
         settling = ((ia - long_ev) < self.settle_long) | ((ia - short_ev) < self.settle_short)
         flags[ai[settling]] |= FLAG_SETTLING
         # filters, segment by segment (restart points: gaps)
-        trel = (ta - self.t0_ns).astype(float) * 1e-9
-        theta = 2.0 * np.pi * trel[:, None] * self.f_ref[None, :]
-        s2, c2 = 2.0 * np.sin(theta), 2.0 * np.cos(theta)
         na, nc = len(ai), self.nc
         out = np.empty((na, 2 * nc * 3))
+        trel = np.empty(na)
         bounds = list(np.nonzero(gap)[0]) + [na]
         if bounds[0] != 0:
             bounds = [0] + bounds
         for a, b in itertools.pairwise(bounds):
             if gap[a]:
                 self._bp.reset(xa[a])
+                self._grid0, self._kgrid = int(ta[a]), 0
+                self._tzi = np.zeros(2)
             if reset[a]:
                 self._lp.reset(None)
+            trel[a:b] = self._grid_time(ta[a:b])
+            theta = 2.0 * np.pi * trel[a:b, None] * self.f_ref[None, :]
+            s2, c2 = 2.0 * np.sin(theta), 2.0 * np.cos(theta)
             y = self._bp.process(xa[a:b])
             if R_HM is not None:
                 y = np.einsum("nij,nj->ni", R_HM[ai[a:b]], y)
             prod = np.empty((b - a, 2, nc, 3))
-            prod[:, 0] = y[:, None, :] * s2[a:b, :, None]
-            prod[:, 1] = y[:, None, :] * c2[a:b, :, None]
+            prod[:, 0] = y[:, None, :] * s2[:, :, None]
+            prod[:, 1] = y[:, None, :] * c2[:, :, None]
             out[a:b] = self._lp.process(prod.reshape(b - a, -1))
         out = out.reshape(na, 2, nc, 3)
         z = (out[:, 0] + 1j * out[:, 1]) / self.h_ref[None, :, None]
@@ -279,6 +291,20 @@ class LockIn:
         droop = np.abs(sos_response(self.lp_sos, f_hat - self.f_ref[None, :], self.fs))
         z = z * (ratio / droop)[:, :, None]
         return z, f_hat, psi + np.angle(ratio), lk
+
+    def _grid_time(self, ts: np.ndarray) -> np.ndarray:
+        """Dive-relative reference time [s] of samples ts (one gap-free run).
+
+        The IIR band-pass output of sample k describes the signal on a uniform grid, so the
+        references follow the stamps through a type-2 smoother (g-h filter as an IIR,
+        memory ``stamp_memory`` samples): rate errors, drift and gaps are followed,
+        per-sample jitter that the band-pass cannot honour is not.
+        """
+        k = self._kgrid + np.arange(len(ts), dtype=np.int64)
+        self._kgrid += len(ts)
+        u = (ts - self._grid0 - k * self.T_ns).astype(float) * 1e-9
+        us, self._tzi = signal.lfilter(self._tb, self._ta, u, zi=self._tzi)
+        return ((self._grid0 - self.t0_ns) + k * self.T_ns).astype(float) * 1e-9 + us
 
     def _track(self, trel, ia, z, ok):
         na = len(trel)
@@ -335,11 +361,12 @@ def median_rate_hz(t_ns: np.ndarray) -> float:
 def lockin_batch(cfg: Config, t_ns: np.ndarray, field: np.ndarray,
                  R_HM: np.ndarray | None = None, *, t0_ns: int | None = None,
                  fs_hz: float | None = None, frequencies_hz: np.ndarray | None = None,
-                 track: bool | None = None) -> LockInOutput:
+                 track: bool | None = None, **options: float) -> LockInOutput:
     """Whole-dive lock-in: identical to pushing the same samples into :class:`LockIn`.
 
-    fs defaults to the stamps' median spacing.
+    fs defaults to the stamps' median spacing; ``options`` go to :class:`LockIn`.
     """
     fs = fs_hz or median_rate_hz(t_ns)
-    li = LockIn(cfg, fs_hz=fs, t0_ns=t0_ns, frequencies_hz=frequencies_hz, track=track)
+    li = LockIn(cfg, fs_hz=fs, t0_ns=t0_ns, frequencies_hz=frequencies_hz, track=track,
+                **options)
     return li.push(t_ns, field, R_HM)
