@@ -1,0 +1,132 @@
+"""Windowed least-squares demodulator: statistics (NEES, independence, covariance vs
+scatter), streaming == batch, stamps, no lag, validity flags."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from emfusion.config import load_config
+from emfusion.frontend import demodulator as D
+from emfusion.frontend.lockin import lockin_batch
+from emfusion.physics.beacon import coil_fields
+from emfusion.physics.magnetometer import digitise, excitation
+
+CFG = load_config()
+FS = 200.0
+T0 = 1_700_000_000_123_456_789
+PHASES = np.array([0.3, 1.0, -2.0])
+R_POS = np.array([0.8, 0.5, 0.3])
+
+
+def dive(duration_s, seed=0, noise=True, jitter_ns=0, r_of_t=None):
+    rng = np.random.default_rng(seed)
+    n = int(duration_s * FS)
+    t_ns = T0 + np.arange(n, dtype=np.int64) * 5_000_000
+    if jitter_ns:
+        t_ns = t_ns + rng.integers(-jitter_ns, jitter_ns + 1, n)
+    t = (t_ns - T0) * 1e-9
+    r = np.tile(R_POS, (n, 1)) if r_of_t is None else r_of_t(t)
+    B = coil_fields(r, CFG.beacon)  # (n, nc, 3)
+    exc = excitation(t, 2 * np.pi * CFG.beacon.frequencies_hz, PHASES)
+    b = np.einsum("nij,ni->nj", B, exc) + np.asarray(CFG.magnetometer.earth_field_tesla)
+    if noise:
+        b = b + rng.normal(0.0, CFG.magnetometer.noise_std_tesla, (n, 3))
+        b, _ = digitise(b, CFG.magnetometer.resolution_tesla, CFG.magnetometer.range_tesla)
+    return t_ns, b, B * np.exp(1j * PHASES)[None, :, None]
+
+
+def test_covariance_consistent_and_windows_independent_on_static_dive():
+    t_ns, b, ztrue = dive(300.0, seed=1)
+    d = D.demodulate_windows(CFG, t_ns, b, t0_ns=T0)
+    assert len(d) == 600 and d.valid.all()
+    np.testing.assert_array_equal(d.t_ns, T0 + 250_000_000 + np.arange(600) * 500_000_000)
+    e = d.z - ztrue[0][None]
+    err = np.stack([e.real, e.imag], axis=-1)  # (W, nc, 3, 2)
+    C = d.cov_coil
+    nees = np.einsum("wcai,wcaij,wcaj->wca", err, np.linalg.inv(C), err)
+    # residual-based sigma: NEES ~ 2 F(2, n-k), mean 2 (n-k)/(n-k-2) = 2.045 for n-k = 91;
+    # 5400 values of variance ~4.4: std of the mean 0.03
+    assert nees.mean() == pytest.approx(2 * 91 / 89, abs=0.12)
+    # empirical scatter vs predicted variance, per real channel (600 windows: 6 % each)
+    ratio = err.var(axis=0) / C[..., [0, 1], [0, 1]].mean(axis=0)
+    assert ratio.mean() == pytest.approx(1.0, abs=0.05)
+    assert np.all(np.abs(ratio - 1) < 0.3)
+    # theory: var(X) = 2 s^2 / n for n samples of white noise of variance s^2
+    mag = CFG.magnetometer
+    s2 = mag.noise_std_tesla**2 + mag.resolution_tesla**2 / 12
+    assert C[..., 0, 0].mean() == pytest.approx(2 * s2 / 100, rel=0.05)
+    # consecutive windows uncorrelated: 18 channels x 599 pairs, std of rho ~ 0.01
+    x = err.reshape(len(d), -1)
+    rho = np.mean([np.corrcoef(x[:-1, j], x[1:, j])[0, 1] for j in range(x.shape[1])])
+    assert abs(rho) < 0.04
+    # ... unlike lock-in outputs 0.5 s apart
+    li = lockin_batch(CFG, t_ns, b, track=False, fs_hz=FS, t0_ns=T0)
+    y = (li.z - ztrue[0][None])[int(10 * FS)::100].real.reshape(-1, 9)
+    rho_li = np.mean([np.corrcoef(y[:-1, j], y[1:, j])[0, 1] for j in range(9)])
+    assert rho_li > 0.5
+
+
+def test_streaming_equals_batch_with_bad_samples():
+    t_ns, b, _ = dive(40.0, seed=2)
+    b[500:520] = np.nan
+    b[900] = CFG.magnetometer.range_tesla
+    t_ns[2000] = t_ns[1990]
+    t_ns[3000:] += 2_000_000_000  # gap: empty windows are skipped
+    batch = D.demodulate_windows(CFG, t_ns, b, t0_ns=T0)
+    dm = D.WindowedDemodulator(CFG, t0_ns=T0)
+    rng = np.random.default_rng(3)
+    parts, k = [], 0
+    while k < len(t_ns):
+        m = int(rng.integers(1, 300))
+        parts.append(dm.push(t_ns[k:k + m], b[k:k + m]))
+        k += m
+    parts.append(dm.flush())
+    s = D.WindowedDemod.concatenate(parts)
+    np.testing.assert_array_equal(s.t_ns, batch.t_ns)
+    np.testing.assert_allclose(s.z, batch.z, rtol=0, atol=1e-12 * np.abs(batch.z).max())
+    np.testing.assert_allclose(s.cov, batch.cov, rtol=0, atol=1e-12 * np.abs(batch.cov).max())
+    np.testing.assert_array_equal(s.flags, batch.flags)
+    w = np.floor_divide(np.array([510, 900, 1990]) * 5_000_000, 500_000_000)
+    assert batch.flags[w[0]] & D.FLAG_DROPPED and batch.flags[w[1]] & D.FLAG_SATURATED
+    assert not batch.valid[w[1]] and batch.flags[w[2]] & D.FLAG_DROPPED
+    assert np.isfinite(batch.z).all()
+
+
+def test_jittered_stamps_and_rotating_background_are_exact():
+    """Noise-free: every stamp used as is, the Earth-field background fitted away."""
+    t_ns, b, ztrue = dive(5.0, noise=False, jitter_ns=1_000_000)
+    t = (t_ns - T0) * 1e-9
+    b = b + np.stack([3e-6 * t, -2e-6 * t**2, 1e-6 * np.sin(0.5 * t)], axis=1)
+    d = D.demodulate_windows(CFG, t_ns, b, t0_ns=T0)
+    np.testing.assert_allclose(d.z, np.broadcast_to(ztrue[0], d.z.shape),
+                               atol=1e-4 * np.abs(ztrue).max())
+
+
+def test_centre_stamp_has_no_lag_while_lockin_lags_a_second():
+    v = np.array([-0.1, 0.0, 0.0])  # 0.1 m/s, from 1.4 m to 0.6 m of the beacon
+    r0 = np.array([1.3, 0.5, 0.3])
+    t_ns, b, ztrue = dive(10.0, noise=False, r_of_t=lambda t: r0 + t[:, None] * v)
+    d = D.demodulate_windows(CFG, t_ns, b, t0_ns=T0)
+    k = ((d.t_ns - T0) // 5_000_000).astype(int)
+    mid = slice(4, -4)
+    rel = np.abs(d.z[mid] - ztrue[k][mid]).max() / np.abs(ztrue).max()
+    # the field's curvature over a window, (12 v^2 / r^2) (T/2)^2 / 6 at r = 0.6 m: ~0.3 %,
+    # more on small components: < 1 % of the largest
+    assert rel < 0.01
+    li = lockin_batch(CFG, t_ns, b, track=False, fs_hz=FS, t0_ns=T0)
+    j = np.arange(int(8 * FS), len(t_ns))
+    lag_err = np.abs(li.z[j] - ztrue[j]).max() / np.abs(ztrue).max()
+    lagged = np.abs(li.z[j] - ztrue[j - int(1.04 * FS)]).max() / np.abs(ztrue).max()
+    assert lag_err > 20 * rel and lagged < 0.1 * lag_err  # lock-in: ~1.04 s late
+
+
+def test_residual_and_fill_flags():
+    t_ns, b, _ = dive(5.0, seed=4)
+    b[250] += 5e-6  # a 50 mG spike: the window's residual is far above the noise
+    keep = np.ones(len(t_ns), bool)
+    keep[520:600] = False  # window 5 keeps 20 of 100 samples
+    d = D.demodulate_windows(CFG, t_ns[keep], b[keep], t0_ns=T0)
+    assert d.flags[2] & D.FLAG_RESIDUAL and not d.valid[2]
+    assert d.flags[5] & D.FLAG_FEW and d.n[5] == 20
+    assert d.valid[[0, 1, 3, 4, 6]].all()
