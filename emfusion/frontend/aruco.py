@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -32,6 +33,8 @@ log = logging.getLogger(__name__)
 # corners of rendered frames err by about 0.06 px (tests/test_aruco.py).
 CORNER_SIGMA_PX = 0.08
 PRIOR_DOF = 8.0
+MAX_VIEW_ANGLE_DEG = 60.0
+STEEP_RMS_FACTOR = 2.0
 SUPPORTED_DISTORTION = ("plumb_bob", "rational_polynomial", "")
 
 
@@ -186,7 +189,12 @@ def detect_markers(grey: np.ndarray, cfg: Config, K: np.ndarray | None = None,
         if i in known and i not in out:  # a duplicate id is a false detection: keep the first
             c = np.asarray(c, dtype=float).reshape(4, 2)
             if K is not None:
-                c = refine_corners(grey, c, K, np.zeros(5) if D is None else D, cells)
+                Dk = np.zeros(5) if D is None else D
+                # Twice: the detector's corner on a steeply viewed marker can be off by
+                # several pixels; a second pass starts from the fitted edges.
+                c1 = refine_corners(grey, c, K, Dk, cells)
+                c2 = refine_corners(grey, c1, K, Dk, cells)
+                c = c2 if np.max(np.linalg.norm(c2 - c1, axis=1)) < 0.5 else c1
             out[i] = c
     return out
 
@@ -244,7 +252,7 @@ def refine_corners(grey: np.ndarray, corners: np.ndarray, K: np.ndarray,
     if distorted:
         xn = np.c_[(out - K[:2, 2]) / np.diag(K)[:2], np.ones(4)]
         out = cv2.projectPoints(xn, np.zeros(3), np.zeros(3), K, D)[0].reshape(4, 2)
-    if np.max(np.linalg.norm(out - P, axis=1)) > 2.0:  # refinement went astray
+    if np.max(np.linalg.norm(out - P, axis=1)) > max(2.0, 0.2 * side.min()):  # went astray
         return P
     return out
 
@@ -271,18 +279,25 @@ def _reprojection(X_D: np.ndarray, uv: np.ndarray, R_CD: np.ndarray, p_CD: np.nd
     return res, J.reshape(-1, 6)
 
 
-def estimate_dock_pose(detections: dict[int, np.ndarray], cfg: Config, K: np.ndarray,
-                       D: np.ndarray, t_ns: int = 0) -> DockObservation | None:
-    """Fuse the detected markers into one dock pose T_CD (None when nothing is detected)."""
-    if not detections:
-        return None
-    obj = marker_object_points(cfg)
-    ids = tuple(sorted(detections))
+def _view_angles(detections, ids, local, K, D) -> dict[int, float]:
+    """Angle (deg) between each marker's normal and the line of sight (IPPE pose)."""
+    angles = {}
+    for i in ids:
+        try:
+            ok, rv, tv = cv2.solvePnP(local, detections[i], K, D, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+        except cv2.error:
+            continue
+        if ok:
+            n = cv2.Rodrigues(rv)[0][:, 2]
+            t = tv.ravel()
+            angles[i] = math.degrees(math.acos(np.clip(-n @ t / np.linalg.norm(t), -1, 1)))
+    return angles
+
+
+def _fit(detections, ids, obj, local, markers, K, D, t_ns):
+    """Best refined PnP over all IPPE seeds of the markers ``ids``: (rss, R_CD, p_CD)."""
     X_D = np.concatenate([obj[i] for i in ids])
     uv = np.concatenate([detections[i] for i in ids])
-    h = 0.5 * cfg.markers.size_m
-    local = np.array([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]])
-    markers = {m.id: m for m in cfg.markers.markers}
     best = None
     for i in ids:
         try:
@@ -294,8 +309,7 @@ def estimate_dock_pose(detections: dict[int, np.ndarray], cfg: Config, K: np.nda
         m = markers[i]
         R_DM = rpy_to_matrix(*np.deg2rad(m.rpy_deg))
         for rv, tv in zip(rvecs[:n], tvecs[:n]):
-            R_CM = cv2.Rodrigues(rv)[0]
-            R_CD = R_CM @ R_DM.T
+            R_CD = cv2.Rodrigues(rv)[0] @ R_DM.T
             p_CD = tv.ravel() - R_CD @ np.asarray(m.position_m)
             rv_d, tv_d = cv2.solvePnPRefineLM(X_D, uv, K, D, cv2.Rodrigues(R_CD)[0],
                                               p_CD.reshape(3, 1).copy())
@@ -305,6 +319,34 @@ def estimate_dock_pose(detections: dict[int, np.ndarray], cfg: Config, K: np.nda
             rss = float(res @ res)
             if np.all((X_D @ R_CD.T + p_CD)[:, 2] > 0) and (best is None or rss < best[0]):
                 best = (rss, R_CD, p_CD)
+    return best, X_D, uv
+
+
+def estimate_dock_pose(detections: dict[int, np.ndarray], cfg: Config, K: np.ndarray,
+                       D: np.ndarray, t_ns: int = 0) -> DockObservation | None:
+    """Fuse the detected markers into one dock pose T_CD (None when nothing is detected).
+
+    Markers seen more than MAX_VIEW_ANGLE_DEG off their normal (narrow in the image, corners
+    biased by tenths of a pixel) are kept only while the fused fit stays consistent
+    (RMS <= STEEP_RMS_FACTOR * CORNER_SIGMA_PX); otherwise the face-on markers are used alone.
+    """
+    if not detections:
+        return None
+    obj = marker_object_points(cfg)
+    ids = tuple(sorted(detections))
+    h = 0.5 * cfg.markers.size_m
+    local = np.array([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]])
+    markers = {m.id: m for m in cfg.markers.markers}
+    best, X_D, uv = _fit(detections, ids, obj, local, markers, K, D, t_ns)
+    if len(ids) > 1 and (best is None
+                         or best[0] / len(uv) > (STEEP_RMS_FACTOR * CORNER_SIGMA_PX) ** 2):
+        angles = _view_angles(detections, ids, local, K, D)
+        keep = tuple(i for i in ids if angles.get(i, 90.0) <= MAX_VIEW_ANGLE_DEG)
+        if keep and keep != ids:
+            alt, X2, uv2 = _fit(detections, keep, obj, local, markers, K, D, t_ns)
+            if alt is not None:
+                log.debug("dropping steep markers %s at %d", sorted(set(ids) - set(keep)), t_ns)
+                best, X_D, uv, ids = alt, X2, uv2, keep
     if best is None:
         return None
     rss, R_CD, p_CD = best

@@ -29,9 +29,10 @@ from emfusion.geometry import matrix_to_quat, matrix_to_rpy, rot_z
 
 log = logging.getLogger(__name__)
 
-# Errors of consecutive frames of a hovering vehicle are partly the same (same view, same
-# corner biases): the averaged covariance is cov * (RHO + (1 - RHO) / n).
-FRAME_CORRELATION = 0.3
+# Errors of consecutive frames of a hovering vehicle are mostly the same (same view, same
+# view-dependent corner biases; measured in tests/test_aruco.py): the averaged covariance
+# is cov * (RHO + (1 - RHO) / n). Averaging mainly guards against one bad frame.
+FRAME_CORRELATION = 0.8
 GATE_SIGMA = 5.0  # frames further apart than this (plus allowed motion) are not averaged
 MAX_TURN_RATE = 0.3  # rad/s of relative yaw/roll/pitch allowed between averaged frames
 
