@@ -262,3 +262,30 @@ def test_gyro_integration_matches_sequential_and_rotation_into_handshake_frame()
     b_M = np.einsum("nji,nj->ni", R_HM, b)  # R_HM^T b_H
     out = L.lockin_batch(CFG, t_ns, b_M, R_HM, track=False, fs_hz=FS)
     np.testing.assert_allclose(out.z[-1], ztrue, atol=0.02 * np.abs(ztrue).max())
+
+
+# ----------------------------------------------------------------- CLI
+def test_cli_lockin_writes_foxglove_topics(tmp_path):
+    from mcap_ros2.reader import read_ros2_messages
+
+    from emfusion.cli import main
+    from emfusion.dive import Dive, ImuSamples, MagSamples
+    from emfusion.io.dive_mcap import write_dive
+
+    t_ns, b, ztrue = static_dive(20.0, seed=9)
+    n = len(t_ns)
+    imu = ImuSamples(t_ns.copy(), np.zeros((n, 3)), np.tile([0.0, 0.0, 9.81], (n, 1)))
+    path, out = tmp_path / "dive.mcap", tmp_path / "lockin.mcap"
+    write_dive(path, Dive(mag=MagSamples(t_ns, b), imu=imu))
+    assert main(["lockin", str(path), "-o", str(out), "--init-position", "0.8,0.5,0.3",
+                 "--init-yaw", "0"]) == 0
+    topics: dict[str, list] = {}
+    for m in read_ros2_messages(str(out)):
+        topics.setdefault(m.channel.topic, []).append(m.ros_msg)
+    assert {"/lockin/coil1/amplitude", "/lockin/coil3/signed", "/lockin/validity",
+            "/lockin/frequency"} <= set(topics)
+    amp = topics["/lockin/coil2/amplitude"]
+    assert len(amp) == n // 10 and amp[-1].header.frame_id == "handshake"
+    v = amp[-1].vector
+    np.testing.assert_allclose([v.x, v.y, v.z], np.abs(ztrue[1]), atol=6e-8)  # ~4 sigma
+    assert topics["/lockin/validity"][-1].vector.x == 1.0

@@ -17,6 +17,7 @@ import sys
 COMMANDS: dict[str, tuple[str, str]] = {
     "simulate": ("emfusion.cli.simulate", "simulate a dive from the paper's scenarios"),
     "handshake": ("emfusion.cli.handshake", "ArUco (or manual) handshake of a dive as JSON"),
+    "lockin": ("emfusion.cli.lockin", "lock-in amplitudes, phases, signed fields to MCAP"),
 }
 
 
