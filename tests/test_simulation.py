@@ -268,7 +268,8 @@ def test_written_dive_reads_back(tmp_path):
     assert len(rows) == len(tr) and all(len(r.split()) == 8 for r in rows)
     assert float(rows[0].split()[0]) == pytest.approx(tr.t_ns[0] * 1e-9, abs=1e-6)
     write_simulation(tmp_path / "b", *simulate("docking", CFG, 7, options=SimOptions(duration_s=1.5)), CFG)
-    assert (tmp_path / "a" / "dive.mcap").read_bytes() == (tmp_path / "b" / "dive.mcap").read_bytes()
+    for name in ("dive.mcap", "truth.npz", "truth.tum", "truth_dock.tum", "meta.json"):
+        assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes(), name
 
 
 def test_cli(tmp_path, capsys):

@@ -106,8 +106,9 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     dive, truth = simulate(args.scenario, cfg, args.seed, imp, opts)
     t_sim = time.perf_counter() - t0
-    out = write_simulation(args.output, dive, truth, cfg, progress=True,
-                           extra_meta={"simulate_s": round(t_sim, 3)})
-    log.info("wrote %s (%.1f s dive, %d frames) in %.1f s", out, dive.duration_s,
-             len(dive.images), time.perf_counter() - t0)
+    options = {k: v for k, v in sorted(vars(args).items()) if k not in ("command", "verbose", "output")}
+    out = write_simulation(args.output, dive, truth, cfg, progress=True, extra_meta={
+        "config": args.config or "default (data/paper.toml)", "cli_options": options})
+    log.info("wrote %s (%.1f s dive, %d frames): simulated in %.1f s, %.1f s in all", out,
+             dive.duration_s, len(dive.images), t_sim, time.perf_counter() - t0)
     return 0

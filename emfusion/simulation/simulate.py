@@ -132,7 +132,7 @@ def simulate(scenario: str, cfg: Config | None = None, seed: int = 0,
     meta = dict(traj.meta)
     meta.update(
         seed=seed, field_model=model, t0_ns=int(EPOCH_NS), t_handshake_ns=int(EPOCH_NS),
-        duration_s=float(duration), dock_depth_m=opt.dock_depth_m, noise=opt.noise,
+        duration_s=round(float(duration), 9), dock_depth_m=opt.dock_depth_m, noise=opt.noise,
         coil_phases_rad=mtruth.phases_rad.tolist(),
         nominal_frequencies_hz=cfg.beacon.frequencies_hz.tolist(),
         true_frequencies_hz=mtruth.frequencies_hz.tolist(),

@@ -15,7 +15,9 @@ format ``timestamp tx ty tz qx qy qz qw`` with the timestamp in seconds.
 
 from __future__ import annotations
 
+import io
 import json
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -30,12 +32,22 @@ _ARRAYS = ("t_ns", "p_WB", "q_WB", "v_WB", "p_WD", "q_WD", "r_D", "q_DB", "segme
 
 def write_tum(path: str | Path, t_ns: np.ndarray, p: np.ndarray, q: np.ndarray) -> None:
     """Write a TUM trajectory (``timestamp tx ty tz qx qy qz qw``, seconds, 9 decimals)."""
-    t_ns = np.asarray(t_ns, dtype=np.int64)
-    sec, nsec = np.divmod(t_ns, 1_000_000_000)
-    stamps = np.char.add(np.char.add(sec.astype(str), "."), np.char.zfill(nsec.astype(str), 9))
-    body = np.column_stack([p, q])
-    rows = [f"{s} " + " ".join(f"{v:.7f}" for v in row) for s, row in zip(stamps, body)]
+    sec, nsec = np.divmod(np.asarray(t_ns, dtype=np.int64), 1_000_000_000)
+    fmt = "%d.%09d" + " %.7f" * 7
+    rows = [fmt % (a, b, *r) for a, b, r in
+            zip(sec.tolist(), nsec.tolist(), np.column_stack([p, q]).tolist())]
     Path(path).write_text("\n".join(rows) + "\n", encoding="utf-8")
+
+
+def _write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    """Like np.savez_compressed but at deflate level 1 (as small for this data, 3x faster) and
+    with fixed entry dates, so the same truth gives the same bytes."""
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED, compresslevel=1) as z:
+        for name, a in arrays.items():
+            buf = io.BytesIO()
+            np.save(buf, np.asarray(a), allow_pickle=False)
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            z.writestr(info, buf.getvalue(), compress_type=zipfile.ZIP_DEFLATED, compresslevel=1)
 
 
 @dataclass
@@ -84,7 +96,7 @@ class Truth:
         d = Path(directory)
         d.mkdir(parents=True, exist_ok=True)
         arrays = {k: getattr(self, k) for k in _ARRAYS}
-        np.savez_compressed(d / "truth.npz", meta=np.array(json.dumps(self.meta)), **arrays)
+        _write_npz(d / "truth.npz", {"meta": np.array(json.dumps(self.meta)), **arrays})
         write_tum(d / "truth.tum", self.t_ns, self.r_D, self.q_DB)
         write_tum(d / "truth_dock.tum", self.t_ns, self.p_WD, self.q_WD)
         return d / "truth.npz"
