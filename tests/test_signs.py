@@ -259,6 +259,12 @@ def test_misaligned_frame_causes_no_false_corrections():
     assert rate < 5e-3 and longest < 0.5
 
 
+def test_from_config():
+    trk = PaperSignTracker.from_config(CFG)
+    assert trk.cfg.window == CFG.frontend.phase_window == 200 and trk.noise_std == SIGMA
+    assert CarrierSignTracker.from_config(CFG).n == 3
+
+
 def test_bad_input_raises():
     trk = CarrierSignTracker(MOMENTS, SIGMA)
     with pytest.raises(EmfusionError, match="Z must be"):

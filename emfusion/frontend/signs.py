@@ -102,10 +102,11 @@ class PaperSignConfig:
 class CarrierSignConfig:
     loop_bandwidth_hz: float = 0.2  # natural frequency of the 2-phi tracking loop
     damping: float = 0.9
-    max_rate_rad_s: float = 2.0  # clamp of the loop's frequency state (2 phi rate)
+    max_rate_rad_s: float = 5.0  # clamp of d(2 phi)/dt = 4 pi df: df up to 0.4 Hz (the LPF)
     snr0: float = 3.0  # loop gain weight c = snr^2 / (snr^2 + snr0^2)
     min_snr: float = 3.0  # coil valid when |a| / sigma exceeds this
-    var_tau_s: float = 5.0
+    var_tau_s: float = 5.0  # output variance (quadrature EWMA)
+    gate_tau_s: float = 0.5  # fast rank-1-residual noise EWMA that weights the loop
     cross_check: bool = True  # undo one-coil slips with the off-axis pair relation
     cross_tau_s: float = 1.5
     cross_threshold: float = 4.0  # EWMA of the pair z-score product below -this: slip
@@ -145,6 +146,21 @@ class _SignTracker:
         self._cand_state = 0
         self._cand_count = 0
         self._t_prev: int | None = None
+
+    @classmethod
+    def from_config(cls, config, tracker_config=None):
+        """Build from a :class:`emfusion.config.Config`: moments, lock-in noise, window."""
+        sigma = lockin_noise_std(
+            config.magnetometer.noise_std_tesla, config.magnetometer.rate_hz,
+            config.frontend.lowpass_hz, config.frontend.lowpass_order,
+        )
+        if tracker_config is None:
+            tracker_config = cls._default_config(config)
+        return cls(config.beacon.moments, sigma, tracker_config)
+
+    @staticmethod
+    def _default_config(config):  # pragma: no cover - overridden
+        raise NotImplementedError
 
     def handshake(self, r0: np.ndarray, t_ns: int | None = None) -> None:
         """Schedule the handshake at r0 (3,) [m] in D (= W), applied at the first update >= t_ns."""
@@ -203,6 +219,11 @@ class _SignTracker:
 
 class PaperSignTracker(_SignTracker):
     """The paper's per-component phase sign logic (see module docstring for corrections)."""
+
+    @staticmethod
+    def _default_config(config):
+        w = config.frontend.phase_window
+        return PaperSignConfig(window=w, confirm=max(1, w // 2))
 
     def __init__(self, moments, noise_std: float, config: PaperSignConfig = PaperSignConfig()):
         super().__init__(moments, noise_std, config.sectors)
@@ -293,6 +314,10 @@ class PaperSignTracker(_SignTracker):
 class CarrierSignTracker(_SignTracker):
     """Per-coil carrier-phase tracker; projects each component onto the tracked phase."""
 
+    @staticmethod
+    def _default_config(config):
+        return CarrierSignConfig()
+
     def __init__(self, moments, noise_std: float, config: CarrierSignConfig = CarrierSignConfig()):
         super().__init__(moments, noise_std, config.sectors)
         self.cfg = config
@@ -300,6 +325,7 @@ class CarrierSignTracker(_SignTracker):
         self.rate = np.zeros(self.n)  # d theta / dt [rad/s]
         self.flip = np.zeros(self.n)  # k: 0 or 1, phi_c = theta/2 + k pi
         self.var = np.full((self.n, 3), self.noise_std**2)
+        self.noise_fast = np.full(self.n, 3.0 * self.noise_std**2)  # sum_j var_j, fast
         self.cross = np.zeros((self.n, self.n))
         self.slips_corrected = 0
         self._msign = np.sign(np.diag(self.moments)) if self.n == 3 else None
@@ -315,9 +341,17 @@ class CarrierSignTracker(_SignTracker):
         dt = self._dt(t_ns)
         cfg = self.cfg
         w = Z[:, 0] ** 2 + Z[:, 1] ** 2 + Z[:, 2] ** 2
-        power = np.abs(w)
-        noise_power = 2.0 * (self.var[:, 0] + self.var[:, 1] + self.var[:, 2])
-        snr2 = power / noise_power
+        zz = np.abs(Z) ** 2
+        total = zz[:, 0] + zz[:, 1] + zz[:, 2]
+        # residual of the best rank-1 fit a e^{i phi} of this sample, (total - |w|) / 2, holds
+        # 2 of the 3 quadrature noise dof whatever the tracked phase: a phase-error-free noise
+        # estimate (the quadrature about phi_c would deadlock the loop after a slip)
+        if dt > 0:
+            beta = min(1.0, dt / cfg.gate_tau_s)
+            self.noise_fast = (1.0 - beta) * self.noise_fast + beta * 0.75 * (total - np.abs(w))
+        noise_power = 2.0 * self.noise_fast
+        # debiased |a|^2 / noise power: |w| alone is O(noise power) on pure noise
+        snr2 = np.maximum(total - noise_power, 0.0) / noise_power
         fresh = np.isnan(self.theta)
         self.theta = np.where(fresh, np.angle(w), self.theta)
         wn = 2.0 * np.pi * cfg.loop_bandwidth_hz
@@ -325,7 +359,8 @@ class CarrierSignTracker(_SignTracker):
         err = np.angle(w * np.exp(-1j * pred))
         c = snr2 / (snr2 + cfg.snr0**2)
         self.theta = pred + c * (2.0 * cfg.damping * wn * dt) * err
-        self.rate = np.clip(self.rate + c * (wn * wn * dt) * err, -cfg.max_rate_rad_s, cfg.max_rate_rad_s)
+        # the frequency state adapts only at good SNR (c^2), so noise cannot spin it up
+        self.rate = np.clip(self.rate + c * c * (wn * wn * dt) * err, -cfg.max_rate_rad_s, cfg.max_rate_rad_s)
         r0 = self._due(t_ns)
         phasor = np.exp(-1j * self.carrier_phase)[:, None]
         if r0 is not None:
@@ -336,8 +371,9 @@ class CarrierSignTracker(_SignTracker):
         zp = Z * phasor
         v = np.real(zp)
         if dt > 0:
+            q2 = np.imag(zp) ** 2
             beta = min(1.0, dt / cfg.var_tau_s)
-            self.var = (1.0 - beta) * self.var + beta * np.imag(zp) ** 2
+            self.var = (1.0 - beta) * self.var + beta * q2
         valid = np.zeros(self.n, dtype=bool)
         if self.handshook:
             valid = snr2 >= cfg.min_snr**2
