@@ -7,7 +7,7 @@ The paper's band-pass is "fourth order, centre 20 Hz, bandwidth 10 Hz": that is
 phase shift; :func:`sos_response` gives the complex gain that the lock-in divides out.
 
 IIR filters assume uniform sampling at ``fs``; the lock-in feeds them the samples in
-stamp order and uses the true stamps only for the references (see ``lockin.py``).
+stamp order and uses the (smoothed) stamps only for the references (see ``lockin.py``).
 """
 
 from __future__ import annotations
