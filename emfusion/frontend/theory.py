@@ -30,7 +30,7 @@ from emfusion.frontend.bandpass import design_bandpass, design_lowpass, sos_resp
 
 def impulse_response(sos: np.ndarray, fs_hz: float, duration_s: float = 60.0) -> np.ndarray:
     """Impulse response h_k (k = 0 .. duration * fs)."""
-    x = np.zeros(int(round(duration_s * fs_hz)) + 1)
+    x = np.zeros(round(duration_s * fs_hz) + 1)
     x[0] = 1.0
     return signal.sosfilt(sos, x)
 
@@ -46,7 +46,7 @@ def group_delay_s(sos: np.ndarray, fs_hz: float, f_hz: float = 0.0) -> float:
 def step_settling_s(sos: np.ndarray, fs_hz: float, tol: float = 0.05,
                     duration_s: float = 60.0) -> float:
     """Time [s] after which the unit step response stays within 1 +- tol."""
-    y = signal.sosfilt(sos, np.ones(int(round(duration_s * fs_hz))))
+    y = signal.sosfilt(sos, np.ones(round(duration_s * fs_hz)))
     outside = np.nonzero(np.abs(y - 1.0) > tol)[0]
     return 0.0 if len(outside) == 0 else float((outside[-1] + 1) / fs_hz)
 
