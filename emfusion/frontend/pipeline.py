@@ -1,0 +1,291 @@
+"""Front-end pipelines: magnetometer + gyro samples and a handshake -> FieldMeasurements.
+
+Two products, one per estimator family:
+
+* :class:`FieldFrontend` / :func:`smoother_measurements` (the main estimator's input).
+  Causal and streaming: gyro integration from the handshake attitude gives R_HM; the
+  paper's lock-in (with carrier/frequency tracking) runs on the rotated samples only to
+  track each coil's carrier phase psi_i(t); the windowed least-squares demodulator
+  (0.5 s non-overlapping windows, nearly independent, stamped at the window centre, so
+  no low-pass lag) runs twice on the same window grid with references theta_i = w_i t +
+  psi_i(t): once on the H-frame samples, for the carrier sign tracker (which fixes each
+  coil's sign at the handshake against the model and undoes cycle slips with the
+  cross-coil check, both only meaningful in the dock-aligned frame), and once on the raw
+  M-frame samples, whose projection onto the tracked carrier phase is the measurement:
+  b_M,i = Re(Z_M,i e^{-i phi_c,i}), with var = u^T C u, u = (cos phi_c, sin phi_c).
+  Before the handshake, samples are buffered (``pre_s``) and processed when it arrives,
+  so the filters have settled by then; nothing after the newest sample is ever used.
+
+* :func:`baseline_measurements` (the paper's chain for the LM baseline): full-rate lock-in
+  on H-frame samples (no frequency tracking unless asked: the paper tuned by hand) and the
+  paper's per-component phase-sign logic; signed |Z| with the quadrature variance.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+
+from emfusion.config import Config
+from emfusion.dive import Dive
+from emfusion.errors import EstimationError
+from emfusion.frontend.attitude import (
+    handshake_rotations,
+    interpolate_rotations,
+    so3_exp_batch,
+)
+from emfusion.frontend.demodulator import WindowedDemod, WindowedDemodulator
+from emfusion.frontend.handshake import Handshake
+from emfusion.frontend.lockin import LockIn, lockin_batch
+from emfusion.frontend.measurements import FieldMeasurements
+from emfusion.frontend.signs import (
+    CarrierSignConfig,
+    CarrierSignTracker,
+    PaperSignTracker,
+    track_batch,
+)
+from emfusion.geometry import rpy_to_matrix
+
+log = logging.getLogger(__name__)
+
+# The carrier sign tracker runs at the window rate (2 Hz for 0.5 s windows); the lock-in
+# tracker already removes frequency offsets, so a slow loop suffices and stays stable.
+WINDOW_TRACKER = CarrierSignConfig(loop_bandwidth_hz=0.05, var_tau_s=10.0)
+
+
+def config_R_BM(cfg: Config) -> np.ndarray:
+    """The configured magnetometer misalignment R_BM."""
+    return rpy_to_matrix(*np.radians(cfg.magnetometer.misalignment_rpy_deg))
+
+
+def _empty(n: int, frame: str) -> FieldMeasurements:
+    return FieldMeasurements(np.zeros(0, np.int64), np.zeros((0, n, 3)), np.zeros((0, n, 3, 3)),
+                             np.zeros((0, n), bool), np.zeros(0, np.uint16), frame, "windowed")
+
+
+class FieldFrontend:
+    """Streaming front end for the smoother: push gyro and magnetometer samples, get windows.
+
+    Parameters
+    ----------
+    cfg : configuration.
+    handshake : the handshake (may be given later with :meth:`set_handshake`).
+    pre_s : seconds of samples kept before the handshake and processed when it arrives.
+    """
+
+    def __init__(self, cfg: Config, handshake: Handshake | None = None, pre_s: float = 6.0):
+        self.cfg = cfg
+        self.n = len(cfg.beacon.coils)
+        self.R_BM = config_R_BM(cfg)
+        self.pre_ns = int(pre_s * 1e9)
+        self._imu_t: list[np.ndarray] = []
+        self._imu_g: list[np.ndarray] = []
+        self._mag_t: list[np.ndarray] = []
+        self._mag_b: list[np.ndarray] = []
+        self.hs: Handshake | None = None
+        self._R_last: np.ndarray | None = None  # R_HB at the last IMU stamp
+        self._t_last: int | None = None
+        self._g_last: np.ndarray | None = None
+        self._hist_t = np.zeros(0, np.int64)  # recent IMU stamps and R_HB for interpolation
+        self._hist_R = np.zeros((0, 3, 3))
+        self.lockin: LockIn | None = None
+        self.demod_H: WindowedDemodulator | None = None
+        self.demod_M: WindowedDemodulator | None = None
+        self.tracker: CarrierSignTracker | None = None
+        if handshake is not None:
+            self.set_handshake(handshake)
+
+    # ------------------------------------------------------------------ input
+    def push_imu(self, t_ns: np.ndarray, gyro: np.ndarray) -> None:
+        """Gyro samples (n,) int64 [ns], (n, 3) [rad/s] in B, in stamp order."""
+        t = np.asarray(t_ns, dtype=np.int64).reshape(-1)
+        g = np.asarray(gyro, dtype=float).reshape(-1, 3)
+        if self.hs is None:
+            if len(t) == 0:
+                return
+            self._imu_t.append(t)
+            self._imu_g.append(g)
+            self._trim()
+            return
+        self._integrate(t, g)
+
+    def push_mag(self, t_ns: np.ndarray, field: np.ndarray) -> FieldMeasurements:
+        """Magnetometer samples (n,) [ns], (n, 3) [T] in M; returns the windows they complete."""
+        t = np.asarray(t_ns, dtype=np.int64).reshape(-1)
+        b = np.asarray(field, dtype=float).reshape(-1, 3)
+        if self.hs is None:
+            if len(t) == 0:
+                return _empty(self.n, "M")
+            self._mag_t.append(t)
+            self._mag_b.append(b)
+            self._trim()
+            return _empty(self.n, "M")
+        return self._process(t, b)
+
+    def set_handshake(self, hs: Handshake) -> FieldMeasurements:
+        """Start at the handshake: integrate attitude over the buffer, process it."""
+        self.hs = hs
+        cfg = self.cfg
+        imu_t = np.concatenate(self._imu_t) if self._imu_t else np.zeros(0, np.int64)
+        imu_g = np.concatenate(self._imu_g) if self._imu_g else np.zeros((0, 3))
+        mag_t = np.concatenate(self._mag_t) if self._mag_t else np.zeros(0, np.int64)
+        mag_b = np.concatenate(self._mag_b) if self._mag_b else np.zeros((0, 3))
+        self._imu_t, self._imu_g, self._mag_t, self._mag_b = [], [], [], []
+        t0 = self.start_ns(cfg, hs, self.pre_ns)
+        keep_i, keep_m = imu_t >= t0, mag_t >= t0
+        imu_t, imu_g, mag_t, mag_b = imu_t[keep_i], imu_g[keep_i], mag_t[keep_m], mag_b[keep_m]
+        self.lockin = LockIn(cfg, t0_ns=t0, track=True)
+        self.demod_H = WindowedDemodulator(cfg, t0_ns=t0)
+        self.demod_M = WindowedDemodulator(cfg, t0_ns=t0)
+        sig = _window_sigma(cfg)
+        self.tracker = CarrierSignTracker(cfg.beacon.moments, sig, WINDOW_TRACKER)
+        self.tracker.handshake(hs.r_D, hs.t_ns)
+        if len(imu_t) >= 2:
+            from emfusion.frontend.attitude import integrate_gyro
+
+            R = integrate_gyro(imu_t, imu_g, hs.R_DB, int(hs.t_ns))
+            self._hist_t, self._hist_R = imu_t, R
+            self._R_last, self._t_last, self._g_last = R[-1], int(imu_t[-1]), imu_g[-1]
+        else:
+            self._R_last, self._t_last = np.asarray(hs.R_DB, float), int(hs.t_ns)
+            self._g_last = np.zeros(3)
+            self._hist_t = np.array([self._t_last], np.int64)
+            self._hist_R = self._R_last[None].copy()
+        if len(mag_t) == 0:
+            return _empty(self.n, "M")
+        return self._process(mag_t, mag_b)
+
+    @staticmethod
+    def start_ns(cfg: Config, hs: Handshake, pre_ns: int) -> int:
+        """Start of processing: ``pre_ns`` before the handshake, on the absolute window grid
+        (multiples of the window length), so every feeding order gives the same windows."""
+        win = round(cfg.frontend.window_s * 1e9)
+        return (int(hs.t_ns) - pre_ns) // win * win
+
+    # ------------------------------------------------------------------ internals
+    def _trim(self) -> None:
+        """Keep only the last ``pre_s`` seconds before the handshake."""
+        for ts, vs in ((self._imu_t, self._imu_g), (self._mag_t, self._mag_b)):
+            while len(ts) > 1 and int(ts[-1][-1]) - int(ts[1][0]) > self.pre_ns:
+                ts.pop(0)
+                vs.pop(0)
+
+    def _integrate(self, t: np.ndarray, g: np.ndarray) -> None:
+        keep = t > self._t_last
+        t, g = t[keep], g[keep]
+        if len(t) == 0:
+            return
+        tp = np.concatenate([[self._t_last], t])
+        gp = np.concatenate([self._g_last[None], g])
+        dt = np.diff(tp).astype(float) * 1e-9
+        inc = so3_exp_batch(0.5 * (gp[:-1] + gp[1:]) * dt[:, None])
+        R = np.empty((len(t), 3, 3))
+        cur = self._R_last
+        for k in range(len(t)):  # sequential product keeps the streaming result chunk-free
+            cur = cur @ inc[k]
+            R[k] = cur
+        self._R_last, self._t_last, self._g_last = cur, int(t[-1]), g[-1]
+        self._hist_t = np.concatenate([self._hist_t, t])[-400:]
+        self._hist_R = np.concatenate([self._hist_R, R])[-400:]
+
+    def _R_HM(self, t: np.ndarray) -> np.ndarray:
+        """R_HM at magnetometer stamps: interpolated R_HB, extrapolated past the last gyro."""
+        ht, hR = self._hist_t, self._hist_R
+        if len(ht) >= 2:
+            R = interpolate_rotations(ht, hR, np.minimum(t, ht[-1]))
+        else:
+            R = np.broadcast_to(hR[-1], (len(t), 3, 3)).copy()
+        ahead = t > ht[-1]
+        if ahead.any():
+            dt = (t[ahead] - ht[-1]).astype(float) * 1e-9
+            R[ahead] = hR[-1] @ so3_exp_batch(self._g_last[None] * dt[:, None])
+        return R @ self.R_BM
+
+    def _process(self, t: np.ndarray, b: np.ndarray) -> FieldMeasurements:
+        R_HM = self._R_HM(t)
+        lo = self.lockin.push(t, b, R_HM)
+        psi = lo.carrier_phase
+        wH = self.demod_H.push(t, b, R_HM, psi)
+        wM = self.demod_M.push(t, b, None, psi)
+        return self._measure(wH, wM)
+
+    def flush(self) -> FieldMeasurements:
+        """Emit the last (partial) window."""
+        if self.hs is None:
+            return _empty(self.n, "M")
+        return self._measure(self.demod_H.flush(), self.demod_M.flush())
+
+    def _measure(self, wH: WindowedDemod, wM: WindowedDemod) -> FieldMeasurements:
+        W = len(wH)
+        if W == 0:
+            return _empty(self.n, "M")
+        b = np.empty((W, self.n, 3))
+        cov = np.zeros((W, self.n, 3, 3))
+        valid = np.zeros((W, self.n), bool)
+        Cc = wM.cov_coil  # (W, n, 3, 2, 2)
+        for w in range(W):
+            s = self.tracker.update(wH.z[w], int(wH.t_ns[w]))
+            phi = self.tracker.carrier_phase
+            u = np.stack([np.cos(phi), np.sin(phi)], axis=1)  # (n, 2)
+            b[w] = np.real(wM.z[w] * np.exp(-1j * phi)[:, None])
+            var = np.einsum("na,njab,nb->nj", u, Cc[w], u)
+            cov[w][:, [0, 1, 2], [0, 1, 2]] = var
+            valid[w] = s.valid & bool(wM.valid[w] and wH.valid[w]) & (s.t_ns >= self.hs.t_ns)
+        return FieldMeasurements(wM.t_ns.copy(), b, cov, valid, wM.flags | wH.flags, "M", "windowed")
+
+
+def _window_sigma(cfg: Config) -> float:
+    """Typical std [T] of one windowed-LS amplitude: sigma sqrt(2 / n_window)."""
+    mag = cfg.magnetometer
+    s = math.hypot(mag.noise_std_tesla, mag.resolution_tesla / math.sqrt(12.0))
+    return s * math.sqrt(2.0 / max(cfg.frontend.window_s * mag.rate_hz, 1.0))
+
+
+def smoother_measurements(dive: Dive, cfg: Config, hs: Handshake, pre_s: float = 6.0) -> FieldMeasurements:
+    """Whole-dive windowed measurements in M for the smoother (the streaming front end, fed
+    all gyro samples first, then all magnetometer samples: interpolated attitude)."""
+    fe = FieldFrontend(cfg, pre_s=pre_s)
+    t_start = FieldFrontend.start_ns(cfg, hs, int(pre_s * 1e9))
+    mi = dive.mag.t_ns >= t_start
+    ii = dive.imu.t_ns >= t_start
+    fe.push_imu(dive.imu.t_ns[ii], dive.imu.gyro[ii])
+    fe.set_handshake(hs)
+    a = fe.push_mag(dive.mag.t_ns[mi], dive.mag.field[mi])
+    c = fe.flush()
+    return _concat([a, c])
+
+
+def _concat(parts: list[FieldMeasurements]) -> FieldMeasurements:
+    p0 = parts[0]
+    return FieldMeasurements(*(np.concatenate([getattr(p, f) for p in parts])
+                               for f in ("t_ns", "b", "cov", "valid", "flags")), p0.frame, p0.source)
+
+
+def baseline_measurements(dive: Dive, cfg: Config, hs: Handshake, track: bool = False,
+                          ) -> FieldMeasurements:
+    """The paper's chain: full-rate lock-in in H and the paper's phase-sign logic.
+
+    Returns signed |Z| per component in frame "H" from the handshake on (the lock-in runs
+    over the whole dive so its filters have settled at the handshake), stamped at the
+    sample time (the ~1 s low-pass lag is *not* removed here; see the baseline's
+    ``delay_s``).
+    """
+    mag, imu = dive.mag, dive.imu
+    if len(imu.t_ns) < 2:
+        raise EstimationError(f"{dive.source}: need IMU samples to rotate into the handshake frame")
+    R_HM = handshake_rotations(mag.t_ns, imu.t_ns, imu.gyro, hs.R_DB, int(hs.t_ns), config_R_BM(cfg))
+    lo = lockin_batch(cfg, mag.t_ns, mag.field, R_HM, t0_ns=int(mag.t_ns[0]), track=track)
+    start = int(np.searchsorted(lo.t_ns, hs.t_ns))
+    lo = lo.select(np.arange(start, len(lo)))
+    tracker = PaperSignTracker.from_config(cfg)
+    tracker.handshake(hs.r_D, int(hs.t_ns))
+    z = lo.z_tracked if track else lo.z
+    s = track_batch(tracker, z, lo.t_ns)
+    n = s.vectors.shape[1]
+    cov = np.zeros((len(s.t_ns), n, 3, 3))
+    idx = np.arange(3)
+    cov[:, :, idx, idx] = s.variance
+    valid = s.valid & lo.valid[:, None]
+    return FieldMeasurements(s.t_ns, s.vectors, cov, valid, lo.flags.astype(np.uint16), "H", "lockin")
