@@ -30,8 +30,11 @@ carrier phase: Z_i = a_i e^{i phi_i} + noise with a_i real (signed). sum_j Z_ij^
 |a_i|^2 e^{2 i phi_i} carries 2 phi_i without the component signs (it is the
 amplitude-weighted principal axis of the 3 complex components). A second-order loop tracks
 theta = 2 phi_i continuously (never wrapped; a frequency state absorbs residual reference
-frequency error; the loop gain is scaled by an SNR weight so it coasts through weak or
-noisy stretches), phi_c = theta / 2 + k pi is continuous, and the handshake fixes k (the
+frequency error). Its gain is scaled by c = snr^2 / (snr^2 + snr0^2), with the noise taken
+from the residual of each sample's best rank-1 fit (independent of the tracked phase, so a
+phase error cannot masquerade as noise) and the frequency state adapting with c^2: the
+loop coasts through weak or noisy stretches and re-locks after them. phi_c = theta / 2 +
+k pi is continuous, and the handshake fixes k (the
 coil's overall sign) against the model prediction B_i(r0). The signed vector is
 Re(Z_i e^{-i phi_c}) (Gaussian, unbiased, through zero crossings); the quadrature
 Im(Z_i e^{-i phi_c}) is pure noise and gives the variance. A cross-coil check (the dipole
