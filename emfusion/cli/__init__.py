@@ -18,6 +18,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "simulate": ("emfusion.cli.simulate", "simulate a dive from the paper's scenarios"),
     "handshake": ("emfusion.cli.handshake", "ArUco (or manual) handshake of a dive as JSON"),
     "lockin": ("emfusion.cli.lockin", "lock-in amplitudes, phases, signed fields to MCAP"),
+    "baseline": ("emfusion.cli.baseline", "the paper's LM positioning (Algorithm 2) on a dive"),
 }
 
 

@@ -1,0 +1,68 @@
+"""Errors of position estimates against simulated truth: RMSE and friends, per segment.
+
+Estimates are compared with the truth's magnetometer position r_D interpolated at the
+estimate stamps (an estimate stamped t describes the state at t, SPEC.md).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from emfusion.io.estimates import PoseEstimates
+from emfusion.simulation.truth import Truth
+
+
+@dataclass(frozen=True)
+class ErrorStats:
+    n: int
+    rmse_m: float
+    median_m: float
+    p95_m: float
+    max_m: float
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def error_stats(err: np.ndarray) -> ErrorStats:
+    """Statistics of error vectors (N, 3) [m] (or norms (N,))."""
+    e = np.asarray(err, dtype=float)
+    d = np.linalg.norm(e, axis=1) if e.ndim == 2 else np.abs(e)
+    if len(d) == 0:
+        nan = float("nan")
+        return ErrorStats(0, nan, nan, nan, nan)
+    return ErrorStats(len(d), float(np.sqrt(np.mean(d**2))), float(np.median(d)),
+                      float(np.percentile(d, 95)), float(np.max(d)))
+
+
+def position_errors(est: PoseEstimates, truth: Truth) -> np.ndarray:
+    """Estimated minus true r_D (N, 3) [m] at the valid estimates' stamps (inside the truth)."""
+    m = est.valid & (est.t_ns >= truth.t_ns[0]) & (est.t_ns <= truth.t_ns[-1])
+    return est.position[m] - truth.interp_r(est.t_ns[m])
+
+
+def truth_index(truth: Truth, t_ns: np.ndarray) -> np.ndarray:
+    """Index of the truth sample nearest at or after each stamp."""
+    return np.clip(np.searchsorted(truth.t_ns, t_ns), 0, len(truth.t_ns) - 1)
+
+
+def segment_errors(est: PoseEstimates, truth: Truth, settle_s: float = 0.0,
+                   ) -> dict[int, np.ndarray]:
+    """Errors grouped by the truth's dwell segments (static / range scenarios).
+
+    Only estimates more than ``settle_s`` after the segment's start are kept (the filters
+    settle after each hop). Returns {segment id: errors (n, 3)}.
+    """
+    m = est.valid & (est.t_ns >= truth.t_ns[0]) & (est.t_ns <= truth.t_ns[-1])
+    t = est.t_ns[m]
+    seg = truth.segment[truth_index(truth, t)]
+    err = est.position[m] - truth.interp_r(t)
+    out = {}
+    for s in np.unique(seg[seg >= 0]):
+        sel = seg == s
+        t_start = truth.t_ns[truth.segment == s][0]
+        sel &= t >= t_start + int(settle_s * 1e9)
+        out[int(s)] = err[sel]
+    return out
