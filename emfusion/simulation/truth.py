@@ -1,6 +1,7 @@
 """Ground truth of a simulated dive, kept apart from the sensor topics.
 
-Arrays are over the truth grid ``t_ns`` (int64 ns, the magnetometer's nominal stamps):
+Arrays are over the truth grid ``t_ns`` (int64 ns: the magnetometer's nominal stamps, or a
+coarser grid when the simulation asked for a truth rate; use :meth:`Truth.interp_r`):
 vehicle pose in W (``p_WB`` m, ``q_WB`` xyzw, ``v_WB`` m/s), dock pose in W (``p_WD``,
 ``q_WD``; heave is ``p_WD[:, 2]``), the magnetometer position in the dock frame
 ``r_D = R_WD^T (p_WB - p_WD)`` (m) and the vehicle attitude in the dock frame ``q_DB``.
