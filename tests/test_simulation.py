@@ -292,3 +292,16 @@ def test_waves_option_tracks_the_grid():
     _, tr = simulate("static", CFG, 0, options=opts)
     _, a, b = tr.segments()[0]
     assert np.ptp(tr.p_WD[a:b, 2]) > 0.05 and np.ptp(tr.r_D[a:b], axis=0).max() < 1e-9
+
+
+def test_field_model_flag_uses_the_finite_loop():
+    cfg = _no_quantisation()
+    opts = SimOptions(duration_s=9.0, noise=False, model="loop",
+                      scenario=ScenarioOptions(attitude=STILL))
+    dive, tr = simulate("static", cfg, 4, options=opts)
+    dip, _ = simulate("static", cfg, 4, options=dataclasses.replace(opts, model="dipole"))
+    rows = slice(*tr.segments()[0][1:])
+    f, ph = tr.meta["true_frequencies_hz"], tr.meta["coil_phases_rad"]
+    b, _, _ = _fit(dive.mag.field[rows], tr.t_s[rows], f, ph)
+    np.testing.assert_allclose(b, _ideal_peaks_M(tr, rows, model="loop"), rtol=1e-9, atol=1e-15)
+    assert tr.meta["field_model"] == "loop" and not np.allclose(dive.mag.field, dip.mag.field)
