@@ -41,7 +41,7 @@ class DipoleLM:
     """
 
     def __init__(self, moments: np.ndarray, mu_r: float = 1.0, max_range_m: float = 2.5,
-                 penalty_weight: float = 1e4, max_iterations: int = 30, tol: float = 1e-10,
+                 penalty_weight: float = 1e4, max_iterations: int = 30, tol: float = 1e-8,
                  step_tol: float = 1e-7):
         self.M = np.asarray(moments, dtype=float)
         self.k = MU0 * mu_r / (4.0 * np.pi)
@@ -90,54 +90,56 @@ class DipoleLM:
               fix_yaw: bool = False) -> LMResult:
         """Minimise 0.5 |f(x)|^2 from x0. b (n, 3) signed fields in H [T]; sigma [T] per entry.
 
-        Stops when the relative cost decrease is below ``tol`` or the step is below
-        ``step_tol`` (metres/radians: 0.1 um by default, far below the noise).
+        Stops when the step the damped normal equations predict would lower the cost by
+        less than ``tol`` (in sigma^2 units) or moves less than ``step_tol`` (0.1 um / urad
+        by default: far below the noise). ``self.last_information`` holds J^T J at the
+        solution (the inverse Gauss-Newton covariance).
         """
         b = np.asarray(b, dtype=float)
         inv_sigma = np.broadcast_to(1.0 / np.asarray(sigma, dtype=float), b.shape)
         x = np.array(x0, dtype=float)
         f, J = self._residual(x, b, inv_sigma, True)
         cost = 0.5 * float(f @ f)
-        lam = 1e-3
+        lam = 1e-4
         cols = slice(0, 3) if fix_yaw else slice(0, 4)
         converged = False
         it = 0
+        Jc = J[:, cols]
+        A, g = Jc.T @ Jc, Jc.T @ f
         for it in range(1, self.max_iterations + 1):
-            Jc = J[:, cols]
-            A = Jc.T @ Jc
-            g = Jc.T @ f
-            while True:
-                d = A + lam * np.diag(np.diag(A) + 1e-12)
-                try:
-                    step = -np.linalg.solve(d, g)
-                except np.linalg.LinAlgError:
-                    lam *= 10.0
-                    if lam > 1e12:
-                        return LMResult(x, cost, it, False)
-                    continue
-                xn = x.copy()
-                xn[cols] += step
-                if xn[:3] @ xn[:3] < 1e-6:  # never step onto the singular beacon centre
-                    lam *= 10.0
-                    continue
-                fn, Jn = self._residual(xn, b, inv_sigma, True)
-                cn = 0.5 * float(fn @ fn)
-                if cn <= cost:
-                    rel = (cost - cn) / max(cost, 1e-300)
-                    x, f, J, cost = xn, fn, Jn, cn
-                    lam = max(lam * 0.1, 1e-9)
-                    if rel < self.tol or float(step @ step) < self.step_tol2:
-                        converged = True
-                    break
+            dA = np.diag(np.diag(A) + 1e-12)
+            try:
+                step = -np.linalg.solve(A + lam * dA, g)
+            except np.linalg.LinAlgError:
                 lam *= 10.0
-                if lam > 1e12:
-                    return LMResult(x, cost, it, True)  # no descent possible: at a minimum
-            if converged:
+                continue
+            predicted = -float(g @ step) - 0.5 * float(step @ A @ step)
+            if predicted < self.tol or float(step @ step) < self.step_tol2:
+                converged = True
                 break
+            xn = x.copy()
+            xn[cols] += step
+            if xn[:3] @ xn[:3] < 1e-6:  # never step onto the singular beacon centre
+                lam *= 10.0
+                continue
+            fn, Jn = self._residual(xn, b, inv_sigma, True)
+            cn = 0.5 * float(fn @ fn)
+            if cn < cost:
+                x, f, J, cost = xn, fn, Jn, cn
+                Jc = J[:, cols]
+                A, g = Jc.T @ Jc, Jc.T @ f
+                lam = max(lam * 0.1, 1e-9)
+            else:
+                lam *= 10.0
+                if lam > 1e8:
+                    converged = True  # no descent direction left: at the minimum
+                    break
+        self.last_information = J.T @ J
         return LMResult(x, cost, it, converged)
 
     def covariance(self, x: np.ndarray, b: np.ndarray, sigma: np.ndarray | float) -> np.ndarray:
-        """Gauss-Newton covariance (J^T J)^-1 of x (4, 4) at the solution (sigma-whitened)."""
+        """Gauss-Newton covariance (J^T J)^-1 of x (4, 4) at x (sigma-whitened); after
+        :meth:`solve`, ``inv(self.last_information)`` is the same at the solution."""
         b = np.asarray(b, dtype=float)
         inv_sigma = np.broadcast_to(1.0 / np.asarray(sigma, dtype=float), b.shape)
         _, J = self._residual(np.asarray(x, dtype=float), b, inv_sigma, True)

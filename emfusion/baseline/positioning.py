@@ -86,7 +86,10 @@ class BaselinePositioner:
             self.n_inactive += 1
             return None
         res = self.lm.solve(b, self.x, sigma)
-        cov = self.lm.covariance(res.x, b, sigma)
+        try:
+            cov = np.linalg.inv(self.lm.last_information)
+        except np.linalg.LinAlgError:
+            cov = np.linalg.pinv(self.lm.last_information)
         r = res.x[:3]
         accepted = True
         if self._t_acc is not None:

@@ -279,8 +279,14 @@ def baseline_measurements(dive: Dive, cfg: Config, hs: Handshake, track: bool = 
     lo = lockin_batch(cfg, mag.t_ns, mag.field, R_HM, t0_ns=int(mag.t_ns[0]), track=track)
     start = int(np.searchsorted(lo.t_ns, hs.t_ns))
     lo = lo.select(np.arange(start, len(lo)))
+    # The signs are initialised from r0 on the first settled lock-in output at or after the
+    # handshake (a handshake at the very start of a recording meets unsettled filters; the
+    # paper's vehicle hovers at the handshake, so r0 still holds then).
+    settled = np.flatnonzero(lo.valid)
+    if len(settled) == 0:
+        raise EstimationError(f"{dive.source}: the lock-in never settles after the handshake")
     tracker = PaperSignTracker.from_config(cfg)
-    tracker.handshake(hs.r_D, int(hs.t_ns))
+    tracker.handshake(hs.r_D, int(lo.t_ns[settled[0]]))
     z = lo.z_tracked if track else lo.z
     s = track_batch(tracker, z, lo.t_ns)
     n = s.vectors.shape[1]
