@@ -1,0 +1,172 @@
+"""Batch smoothing of a whole dive, and the arrival-order replay shared with ``emfusion run``.
+
+:func:`replay` pushes a dive's samples (and field windows, each released when its window
+has ended, i.e. when the front end could have produced it) into an :class:`OnlineSmoother`
+in stamp order. :func:`smooth` runs that replay with ``record=True`` (the fixed-lag pass
+gives every keyframe a good linearisation point), then polishes the full graph with a
+Gauss-Newton loop on Python-owned Values (GTSAM_NOTES pitfall 2: LM's internal Values
+would be copied into every CustomFactor callback) with step halving, and returns the
+smoothed estimate and joint (X, D) marginal of every keyframe.
+"""
+
+from __future__ import annotations
+
+import heapq
+import logging
+import time
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+from emfusion.config import Config
+from emfusion.errors import EstimationError
+from emfusion.frontend.measurements import FieldMeasurements
+from emfusion.smoother.graph import D, H, SmootherParams, V, X, joint_xd
+from emfusion.smoother.online import OnlineSmoother
+from emfusion.smoother.output import Estimate, make_estimate, to_pose_estimates
+
+log = logging.getLogger(__name__)
+
+
+def _events(dive, fm: FieldMeasurements | None, window_s: float, t_start: int):
+    """(stamp, order, kind, payload) streams merged in stamp order (imu first on ties)."""
+    streams = []
+    imu = dive.imu
+    streams.append(((int(t), 1, "imu", i) for i, t in enumerate(imu.t_ns)))
+    if dive.pressure is not None:
+        streams.append(((int(t), 2, "pressure", i) for i, t in enumerate(dive.pressure.t_ns)))
+    if fm is not None:
+        half = round(window_s * 1e9) // 2
+        streams.append(((int(t) + half, 0, "field", i) for i, t in enumerate(fm.t_ns)))
+    if dive.images:
+        streams.append(((int(f.t_ns), 3, "image", i) for i, f in enumerate(dive.images)
+                        if f.t_ns > t_start))
+    return heapq.merge(*streams)
+
+
+def replay(sm: OnlineSmoother, dive, fm: FieldMeasurements | None = None,
+           use_images: bool = False, progress: bool = False, t_end_ns: int | None = None) -> OnlineSmoother:
+    """Push ``dive`` (and windows ``fm``) into ``sm`` in arrival order; returns ``sm``.
+
+    Without ``fm`` the magnetometer samples go to ``sm``'s front end (and its saturation
+    check). ``t_end_ns`` stops the replay after that stamp (for no-future-data tests).
+    """
+    mag = dive.mag
+    if fm is None:
+        streams = _events(dive, None, sm.cfg.frontend.window_s, sm.t0)
+        streams = heapq.merge(streams, ((int(t), 0, "mag", i) for i, t in enumerate(mag.t_ns)))
+    else:
+        streams = _events(dive, fm, sm.cfg.frontend.window_s, sm.t0)
+        sat = np.flatnonzero(np.any(np.abs(mag.field) >= sm._sat_level, axis=1))
+        for i in sat:  # saturation check on the raw samples still applies
+            sm._sat.append(int(mag.t_ns[i]))
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=int(dive.imu.t_ns[-1] - sm.t0) // 10**9, unit="s", desc="replay")
+    last_s = 0
+    imu, pr = dive.imu, dive.pressure
+    for t, _, kind, i in streams:
+        if t_end_ns is not None and t > t_end_ns:
+            break
+        if kind == "imu":
+            if t >= sm.t0 - 10**9:
+                sm.push_imu(t, imu.gyro[i], imu.accel[i])
+        elif kind == "pressure":
+            sm.push_pressure(t, pr.pressure_pa[i])
+        elif kind == "field":
+            sm.push_field(fm.select(np.array([i])))
+        elif kind == "mag":
+            sm.push_mag(t, mag.field[i])
+        elif kind == "image" and use_images:
+            sm.push_image(dive.images[i], dive.camera_info)
+        if bar is not None and (t - sm.t0) // 10**9 > last_s:
+            bar.update(int((t - sm.t0) // 10**9 - last_s))
+            last_s = int((t - sm.t0) // 10**9)
+    if bar is not None:
+        bar.close()
+    sm.finish()
+    return sm
+
+
+@dataclass
+class BatchResult:
+    rows: list[Estimate]
+    iterations: int
+    error_initial: float
+    error_final: float
+    time_s: dict = field(default_factory=dict)
+    online: OnlineSmoother | None = None
+
+    def estimates(self, label: str = "batch"):
+        return to_pose_estimates(self.rows, label)
+
+
+def gauss_newton(graph: gtsam.NonlinearFactorGraph, vals: gtsam.Values, max_iter: int = 10,
+                 rel_tol: float = 1e-4) -> tuple[gtsam.Values, int, float, float]:
+    """GN with step halving on Python-owned Values; returns (values, iterations, e0, e1)."""
+    e0 = e = graph.error(vals)
+    it = 0
+    for it in range(1, max_iter + 1):
+        try:
+            delta = graph.linearize(vals).optimize()
+        except RuntimeError as exc:
+            raise EstimationError(f"batch smoothing: linear system failed: {exc}") from exc
+        step = 1.0
+        while True:
+            new = vals.retract(delta if step == 1.0 else _scaled(delta, step))
+            en = graph.error(new)
+            if en <= e or step < 1e-3:
+                break
+            step *= 0.5
+        if en > e:
+            break
+        done = (e - en) <= rel_tol * max(e, 1e-12)
+        vals, e = new, en
+        if done:
+            break
+    return vals, it, e0, e
+
+
+def _scaled(delta: gtsam.VectorValues, s: float) -> gtsam.VectorValues:
+    out = gtsam.VectorValues()
+    for k in delta:
+        out.insert(k, delta.at(k) * s)
+    return out
+
+
+def smooth(dive, cfg: Config, handshake, measurements: FieldMeasurements | None = None,
+           params: SmootherParams | None = None, frontend=None, max_iter: int = 10,
+           use_images: bool = False, progress: bool = False,
+           measurement_grid: tuple[int, int] | None = None) -> BatchResult:
+    """Smooth a whole dive from the handshake on; estimates at every keyframe."""
+    p = params or SmootherParams()
+    tt = {}
+    t = time.perf_counter()
+    if measurement_grid is None and measurements is not None and len(measurements) > 1:
+        win = int(np.median(np.diff(measurements.t_ns)))
+        measurement_grid = (int(measurements.t_ns[0]), win)
+    sm = OnlineSmoother(cfg, handshake, p, frontend=frontend, measurement_grid=measurement_grid,
+                        record=True, keep_history=False)
+    replay(sm, dive, measurements, use_images=use_images, progress=progress)
+    graph, vals = sm.recorded()
+    tt["online_pass"] = time.perf_counter() - t
+    t = time.perf_counter()
+    vals, it, e0, e1 = gauss_newton(graph, vals, max_iter)
+    tt["gauss_newton"] = time.perf_counter() - t
+    t = time.perf_counter()
+    try:
+        marg = gtsam.Marginals(graph, vals)
+    except RuntimeError as exc:
+        raise EstimationError(f"batch smoothing: marginals failed: {exc}") from exc
+    rows = []
+    for k, tk in enumerate(sm.times):
+        x, d = vals.atPose3(X(k)), vals.atPose3(D(k))
+        joint = joint_xd(marg, X(k), D(k))
+        rows.append(make_estimate(tk, x, d, vals.atVector(V(k)), float(vals.atVector(H(k))[0]),
+                                  joint, p.valid_max_std_m))
+    tt["marginals"] = time.perf_counter() - t
+    log.info("batch: %d keyframes, GN %d iterations, error %.4g -> %.4g", len(rows), it, e0, e1)
+    return BatchResult(rows, it, e0, e1, tt, sm)

@@ -1,0 +1,286 @@
+"""Factor-graph assembly shared by the online (iSAM2) and batch smoothers.
+
+Variables per keyframe k (stamp t_k, int64 ns): X_k = T_WB (Pose3), V_k world velocity of
+B (Vector3, m/s), B_k IMU bias (ConstantBias), D_k = T_WD (Pose3) and H_k the dock's heave
+rate (Vector1, m/s, oscillator model). One global O (Vector1, m): the depth of W's origin
+below the surface (the dock's depth at the handshake), created with the first depth factor.
+W is the dock frame at the handshake, so keyframe 0 sits at the handshake stamp and D_0 is
+anchored to the identity.
+
+Factors: keyframe 0 gets the dock anchor, a heave-rate prior, the ArUco handshake prior
+(BetweenFactorPose3 D_0 -> X_0), a velocity prior (hovering, std = the speed limit) and the
+turn-on bias prior. Each new keyframe gets a CombinedImuFactor from the previous one, the
+dock random walk + heave oscillator + level prior, and the world speed limit. Field
+windows are attached to the keyframe at the stamp they represent (the window centre):
+the keyframe schedule contains the measurement grid, so nothing inherits a delay. Depth is
+the pressure interpolated to the keyframe stamp. Later marker sightings give ArUco priors.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+from emfusion.config import Config
+from emfusion.errors import EstimationError
+from emfusion.factors.dipole import choose_model, make_dipole_factor
+from emfusion.factors.heave import (
+    HeaveParams,
+    make_dock_anchor,
+    make_dock_between,
+    make_dock_level_prior,
+    make_heave_factor,
+    make_heave_rate_prior,
+)
+from emfusion.factors.imu import bias_prior, imu_params, make_imu_factor
+from emfusion.factors.motion import (
+    depth_sigma,
+    make_aruco_factor,
+    make_depth_factor,
+    make_speed_limit_factor,
+)
+from emfusion.geometry import rpy_to_matrix
+from emfusion.io.estimates import ros_cov_to_gtsam
+
+log = logging.getLogger(__name__)
+
+O_KEY = gtsam.symbol("o", 0)
+
+
+def X(k: int) -> int:
+    return gtsam.symbol("x", k)
+
+
+def V(k: int) -> int:
+    return gtsam.symbol("v", k)
+
+
+def B(k: int) -> int:
+    return gtsam.symbol("b", k)
+
+
+def D(k: int) -> int:
+    return gtsam.symbol("d", k)
+
+
+def H(k: int) -> int:
+    return gtsam.symbol("h", k)
+
+
+def keyframe_keys(k: int) -> tuple[int, ...]:
+    return X(k), V(k), B(k), D(k), H(k)
+
+
+@dataclass(frozen=True)
+class SmootherParams:
+    """Smoother tuning (SI). Defaults are the ones the benchmarks use.
+
+    keyframe_dt_s: regular keyframe spacing (field-window centres are added to it);
+    lag_s: fixed lag of the online smoother (variables older are marginalised; inf =
+    never); robust/robust_k: loss on field factors; loop_ratio: :func:`choose_model`
+    threshold; attach_tol_s: a measurement further than this from every keyframe is
+    attached to the nearest one with a warning; field_timeout_s: no field factor for this
+    long -> health flag IMU_ONLY; valid_max_std_m: position std above this -> not valid.
+    """
+
+    keyframe_dt_s: float = 0.1
+    lag_s: float = 5.0
+    robust: str | None = "huber"
+    robust_k: float | None = None
+    loop_ratio: float = 0.1
+    speed_sigma: float = 0.02
+    velocity_prior_sigma: float | None = None  # None: the configured speed limit
+    origin_depth_sigma: float = 1.0
+    attach_tol_s: float = 0.002
+    field_timeout_s: float = 2.0
+    valid_max_std_m: float = 0.1
+    relinearize_threshold: float = 0.01
+    relinearize_skip: int = 1
+    marginalise_every_s: float = 1.0
+    heave: HeaveParams = field(default_factory=HeaveParams)
+
+    def __post_init__(self) -> None:
+        for name in ("keyframe_dt_s", "lag_s", "speed_sigma", "origin_depth_sigma",
+                     "attach_tol_s", "field_timeout_s", "valid_max_std_m", "marginalise_every_s"):
+            if not getattr(self, name) > 0:
+                raise EstimationError(f"SmootherParams.{name} must be > 0, got {getattr(self, name)}")
+
+
+class Schedule:
+    """Keyframe stamps: t_start, then the union of a regular grid and measurement grids.
+
+    Grids are (origin_ns, period_ns); ``after(t)`` returns the first scheduled stamp > t.
+    Deterministic, so the online engine knows in advance where windows will be centred.
+    """
+
+    def __init__(self, t_start_ns: int, grids: list[tuple[int, int]]) -> None:
+        self.t_start = int(t_start_ns)
+        self.grids = [(int(o), int(p)) for o, p in grids if p > 0]
+        if not self.grids:
+            raise EstimationError("keyframe schedule needs at least one grid with period > 0")
+
+    def after(self, t_ns: int) -> int:
+        best = None
+        for o, p in self.grids:
+            n = (int(t_ns) - o) // p + 1
+            c = o + n * p
+            best = c if best is None or c < best else best
+        return int(best)
+
+    def times(self, t_end_ns: int) -> np.ndarray:
+        out = [self.t_start]
+        while True:
+            t = self.after(out[-1])
+            if t > t_end_ns:
+                break
+            out.append(t)
+        return np.array(out, dtype=np.int64)
+
+
+def pose_prior_gtsam(r_D: np.ndarray, R_DB: np.ndarray, cov_ros: np.ndarray) -> tuple[gtsam.Pose3, np.ndarray]:
+    """(T_DB, covariance in GTSAM's tangent (rotation, translation; body frame))."""
+    R = np.asarray(R_DB, dtype=float)
+    T = gtsam.Pose3(gtsam.Rot3(R), np.asarray(r_D, dtype=float))
+    c = ros_cov_to_gtsam(np.asarray(cov_ros, dtype=float), R)
+    return T, 0.5 * (c + c.T)
+
+
+class GraphBuilder:
+    """Creates the factors and initial values of keyframes; holds no optimiser state."""
+
+    def __init__(self, cfg: Config, params: SmootherParams) -> None:
+        self.cfg = cfg
+        self.p = params
+        self.pim_params = imu_params(cfg.imu)
+        R_BM = rpy_to_matrix(*np.deg2rad(cfg.magnetometer.misalignment_rpy_deg))
+        self.R_BM = None if np.allclose(R_BM, np.eye(3)) else gtsam.Rot3(R_BM)
+        self.depth_sigma = depth_sigma(cfg.depth)
+        self.vmax = cfg.limits.max_speed_m_s
+        self.models_used: dict[str, int] = {"dipole": 0, "loop": 0}
+
+    # ---------------------------------------------------------------- keyframes
+    def first(self, handshake) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+        """Factors and values of keyframe 0 at the handshake (W = D_0)."""
+        g = gtsam.NonlinearFactorGraph()
+        v = gtsam.Values()
+        T_DB, cov = pose_prior_gtsam(handshake.r_D, handshake.R_DB, handshake.cov)
+        hp = self.p.heave
+        g.add(make_dock_anchor(D(0), hp))
+        g.add(make_heave_rate_prior(H(0), hp))
+        g.add(make_aruco_factor(D(0), X(0), T_DB, cov))
+        sv = self.p.velocity_prior_sigma or self.vmax
+        g.add(gtsam.PriorFactorVector(V(0), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, sv)))
+        g.add(bias_prior(B(0), self.cfg.imu))
+        g.add(make_speed_limit_factor(V(0), self.vmax, self.p.speed_sigma))
+        v.insert(X(0), T_DB)
+        v.insert(V(0), np.zeros(3))
+        v.insert(B(0), gtsam.imuBias.ConstantBias())
+        v.insert(D(0), gtsam.Pose3())
+        v.insert(H(0), np.zeros(1))
+        return g, v
+
+    def next(self, k: int, dt_s: float, pim, prev: dict) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+        """Factors linking keyframe k-1 -> k over dt_s and k's predicted initial values.
+
+        ``prev`` holds the current estimates of keyframe k-1: x (Pose3), v (3,), b
+        (ConstantBias), d (Pose3), h (float).
+        """
+        g = gtsam.NonlinearFactorGraph()
+        vals = gtsam.Values()
+        hp = self.p.heave
+        g.add(make_imu_factor(X(k - 1), V(k - 1), X(k), V(k), B(k - 1), pim, B(k)))
+        g.add(make_dock_between(D(k - 1), D(k), dt_s, hp))
+        g.add(make_dock_level_prior(D(k), hp))
+        if hp.model == "oscillator":
+            g.add(make_heave_factor(D(k - 1), H(k - 1), D(k), H(k), dt_s, hp))
+        else:
+            g.add(gtsam.BetweenFactorVector(H(k - 1), H(k), np.zeros(1),
+                                            gtsam.noiseModel.Isotropic.Sigma(1, 1.0)))
+        g.add(make_speed_limit_factor(V(k), self.vmax, self.p.speed_sigma))
+        nav = pim.predict(gtsam.NavState(prev["x"], prev["v"]), prev["b"])
+        vals.insert(X(k), nav.pose())
+        vals.insert(V(k), np.asarray(nav.velocity()))
+        vals.insert(B(k), prev["b"])
+        vals.insert(D(k), prev["d"])
+        vals.insert(H(k), np.array([prev["h"]]))
+        return g, vals
+
+    # ------------------------------------------------------------- measurements
+    def field_factors(self, k: int, b: np.ndarray, cov: np.ndarray, valid: np.ndarray,
+                      r_hint: np.ndarray, frame: str = "M") -> list:
+        """Dipole-field factors of one window (b (n, 3), cov (n, 3, 3), valid (n,)) on keyframe k."""
+        out = []
+        beacon = self.cfg.beacon
+        for i in range(len(beacon.coils)):
+            if not valid[i] or not np.all(np.isfinite(b[i])):
+                continue
+            # the configured model is the truth; with "loop", use the dipole where it is
+            # indistinguishable (10x cheaper)
+            model = ("dipole" if beacon.model == "dipole"
+                     else choose_model(r_hint, beacon, cov[i], self.p.loop_ratio))
+            self.models_used[model] += 1
+            out.append(make_dipole_factor(X(k), D(k), i, b[i], cov[i], beacon, model=model,
+                                          robust=self.p.robust, k=self.p.robust_k,
+                                          R_BM=self.R_BM, frame="W" if frame in ("W", "H") else "M"))
+        return out
+
+    def depth_factor(self, k: int, depth_m: float, sigma_m: float | None = None):
+        return make_depth_factor(X(k), float(depth_m), sigma_m or self.depth_sigma, key_origin_depth=O_KEY)
+
+    def origin_prior(self, depth_m: float, z_WB: float):
+        """Weak prior on O: the first depth plus the vehicle's height in W at that keyframe."""
+        return gtsam.PriorFactorVector(O_KEY, np.array([depth_m + z_WB]),
+                                       gtsam.noiseModel.Isotropic.Sigma(1, self.p.origin_depth_sigma))
+
+    def aruco_factor(self, k: int, r_D: np.ndarray, R_DB: np.ndarray, cov_ros: np.ndarray,
+                     offset_s: float = 0.0):
+        """ArUco prior D_k -> X_k; ``offset_s`` (sighting minus keyframe time) inflates the
+        position covariance by (v_max offset)^2 per axis."""
+        T_DB, cov = pose_prior_gtsam(r_D, R_DB, cov_ros)
+        if offset_s:
+            cov = cov.copy()
+            cov[3:, 3:] += np.eye(3) * (self.vmax * offset_s) ** 2
+        return make_aruco_factor(D(k), X(k), T_DB, cov, robust="huber")
+
+
+def relative_pose(x: gtsam.Pose3, d: gtsam.Pose3) -> gtsam.Pose3:
+    """T_DB = T_WD^-1 T_WB."""
+    return d.between(x)
+
+
+def relative_cov(x: gtsam.Pose3, d: gtsam.Pose3, joint: np.ndarray) -> np.ndarray:
+    """Covariance of T_DB = D^-1 X (GTSAM tangent) from the joint (12, 12) of (X, D).
+
+    xi_T = xi_X - Ad(T^-1) xi_D (right perturbations).
+    """
+    T = d.between(x)
+    J = np.hstack([np.eye(6), -T.inverse().AdjointMap()])
+    c = J @ joint @ J.T
+    return 0.5 * (c + c.T)
+
+
+def joint_xd(marginals, kx: int, kd: int) -> np.ndarray:
+    """(12, 12) joint covariance of (X, D) in that order from an iSAM2 / Marginals object.
+
+    JointMarginal.fullMatrix() orders blocks by its own key order, so read blocks by key.
+    """
+    jm = marginals.jointMarginalCovariance(gtsam.KeyVector([kx, kd]))
+    out = np.empty((12, 12))
+    out[:6, :6] = jm.at(kx, kx)
+    out[:6, 6:] = jm.at(kx, kd)
+    out[6:, :6] = out[:6, 6:].T
+    out[6:, 6:] = jm.at(kd, kd)
+    return out
+
+
+def is_finite_pose(p: gtsam.Pose3) -> bool:
+    return bool(np.all(np.isfinite(p.matrix())))
+
+
+def angle_deg(R: np.ndarray) -> float:
+    c = (np.trace(R) - 1.0) / 2.0
+    return math.degrees(math.acos(max(-1.0, min(1.0, c))))

@@ -1,0 +1,509 @@
+"""Online fusion: samples pushed in arrival order, iSAM2 fixed-lag smoother, poll estimates.
+
+:class:`OnlineSmoother` creates a keyframe each time the IMU passes the next scheduled
+stamp (regular grid at ``keyframe_dt_s`` plus the field-window centres), runs one iSAM2
+update with everything that arrived since, and emits the estimate of that keyframe: a
+filtered estimate using only samples stamped <= its time. Field windows (from a streaming
+front end, or pushed directly as :class:`FieldMeasurements`) attach to the keyframe at
+their centre stamp, which already exists when the window completes. Memory is bounded by
+``gtsam.IncrementalFixedLagSmoother`` (variables older than ``lag_s`` are marginalised;
+the origin-depth variable is kept alive). Magnetometer samples at the sensor's range mark
+saturation: windows touching them give no factor and the IMU carries the estimate.
+"""
+
+from __future__ import annotations
+
+import bisect
+import collections
+import logging
+import math
+import time
+
+import gtsam
+import numpy as np
+
+from emfusion.config import Config
+from emfusion.errors import EstimationError
+from emfusion.factors.imu import integrate_imu, make_preintegrated
+from emfusion.factors.motion import pressure_to_depth
+from emfusion.frontend.measurements import FieldMeasurements
+from emfusion.smoother.graph import (
+    O_KEY,
+    B,
+    D,
+    GraphBuilder,
+    H,
+    Schedule,
+    SmootherParams,
+    V,
+    X,
+    joint_xd,
+    keyframe_keys,
+)
+from emfusion.smoother.output import Estimate, EstimateLog, make_estimate
+
+log = logging.getLogger(__name__)
+
+
+class OnlineSmoother:
+    """Incremental fixed-lag smoother of one dive, started at the handshake.
+
+    Parameters
+    ----------
+    cfg, handshake : hardware config and :class:`~emfusion.frontend.handshake.Handshake`.
+    params : :class:`SmootherParams`.
+    frontend : "auto" (:class:`emfusion.frontend.pipeline.FieldFrontend`), None, or an
+        object with ``push_imu(t, gyro)``, ``push_mag(t, field) -> FieldMeasurements`` and
+        ``flush()`` (and optionally ``hs``/``set_handshake``, ``start_ns``); without one,
+        field windows come via :meth:`push_field`.
+    measurement_grid : (origin_ns, period_ns) of the window centres, merged into the
+        keyframe schedule; default from the front end's ``start_ns``, else none (then
+        windows off the keyframe grid go to the nearest keyframe, with a warning).
+    record : keep every factor and keyframe values (the batch smoother polishes them).
+    keep_history : keep every emitted estimate (for files); poll() works either way.
+    """
+
+    def __init__(self, cfg: Config, handshake, params: SmootherParams | None = None, *,
+                 frontend=None, measurement_grid: tuple[int, int] | None = None,
+                 record: bool = False, keep_history: bool = True, camera_info=None,
+                 aruco_min_interval_s: float = 1.0) -> None:
+        self.cfg = cfg
+        self.p = params or SmootherParams()
+        self.hs = handshake
+        self.builder = GraphBuilder(cfg, self.p)
+        self.t0 = int(handshake.t_ns)
+        dt_ns = round(self.p.keyframe_dt_s * 1e9)
+        if frontend == "auto":
+            from emfusion.frontend.pipeline import FieldFrontend
+
+            frontend = FieldFrontend(cfg)
+        self.frontend = frontend
+        if measurement_grid is None and frontend is not None and hasattr(frontend, "start_ns"):
+            win = round(cfg.frontend.window_s * 1e9)
+            start = frontend.start_ns(cfg, handshake, getattr(frontend, "pre_ns", 0))
+            measurement_grid = (int(start) + win // 2, win)
+        if measurement_grid is None:
+            grids = [(self.t0, dt_ns)]
+        elif int(measurement_grid[1]) % dt_ns == 0:  # window centres lie on the regular grid
+            grids = [(int(measurement_grid[0]), dt_ns)]
+        else:
+            grids = [(self.t0, dt_ns), (int(measurement_grid[0]), int(measurement_grid[1]))]
+        self.schedule = Schedule(self.t0, grids)
+        self.times: list[int] = [self.t0]
+        ip = gtsam.ISAM2Params()
+        ip.setRelinearizeThreshold(self.p.relinearize_threshold)
+        ip.relinearizeSkip = self.p.relinearize_skip
+        lag = self.p.lag_s if math.isfinite(self.p.lag_s) else 1e9
+        self.smoother = gtsam.IncrementalFixedLagSmoother(lag, ip)
+        self._isam = self.smoother.getISAM2()  # a reference (checked in the tests)
+        self._lp = None
+        self.record = record
+        self.graph_all = gtsam.NonlinearFactorGraph() if record else None
+        self.values_all = gtsam.Values() if record else None
+        self.log = EstimateLog(keep_history)
+        self.latency_s: list[float] = []
+        self.counts = collections.Counter()
+        self._imu_t: list[int] = []
+        self._imu_g: list[np.ndarray] = []
+        self._imu_a: list[np.ndarray] = []
+        self._pending = gtsam.NonlinearFactorGraph()
+        self._future_fields: list[tuple[int, np.ndarray, np.ndarray, np.ndarray, str]] = []
+        self._future_aruco: list = []
+        self._await_depth: list[int] = []
+        self._pressure: collections.deque = collections.deque(maxlen=64)
+        self._sat: collections.deque = collections.deque(maxlen=4096)
+        self._has_origin = False
+        self._stored = 0
+        self._fe_imu: list = []
+        self._fe_mag: list = []
+        self._t_next = self.schedule.after(self.t0)
+        self._last_field_t: int | None = None
+        self._camera_info = camera_info
+        self._aruco_dt_ns = round(aruco_min_interval_s * 1e9)
+        self._last_aruco_t = self.t0
+        self._sat_level = cfg.magnetometer.range_tesla - cfg.magnetometer.resolution_tesla
+        self._win_ns = round(cfg.frontend.window_s * 1e9)
+        g, v = self.builder.first(handshake)
+        self.cur = {"x": v.atPose3(X(0)), "v": np.zeros(3), "b": gtsam.imuBias.ConstantBias(),
+                    "d": gtsam.Pose3(), "h": 0.0}
+        self._update(g, v, {k: 0.0 for k in keyframe_keys(0)})
+        self._emit(0)
+
+    # ------------------------------------------------------------------ input
+    def push(self, kind: str, record) -> None:
+        """Dispatch an :func:`~emfusion.io.dive_mcap.iter_dive` record by kind."""
+        if kind == "imu":
+            self.push_imu(record.t_ns, record.gyro, record.accel)
+        elif kind == "mag":
+            self.push_mag(record.t_ns, record.field)
+        elif kind == "pressure":
+            self.push_pressure(record.t_ns, record.pressure_pa)
+        elif kind == "image":
+            self.push_image(record)
+        elif kind == "camera_info":
+            self._camera_info = record
+        else:
+            raise EstimationError(f"unknown record kind {kind!r}")
+
+    def push_imu(self, t_ns: int, gyro, accel) -> None:
+        """One IMU sample (rad/s, m/s^2 specific force, frame B); may create keyframes."""
+        t = int(t_ns)
+        g = tuple(map(float, gyro))
+        a = tuple(map(float, accel))
+        if len(g) != 3 or len(a) != 3 or not all(map(math.isfinite, g + a)):
+            self.counts["imu_bad"] += 1
+            return
+        if self._imu_t and t <= self._imu_t[-1]:
+            self.counts["imu_out_of_order"] += 1
+            return
+        if self.frontend is not None:
+            self._fe_imu.append((t, g))
+        if t < self.t0 - 10**9:  # long before the handshake: only the front end needs it
+            return
+        self._imu_t.append(t)
+        self._imu_g.append(g)
+        self._imu_a.append(a)
+        if t < self._t_next:
+            return
+        self._feed_frontend()
+        while t >= (t1 := self.schedule.after(self.times[-1])):
+            self._keyframe(t1)
+        self._t_next = self.schedule.after(self.times[-1])
+
+    def push_mag(self, t_ns: int, field) -> None:
+        """One magnetometer sample (T, frame M): saturation check, then the front end."""
+        f = np.asarray(field, dtype=float).reshape(3)
+        if np.any(np.abs(f) >= self._sat_level):
+            self._sat.append(int(t_ns))
+            self.counts["mag_saturated"] += 1
+        if self.frontend is not None:
+            self._fe_mag.append((int(t_ns), f))
+            if len(self._fe_mag) >= 200:
+                self._feed_frontend()
+
+    def push_pressure(self, t_ns: int, pressure_pa: float) -> None:
+        d = float(pressure_to_depth(float(pressure_pa), self.cfg.depth))
+        if not math.isfinite(d):
+            self.counts["pressure_nonfinite"] += 1
+            return
+        t = int(t_ns)
+        if self._pressure and t <= self._pressure[-1][0]:
+            self.counts["pressure_out_of_order"] += 1
+            return
+        self._pressure.append((t, d))
+        keep = []
+        for k in self._await_depth:
+            r = self._depth_at(self.times[k])
+            if r == "later":
+                keep.append(k)
+            elif r is not None:
+                self._add_depth(k, r)
+        self._await_depth = keep
+
+    def push_field(self, fm: FieldMeasurements) -> None:
+        """Field windows (signed coil fields with covariance) at their centre stamps."""
+        for w in range(len(fm)):
+            t = int(fm.t_ns[w])
+            if not np.any(fm.valid[w]):
+                self.counts["window_invalid"] += 1
+                continue
+            if self._saturated(t):
+                self.counts["window_saturated"] += 1
+                continue
+            item = (t, np.asarray(fm.b[w]), np.asarray(fm.cov[w]), np.asarray(fm.valid[w]), fm.frame)
+            if t > self.times[-1]:
+                self._future_fields.append(item)
+            else:
+                self._attach_field(item)
+
+    def push_image(self, frame, camera_info=None) -> None:
+        """Camera frame: after the handshake, a marker sighting becomes an ArUco prior
+        (at most one per ``aruco_min_interval_s``; decoding costs tens of ms)."""
+        t = int(frame.t_ns)
+        if camera_info is not None:
+            self._camera_info = camera_info
+        if t <= self._last_aruco_t + self._aruco_dt_ns:
+            return
+        from emfusion.frontend.aruco import body_in_dock, observe_frame
+
+        try:
+            obs = observe_frame(frame, self.cfg, self._camera_info)
+        except Exception as exc:  # noqa: BLE001 a bad frame must not stop the smoother
+            log.warning("camera frame at %d ns skipped: %s", t, exc)
+            return
+        self._last_aruco_t = t
+        if obs is None:
+            return
+        bid = body_in_dock(obs, self.cfg)
+        self.counts["aruco"] += 1
+        if t > self.times[-1]:
+            self._future_aruco.append(bid)
+        else:
+            self._attach_aruco(bid)
+
+    # ----------------------------------------------------------------- output
+    def poll(self) -> Estimate | None:
+        """Latest emitted estimate (the newest keyframe)."""
+        return self.log.last
+
+    def estimates(self, label: str = "online"):
+        """All emitted estimates as :class:`~emfusion.io.estimates.PoseEstimates`."""
+        return self.log.to_pose_estimates(label)
+
+    def num_variables(self) -> int:
+        return int(self.smoother.calculateEstimate().size())
+
+    def _feed_frontend(self) -> None:
+        """Pass buffered gyro then magnetometer samples to the front end (in chunks: the
+        front end's windows do not depend on how samples are chunked)."""
+        fe = self.frontend
+        if fe is None or not (self._fe_mag or self._fe_imu):
+            return
+        if self._fe_imu:
+            fe.push_imu(np.array([x[0] for x in self._fe_imu], np.int64),
+                        np.array([x[1] for x in self._fe_imu]))
+            self._fe_imu = []
+        if getattr(fe, "hs", True) is None and self._fe_mag and self._fe_mag[-1][0] >= self.t0:
+            pre = [m for m in self._fe_mag if m[0] < self.t0]
+            self._fe_mag = [m for m in self._fe_mag if m[0] >= self.t0]
+            if pre:
+                fe.push_mag(np.array([m[0] for m in pre], np.int64), np.array([m[1] for m in pre]))
+            self._push_fm(fe.set_handshake(self.hs))
+        if self._fe_mag:
+            t = np.array([m[0] for m in self._fe_mag], np.int64)
+            b = np.array([m[1] for m in self._fe_mag])
+            self._fe_mag = []
+            self._push_fm(fe.push_mag(t, b))
+
+    def _push_fm(self, fm) -> None:
+        if fm is not None and len(fm):
+            self.push_field(fm)
+
+    def finish(self) -> None:
+        """Flush the front end (its last window) and apply pending factors."""
+        self._feed_frontend()
+        if self.frontend is not None and getattr(self.frontend, "hs", True) is not None:
+            fm = self.frontend.flush()
+            if fm is not None and len(fm):
+                self.push_field(fm)
+        if self._pending.size():
+            self._update(gtsam.NonlinearFactorGraph(), gtsam.Values(), {})
+
+    # -------------------------------------------------------------- internals
+    def _saturated(self, t_c: int) -> bool:
+        if not self._sat:
+            return False
+        lo, hi = t_c - self._win_ns // 2, t_c + self._win_ns // 2
+        i = bisect.bisect_left(self._sat, lo)
+        return i < len(self._sat) and self._sat[i] <= hi
+
+    def _nearest(self, t: int) -> tuple[int, int]:
+        i = bisect.bisect_left(self.times, t)
+        cands = [j for j in (i - 1, i) if 0 <= j < len(self.times)]
+        j = min(cands, key=lambda j: abs(self.times[j] - t))
+        return j, t - self.times[j]
+
+    def _alive(self, k: int) -> bool:
+        return self._isam.valueExists(X(k)) and (
+            (self.times[-1] - self.times[k]) * 1e-9 < self.p.lag_s - self.p.keyframe_dt_s)
+
+    def _attach_field(self, item) -> None:
+        t, b, cov, valid, frame = item
+        k, off = self._nearest(t)
+        if not self._alive(k):
+            self.counts["window_too_old"] += 1
+            return
+        if abs(off) > self.p.attach_tol_s * 1e9:
+            self.counts["window_off_grid"] += 1
+            if self.counts["window_off_grid"] == 1:
+                log.warning("field window at %d ns is %.1f ms from the nearest keyframe; pass "
+                            "measurement_grid so windows get their own keyframes", t, off * 1e-6)
+        x = self._isam.calculateEstimatePose3(X(k))
+        d = self._isam.calculateEstimatePose3(D(k))
+        r = d.transformTo(x.translation())
+        fs = self.builder.field_factors(k, b, cov, valid, np.asarray(r), frame)
+        for f in fs:
+            self._pending.add(f)
+        if fs:
+            self.counts["field_factors"] += len(fs)
+            self._last_field_t = t if self._last_field_t is None else max(self._last_field_t, t)
+
+    def _attach_aruco(self, bid) -> None:
+        k, off = self._nearest(int(bid.t_ns))
+        if not self._alive(k):
+            return
+        self._pending.add(self.builder.aruco_factor(k, bid.r_D, bid.R_DB, bid.cov, off * 1e-9))
+
+    def _depth_at(self, tk: int):
+        """Pressure depth linearly interpolated at tk; "later" if not bracketed yet."""
+        ps = self._pressure
+        if not ps or ps[-1][0] < tk:
+            return "later"
+        ts = [p[0] for p in ps]
+        i = bisect.bisect_left(ts, tk)
+        if ts[i] == tk:
+            return ps[i][1]
+        if i == 0:
+            return None
+        (ta, da), (tb, db) = ps[i - 1], ps[i]
+        if (tb - ta) * 1e-9 > 3.0 / self.cfg.depth.rate_hz:
+            return None  # gap: no depth here
+        w = (tk - ta) / (tb - ta)
+        return (1.0 - w) * da + w * db
+
+    def _add_depth(self, k: int, depth: float) -> None:
+        if not self._alive(k):
+            return
+        if not self._has_origin:
+            z = self._isam.calculateEstimatePose3(X(k)).translation()[2] if k else self.cur["x"].translation()[2]
+            self._pending.add(self.builder.origin_prior(depth, float(z)))
+            self._origin_values = gtsam.Values()
+            self._origin_values.insert(O_KEY, np.array([depth + float(z)]))
+            self._has_origin = True
+        self._pending.add(self.builder.depth_factor(k, depth))
+        self.counts["depth_factors"] += 1
+
+    def _keyframe(self, t1: int) -> None:
+        k = len(self.times)
+        t0 = self.times[-1]
+        pim = make_preintegrated(self.builder.pim_params, self.cur["b"])
+        ts = np.array(self._imu_t, dtype=np.int64)
+        integrate_imu(pim, ts, np.array(self._imu_g), np.array(self._imu_a), t0, t1)
+        g, v = self.builder.next(k, (t1 - t0) * 1e-9, pim, self.cur)
+        self.times.append(t1)
+        # keep the sample in force at t1 and later ones
+        j = max(int(np.searchsorted(ts, t1, side="right")) - 1, 0)
+        del self._imu_t[:j], self._imu_g[:j], self._imu_a[:j]
+        self._update_new(k, g, v)
+
+    def _update_new(self, k: int, g, v) -> None:
+        tk = self.times[k]
+        still = []
+        fut, self._future_fields = self._future_fields, []
+        # the new keyframe's values are not in iSAM2 yet: attach using the prediction
+        for item in fut:
+            if item[0] <= tk:
+                self._attach_field_pred(item, k, v)
+            else:
+                still.append(item)
+        self._future_fields = still
+        fa, self._future_aruco = self._future_aruco, []
+        for bid in fa:
+            if bid.t_ns <= tk:
+                kk, off = self._nearest(int(bid.t_ns))
+                self._pending.add(self.builder.aruco_factor(kk, bid.r_D, bid.R_DB, bid.cov, off * 1e-9))
+            else:
+                self._future_aruco.append(bid)
+        r = self._depth_at(tk)
+        stamps = {key: self._stamp(tk) for key in keyframe_keys(k)}
+        self._update(g, v, stamps, new_k=k, depth=r)
+        self._emit(k)
+
+    def _stamp(self, t_ns: int) -> float:
+        """Smoother timestamp [s]: quantised to ``marginalise_every_s`` blocks, so the
+        fixed-lag smoother marginalises a block of keyframes at once (cheaper than one
+        re-ordering per keyframe); the lag then varies within [lag, lag + block)."""
+        q = round(self.p.marginalise_every_s * 1e9)
+        return float((int(t_ns) - self.t0) // q * q) * 1e-9
+
+    def _attach_field_pred(self, item, k: int, v) -> None:
+        t, b, cov, valid, frame = item
+        kk, _off = self._nearest(t)
+        if kk != k:
+            self._attach_field(item)
+            return
+        r = v.atPose3(D(k)).transformTo(v.atPose3(X(k)).translation())
+        fs = self.builder.field_factors(k, b, cov, valid, np.asarray(r), frame)
+        for f in fs:
+            self._pending.add(f)
+        if fs:
+            self.counts["field_factors"] += len(fs)
+            self._last_field_t = t if self._last_field_t is None else max(self._last_field_t, t)
+
+    def _update(self, g, v, stamps: dict, new_k: int | None = None, depth=None) -> None:
+        start = time.perf_counter()
+        g.push_back(self._pending)
+        self._pending = gtsam.NonlinearFactorGraph()
+        if new_k is not None and depth is not None:
+            if depth == "later":
+                self._await_depth.append(new_k)
+            else:
+                self._add_depth_into(g, new_k, depth, v)
+        if self._has_origin:
+            if not self._isam.valueExists(O_KEY) and not v.exists(O_KEY):
+                v.insert(O_KEY, self._origin_values.atVector(O_KEY))
+            stamps[O_KEY] = max(stamps.values(), default=(self.times[-1] - self.t0) * 1e-9)
+        ts = gtsam.FixedLagSmootherKeyTimestampMap()
+        for key, s in stamps.items():
+            ts.insert((key, s))
+        if self.record:
+            self.graph_all.push_back(g)
+            self.values_all.insert(v)
+        try:
+            self.smoother.update(g, v, ts)
+        except RuntimeError as exc:  # IndeterminantLinearSystemException and friends
+            self.counts["indeterminant"] += 1
+            log.warning("iSAM2 update failed (%s); retrying without new factors", exc)
+            raise EstimationError(f"smoother update failed at keyframe {len(self.times) - 1}: {exc}") from exc
+        if self._lp is None:
+            self._lp = self.smoother.getLinearizationPoint()  # keep alive: no Values copy per callback
+        self.latency_s.append(time.perf_counter() - start)
+
+    def _add_depth_into(self, g, k: int, depth: float, v) -> None:
+        if not self._has_origin:
+            z = float(v.atPose3(X(k)).translation()[2])
+            g.add(self.builder.origin_prior(depth, z))
+            self._origin_values = gtsam.Values()
+            self._origin_values.insert(O_KEY, np.array([depth + z]))
+            self._has_origin = True
+        g.add(self.builder.depth_factor(k, depth))
+        self.counts["depth_factors"] += 1
+
+    def _emit(self, k: int) -> None:
+        start = time.perf_counter()
+        isam = self._isam
+        x = isam.calculateEstimatePose3(X(k))
+        d = isam.calculateEstimatePose3(D(k))
+        vel = np.asarray(isam.calculateEstimateVector(V(k)))
+        h = float(isam.calculateEstimateVector(H(k))[0])
+        b = isam.calculateEstimateConstantBias(B(k))
+        self.cur = {"x": x, "v": vel, "b": b, "d": d, "h": h}
+        joint = joint_xd(isam, X(k), D(k))
+        stale = (self._last_field_t is None
+                 or (self.times[k] - self._last_field_t) * 1e-9 > self.p.field_timeout_s)
+        i = bisect.bisect_right(self._sat, self.times[k])  # samples up to t_k only
+        sat = i > 0 and (self.times[k] - self._sat[i - 1]) < 10**9
+        est = make_estimate(self.times[k], x, d, vel, h, joint, self.p.valid_max_std_m,
+                            field_stale=stale, saturated=sat)
+        self.log.append(est)
+        if self.latency_s:
+            self.latency_s[-1] += time.perf_counter() - start
+        if self.record:
+            self._snapshot_old()
+
+    def _snapshot_old(self) -> None:
+        """Store the latest estimates of keyframes about to leave the lag window (batch init)."""
+        horizon = self.times[-1] - round((self.p.lag_s - 2 * self.p.keyframe_dt_s) * 1e9)
+        k_hi = bisect.bisect_left(self.times, horizon)
+        for k in range(self._stored, min(k_hi, len(self.times))):
+            if self._isam.valueExists(X(k)):
+                self._store(k)
+        self._stored = max(self._stored, k_hi)
+
+    def _store(self, k: int) -> None:
+        isam = self._isam
+        for key, get in ((X(k), isam.calculateEstimatePose3), (D(k), isam.calculateEstimatePose3),
+                         (V(k), isam.calculateEstimateVector), (H(k), isam.calculateEstimateVector),
+                         (B(k), isam.calculateEstimateConstantBias)):
+            self.values_all.update(key, get(key))
+
+    def recorded(self) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+        """(all factors, best values) for batch polishing; needs ``record=True``."""
+        if not self.record:
+            raise EstimationError("OnlineSmoother was created without record=True")
+        for k in range(len(self.times)):
+            if self._isam.valueExists(X(k)):
+                self._store(k)
+        if self._has_origin and self._isam.valueExists(O_KEY):
+            self.values_all.update(O_KEY, self._isam.calculateEstimateVector(O_KEY))
+        return self.graph_all, self.values_all

@@ -1,0 +1,103 @@
+"""Smoother outputs: per-keyframe estimates (relative pose + covariance, dock heave,
+velocity, health) and their conversion to :class:`~emfusion.io.estimates.PoseEstimates`.
+
+Relative pose T_DB = T_WD^-1 T_WB: position r (m, in D), attitude R_DB, covariance in ROS
+order (x, y, z, rot x, rot y, rot z) read in the dock frame. Velocity is the vehicle's
+world velocity V (m/s, frame W: the controller's frame; W = dock frame at the handshake).
+Health bits: IMU_ONLY (no field factor for ``field_timeout_s``), SATURATED (magnetometer
+saturated within the last second), LARGE_COV (position std > ``valid_max_std_m``,
+also clears ``valid``), NONFINITE.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from emfusion.geometry import matrix_to_quat
+from emfusion.io.estimates import PoseEstimates, gtsam_cov_to_ros
+from emfusion.smoother.graph import relative_cov
+
+IMU_ONLY, SATURATED, LARGE_COV, NONFINITE = 1, 2, 4, 8
+HEALTH_BITS = {"imu_only": IMU_ONLY, "saturated": SATURATED, "large_cov": LARGE_COV,
+               "nonfinite": NONFINITE}
+
+
+@dataclass
+class Estimate:
+    """One keyframe's estimate (see the module docstring for frames and units)."""
+
+    t_ns: int
+    r_D: np.ndarray  # (3,)
+    q_DB: np.ndarray  # (4,) xyzw
+    cov: np.ndarray  # (6, 6) ROS order, dock frame
+    velocity_W: np.ndarray  # (3,)
+    dock_z: float
+    heave_rate: float
+    valid: bool
+    health: int
+
+    @property
+    def position_std(self) -> np.ndarray:
+        return np.sqrt(np.clip(np.diag(self.cov)[:3], 0.0, None))
+
+    def health_names(self) -> list[str]:
+        return [n for n, b in HEALTH_BITS.items() if self.health & b]
+
+
+def make_estimate(t_ns: int, x: gtsam.Pose3, d: gtsam.Pose3, vel: np.ndarray, h: float,
+                  joint: np.ndarray, valid_max_std_m: float, field_stale: bool = False,
+                  saturated: bool = False) -> Estimate:
+    """Estimate from X = T_WB, D = T_WD and their joint (12, 12) GTSAM covariance."""
+    T = d.between(x)
+    R = T.rotation().matrix()
+    cov = gtsam_cov_to_ros(relative_cov(x, d, joint), R)
+    r = np.asarray(T.translation(), dtype=float)
+    health = (IMU_ONLY if field_stale else 0) | (SATURATED if saturated else 0)
+    ok = bool(np.all(np.isfinite(r)) and np.all(np.isfinite(cov)))
+    if not ok:
+        health |= NONFINITE
+    elif np.sqrt(max(np.max(np.diag(cov)[:3]), 0.0)) > valid_max_std_m:
+        health |= LARGE_COV
+        ok = False
+    return Estimate(int(t_ns), r, matrix_to_quat(R), cov, np.asarray(vel, dtype=float).copy(),
+                    float(d.translation()[2]), float(h), ok, health)
+
+
+class EstimateLog:
+    """Emitted estimates: the last one always, all of them when ``keep``."""
+
+    def __init__(self, keep: bool = True) -> None:
+        self.keep = keep
+        self.rows: list[Estimate] = []
+        self.last: Estimate | None = None
+
+    def append(self, e: Estimate) -> None:
+        self.last = e
+        if self.keep:
+            self.rows.append(e)
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def to_pose_estimates(self, label: str) -> PoseEstimates:
+        return to_pose_estimates(self.rows, label)
+
+
+def to_pose_estimates(rows: list[Estimate], label: str) -> PoseEstimates:
+    n = len(rows)
+    if n == 0:
+        return PoseEstimates(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 4)),
+                             np.zeros((0, 6, 6)), np.zeros((0, 3)), np.zeros(0), np.zeros(0, bool), label)
+    return PoseEstimates(
+        t_ns=np.array([e.t_ns for e in rows], dtype=np.int64),
+        position=np.array([e.r_D for e in rows]), quat_DB=np.array([e.q_DB for e in rows]),
+        cov=np.array([e.cov for e in rows]), velocity=np.array([e.velocity_W for e in rows]),
+        dock_z=np.array([e.dock_z for e in rows]), valid=np.array([e.valid for e in rows]),
+        label=label)
+
+
+def health_array(rows: list[Estimate]) -> np.ndarray:
+    return np.array([e.health for e in rows], dtype=np.int64)
