@@ -11,19 +11,16 @@ from scipy.signal import butter, lfilter, lfilter_zi
 from emfusion.config import load_config
 from emfusion.errors import EmfusionError
 from emfusion.frontend import sectors as S
-from emfusion.frontend.signs import (
-    CarrierSignTracker,
-    PaperSignTracker,
-    lockin_noise_std,
-    track_batch,
-)
+from emfusion.frontend.bandpass import design_lowpass
+from emfusion.frontend.signs import CarrierSignTracker, PaperSignTracker, track_batch
+from emfusion.frontend.theory import lockin_noise_std
 from emfusion.physics.dipole import dipole_field
 
 FS = 200.0
 CFG = load_config()
 MOMENTS = CFG.beacon.moments
 MAG = CFG.magnetometer.noise_std_tesla
-SIGMA = lockin_noise_std(MAG, FS, 0.4, 4)
+SIGMA = lockin_noise_std(MAG, 0.0, design_lowpass(CFG.frontend, FS), FS)  # 0.4 Hz, 4th order
 
 
 def fields(r, moments=MOMENTS):

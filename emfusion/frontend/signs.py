@@ -53,7 +53,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from emfusion.errors import EmfusionError
+from emfusion.frontend.bandpass import design_lowpass
 from emfusion.frontend.sectors import algorithm1, lookup_state, sector_of
+from emfusion.frontend.theory import lockin_noise_std
 from emfusion.physics.dipole import dipole_field
 
 log = logging.getLogger(__name__)
@@ -117,16 +119,6 @@ class CarrierSignConfig:
     sectors: SectorConfig = SectorConfig()
 
 
-def lockin_noise_std(mag_noise_std: float, rate_hz: float, lowpass_hz: float, order: int = 4) -> float:
-    """Std [T] of each lock-in quadrature (X or Y) for white magnetometer noise per axis.
-
-    Demodulation by 2 sin(w t) gives a white product of variance 2 sigma^2; a Butterworth
-    low-pass of ``order`` has noise bandwidth f_c (pi / 2n) / sin(pi / 2n).
-    """
-    enbw = lowpass_hz * (math.pi / (2 * order)) / math.sin(math.pi / (2 * order))
-    return mag_noise_std * math.sqrt(2.0 * enbw / (rate_hz / 2.0))
-
-
 def _wrap(a):
     return (a + np.pi) % (2.0 * np.pi) - np.pi
 
@@ -153,10 +145,9 @@ class _SignTracker:
     @classmethod
     def from_config(cls, config, tracker_config=None):
         """Build from a :class:`emfusion.config.Config`: moments, lock-in noise, window."""
-        sigma = lockin_noise_std(
-            config.magnetometer.noise_std_tesla, config.magnetometer.rate_hz,
-            config.frontend.lowpass_hz, config.frontend.lowpass_order,
-        )
+        fs = config.magnetometer.rate_hz
+        sigma = lockin_noise_std(config.magnetometer.noise_std_tesla, 0.0,
+                                 design_lowpass(config.frontend, fs), fs)
         if tracker_config is None:
             tracker_config = cls._default_config(config)
         return cls(config.beacon.moments, sigma, tracker_config)

@@ -26,18 +26,10 @@ from typing import Any
 import numpy as np
 
 from emfusion.errors import DiveError
+from emfusion.io.tum import write_tum
 
 PHASES = ("handshake", "descent", "approach", "rise", "transit")
 _ARRAYS = ("t_ns", "p_WB", "q_WB", "v_WB", "p_WD", "q_WD", "r_D", "q_DB", "segment", "phase")
-
-
-def write_tum(path: str | Path, t_ns: np.ndarray, p: np.ndarray, q: np.ndarray) -> None:
-    """Write a TUM trajectory (``timestamp tx ty tz qx qy qz qw``, seconds, 9 decimals)."""
-    sec, nsec = np.divmod(np.asarray(t_ns, dtype=np.int64), 1_000_000_000)
-    fmt = "%d.%09d" + " %.7f" * 7
-    rows = [fmt % (a, b, *r) for a, b, r in
-            zip(sec.tolist(), nsec.tolist(), np.column_stack([p, q]).tolist())]
-    Path(path).write_text("\n".join(rows) + "\n", encoding="utf-8")
 
 
 def _write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
