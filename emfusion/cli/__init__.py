@@ -17,6 +17,8 @@ import sys
 COMMANDS: dict[str, tuple[str, str]] = {
     "simulate": ("emfusion.cli.simulate", "simulate a dive from the paper's scenarios"),
     "handshake": ("emfusion.cli.handshake", "ArUco (or manual) handshake of a dive as JSON"),
+    "run": ("emfusion.cli.run", "online replay of a dive through the iSAM2 smoother"),
+    "smooth": ("emfusion.cli.smooth", "batch smoothing of a whole recorded dive"),
     "lockin": ("emfusion.cli.lockin", "lock-in amplitudes, phases, signed fields to MCAP"),
     "baseline": ("emfusion.cli.baseline", "the paper's LM positioning (Algorithm 2) on a dive"),
 }

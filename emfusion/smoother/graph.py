@@ -101,6 +101,7 @@ class SmootherParams:
     relinearize_threshold: float = 0.01
     relinearize_skip: int = 1
     marginalise_every_s: float = 1.0
+    wildfire_threshold: float = 1e-6
     heave: HeaveParams = field(default_factory=HeaveParams)
 
     def __post_init__(self) -> None:

@@ -93,6 +93,11 @@ class OnlineSmoother:
         ip = gtsam.ISAM2Params()
         ip.setRelinearizeThreshold(self.p.relinearize_threshold)
         ip.relinearizeSkip = self.p.relinearize_skip
+        gn = gtsam.ISAM2GaussNewtonParams()
+        # biases (1e-3 m/s^2) are below the default wildfire threshold (1e-3): without
+        # this, their updates stop propagating and consecutive biases jump (50 sigma)
+        gn.setWildfireThreshold(self.p.wildfire_threshold)
+        ip.setOptimizationParams(gn)
         lag = self.p.lag_s if math.isfinite(self.p.lag_s) else 1e9
         self.smoother = gtsam.IncrementalFixedLagSmoother(lag, ip)
         self._isam = self.smoother.getISAM2()  # a reference (checked in the tests)
@@ -483,6 +488,8 @@ class OnlineSmoother:
 
     def _snapshot_old(self) -> None:
         """Store the latest estimates of keyframes about to leave the lag window (batch init)."""
+        if not math.isfinite(self.p.lag_s):
+            return  # nothing is marginalised; recorded() reads every keyframe at the end
         horizon = self.times[-1] - round((self.p.lag_s - 2 * self.p.keyframe_dt_s) * 1e9)
         k_hi = bisect.bisect_left(self.times, horizon)
         for k in range(self._stored, min(k_hi, len(self.times))):

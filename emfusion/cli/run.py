@@ -1,0 +1,115 @@
+"""``emfusion run DIVE.mcap -o OUT``: online replay of a dive through the iSAM2 smoother.
+
+Samples are pushed in header-stamp order (as they would arrive), an estimate with
+covariance is emitted at every keyframe from data stamped <= its time. OUT (a directory)
+gets estimates.mcap (pose, dock heave, velocity), estimates.tum and summary.json (counts,
+speed, update-latency percentiles, and RMSE when --truth is given).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_common(p: argparse.ArgumentParser) -> None:
+    from emfusion.frontend.handshake import add_init_arguments
+
+    p.add_argument("dive", help="dive MCAP file")
+    p.add_argument("--config", help="hardware TOML (default: data/paper.toml)")
+    p.add_argument("-o", "--output", required=True, metavar="OUT", help="output directory")
+    p.add_argument("--truth", metavar="TRUTH", help="truth.npz (or its directory) of a simulated dive")
+    p.add_argument("--lag", type=float, default=5.0, metavar="S", help="fixed lag, s (default 5)")
+    p.add_argument("--keyframe-dt", type=float, default=0.1, metavar="S",
+                   help="keyframe spacing, s (default 0.1)")
+    p.add_argument("--no-camera", action="store_true", help="ignore marker sightings after the handshake")
+    add_init_arguments(p)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_common(p)
+
+
+def params_from_args(args):
+    from emfusion.errors import EstimationError
+    from emfusion.smoother.graph import SmootherParams
+
+    if not args.lag > 0 or not args.keyframe_dt > 0:
+        raise EstimationError(f"--lag and --keyframe-dt must be > 0, got {args.lag}, {args.keyframe_dt}")
+    return SmootherParams(lag_s=args.lag, keyframe_dt_s=args.keyframe_dt)
+
+
+def summarise(est, truth_path, extra: dict) -> dict:
+    """Summary dict: counts, validity, and position RMSE against truth when given."""
+    import numpy as np
+
+    s = {"estimates": len(est.t_ns), "valid": int(est.valid.sum()), **extra}
+    if truth_path:
+        from emfusion.simulation.truth import Truth
+
+        truth = Truth.load(truth_path)
+        e = est.position - truth.interp_r(est.t_ns)
+        ok = est.valid
+        s["rmse_m"] = float(np.sqrt(np.mean(np.sum(e[ok] ** 2, axis=1)))) if ok.any() else None
+        s["max_error_m"] = float(np.max(np.linalg.norm(e[ok], axis=1))) if ok.any() else None
+        s["mean_error_m"] = [float(x) for x in e[ok].mean(axis=0)] if ok.any() else None
+        dz = truth.p_WD[:, 2]
+        t = (truth.t_ns - truth.t_ns[0]).astype(float)
+        zt = np.interp((est.t_ns - truth.t_ns[0]).astype(float), t, dz)
+        s["dock_z_rmse_m"] = float(np.sqrt(np.mean((est.dock_z[ok] - zt[ok]) ** 2))) if ok.any() else None
+    return s
+
+
+def write_outputs(out_dir, est, summary: dict) -> None:
+    import json
+    from pathlib import Path
+
+    from emfusion.io.estimates import write_estimates
+    from emfusion.io.tum import write_tum
+
+    d = Path(out_dir)
+    d.mkdir(parents=True, exist_ok=True)
+    write_estimates(d / "estimates.mcap", est)
+    ok = est.valid
+    write_tum(d / "estimates.tum", est.t_ns[ok], est.position[ok], est.quat_DB[ok])
+    (d / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+
+
+def run(args: argparse.Namespace) -> int:
+    import json
+    import time
+
+    import numpy as np
+
+    from emfusion.config import load_config
+    from emfusion.frontend.handshake import handshake_from_args
+    from emfusion.io.dive_mcap import iter_dive, read_dive
+    from emfusion.smoother.online import OnlineSmoother
+
+    cfg = load_config(args.config)
+    params = params_from_args(args)
+    dive = read_dive(args.dive, cfg.topics)  # the handshake needs the camera frames
+    hs = handshake_from_args(args, dive, cfg)
+    sm = OnlineSmoother(cfg, hs, params, frontend="auto", camera_info=dive.camera_info)
+    del dive
+    wall = time.perf_counter()
+    n = 0
+    for kind, rec in iter_dive(args.dive, cfg.topics):
+        if kind == "image" and (args.no_camera or rec.t_ns <= hs.t_ns):
+            continue
+        sm.push(kind, rec)
+        n += 1
+    sm.finish()
+    wall = time.perf_counter() - wall
+    est = sm.estimates("online")
+    lat = np.array(sm.latency_s)
+    span = (est.t_ns[-1] - est.t_ns[0]) * 1e-9 if len(est.t_ns) else 0.0
+    extra = {"mode": "online", "dive": str(args.dive), "config": cfg.source,
+             "handshake": hs.to_dict(), "messages": n, "wall_s": wall,
+             "real_time_factor": span / wall if wall > 0 else None,
+             "update_ms_p50": float(np.percentile(lat, 50) * 1e3),
+             "update_ms_p99": float(np.percentile(lat, 99) * 1e3),
+             "counts": dict(sm.counts), "lag_s": params.lag_s}
+    summary = summarise(est, args.truth, extra)
+    write_outputs(args.output, est, summary)
+    print(json.dumps({k: v for k, v in summary.items() if k not in ("handshake", "counts")}, indent=2))
+    return 0

@@ -1,0 +1,229 @@
+"""Tests of the smoother (emfusion/smoother): accuracy, no delay, causality, bounded memory,
+online/batch agreement, saturation handling, CLI end to end.
+
+A 25 s simulated dynamic dive (5 s hold, then 0.1 m/s along a line) with the simulator's
+noisy IMU and depth sensor; field windows are synthesised from the truth (the windowed
+demodulator's product: 0.5 s windows, 2.8e-8 T noise per component), so these tests
+isolate the smoother from the front end.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from emfusion.config import load_config
+from emfusion.frontend.handshake import manual_handshake
+from emfusion.frontend.measurements import FieldMeasurements
+from emfusion.geometry import quat_to_matrix
+from emfusion.physics.beacon import coil_field_jacobians
+from emfusion.simulation.simulate import SimOptions, simulate
+from emfusion.smoother.batch import replay, smooth
+from emfusion.smoother.graph import Schedule, SmootherParams
+from emfusion.smoother.online import OnlineSmoother
+from emfusion.smoother.synthetic import default_sigma, synthetic_measurements
+
+CFG = load_config()
+WIN = 500_000_000
+
+
+def _handshake(truth, seed=0):
+    """Handshake at t0 from truth plus noise drawn from its own covariance (1 cm, 2 deg)."""
+    rng = np.random.default_rng(seed)
+    hs = manual_handshake(truth.r_D[0], int(truth.t_ns[0]), R_DB=quat_to_matrix(truth.q_DB[0]))
+    from emfusion.geometry import so3_exp
+
+    d = rng.multivariate_normal(np.zeros(6), hs.cov)
+    hs.r_D = hs.r_D + d[:3]
+    hs.R_DB = so3_exp(d[3:]) @ hs.R_DB
+    return hs
+
+
+@pytest.fixture(scope="module")
+def dyn():
+    dive, truth = simulate("dynamic", CFG, seed=1, options=SimOptions(duration_s=25.0, camera=False))
+    fm = synthetic_measurements(truth, CFG, seed=2)
+    return dive, truth, fm, _handshake(truth)
+
+
+@pytest.fixture(scope="module")
+def batch(dyn):
+    dive, truth, fm, hs = dyn
+    return smooth(dive, CFG, hs, fm)
+
+
+def _online(dyn, t_end=None, **kw):
+    dive, truth, fm, hs = dyn
+    sm = OnlineSmoother(CFG, hs, SmootherParams(**kw), measurement_grid=(int(fm.t_ns[0]), WIN))
+    return replay(sm, dive, fm, t_end_ns=t_end)
+
+
+def _cruise(truth, t_ns):
+    """Mask of stamps on the constant-velocity part and the unit direction of motion."""
+    i = np.searchsorted(truth.t_ns, t_ns)
+    v = truth.v_WB[i]
+    speed = np.linalg.norm(v, axis=1)
+    return np.abs(speed - 0.1) < 0.002, v / np.maximum(speed, 1e-9)[:, None]
+
+
+def test_schedule_contains_window_centres():
+    s = Schedule(1_000_000_000, [(250_000_000, 100_000_000)])
+    t = s.times(4_000_000_000)
+    assert t[0] == 1_000_000_000 and t[1] == 1_050_000_000
+    assert set(range(1_250_000_000, 4_000_000_000, WIN)) <= set(t.tolist())
+    assert np.all(np.diff(t) > 0)
+
+
+def test_batch_dynamic_accuracy_and_no_trailing(dyn, batch):
+    dive, truth, fm, hs = dyn
+    est = batch.estimates()
+    e = est.position - truth.interp_r(est.t_ns)
+    rmse = np.sqrt(np.mean(np.sum(e**2, axis=1)))
+    assert rmse < 0.01  # target: 1 cm on the 0.1 m/s path (paper: 13 cm)
+    m, u = _cruise(truth, est.t_ns)
+    assert m.sum() > 50
+    along = np.sum(e[m] * u[m], axis=1)
+    # a 1 s measurement delay would trail by 0.1 m/s x 1 s = 10 cm; allow a tenth of that
+    # minus nothing else: the mean along-track error is the lag signature
+    assert abs(along.mean()) < 0.01 * 0.3, along.mean()
+
+
+def test_delayed_stamps_would_trail(dyn, batch):
+    """Control: stamping each window 1 s late (the lock-in's lag, uncompensated) trails."""
+    dive, truth, fm, hs = dyn
+    late = FieldMeasurements(fm.t_ns + 1_000_000_000, fm.b, fm.cov, fm.valid, fm.flags, fm.frame, fm.source)
+    res = smooth(dive, CFG, hs, late.select(np.flatnonzero(late.t_ns < truth.t_ns[-1])))
+    est = res.estimates()
+    e = est.position - truth.interp_r(est.t_ns)
+    m, u = _cruise(truth, est.t_ns)
+    along = np.sum(e[m] * u[m], axis=1).mean()
+    assert -0.13 < along < -0.07  # ~ -0.1 m: the test above can see a delay
+
+
+def test_static_better_than_single_window(dyn, batch):
+    dive, truth, fm, hs = dyn
+    est = batch.estimates()
+    t = (est.t_ns - truth.t_ns[0]) * 1e-9
+    hold = (t > 0.5) & (t < 4.5)  # the 5 s hold before the run
+    e = est.position[hold] - truth.interp_r(est.t_ns[hold])
+    rmse = np.sqrt(np.mean(np.sum(e**2, axis=1)))
+    # single-window Cramer-Rao bound of the position (3 coils, known attitude)
+    J = coil_field_jacobians(truth.r_D[:1], CFG.beacon)[0].reshape(9, 3)
+    crb = np.sqrt(np.trace(np.linalg.inv(J.T @ J / default_sigma(CFG) ** 2)))
+    assert rmse < crb, (rmse, crb)
+
+
+def test_online_accuracy_and_no_future_data(dyn):
+    dive, truth, fm, hs = dyn
+    T = int(truth.t_ns[0]) + 15_000_000_000
+    full = _online(dyn)
+    part = _online(dyn, t_end=T)
+    a, b = full.estimates(), part.estimates()
+    n = int(np.sum(b.t_ns <= T))
+    assert n > 100
+    np.testing.assert_array_equal(a.t_ns[:n], b.t_ns[:n])
+    np.testing.assert_array_equal(a.position[:n], b.position[:n])
+    np.testing.assert_array_equal(a.cov[:n], b.cov[:n])
+    # filtered accuracy after the first 5 s (the handshake transient) and no trailing
+    e = a.position - truth.interp_r(a.t_ns)
+    late = (a.t_ns - a.t_ns[0]) > 5e9
+    assert np.sqrt(np.mean(np.sum(e[late] ** 2, axis=1))) < 0.015
+    m, u = _cruise(truth, a.t_ns)
+    assert abs(np.sum(e[m] * u[m], axis=1).mean()) < 0.01
+    # estimates come at every keyframe (10 Hz) with covariance
+    assert np.all(np.diff(a.t_ns[1:]) == 100_000_000)
+    assert np.all(np.linalg.eigvalsh(a.cov) > 0)
+
+
+def test_online_equals_batch_with_full_lag(dyn, batch):
+    """Lag covering the run and every variable relinearised: iSAM2 is Gauss-Newton on the
+    same graph as the batch, so the last keyframe agrees to a small fraction of its std
+    (the residual is GN's stopping rule, relative error change 1e-4). With the default
+    relinearisation threshold (0.01) iSAM2 stops short (error 208 vs 200.7 on this dive:
+    measured ~0.25 sigma) -- that is the online engine's approximation, not a bug."""
+    import gtsam
+
+    from emfusion.smoother.graph import D, X
+
+    sm = _online(dyn, lag_s=float("inf"), relinearize_threshold=1e-9)
+    for _ in range(3):  # no new data: let iSAM2 iterate to convergence
+        sm._update(gtsam.NonlinearFactorGraph(), gtsam.Values(), {})
+    k = len(sm.times) - 1
+    x = sm._isam.calculateEstimatePose3(X(k))
+    d = sm._isam.calculateEstimatePose3(D(k))
+    r_online = np.asarray(d.transformTo(x.translation()))
+    last = batch.rows[-1]
+    assert last.t_ns == sm.times[k]
+    sigma = last.position_std
+    assert np.all(np.abs(r_online - last.r_D) < 0.05 * sigma), (r_online - last.r_D, sigma)
+
+
+def test_bounded_memory_and_flat_update_time():
+    dive, truth = simulate("dynamic", CFG, seed=4, options=SimOptions(duration_s=70.0, camera=False))
+    fm = synthetic_measurements(truth, CFG, seed=5)
+    hs = _handshake(truth, 1)
+    # one replay over the whole dive, sampling the size as it goes
+    sm = OnlineSmoother(CFG, hs, SmootherParams(lag_s=3.0), measurement_grid=(int(fm.t_ns[0]), WIN))
+    seen = []
+    orig = sm._emit
+
+    def emit(k):
+        orig(k)
+        if k % 50 == 0:
+            seen.append(sm.smoother.getISAM2().size())
+
+    sm._emit = emit
+    replay(sm, dive, fm)
+    # lag 3 s + 1 s marginalisation block + 0.1 s, 10 keyframes/s, 5 variables each, + O
+    bound = int((3.0 + 1.0 + 0.2) * 10) * 5 + 1
+    assert max(seen) <= bound and len(seen) > 10
+    lat = np.array(sm.latency_s)
+    q = len(lat) // 3
+    assert np.median(lat[-q:]) < 1.5 * np.median(lat[q:2 * q]) + 2e-4  # no growth
+
+
+def test_saturated_window_gives_no_factor(dyn):
+    dive, truth, fm, hs = dyn
+    sm = OnlineSmoother(CFG, hs, measurement_grid=(int(fm.t_ns[0]), WIN))
+    t_c = int(fm.t_ns[2])
+    sm.push_mag(t_c - 100_000_000, np.array([3e-4, 0.0, 0.0]))  # beyond the 2.5 G range
+    for i in range(np.searchsorted(dive.imu.t_ns, t_c + WIN)):
+        sm.push_imu(dive.imu.t_ns[i], dive.imu.gyro[i], dive.imu.accel[i])
+    sm.push_field(fm.select(np.array([1, 2])))
+    assert sm.counts["window_saturated"] == 1
+    assert sm.counts["field_factors"] == 3
+    assert sm.poll().health & 2  # SATURATED health bit
+
+
+@pytest.mark.parametrize("command", ["run", "smooth"])
+def test_cli_end_to_end(tmp_path, command):
+    from emfusion.cli import main
+    from emfusion.geometry import matrix_to_rpy
+    from emfusion.io.estimates import read_estimates
+    from emfusion.io.tum import read_tum
+    from emfusion.simulation.simulate import write_simulation
+
+    dive, truth = simulate("dynamic", CFG, seed=7, options=SimOptions(duration_s=15.0, camera=False))
+    sim = write_simulation(tmp_path / "sim", dive, truth, CFG)
+    yaw = np.degrees(matrix_to_rpy(quat_to_matrix(truth.q_DB[0]))[2])
+    pos = ",".join(f"{x:.4f}" for x in truth.r_D[0])
+    out = tmp_path / "out"
+    rc = main([command, str(sim / "dive.mcap"), "-o", str(out), "--truth", str(sim),
+               "--init-position", pos, "--init-yaw", f"{yaw:.3f}"])
+    assert rc == 0
+    s = json.loads((out / "summary.json").read_text())
+    est = read_estimates(out / "estimates.mcap", f"/emfusion/{'online' if command == 'run' else 'batch'}/pose")
+    t, p, q = read_tum(out / "estimates.tum")
+    assert len(est.t_ns) == len(t) == s["valid"] > 100
+    assert est.dock_z is not None and est.velocity is not None
+    # the real front end (sign tracking, demodulation) in the loop: looser than synthetic
+    assert s["rmse_m"] < (0.04 if command == "run" else 0.02), s["rmse_m"]
+
+
+def test_bad_keyframe_dt_is_an_error(tmp_path):
+    from emfusion.cli import main
+
+    rc = main(["run", str(tmp_path / "missing.mcap"), "-o", str(tmp_path / "o"), "--keyframe-dt", "0"])
+    assert rc == 1
