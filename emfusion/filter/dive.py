@@ -1,0 +1,216 @@
+"""The error-state EKF on a whole dive, in arrival order: ``run_filter(dive, cfg, hs)``.
+
+Inputs are exactly the smoother's: IMU samples, the front end's windowed field
+measurements (:func:`emfusion.frontend.pipeline.smoother_measurements`, in M, stamped at
+the window centre), FluidPressure depth, the handshake. A window centred at t_c is only
+available when it ends (t_c + window/2), so the filter checkpoints its state at t_c,
+and when the window arrives it rewinds to the checkpoint, applies the field update and
+re-propagates the (buffered) IMU and depth samples up to the present. Estimates are
+emitted on the smoother's keyframe schedule (10 Hz grid from the handshake plus the
+window centres), each from data that arrived by its stamp: the same causality as
+``emfusion run``. Windows touching a saturated magnetometer sample give no update.
+"""
+
+from __future__ import annotations
+
+import heapq
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from emfusion.config import Config
+from emfusion.dive import Dive
+from emfusion.errors import EstimationError
+from emfusion.factors.motion import pressure_to_depth
+from emfusion.filter.ekf import ErrorStateEKF, FilterParams
+from emfusion.frontend.handshake import Handshake
+from emfusion.frontend.measurements import FieldMeasurements
+from emfusion.io.estimates import PoseEstimates
+
+log = logging.getLogger(__name__)
+
+# event order on equal stamps: field arrival, checkpoint, imu, pressure, output
+_ARRIVE, _CKPT, _IMU, _PRESS, _OUT = 0, 1, 2, 3, 4
+
+
+@dataclass
+class FilterResult:
+    estimates: PoseEstimates
+    counts: dict = field(default_factory=dict)
+    cpu_s: float = 0.0
+    nis: np.ndarray = field(default_factory=lambda: np.zeros(0))  # per applied/rejected window
+
+
+def output_stamps(cfg: Config, hs: Handshake, fm: FieldMeasurements, t_end_ns: int,
+                  keyframe_dt_s: float) -> np.ndarray:
+    """The smoother's keyframe stamps: regular grid from the handshake + window centres."""
+    from emfusion.smoother.graph import Schedule
+
+    dt_ns = round(keyframe_dt_s * 1e9)
+    t0 = int(hs.t_ns)
+    if len(fm) > 1:
+        win = int(np.median(np.diff(fm.t_ns)))
+        origin = int(fm.t_ns[0])  # as OnlineSmoother with measurement_grid=(origin, win)
+        grids = [(origin, dt_ns)] if win % dt_ns == 0 else [(t0, dt_ns), (origin, win)]
+    else:
+        grids = [(t0, dt_ns)]
+    return Schedule(t0, grids).times(t_end_ns)
+
+
+def _saturated_windows(dive: Dive, cfg: Config, fm: FieldMeasurements) -> np.ndarray:
+    level = cfg.magnetometer.range_tesla - cfg.magnetometer.resolution_tesla
+    sat_t = dive.mag.t_ns[np.any(np.abs(dive.mag.field) >= level, axis=1)]
+    if len(sat_t) == 0 or len(fm) == 0:
+        return np.zeros(len(fm), bool)
+    half = round(cfg.frontend.window_s * 1e9) // 2
+    lo = np.searchsorted(sat_t, fm.t_ns - half, side="left")
+    hi = np.searchsorted(sat_t, fm.t_ns + half, side="right")
+    return hi > lo
+
+
+def filter_dive(dive: Dive, cfg: Config, hs: Handshake, measurements: FieldMeasurements | None = None,
+                params: FilterParams | None = None, label: str = "filter",
+                progress: bool = False) -> FilterResult:
+    """Run the filter over ``dive`` from the handshake; estimates, counts and CPU time.
+
+    ``measurements`` default: :func:`~emfusion.frontend.pipeline.smoother_measurements`
+    (its CPU time is not counted in ``cpu_s``).
+    """
+    p = params or FilterParams()
+    if measurements is None:
+        from emfusion.frontend.pipeline import smoother_measurements
+
+        measurements = smoother_measurements(dive, cfg, hs)
+    fm = measurements
+    if fm.frame != "M":
+        raise EstimationError(f"the filter needs field measurements in frame M, got {fm.frame!r}")
+    imu = dive.imu
+    if len(imu.t_ns) < 2:
+        raise EstimationError(f"{dive.source}: need IMU samples for the filter")
+    from emfusion.frontend.pipeline import config_R_BM
+
+    cpu = time.process_time()
+    t0 = int(hs.t_ns)
+    t_end = int(imu.t_ns[-1])
+    ekf = ErrorStateEKF(cfg, hs, p, config_R_BM(cfg))
+    counts = {"windows_saturated": 0, "windows_invalid": 0, "windows_before_handshake": 0}
+    sat = _saturated_windows(dive, cfg, fm)
+    half = round(cfg.frontend.window_s * 1e9) // 2
+    use = np.zeros(len(fm), bool)
+    for w in range(len(fm)):
+        if fm.t_ns[w] < t0:
+            counts["windows_before_handshake"] += 1
+        elif not fm.valid[w].any():
+            counts["windows_invalid"] += 1
+        elif sat[w]:
+            counts["windows_saturated"] += 1
+        else:
+            use[w] = True
+    wins = np.flatnonzero(use)
+    outs = output_stamps(cfg, hs, fm, t_end, p.keyframe_dt_s)
+    depth = None
+    if dive.pressure is not None and len(dive.pressure.t_ns):
+        depth = pressure_to_depth(dive.pressure.pressure_pa, cfg.depth)
+    i0 = max(int(np.searchsorted(imu.t_ns, t0, side="right")) - 1, 0)
+    streams = [
+        ((int(fm.t_ns[w]) + half, _ARRIVE, w) for w in wins),
+        ((int(fm.t_ns[w]), _CKPT, w) for w in wins),
+        ((int(imu.t_ns[i]), _IMU, i) for i in range(i0 + 1, len(imu.t_ns))),
+        ((int(t), _OUT, k) for k, t in enumerate(outs)),
+    ]
+    if depth is not None:
+        j0 = int(np.searchsorted(dive.pressure.t_ns, t0, side="left"))
+        streams.append((int(dive.pressure.t_ns[j]), _PRESS, j)
+                        for j in range(j0, len(dive.pressure.t_ns)) if np.isfinite(depth[j]))
+    state = {"t": t0, "i": i0}  # current time and index of the IMU sample in force
+    ckpts: dict[int, tuple] = {}
+    hist: list[tuple[int, int, int]] = []  # events since the oldest pending checkpoint
+    rows = {"t": [], "r": [], "q": [], "cov": [], "v": [], "z": [], "ok": []}
+    nis: list[float] = []
+
+    def advance(t: int) -> None:
+        if t > state["t"]:
+            i = state["i"]
+            ekf.propagate((t - state["t"]) * 1e-9, imu.gyro[i], imu.accel[i])
+            state["t"] = t
+
+    def apply(t: int, kind: int, idx: int, replaying: bool) -> None:
+        advance(t)
+        if kind == _IMU:
+            state["i"] = idx
+        elif kind == _PRESS:
+            ekf.update_depth(float(depth[idx]))
+        elif kind == _CKPT:
+            ckpts[idx] = (t, state["i"], ekf.snapshot())
+        elif kind == _OUT:
+            ekf.update_speed_limit()
+            if not replaying:
+                emit(t)
+
+    def emit(t: int) -> None:
+        r, q, c = ekf.relative()
+        std = float(np.sqrt(max(np.max(np.diag(c)[:3]), 0.0)))
+        rows["t"].append(t)
+        rows["r"].append(r)
+        rows["q"].append(q)
+        rows["cov"].append(c)
+        rows["v"].append(ekf.x.v.copy())
+        rows["z"].append(float(ekf.x.pD[2]))
+        rows["ok"].append(bool(np.all(np.isfinite(r)) and std <= p.valid_max_std_m))
+
+    def arrive(t_now: int, w: int) -> None:
+        if w not in ckpts:
+            return
+        t_c, i_c, snap = ckpts.pop(w)
+        ekf.restore(snap)
+        state["t"], state["i"] = t_c, i_c
+        ekf.update_field(fm.b[w], fm.cov[w], fm.valid[w])
+        nis.append(ekf.last_nis)
+        for ev in hist:  # replay what came after the checkpoint
+            if (ev[0], ev[1]) > (t_c, _CKPT) and ev[0] <= t_now:
+                apply(*ev, replaying=True)
+        advance(t_now)
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=max((t_end - t0) // 10**9, 1), unit="s", desc="filter")
+    last_s = 0
+    for t, kind, idx in heapq.merge(*streams):
+        if t < t0:
+            continue
+        if kind == _ARRIVE:
+            arrive(t, idx)
+        else:
+            apply(t, kind, idx, replaying=False)
+            hist.append((t, kind, idx))
+        if ckpts:
+            oldest = min(c[0] for c in ckpts.values())
+            if hist and hist[0][0] < oldest:
+                hist = [e for e in hist if e[0] >= oldest]
+        else:
+            hist.clear()
+        if bar is not None and (t - t0) // 10**9 > last_s:
+            bar.update(int((t - t0) // 10**9 - last_s))
+            last_s = int((t - t0) // 10**9)
+    if bar is not None:
+        bar.close()
+    cpu = time.process_time() - cpu
+    n = len(rows["t"])
+    est = PoseEstimates(np.array(rows["t"], np.int64), np.array(rows["r"]).reshape(n, 3),
+                        np.array(rows["q"]).reshape(n, 4), np.array(rows["cov"]).reshape(n, 6, 6),
+                        velocity=np.array(rows["v"]).reshape(n, 3), dock_z=np.array(rows["z"]),
+                        valid=np.array(rows["ok"], bool), label=label)
+    counts.update(ekf.counts)
+    log.info("filter: %d estimates, %d field updates (%d rejected), %.2f s CPU", n,
+             counts["field_updates"], counts["field_rejected"], cpu)
+    return FilterResult(est, counts, cpu, np.array(nis))
+
+
+def run_filter(dive: Dive, cfg: Config, hs: Handshake, measurements: FieldMeasurements | None = None,
+               params: FilterParams | None = None, label: str = "filter") -> PoseEstimates:
+    """The filter's estimates of ``dive`` (see :func:`filter_dive`)."""
+    return filter_dive(dive, cfg, hs, measurements, params, label).estimates
