@@ -50,12 +50,12 @@ def dyn():
 
 @pytest.fixture(scope="module")
 def batch(dyn):
-    dive, truth, fm, hs = dyn
+    dive, _truth, fm, hs = dyn
     return smooth(dive, CFG, hs, fm)
 
 
 def _online(dyn, t_end=None, **kw):
-    dive, truth, fm, hs = dyn
+    dive, _truth, fm, hs = dyn
     sm = OnlineSmoother(CFG, hs, SmootherParams(**kw), measurement_grid=(int(fm.t_ns[0]), WIN))
     return replay(sm, dive, fm, t_end_ns=t_end)
 
@@ -77,7 +77,7 @@ def test_schedule_contains_window_centres():
 
 
 def test_batch_dynamic_accuracy_and_no_trailing(dyn, batch):
-    dive, truth, fm, hs = dyn
+    _dive, truth, _fm, _hs = dyn
     est = batch.estimates()
     e = est.position - truth.interp_r(est.t_ns)
     rmse = np.sqrt(np.mean(np.sum(e**2, axis=1)))
@@ -103,7 +103,7 @@ def test_delayed_stamps_would_trail(dyn, batch):
 
 
 def test_static_better_than_single_window(dyn, batch):
-    dive, truth, fm, hs = dyn
+    _dive, truth, _fm, _hs = dyn
     est = batch.estimates()
     t = (est.t_ns - truth.t_ns[0]) * 1e-9
     hold = (t > 0.5) & (t < 4.5)  # the 5 s hold before the run
@@ -116,7 +116,7 @@ def test_static_better_than_single_window(dyn, batch):
 
 
 def test_online_accuracy_and_no_future_data(dyn):
-    dive, truth, fm, hs = dyn
+    _dive, truth, _fm, _hs = dyn
     T = int(truth.t_ns[0]) + 15_000_000_000
     full = _online(dyn)
     part = _online(dyn, t_end=T)
@@ -185,7 +185,7 @@ def test_bounded_memory_and_flat_update_time():
 
 
 def test_saturated_window_gives_no_factor(dyn):
-    dive, truth, fm, hs = dyn
+    dive, _truth, fm, hs = dyn
     sm = OnlineSmoother(CFG, hs, measurement_grid=(int(fm.t_ns[0]), WIN))
     t_c = int(fm.t_ns[2])
     sm.push_mag(t_c - 100_000_000, np.array([3e-4, 0.0, 0.0]))  # beyond the 2.5 G range
@@ -215,7 +215,7 @@ def test_cli_end_to_end(tmp_path, command):
     assert rc == 0
     s = json.loads((out / "summary.json").read_text())
     est = read_estimates(out / "estimates.mcap", f"/emfusion/{'online' if command == 'run' else 'batch'}/pose")
-    t, p, q = read_tum(out / "estimates.tum")
+    t, _p, _q = read_tum(out / "estimates.tum")
     assert len(est.t_ns) == len(t) == s["valid"] > 100
     assert est.dock_z is not None and est.velocity is not None
     # the real front end (sign tracking, demodulation) in the loop: looser than synthetic
@@ -227,3 +227,23 @@ def test_bad_keyframe_dt_is_an_error(tmp_path):
 
     rc = main(["run", str(tmp_path / "missing.mcap"), "-o", str(tmp_path / "o"), "--keyframe-dt", "0"])
     assert rc == 1
+
+
+def test_gauss_newton_step_halving_path():
+    """GN converges from a far start on a nonlinear graph (exercises the step scaling)."""
+    import gtsam
+
+    from emfusion.smoother.batch import _scaled, gauss_newton
+
+    g = gtsam.NonlinearFactorGraph()
+    g.add(gtsam.PriorFactorPose3(1, gtsam.Pose3(), gtsam.noiseModel.Isotropic.Sigma(6, 0.1)))
+    g.add(gtsam.BetweenFactorPose3(1, 2, gtsam.Pose3(gtsam.Rot3.Rz(1.0), np.array([1.0, 0, 0])),
+                                   gtsam.noiseModel.Isotropic.Sigma(6, 0.1)))
+    v = gtsam.Values()
+    v.insert(1, gtsam.Pose3(gtsam.Rot3.Rx(2.5), np.array([3.0, -2, 1])))
+    v.insert(2, gtsam.Pose3(gtsam.Rot3.Ry(-2.5), np.array([-3.0, 2, 1])))
+    out, it, e0, e1 = gauss_newton(g, v, 50, 1e-12)
+    assert e1 < 1e-9 * e0 and it >= 2
+    d = gtsam.VectorValues()
+    d.insert(1, np.ones(6))
+    np.testing.assert_array_equal(_scaled(d, 0.25).at(1), np.full(6, 0.25))

@@ -131,10 +131,7 @@ def gauss_newton(graph: gtsam.NonlinearFactorGraph, vals: gtsam.Values, max_iter
 
 
 def _scaled(delta: gtsam.VectorValues, s: float) -> gtsam.VectorValues:
-    out = gtsam.VectorValues()
-    for k in delta:
-        out.insert(k, delta.at(k) * s)
-    return out
+    return delta.scale(s)
 
 
 def smooth(dive, cfg: Config, handshake, measurements: FieldMeasurements | None = None,
