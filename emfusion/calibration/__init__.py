@@ -1,0 +1,1 @@
+"""Self-calibration of the beacon and magnetometer: CRLB, observability, batch calibration."""

@@ -1,0 +1,315 @@
+"""Batch self-calibration of a dive: coil moment scales, magnetometer misalignment, coil
+frequencies, estimated jointly with the trajectory in the smoother's own factor graph.
+
+Procedure (:func:`calibrate`):
+
+1. the front end's windowed field measurements (frame M) and the smoother's fixed-lag
+   pass with the configured (nominal) hardware give a linearisation point; the builder
+   is wrapped so every field window handed to the graph is also recorded;
+2. the recorded graph is copied without its nominal dipole factors, which are replaced by
+   :func:`emfusion.calibration.factors.make_calibration_factor` factors on the same
+   keyframes with global variables S_i (Vector1 moment scale of coil i, prior N(1,
+   ``scale_sigma``^2)) and Q = R_BM (Rot3, prior at the configured misalignment with
+   ``misalignment_sigma_deg`` per axis);
+3. Gauss-Newton (:func:`emfusion.smoother.batch.gauss_newton`) over everything, marginals
+   of S, Q and of every keyframe;
+4. each coil's frequency from a straight-line fit of the lock-in carrier tracker's phase.
+
+Unobservable combinations stay at their priors: the common moment scale k trades with a
+range scale k^(1/3) and is pinned only by absolute distances (the handshake position
+prior, later ArUco sightings); misalignment yaw trades with dock yaw unless the attitude
+changes (see :mod:`emfusion.calibration.observability`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+from emfusion.config import Config
+from emfusion.errors import EstimationError
+from emfusion.frontend.measurements import FieldMeasurements
+from emfusion.geometry import matrix_to_rpy, rpy_to_matrix
+from emfusion.smoother.graph import D, GraphBuilder, H, SmootherParams, V, X, joint_xd
+from emfusion.smoother.output import Estimate, make_estimate, to_pose_estimates
+
+log = logging.getLogger(__name__)
+
+Q_KEY = gtsam.symbol("q", 0)
+
+
+def S(i: int) -> int:
+    """Key of coil i's moment scale."""
+    return gtsam.symbol("s", i)
+
+
+@dataclass(frozen=True)
+class CalibrationPriors:
+    """Prior std of the calibration variables (fraction, degrees per axis); False = fixed."""
+
+    scale_sigma: float = 0.10
+    misalignment_sigma_deg: float = 5.0
+    estimate_scales: bool = True
+    estimate_misalignment: bool = True
+
+
+@dataclass
+class CalibrationResult:
+    """Estimated hardware parameters with marginal uncertainties (1 sigma)."""
+
+    scales: np.ndarray  # (n,) moment scale per coil (true moment / configured)
+    scale_cov: np.ndarray  # (n, n)
+    R_BM: np.ndarray  # (3, 3)
+    misalignment_rpy_deg: np.ndarray  # (3,)
+    misalignment_cov_rad: np.ndarray  # (3, 3) in Q's tangent (rad^2)
+    frequencies_hz: np.ndarray  # (n,)
+    frequency_std_hz: np.ndarray  # (n,)
+    rows: list[Estimate] = field(default_factory=list)
+    iterations: int = 0
+    error_initial: float = float("nan")
+    error_final: float = float("nan")
+    n_field_factors: int = 0
+    nominal_rows: list[Estimate] = field(default_factory=list)
+
+    @property
+    def scale_std(self) -> np.ndarray:
+        return np.sqrt(np.diag(self.scale_cov))
+
+    @property
+    def misalignment_std_deg(self) -> np.ndarray:
+        return np.degrees(np.sqrt(np.diag(self.misalignment_cov_rad)))
+
+    def common_scale(self) -> tuple[float, float]:
+        """Geometric mean of the scales and its std (linearised)."""
+        n = len(self.scales)
+        g = float(np.exp(np.mean(np.log(self.scales))))
+        a = g / (n * self.scales)
+        return g, float(math.sqrt(a @ self.scale_cov @ a))
+
+    def relative_scales(self) -> tuple[np.ndarray, np.ndarray]:
+        """Scales over their geometric mean and the std of that ratio."""
+        n = len(self.scales)
+        g, _ = self.common_scale()
+        rel = self.scales / g
+        std = np.empty(n)
+        for i in range(n):
+            a = -rel[i] / (n * self.scales)
+            a[i] += 1.0 / g
+            std[i] = math.sqrt(max(a @ self.scale_cov @ a, 0.0))
+        return rel, std
+
+    def estimates(self, label: str = "calibrated"):
+        return to_pose_estimates(self.rows, label)
+
+    def summary(self) -> dict:
+        g, gs = self.common_scale()
+        rel, rs = self.relative_scales()
+        return {"moment_scale": self.scales.tolist(), "moment_scale_std": self.scale_std.tolist(),
+                "common_scale": g, "common_scale_std": gs, "relative_scale": rel.tolist(),
+                "relative_scale_std": rs.tolist(),
+                "misalignment_rpy_deg": self.misalignment_rpy_deg.tolist(),
+                "misalignment_std_deg": self.misalignment_std_deg.tolist(),
+                "frequencies_hz": self.frequencies_hz.tolist(),
+                "frequency_std_hz": self.frequency_std_hz.tolist(),
+                "iterations": self.iterations, "error_initial": self.error_initial,
+                "error_final": self.error_final, "field_factors": self.n_field_factors}
+
+
+class _RecordingBuilder(GraphBuilder):
+    """The smoother's builder, also recording every field window it turns into factors."""
+
+    def __init__(self, cfg: Config, params: SmootherParams) -> None:
+        super().__init__(cfg, params)
+        self.windows: list[tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray, str]] = []
+
+    def field_factors(self, k, b, cov, valid, r_hint, frame="M"):
+        out = super().field_factors(k, b, cov, valid, r_hint, frame)
+        if out:
+            self.windows.append((k, np.array(b), np.array(cov), np.array(valid), np.array(r_hint), frame))
+        return out
+
+
+def _is_field_factor(f, keys: list[int]) -> bool:
+    """The nominal dipole factors are the only CustomFactors keyed exactly (X_k, D_k)."""
+    if len(keys) != 2:
+        return False
+    a, b = gtsam.Symbol(keys[0]), gtsam.Symbol(keys[1])
+    return (chr(a.chr()) == "x" and chr(b.chr()) == "d" and a.index() == b.index()
+            and isinstance(f, gtsam.CustomFactor))
+
+
+def carrier_frequencies(lo_t_ns: np.ndarray, nominal_hz: np.ndarray, phase: np.ndarray,
+                        locked: np.ndarray, decorrelation_s: float = 10.0,
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    """True coil frequencies [Hz] from the tracked carrier phase psi(t) (N, n) [rad]:
+    f = f_ref + slope / 2 pi of a straight-line fit over locked samples; the std assumes
+    residuals independent every ``decorrelation_s`` (the tracker's memory)."""
+    t = (lo_t_ns - lo_t_ns[0]).astype(float) * 1e-9
+    n = phase.shape[1]
+    f, s = np.array(nominal_hz, float).copy(), np.full(n, np.nan)
+    for i in range(n):
+        m = locked[:, i]
+        if m.sum() < 10 or np.ptp(t[m]) < 2 * decorrelation_s:
+            continue
+        tt, pp = t[m], np.unwrap(phase[m, i])
+        A = np.column_stack([tt - tt.mean(), np.ones_like(tt)])
+        coef, *_ = np.linalg.lstsq(A, pp, rcond=None)
+        res = pp - A @ coef
+        n_eff = max(np.ptp(tt) / decorrelation_s, 2.0)
+        se = np.std(res) / math.sqrt(np.sum((tt - tt.mean()) ** 2) * n_eff / len(tt))
+        f[i] += coef[0] / (2 * math.pi)
+        s[i] = se / (2 * math.pi)
+    return f, s
+
+
+def tracked_measurements(dive, cfg: Config, hs, pre_s: float = 6.0):
+    """:func:`emfusion.frontend.pipeline.smoother_measurements`, also returning the lock-in
+    carrier tracker's (t_ns, carrier_phase, locked) over the dive."""
+    from emfusion.frontend.pipeline import FieldFrontend, _concat
+
+    class _Capture(FieldFrontend):
+        def _process(self, t, b):
+            R_HM = self._R_HM(t)
+            lo = self.lockin.push(t, b, R_HM)
+            self.captured.append((lo.t_ns, lo.carrier_phase, lo.locked))
+            psi = lo.carrier_phase
+            return self._measure(self.demod_H.push(t, b, R_HM, psi), self.demod_M.push(t, b, None, psi))
+
+    fe = _Capture(cfg, pre_s=pre_s)
+    fe.captured = []
+    t_start = FieldFrontend.start_ns(cfg, hs, int(pre_s * 1e9))
+    mi, ii = dive.mag.t_ns >= t_start, dive.imu.t_ns >= t_start
+    fe.push_imu(dive.imu.t_ns[ii], dive.imu.gyro[ii])
+    parts = [fe.set_handshake(hs), fe.push_mag(dive.mag.t_ns[mi], dive.mag.field[mi]), fe.flush()]
+    parts = [p for p in parts if len(p)] or parts[:1]
+    cap = fe.captured
+    lo = tuple(np.concatenate([c[j] for c in cap]) for j in range(3)) if cap else None
+    return _concat(parts), lo
+
+
+def calibrate(dive, cfg: Config, handshake, measurements: FieldMeasurements | None = None,
+              params: SmootherParams | None = None, priors: CalibrationPriors | None = None,
+              max_iter: int = 15, use_images: bool = False, progress: bool = False,
+              rows: bool = True) -> CalibrationResult:
+    """Jointly estimate trajectory and hardware parameters over a whole dive (see module)."""
+    from emfusion.smoother.batch import gauss_newton, replay
+    from emfusion.smoother.online import OnlineSmoother
+
+    p = params or SmootherParams()
+    pr = priors or CalibrationPriors()
+    n = len(cfg.beacon.coils)
+    lo = None
+    if measurements is None:
+        measurements, lo = tracked_measurements(dive, cfg, handshake)
+    grid = None
+    if len(measurements) > 1:
+        grid = (int(measurements.t_ns[0]), int(np.median(np.diff(measurements.t_ns))))
+    sm = OnlineSmoother(cfg, handshake, p, measurement_grid=grid, record=True, keep_history=False)
+    sm.builder = rec = _RecordingBuilder(cfg, p)
+    replay(sm, dive, measurements, use_images=use_images, progress=progress)
+    graph0, vals = sm.recorded()
+    if not rec.windows:
+        raise EstimationError(f"{dive.source}: no field measurement reached the graph; nothing to calibrate")
+    graph = gtsam.NonlinearFactorGraph()
+    dropped = 0
+    for i in range(graph0.size()):
+        f = graph0.at(i)
+        if f is None:
+            continue
+        if _is_field_factor(f, list(f.keys())):
+            dropped += 1
+            continue
+        graph.add(f)
+    R_BM0 = rpy_to_matrix(*np.radians(cfg.magnetometer.misalignment_rpy_deg))
+    vals.insert(Q_KEY, gtsam.Rot3(R_BM0))
+    qs = math.radians(pr.misalignment_sigma_deg) if pr.estimate_misalignment else 1e-9
+    graph.add(gtsam.PriorFactorRot3(Q_KEY, gtsam.Rot3(R_BM0), gtsam.noiseModel.Isotropic.Sigma(3, qs)))
+    ss = pr.scale_sigma if pr.estimate_scales else 1e-9
+    for i in range(n):
+        vals.insert(S(i), np.ones(1))
+        graph.add(gtsam.PriorFactorVector(S(i), np.ones(1), gtsam.noiseModel.Isotropic.Sigma(1, ss)))
+    from emfusion.calibration.factors import make_calibration_factor
+    from emfusion.factors.dipole import choose_model
+
+    beacon = cfg.beacon
+    added = 0
+    for k, b, cov, valid, r_hint, frame in rec.windows:
+        if frame != "M":
+            raise EstimationError("calibration needs field measurements in the magnetometer frame M")
+        for i in range(n):
+            if not valid[i] or not np.all(np.isfinite(b[i])):
+                continue
+            model = ("dipole" if beacon.model == "dipole"
+                     else choose_model(r_hint, beacon, cov[i], p.loop_ratio))
+            graph.add(make_calibration_factor(X(k), D(k), S(i), Q_KEY, i, b[i], cov[i], beacon,
+                                              model=model, robust=p.robust, k=p.robust_k))
+            added += 1
+    if added != dropped:
+        log.warning("calibration: replaced %d nominal field factors by %d calibration factors", dropped, added)
+    vals, it, e0, e1 = gauss_newton(graph, vals, max_iter)
+    try:
+        marg = gtsam.Marginals(graph, vals)
+        keys = gtsam.KeyVector([S(i) for i in range(n)])
+        jm = marg.jointMarginalCovariance(keys)
+        scale_cov = np.array([[jm.at(S(i), S(j))[0, 0] for j in range(n)] for i in range(n)])
+        q_cov = marg.marginalCovariance(Q_KEY)
+    except RuntimeError as exc:
+        raise EstimationError(f"calibration: marginals failed: {exc}") from exc
+    out_rows = []
+    if rows:
+        for k, tk in enumerate(sm.times):
+            x, d = vals.atPose3(X(k)), vals.atPose3(D(k))
+            out_rows.append(make_estimate(tk, x, d, vals.atVector(V(k)), float(vals.atVector(H(k))[0]),
+                                          joint_xd(marg, X(k), D(k)), p.valid_max_std_m))
+    R = vals.atRot3(Q_KEY).matrix()
+    freq, fstd = np.asarray(beacon.frequencies_hz, float), np.full(n, np.nan)
+    if lo is not None:
+        freq, fstd = carrier_frequencies(lo[0], beacon.frequencies_hz, lo[1], lo[2],
+                                         cfg.frontend.tracker_time_s / 3.0)
+    log.info("calibration: GN %d iterations, error %.4g -> %.4g", it, e0, e1)
+    return CalibrationResult(np.array([vals.atVector(S(i))[0] for i in range(n)]), scale_cov, R,
+                             np.degrees(matrix_to_rpy(R)), q_cov, freq, fstd, out_rows, it, e0, e1,
+                             added)
+
+
+def calibrated_config(cfg: Config, res: CalibrationResult, frequencies: bool = True) -> Config:
+    """``cfg`` with the estimated moments, misalignment (and frequencies) in it."""
+    coils = []
+    for i, c in enumerate(cfg.beacon.coils):
+        ch = {"moment_am2": float(c.moment * res.scales[i])}
+        if frequencies and np.isfinite(res.frequency_std_hz[i]):
+            ch["frequency_hz"] = float(res.frequencies_hz[i])
+        coils.append(dataclasses.replace(c, **ch))
+    beacon = dataclasses.replace(cfg.beacon, coils=tuple(coils))
+    mag = dataclasses.replace(cfg.magnetometer,
+                              misalignment_rpy_deg=tuple(float(a) for a in res.misalignment_rpy_deg))
+    return cfg.replace(beacon=beacon, magnetometer=mag)
+
+
+def calibrated_toml(cfg: Config, res: CalibrationResult, source: str = "", frequencies: bool = True) -> str:
+    """TOML text of :func:`calibrated_config` with a comment header giving the uncertainties."""
+    from emfusion.config import config_to_toml
+
+    new = calibrated_config(cfg, res, frequencies)
+    g, gs = res.common_scale()
+    rel, rs = res.relative_scales()
+    head = [f"# Calibrated by `emfusion calibrate` from {source or 'a dive'} (base config {cfg.source}).",
+            "# 1-sigma marginal uncertainties of the estimated hardware parameters:"]
+    for i, c in enumerate(new.beacon.coils):
+        fs = res.frequency_std_hz[i]
+        fpart = (f"; frequency {c.frequency_hz:.5f} +- {fs:.5f} Hz" if np.isfinite(fs)
+                 else "; frequency: configured value (not tracked)")
+        head.append(f"#   coil {i + 1}: moment_am2 {c.moment_am2:.5g} +- {c.moment_am2 / res.scales[i] * res.scale_std[i]:.2g}"
+                    f" (scale {res.scales[i]:.4f} +- {res.scale_std[i]:.4f}; relative "
+                    f"{rel[i]:.4f} +- {rs[i]:.4f}){fpart}")
+    head.append(f"#   common moment scale {g:.4f} +- {gs:.4f} (pinned only by absolute distances)")
+    ms = res.misalignment_std_deg
+    head.append("#   magnetometer misalignment_rpy_deg " + ", ".join(
+        f"{a:.3f} +- {s:.3f}" for a, s in zip(res.misalignment_rpy_deg, ms)))
+    head.append("")
+    return "\n".join(head) + config_to_toml(new)

@@ -1,0 +1,55 @@
+"""``emfusion calibrate DIVE.mcap --config FILE -o calibrated.toml``: self-calibration.
+
+Estimates each coil's moment scale, the magnetometer-to-IMU misalignment and the coils'
+true frequencies jointly with the trajectory over the whole dive
+(:func:`emfusion.calibration.calibrate.calibrate`) and writes a config with the
+estimates, their 1-sigma uncertainties given as comments, that ``run``/``smooth`` can use.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    from emfusion.frontend.handshake import add_init_arguments
+
+    p.add_argument("dive", help="dive MCAP file")
+    p.add_argument("--config", help="hardware TOML to start from (default: data/paper.toml)")
+    p.add_argument("-o", "--output", required=True, metavar="TOML", help="calibrated config to write")
+    p.add_argument("--scale-sigma", type=float, default=0.10,
+                   help="prior std of each coil's moment scale (fraction, default 0.10)")
+    p.add_argument("--misalignment-sigma", type=float, default=5.0, metavar="DEG",
+                   help="prior std of each misalignment angle, deg (default 5)")
+    p.add_argument("--no-frequencies", action="store_true", help="keep the configured frequencies")
+    p.add_argument("--iterations", type=int, default=15, help="maximum Gauss-Newton iterations")
+    p.add_argument("--json", metavar="FILE", help="also write the estimates as JSON")
+    add_init_arguments(p)
+
+
+def run(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from emfusion.calibration.calibrate import CalibrationPriors, calibrate, calibrated_toml
+    from emfusion.config import load_config
+    from emfusion.errors import ConfigError
+    from emfusion.frontend.handshake import handshake_from_args
+    from emfusion.io.dive_mcap import read_dive
+
+    if not (args.scale_sigma > 0 and args.misalignment_sigma > 0 and args.iterations > 0):
+        raise ConfigError("--scale-sigma, --misalignment-sigma and --iterations must be > 0")
+    cfg = load_config(args.config)
+    dive = read_dive(args.dive, cfg.topics, progress=True)
+    hs = handshake_from_args(args, dive, cfg)
+    pri = CalibrationPriors(scale_sigma=args.scale_sigma, misalignment_sigma_deg=args.misalignment_sigma)
+    res = calibrate(dive, cfg, hs, priors=pri, max_iter=args.iterations, progress=True, rows=False)
+    text = calibrated_toml(cfg, res, str(args.dive), frequencies=not args.no_frequencies)
+    out = Path(args.output)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(text, encoding="utf-8")
+    summary = res.summary()
+    if args.json:
+        Path(args.json).write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+    print("\n".join(line for line in text.splitlines() if line.startswith("#")))
+    return 0

@@ -1,0 +1,185 @@
+"""Calibration: factor Jacobians, CRLB against finite differences and Monte Carlo, the
+k vs r^3 degeneracy, and a short calibration run that recovers the relative moment scales."""
+
+from __future__ import annotations
+
+import math
+
+import gtsam
+import numpy as np
+import pytest
+from gtsam.utils.numerical_derivative import (
+    numericalDerivative41,
+    numericalDerivative42,
+    numericalDerivative43,
+    numericalDerivative44,
+)
+
+from emfusion.calibration.crlb import EpochNoise, epoch_jacobian, fisher, position_bound
+from emfusion.calibration.factors import make_calibration_factor
+from emfusion.calibration.observability import Priors, analyse, information, prior_information
+from emfusion.config import config_from_dict, load_config
+from emfusion.physics.beacon import coil_fields
+
+CFG = load_config()
+COV = np.diag([1.0, 2.0, 1.5]) * 1e-14
+
+
+@pytest.mark.parametrize("model", ["dipole", "loop"])
+def test_calibration_factor_jacobians(model):
+    rng = np.random.default_rng(5)
+    for trial in range(3):
+        D = gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3) * 0.3), rng.normal(size=3) * 0.3)
+        u = rng.normal(size=3)
+        r = u / np.linalg.norm(u) * rng.uniform(0.2, 0.8)
+        X = gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3)), D.transformFrom(r))
+        Q = gtsam.Rot3.Expmap(rng.normal(size=3) * 0.1)
+        s = np.array([rng.uniform(0.9, 1.1)])
+        f = make_calibration_factor(1, 2, 3, 4, trial, np.full(3, 1e-6), COV, CFG.beacon,
+                                    model=model, robust=None)
+        keys = list(f.keys())
+
+        def h(*xs, f=f, keys=keys):
+            v = gtsam.Values()
+            for k, x in zip(keys, xs):
+                v.insert(k, x)
+            return f.whitenedError(v)
+
+        v = gtsam.Values()
+        for k, x in zip(keys, (X, D, s, Q)):
+            v.insert(k, x)
+        A, _ = f.linearize(v).jacobian()
+        Hn = np.hstack([nd(h, X, D, s, Q) for nd in (numericalDerivative41, numericalDerivative42,
+                                                      numericalDerivative43, numericalDerivative44)])
+        assert A.shape == (3, 16)
+        assert np.abs(A - Hn).max() <= 1e-6 * np.abs(Hn).max()
+
+
+def test_calibration_factor_prediction_is_rotated_scaled_field():
+    r = np.array([0.4, -0.3, 0.2])
+    Q = gtsam.Rot3.Expmap([0.05, -0.02, 0.08])
+    f = make_calibration_factor(1, 2, 3, 4, 1, np.zeros(3), COV, CFG.beacon, robust=None)
+    v = gtsam.Values()
+    v.insert(1, gtsam.Pose3(gtsam.Rot3(), r))
+    v.insert(2, gtsam.Pose3())
+    v.insert(3, np.array([1.1]))
+    v.insert(4, Q)
+    expect = Q.matrix().T @ (1.1 * coil_fields(r[None], CFG.beacon)[0, 1])
+    np.testing.assert_allclose(f.unwhitenedError(v), expect, rtol=1e-12)
+
+
+def test_crlb_jacobian_matches_finite_differences():
+    r0 = np.array([0.6, 0.5, -0.4])
+    A = epoch_jacobian(r0, CFG, ("position", "yaw", "scales"))
+    eps = 1e-7
+
+    def model(th):
+        r, psi, s = th[:3], th[3], th[4:]
+        c, si = math.cos(psi), math.sin(psi)
+        Rz = np.array([[c, -si, 0], [si, c, 0], [0, 0, 1.0]])
+        return (coil_fields(r[None], CFG.beacon)[0] * s[:, None] @ Rz.T).reshape(-1)
+
+    th0 = np.r_[r0, 0.0, np.ones(3)]
+    N = np.stack([(model(th0 + eps * e) - model(th0 - eps * e)) / (2 * eps) for e in np.eye(7)], 1)
+    np.testing.assert_allclose(A, N, rtol=1e-6, atol=1e-8 * np.abs(N).max())
+    # the common moment scale trades with the range: F singular with all scales free
+    assert position_bound(fisher(r0, CFG, 1e-8, ("position", "scales"))) == math.inf
+    assert math.isfinite(position_bound(fisher(r0, CFG, 1e-8, ("position", "scales")),
+                                        prior=np.r_[0, 0, 0, 0.01, 0.01, 0.01]))
+
+
+def test_crlb_issue_claim_at_1p4m():
+    """One lock-in output at 1.4 m: about 4 cm (position only), worse with the yaw free."""
+    noise = EpochNoise.from_config(CFG)
+    assert 0.8 < noise.lockin_looks_per_s < 0.84
+    u = np.ones(3) / math.sqrt(3)
+    b = position_bound(fisher(1.4 * u, CFG, noise.lockin_sigma))
+    by = position_bound(fisher(1.4 * u, CFG, noise.lockin_sigma, ("position", "yaw")))
+    assert 0.035 < b < 0.05
+    assert 0.055 < by < 0.08
+    # equal information per second from both front ends (white noise)
+    a = noise.lockin_looks_per_s / noise.lockin_sigma**2
+    w = noise.window_per_s / noise.window_sigma**2
+    assert abs(a / w - 1) < 0.05
+
+
+def test_crlb_matches_lm_monte_carlo():
+    """Scatter of the baseline LM (position + yaw) at 0.7 m against the bound."""
+    from emfusion.baseline.lm import DipoleLM
+
+    r = np.array([0.5, 0.4, -0.25])
+    sigma = 2e-8
+    lm = DipoleLM(CFG.beacon.moments, CFG.beacon.mu_r)
+    B = coil_fields(r[None], CFG.beacon)[0]
+    rng = np.random.default_rng(11)
+    est = np.array([lm.solve(B + rng.normal(0, sigma, B.shape), np.r_[r, 0.0], sigma).x
+                    for _ in range(1500)])
+    C = np.linalg.inv(fisher(r, CFG, sigma, ("position", "yaw")))
+    emp = np.cov(est.T)
+    # relative standard error of a variance from 1500 samples: sqrt(2/1500) = 3.7 %
+    np.testing.assert_allclose(np.diag(emp), np.diag(C), rtol=0.15)
+
+
+def test_observability_degeneracies():
+    """Free positions: common scale unobservable without a position fix; attitude held:
+    misalignment trades with the dock rotation."""
+    rng = np.random.default_rng(2)
+    t = np.linspace(0, 1, 40)
+    r = np.column_stack([0.7 - 0.5 * t, 0.3 + 0.1 * t, -0.3 + 0.05 * np.sin(6 * t)])
+    R_held = np.broadcast_to(np.eye(3), (40, 3, 3)).copy()
+    F = information(r, R_held, CFG, 3e-8, positions="free")
+    o = analyse(F)
+    assert o.rank <= 9 - 3 - 1  # 3 misalignment/dock pairs + the common scale
+    rigid = analyse(information(r, R_held, CFG, 3e-8, positions="rigid"))
+    assert rigid.rank == 12  # exact IMU translation pins the scale and the dock rotation
+    from emfusion.geometry import so3_exp
+
+    R_turn = np.stack([so3_exp(rng.normal(size=3) * 0.3) for _ in range(40)])
+    o2 = analyse(information(r, R_turn, CFG, 3e-8, positions="free"))
+    assert o2.rank == 8  # attitude changes separate misalignment from dock; k stays free
+    pr = prior_information(Priors(scale=0.1), 9)
+    with_prior = analyse(F + pr)
+    assert with_prior.common_scale_std <= 0.1 + 1e-9 or with_prior.common_scale_std == math.inf
+
+
+def test_calibrated_toml_round_trips(tmp_path):
+    from emfusion.calibration.calibrate import CalibrationResult, calibrated_config, calibrated_toml
+
+    res = CalibrationResult(np.array([1.1, 0.9, 0.95]), np.eye(3) * 1e-4, np.eye(3),
+                            np.array([1.0, -2.0, 0.5]), np.eye(3) * 1e-6,
+                            np.array([16.01, 20.0, 25.0]), np.array([1e-4, np.nan, 1e-4]))
+    text = calibrated_toml(CFG, res, "dive.mcap")
+    import tomllib
+
+    new = config_from_dict(tomllib.loads(text))
+    want = calibrated_config(CFG, res)
+    assert new.beacon == want.beacon
+    np.testing.assert_allclose(new.beacon.moments, CFG.beacon.moments * res.scales[:, None], rtol=1e-12)
+    assert new.magnetometer.misalignment_rpy_deg == (1.0, -2.0, 0.5)
+    assert new.beacon.coils[1].frequency_hz == CFG.beacon.coils[1].frequency_hz
+    assert "+-" in text.splitlines()[2]
+
+
+def test_calibrate_short_static_dive_recovers_relative_scales():
+    from emfusion.calibration.calibrate import calibrate
+    from emfusion.evaluation import error_stats, position_errors
+    from emfusion.frontend.handshake import manual_handshake
+    from emfusion.geometry import quat_to_matrix
+    from emfusion.simulation.impairments import Impairments
+    from emfusion.simulation.simulate import SimOptions, simulate
+
+    dive, truth = simulate("static", CFG, 1, Impairments(moment_error=0.1, seed=1),
+                           SimOptions(camera=False, duration_s=30.0))
+    k = int(np.searchsorted(truth.t_ns, truth.t_ns[0] + 6 * 10**9))
+    hs = manual_handshake(truth.r_D[k], int(truth.t_ns[k]), R_DB=quat_to_matrix(truth.q_DB[k]),
+                          position_std_m=0.002)
+    res = calibrate(dive, CFG, hs)
+    s = np.asarray(truth.meta["moment_scale"])
+    rel, rel_std = res.relative_scales()
+    want = s / np.exp(np.mean(np.log(s)))
+    assert np.all(np.abs(rel / want - 1) < 0.01)  # issue target: relative scales within 1 %
+    assert np.all(np.abs(rel - want) < 4 * rel_std + 1e-3)
+    g, gs = res.common_scale()
+    assert abs(g - np.exp(np.mean(np.log(s)))) < 3 * gs
+    assert error_stats(position_errors(res.estimates(), truth)).rmse_m < 0.006
+    assert np.all(np.abs(res.frequencies_hz - CFG.beacon.frequencies_hz) < 1e-3)
