@@ -32,7 +32,7 @@ from emfusion.io.estimates import PoseEstimates
 log = logging.getLogger(__name__)
 
 # event order on equal stamps: field arrival, checkpoint, imu, pressure, output
-_ARRIVE, _CKPT, _IMU, _PRESS, _OUT = 0, 1, 2, 3, 4
+_ARRIVE, _CKPT, _IMU, _PRESS, _GRAV, _OUT = 0, 1, 2, 3, 4, 5
 
 
 @dataclass
@@ -124,6 +124,12 @@ def filter_dive(dive: Dive, cfg: Config, hs: Handshake, measurements: FieldMeasu
         j0 = int(np.searchsorted(dive.pressure.t_ns, t0, side="left"))
         streams.append((int(dive.pressure.t_ns[j]), _PRESS, j)
                         for j in range(j0, len(dive.pressure.t_ns)) if np.isfinite(depth[j]))
+    if p.level_s > 0:  # levelling at the end of the handshake hover (uses samples <= then)
+        t_lv = t0 + round(p.level_s * 1e9)
+        sel = (imu.t_ns >= t0) & (imu.t_ns <= t_lv)
+        if sel.sum() >= 2:
+            f_level = imu.accel[sel].mean(axis=0)
+            streams.append(iter([(t_lv, _GRAV, 0)]))
     state = {"t": t0, "i": i0}  # current time and index of the IMU sample in force
     ckpts: dict[int, tuple] = {}
     hist: list[tuple[int, int, int]] = []  # events since the oldest pending checkpoint
@@ -142,6 +148,8 @@ def filter_dive(dive: Dive, cfg: Config, hs: Handshake, measurements: FieldMeasu
             state["i"] = idx
         elif kind == _PRESS:
             ekf.update_depth(float(depth[idx]))
+        elif kind == _GRAV:
+            ekf.update_gravity(f_level, p.level_sigma)
         elif kind == _CKPT:
             ckpts[idx] = (t, state["i"], ekf.snapshot())
         elif kind == _OUT:

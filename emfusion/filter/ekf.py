@@ -75,16 +75,22 @@ class FilterParams:
     """Filter tuning (SI). Defaults mirror :class:`emfusion.smoother.graph.SmootherParams`.
 
     gate_prob: a window whose NIS exceeds the chi-square quantile at this probability
-    (dof = 3 x valid coils) is rejected; huber_k: per-coil innovation norm (whitened by
+    (dof = 3 x valid coils) is rejected, unless ``max_rejections`` windows in a row were
+    (then it is applied with R inflated so that its NIS equals the gate); huber_k: per-coil innovation norm (whitened by
     its innovation covariance) above which that coil's R is inflated by (d / k); 3.37 is
     the 99 % point of a 3-dof chi; speed_limit: soft |v| <= v_max pseudo-measurement
     (std ``speed_sigma``) at every output stamp; valid_max_std_m: outputs with a larger
-    position std are flagged not valid; cov_step_s: longest covariance step.
+    position std are flagged not valid; cov_step_s: longest covariance step; level_s:
+    the mean specific force over the first ``level_s`` after the handshake (the vehicle
+    hovers there) levels roll and pitch (std ``level_sigma`` m/s^2); 0 switches it off.
     """
 
     keyframe_dt_s: float = 0.1
     gate_prob: float = 0.9999
     huber_k: float = 3.37
+    max_rejections: int = 4
+    level_s: float = 0.5  # 0: no levelling update after the handshake hover
+    level_sigma: float = 0.02
     speed_limit: bool = True
     speed_sigma: float = 0.02
     velocity_prior_sigma: float | None = None  # None: the configured speed limit
@@ -173,9 +179,11 @@ class ErrorStateEKF:
         self.ekf.P = P
         self.ekf.x = np.zeros(DIM)
         self._blk = self._new_block()
-        self.counts = {"predict": 0, "cov_steps": 0, "field_updates": 0, "field_rejected": 0, "coils_downweighted": 0,
-                       "depth_updates": 0, "depth_rejected": 0, "speed_updates": 0}
+        self.counts = {"predict": 0, "cov_steps": 0, "field_updates": 0, "field_rejected": 0, "field_reopened": 0, "coils_downweighted": 0,
+                       "depth_updates": 0, "depth_rejected": 0, "speed_updates": 0,
+                       "gravity_updates": 0}
         self.last_nis = float("nan")
+        self._rejected = 0  # consecutive rejected windows
 
     # ---------------------------------------------------------------- state I/O
     def snapshot(self) -> tuple[Nominal, np.ndarray]:
@@ -314,9 +322,17 @@ class ErrorStateEKF:
         except np.linalg.LinAlgError:
             raise EstimationError("field update: singular innovation covariance") from None
         self.last_nis = nis
-        if not nis <= _chi2_gate(self.p.gate_prob, m):
-            self.counts["field_rejected"] += 1
-            return False
+        gate = _chi2_gate(self.p.gate_prob, m)
+        if not nis <= gate:
+            if self._rejected < self.p.max_rejections:
+                self._rejected += 1
+                self.counts["field_rejected"] += 1
+                return False
+            # a run of rejections means the state has drifted, not the data: accept with
+            # the window's R inflated to make its NIS the gate (no death spiral of gating)
+            Rm = Rm * (nis / gate)
+            self.counts["field_reopened"] += 1
+        self._rejected = 0
         for j in range(len(idx)):  # Huber: inflate R of coils with a large innovation
             s = slice(3 * j, 3 * j + 3)
             d = math.sqrt(max(float(y[s] @ np.linalg.solve(S[s, s], y[s])), 0.0))
@@ -349,6 +365,20 @@ class ErrorStateEKF:
         self._update(np.array([float(depth_m)]), h, H, Rm)
         self.counts["depth_updates"] += 1
         return True
+
+    def update_gravity(self, f_B: np.ndarray, sigma: float) -> None:
+        """Levelling: mean specific force f_B (3,) [m/s^2] of a hovering vehicle = R^T g_up + b_a.
+
+        sigma [m/s^2] covers the noise of the mean and the vehicle's own acceleration.
+        """
+        self.flush()
+        x = self.x
+        h = x.R.T @ np.array([0.0, 0.0, GRAVITY]) + x.ba
+        H = np.zeros((3, DIM))
+        H[:, TH] = skew(h - x.ba)
+        H[:, BA] = np.eye(3)
+        self._update(np.asarray(f_B, float), h, H, np.eye(3) * sigma**2)
+        self.counts["gravity_updates"] += 1
 
     def update_speed_limit(self) -> bool:
         """Soft one-sided |v_WB| <= v_max (applied only while the estimate exceeds it)."""

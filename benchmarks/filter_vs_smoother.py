@@ -1,0 +1,163 @@
+"""Error-state EKF (emfusion.filter) vs online iSAM2 smoother vs batch smoother.
+
+Same inputs for all three: the front end's windowed measurements
+(:func:`emfusion.frontend.pipeline.smoother_measurements`), the simulator's noisy IMU and
+depth, and the same handshake (truth plus a draw from its 1 cm / 2 deg covariance; the
+camera is not rendered, so no later marker sightings either). Cases: dynamic (25 s, 0.1
+m/s line at 0.43-0.87 m), docking (the full manoeuvre from the 1.4 m handshake), range
+(the first three dwell points: 1.5, 1.4, 1.3 m), a dynamic dive with a 3 s magnetometer
+dropout during the cruise (samples removed from the Dive), and a dynamic dive with 10 %
+coil-moment errors (truth only; the estimators keep nominal moments). 2 seeds each.
+CPU time (process time) excludes the front end, which all three share.
+
+Run: ``python benchmarks/filter_vs_smoother.py`` -> benchmarks/filter.md (~4 min).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from emfusion.config import load_config
+from emfusion.filter.dive import filter_dive
+from emfusion.frontend.handshake import manual_handshake
+from emfusion.frontend.pipeline import smoother_measurements
+from emfusion.geometry import quat_to_matrix, so3_exp
+from emfusion.simulation.impairments import Impairments
+from emfusion.simulation.simulate import SimOptions, simulate
+from emfusion.smoother.batch import replay, smooth
+from emfusion.smoother.graph import SmootherParams
+from emfusion.smoother.online import OnlineSmoother
+
+CFG = load_config()
+SEEDS = (1, 2)
+DROP = (12.0, 15.0)  # dropout interval, s after the dive start (cruise)
+
+
+def handshake(truth, seed):
+    rng = np.random.default_rng(seed + 100)
+    hs = manual_handshake(truth.r_D[0], int(truth.t_ns[0]), R_DB=quat_to_matrix(truth.q_DB[0]))
+    d = rng.multivariate_normal(np.zeros(6), hs.cov)
+    hs.r_D = hs.r_D + d[:3]
+    hs.R_DB = so3_exp(d[3:]) @ hs.R_DB
+    return hs
+
+
+def make_case(name, seed):
+    opt = SimOptions(camera=False)
+    imp = None
+    if name in ("dynamic", "dropout", "moment10"):
+        opt = dataclasses.replace(opt, duration_s=25.0)
+        scen = "dynamic"
+        if name == "moment10":
+            imp = Impairments(moment_error=0.1, seed=seed)
+    elif name == "range":
+        scen, opt = "range", dataclasses.replace(opt, duration_s=30.0)
+    else:
+        scen = "docking"
+    dive, truth = simulate(scen, CFG, seed=seed, impairments=imp, options=opt)
+    if name == "dropout":
+        t = (dive.mag.t_ns - dive.t0_ns) * 1e-9
+        keep = (t < DROP[0]) | (t >= DROP[1])
+        dive = dataclasses.replace(dive, mag=dataclasses.replace(
+            dive.mag, t_ns=dive.mag.t_ns[keep], field=dive.mag.field[keep]))
+    return dive, truth
+
+
+def metrics(est, truth, name):
+    e = np.linalg.norm(est.position - truth.interp_r(est.t_ns), axis=1)
+    t = (est.t_ns - truth.t_ns[0]) * 1e-9
+    out = {"rmse": float(np.sqrt(np.mean(e[t > 5.0] ** 2))), "max": float(np.max(e[t > 5.0]))}
+    if name == "dropout":
+        m = (t >= DROP[0]) & (t < DROP[1] + 3.0)
+        out["window"] = float(np.sqrt(np.mean(e[m] ** 2)))
+    elif name == "range":
+        seg = truth.segment[np.clip(np.searchsorted(truth.t_ns, est.t_ns), 0, len(truth.t_ns) - 1)]
+        m = seg == 0  # the 1.5 m dwell
+        out["window"] = float(np.sqrt(np.mean(e[m & (t > 3.0)] ** 2)))
+    elif name == "docking":
+        d = np.linalg.norm(truth.interp_r(est.t_ns), axis=1)
+        m = d < 0.6
+        out["window"] = float(np.sqrt(np.mean(e[m] ** 2))) if m.any() else float("nan")
+    # NEES of the position (3 dof): consistency of the reported covariance
+    err = est.position - truth.interp_r(est.t_ns)
+    nees = np.einsum("ni,nij,nj->n", err, np.linalg.inv(est.cov[:, :3, :3]), err)
+    out["nees"] = float(np.mean(nees[t > 5.0]))
+    return out
+
+
+def run_all(dive, truth, seed):
+    hs = handshake(truth, seed)
+    fm = smoother_measurements(dive, CFG, hs)
+    res = {}
+    c = time.process_time()
+    fr = filter_dive(dive, CFG, hs, fm)
+    res["filter"] = (fr.estimates, time.process_time() - c)
+    c = time.process_time()
+    sm = OnlineSmoother(CFG, hs, SmootherParams(), measurement_grid=(int(fm.t_ns[0]), int(np.median(np.diff(fm.t_ns)))))
+    replay(sm, dive, fm)
+    res["online"] = (sm.estimates("online"), time.process_time() - c)
+    c = time.process_time()
+    b = smooth(dive, CFG, hs, fm)
+    res["batch"] = (b.estimates("batch"), time.process_time() - c)
+    return res
+
+
+WINDOW_LABEL = {"dropout": "dropout + 3 s", "range": "at 1.5 m", "docking": "inside 0.6 m"}
+
+
+def main() -> int:
+    cases = ("dynamic", "docking", "range", "dropout", "moment10")
+    rows = []
+    wall = time.perf_counter()
+    for name in cases:
+        for seed in SEEDS:
+            dive, truth = make_case(name, seed)
+            dur = (int(dive.imu.t_ns[-1]) - int(dive.imu.t_ns[0])) * 1e-9
+            for est_name, (est, cpu) in run_all(dive, truth, seed).items():
+                m = metrics(est, truth, name)
+                rows.append((name, seed, est_name, dur, cpu, m))
+                print(name, seed, est_name, f"{m['rmse'] * 100:.2f} cm", f"{cpu:.2f} s", file=sys.stderr)
+    wall = time.perf_counter() - wall
+    lines = ["# Filter vs smoother", "",
+             "Generated by `benchmarks/filter_vs_smoother.py` (see its docstring for the set-up).",
+             "Errors of r_D (magnetometer position in D) against truth at the 10 Hz keyframe stamps",
+             "(the filter emits on the smoother's schedule), after the first 5 s; *window* is the",
+             "case-specific interval; NEES is the mean position NEES (3 for a consistent covariance).",
+             "CPU is process time per dive, front end excluded.", "",
+             "| case | seed | estimator | RMSE cm | max cm | window | window RMSE cm | NEES | CPU s | CPU / dive s |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for name, seed, est_name, dur, cpu, m in rows:
+        w = f"{m['window'] * 100:.2f}" if "window" in m else "-"
+        lines.append(f"| {name} | {seed} | {est_name} | {m['rmse'] * 100:.2f} | {m['max'] * 100:.2f} | "
+                     f"{WINDOW_LABEL.get(name, '-')} | {w} | {m['nees']:.1f} | {cpu:.2f} | {cpu / dur:.3f} |")
+    lines += ["", "## Means over seeds", "",
+              "| case | filter RMSE cm | online RMSE cm | batch RMSE cm | filter window | online window | batch window | filter CPU s | online CPU s | batch CPU s |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
+    for name in cases:
+        sel = {e: [r for r in rows if r[0] == name and r[2] == e] for e in ("filter", "online", "batch")}
+
+        def mean(e, key, sel=sel):
+            v = [r[5].get(key, np.nan) for r in sel[e]]
+            return float(np.mean(v)) * 100
+
+        def cpu(e, sel=sel):
+            return float(np.mean([r[4] for r in sel[e]]))
+
+        lines.append(f"| {name} | {mean('filter', 'rmse'):.2f} | {mean('online', 'rmse'):.2f} | "
+                     f"{mean('batch', 'rmse'):.2f} | {mean('filter', 'window'):.2f} | "
+                     f"{mean('online', 'window'):.2f} | {mean('batch', 'window'):.2f} | "
+                     f"{cpu('filter'):.2f} | {cpu('online'):.2f} | {cpu('batch'):.2f} |")
+    lines += ["", f"Total wall time {wall:.0f} s on this machine (2 cores, shared).", ""]
+    out = Path(__file__).with_name("filter.md")
+    out.write_text("\n".join(lines), encoding="utf-8")
+    print(f"wrote {out}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,162 @@
+"""Tests of the error-state EKF (emfusion/filter): field Jacobian, accuracy and covariance
+consistency on a simulated dynamic dive, innovation gating, causality, output schedule, CLI.
+
+The dive is the smoother tests' 25 s dynamic dive (5 s hold, then 0.1 m/s along a line at
+0.43-0.87 m) with the simulator's noisy IMU and depth; field windows are synthesised from
+the truth (the windowed demodulator's product), so these tests isolate the filter.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+import emfusion.filter.ekf as E
+from emfusion.config import load_config
+from emfusion.filter.dive import filter_dive, run_filter
+from emfusion.filter.ekf import ErrorStateEKF
+from emfusion.frontend.handshake import manual_handshake
+from emfusion.frontend.measurements import FieldMeasurements
+from emfusion.geometry import quat_to_matrix, rpy_to_matrix, so3_exp
+from emfusion.io.estimates import PoseEstimates
+from emfusion.simulation.simulate import SimOptions, simulate
+from emfusion.smoother.synthetic import synthetic_measurements
+
+CFG = load_config()
+
+
+def _handshake(truth, seed=0):
+    """Handshake at t0 from truth plus a draw from its own covariance (1 cm, 2 deg)."""
+    rng = np.random.default_rng(seed)
+    hs = manual_handshake(truth.r_D[0], int(truth.t_ns[0]), R_DB=quat_to_matrix(truth.q_DB[0]))
+    d = rng.multivariate_normal(np.zeros(6), hs.cov)
+    hs.r_D = hs.r_D + d[:3]
+    hs.R_DB = so3_exp(d[3:]) @ hs.R_DB
+    return hs
+
+
+@pytest.fixture(scope="module")
+def dyn():
+    dive, truth = simulate("dynamic", CFG, seed=1, options=SimOptions(duration_s=25.0, camera=False))
+    fm = synthetic_measurements(truth, CFG, seed=2)
+    hs = _handshake(truth)
+    return dive, truth, fm, hs, filter_dive(dive, CFG, hs, fm)
+
+
+def _perturb(x, d):
+    x = x.copy()
+    x.p = x.p + d[E.P_]
+    x.R = x.R @ so3_exp(d[E.TH])
+    x.pD = x.pD + d[E.DP]
+    x.yaw_D += d[E.DY]
+    return x
+
+
+@pytest.mark.parametrize("model", ["dipole", "loop"])
+def test_field_jacobian_matches_finite_differences(model):
+    import dataclasses
+
+    cfg = dataclasses.replace(CFG, beacon=dataclasses.replace(CFG.beacon, model=model))
+    hs = manual_handshake([0.5, 0.3, -0.4], 0, R_DB=rpy_to_matrix(0.1, -0.2, 2.0))
+    ekf = ErrorStateEKF(cfg, hs, R_BM=rpy_to_matrix(0.03, -0.02, 0.05))
+    ekf.x.pD = np.array([0.01, -0.02, 0.05])
+    ekf.x.yaw_D = 0.1
+    x0 = ekf.x.copy()
+    _, H = ekf.field_model()
+    Hn = np.zeros_like(H)
+    eps = 1e-6
+    for j in range(E.DIM):
+        d = np.zeros(E.DIM)
+        d[j] = eps
+        Hn[:, :, j] = (ekf.field_model(_perturb(x0, d))[0] - ekf.field_model(_perturb(x0, -d))[0]) / (2 * eps)
+    # central differences: truncation ~ eps^2 |d3B| / |dB| ~ 1e-12 / r^2, far below 1e-6
+    assert np.abs(H - Hn).max() < 1e-6 * np.abs(H).max()
+
+
+def test_dynamic_accuracy_and_consistency(dyn):
+    _, truth, fm, _, res = dyn
+    est = res.estimates
+    assert isinstance(est, PoseEstimates) and est.label == "filter"
+    err = est.position - truth.interp_r(est.t_ns)
+    late = (est.t_ns - est.t_ns[0]) > 5e9  # after the handshake transient
+    rmse = np.sqrt(np.mean(np.sum(err[late] ** 2, axis=1)))
+    # the smoother's online engine reaches 1.5 cm on this dive; the filter must be close
+    assert rmse < 0.03, rmse
+    assert est.valid[late].all()
+    # NEES: with a consistent covariance ~1 % of samples exceed the 99 % chi-square(3)
+    # point; errors are correlated over seconds, so allow five times that
+    nees = np.einsum("ni,nij,nj->n", err, np.linalg.inv(est.cov[:, :3, :3]), err)
+    assert np.mean(nees[late] > chi2.ppf(0.99, 3)) < 0.05, np.mean(nees[late])
+    # and the covariance is not wildly pessimistic either
+    assert np.mean(nees[late]) > 0.3
+    assert res.counts["field_updates"] >= 0.9 * len(fm)
+    assert np.all(np.linalg.eigvalsh(est.cov) > 0)
+
+
+def test_outputs_on_smoother_schedule(dyn):
+    _, _, fm, hs, res = dyn
+    t = res.estimates.t_ns
+    assert t[0] == hs.t_ns
+    assert np.all(np.diff(t[1:]) == 100_000_000)  # 10 Hz grid through the window centres
+    assert set(fm.t_ns[fm.t_ns <= t[-1]].tolist()) <= set(t.tolist())
+
+
+def test_gating_rejects_injected_outlier(dyn):
+    dive, truth, fm, hs, res = dyn
+    w = int(np.searchsorted(fm.t_ns, truth.t_ns[0] + 12_000_000_000))
+    b = fm.b.copy()
+    b[w, 1] *= -1.0  # a sign slip of one coil (the front end's typical gross error)
+    bad = FieldMeasurements(fm.t_ns, b, fm.cov, fm.valid, fm.flags, fm.frame, fm.source)
+    r2 = filter_dive(dive, CFG, hs, bad)
+    assert r2.counts["field_rejected"] == res.counts["field_rejected"] + 1
+    # rejected = as if the window had not been there (no update, same state afterwards)
+    valid = fm.valid.copy()
+    valid[w] = False
+    r3 = filter_dive(dive, CFG, hs, FieldMeasurements(fm.t_ns, fm.b, fm.cov, valid, fm.flags,
+                                                      fm.frame, fm.source))
+    np.testing.assert_allclose(r2.estimates.position, r3.estimates.position, atol=1e-12)
+    # and the filter without the outlier stays within its accuracy of the clean run
+    assert np.abs(r2.estimates.position - res.estimates.position).max() < 0.01
+
+
+def test_causal_no_future_windows(dyn):
+    """Estimates at t <= T use only windows that have ended by T (centre + half window)."""
+    dive, truth, fm, hs, res = dyn
+    T = int(truth.t_ns[0]) + 15_000_000_000
+    half = round(CFG.frontend.window_s * 1e9) // 2
+    b = fm.b.copy()
+    late = fm.t_ns + half > T
+    b[late] *= 1.05  # different (still plausible) future windows
+    alt = filter_dive(dive, CFG, hs, FieldMeasurements(fm.t_ns, b, fm.cov, fm.valid, fm.flags,
+                                                       fm.frame, fm.source))
+    m = res.estimates.t_ns <= T
+    np.testing.assert_array_equal(alt.estimates.position[m], res.estimates.position[m])
+    assert not np.array_equal(alt.estimates.position[~m], res.estimates.position[~m])
+
+
+def test_frontend_measurements_default_and_bad_frame(dyn):
+    dive, _, fm, hs, _ = dyn
+    wrong = FieldMeasurements(fm.t_ns, fm.b, fm.cov, fm.valid, fm.flags, "H", fm.source)
+    from emfusion.errors import EstimationError
+
+    with pytest.raises(EstimationError, match="frame M"):
+        run_filter(dive, CFG, hs, wrong)
+
+
+def test_cli_on_sample_dive(tmp_path):
+    from pathlib import Path
+
+    from emfusion.cli import main
+
+    root = Path(__file__).resolve().parents[1] / "data" / "sample_dive"
+    out = tmp_path / "f"
+    assert main(["filter", str(root / "dive.mcap"), "-o", str(out), "--truth", str(root / "truth.npz")]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["mode"] == "filter" and s["estimates"] > 400
+    assert s["rmse_m"] < 0.15  # docking sample with the real front end (benchmarks/filter.md)
+    assert (out / "estimates.mcap").stat().st_size > 0
+    rows = (out / "filter.tum").read_text().splitlines()
+    assert len(rows) == s["valid"] and len(rows[0].split()) == 8
