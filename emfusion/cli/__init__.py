@@ -21,6 +21,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "smooth": ("emfusion.cli.smooth", "batch smoothing of a whole recorded dive"),
     "lockin": ("emfusion.cli.lockin", "lock-in amplitudes, phases, signed fields to MCAP"),
     "baseline": ("emfusion.cli.baseline", "the paper's LM positioning (Algorithm 2) on a dive"),
+    "filter": ("emfusion.cli.filter", "error-state EKF (conventional peer) on a dive"),
     "reproduce": ("emfusion.cli.reproduce", "the paper's simulation table and range test, baseline"),
     "calibrate": ("emfusion.cli.calibrate", "estimate coil moments, misalignment, frequencies -> config"),
     "crlb": ("emfusion.cli.crlb", "Cramér-Rao bound of the position fix against range"),
