@@ -199,8 +199,8 @@ def _analysis(res: ReproductionResult, sens: dict) -> list[str]:
          "counterpart in the paper (differences > 30 % there are by design)."),
         (f"- **Gyro bias (extra row)**: {_cm(gy.rmse_m)} cm vs {_cm(st.rmse_m)} cm with a known "
          "attitude. The baseline rotates into the handshake frame with gyro integration only; "
-         "the VN-100 bias (1e-4 rad/s, random walk 1e-5) accumulates ~1-2 deg of roll/pitch "
-         "over the 3 min grid, i.e. ~1 cm at 0.65 m on the last points. The paper's "
+         "the VN-100 bias (1e-4 rad/s, random walk 1e-5) accumulates up to ~1-2 deg of roll/pitch "
+         "over the 3 min grid (seed-dependent), i.e. up to ~1 cm at 0.65 m on the last points. The paper's "
          "navigation filter (gravity-aided roll/pitch) would not drift so."),
         ("- **Range test**: the error follows the noise bound (~ r^4) point by point. The "
          "paper's < 4 cm to 0.9 m holds; < 10 cm to 1.5 m is at the edge (bound "
