@@ -258,7 +258,11 @@ def test_misaligned_frame_causes_no_false_corrections():
 
 def test_from_config():
     trk = PaperSignTracker.from_config(CFG)
-    assert trk.cfg.window == CFG.frontend.phase_window == 200 and trk.noise_std == SIGMA
+    assert trk.cfg.window == CFG.frontend.phase_window == 200
+    # the lock-in noise of the configured sensor: white noise plus quantisation
+    expected = lockin_noise_std(MAG, CFG.magnetometer.resolution_tesla,
+                                design_lowpass(CFG.frontend, FS), FS)
+    assert trk.noise_std == pytest.approx(expected, rel=1e-12) and trk.noise_std > SIGMA
     assert CarrierSignTracker.from_config(CFG).n == 3
 
 
@@ -273,3 +277,17 @@ def test_bad_input_raises():
         trk.handshake([0.0, 0.0, 0.0])
     with pytest.raises(EmfusionError, match="dock axes"):
         S.sign_pattern(np.ones((1, 3)), np.ones((3, 3)))
+
+
+def test_paper_tracker_variance_is_not_below_the_lockin_noise():
+    """The quadrature estimate of the paper tracker is floored at the theoretical lock-in
+    noise (its reference phase absorbs part of the noise), so the baseline's covariance and
+    its 4-sigma gate are not overconfident."""
+    r = np.tile([[0.5, 0.3, 0.35]], (6000, 1))
+    z, _, t_ns = synth(r, seed=8)
+    trk = PaperSignTracker(MOMENTS, SIGMA)
+    trk.handshake(r[0], int(t_ns[400]))
+    s = track_batch(trk, z, t_ns)
+    assert np.all(s.variance[500:] >= SIGMA**2)
+    measured = np.std(np.abs(z[2000:]) - np.abs(z[2000:]).mean(axis=0), axis=0)
+    assert np.all(np.sqrt(s.variance[-1]) > 0.6 * measured)

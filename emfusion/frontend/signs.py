@@ -146,7 +146,8 @@ class _SignTracker:
     def from_config(cls, config, tracker_config=None):
         """Build from a :class:`emfusion.config.Config`: moments, lock-in noise, window."""
         fs = config.magnetometer.rate_hz
-        sigma = lockin_noise_std(config.magnetometer.noise_std_tesla, 0.0,
+        sigma = lockin_noise_std(config.magnetometer.noise_std_tesla,
+                                 config.magnetometer.resolution_tesla,
                                  design_lowpass(config.frontend, fs), fs)
         if tracker_config is None:
             tracker_config = cls._default_config(config)
@@ -300,7 +301,10 @@ class PaperSignTracker(_SignTracker):
             self.ref = np.where(follow, _wrap(self.ref + cfg.ref_gain * rho), self.ref)
             valid = np.max(amp, axis=1) >= cfg.min_snr * np.sqrt(np.max(self.var, axis=1))
         v = self.sign * amp
-        var = self.var.copy()
+        # The quadrature estimate is low: the reference phase follows the signal faster than
+        # the lock-in noise decorrelates and absorbs part of it (6 nT reported against 18.5 nT
+        # true); the theoretical lock-in noise is a floor.
+        var = np.maximum(self.var, self.noise_std**2)
         sector = self._update_sector(v, var, valid)
         return SignedField(t_ns, v, var, valid, sector)
 
