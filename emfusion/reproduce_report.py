@@ -208,11 +208,9 @@ def _analysis(res: ReproductionResult, sens: dict) -> list[str]:
          "end with the simulation's 2 mG noise). The paper's range test was a pool experiment "
          "with a VN-300 (140 uG/sqrt(Hz), i.e. 1.4 mG over the 100 Hz band), whose lower "
          "noise scales the bound by 0.7 and meets the claim."),
-        (f"- **Reported covariance** ({_cm(st.reported_m)} cm vs the bound {_cm(st.bound_m)} cm, "
-         "~3x too small): the paper sign tracker estimates the noise from the quadrature "
-         "deviation from a reference phase that follows with gain 0.02 per sample (0.25 s), "
-         "faster than the ~1 s correlation of the lock-in noise, so it tracks most of the noise "
-         "away (measured: 6.3 nT reported vs 18.5 nT empirical and theoretical; gain 0.0002 "
-         "gives 18.0 nT). Positions are unaffected (all components get similar weights); the "
-         "outlier gate's 4 sigma_d is effectively ~1.3 sigma."),
+        (f"- **Reported covariance** ({_cm(st.reported_m)} cm against the bound "
+         f"{_cm(st.bound_m)} cm): the paper sign tracker's quadrature noise estimate is low "
+         "(its reference phase follows the signal faster than the lock-in noise decorrelates: "
+         "6.3 nT against 18.5 nT), so its variance is floored at the theoretical lock-in noise; "
+         "the reported covariance then matches the bound and the 4-sigma gate is 4 sigma."),
     ]
