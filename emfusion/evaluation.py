@@ -66,3 +66,23 @@ def segment_errors(est: PoseEstimates, truth: Truth, settle_s: float = 0.0,
         sel &= t >= t_start + int(settle_s * 1e9)
         out[int(s)] = err[sel]
     return out
+
+
+def phase_errors(est: PoseEstimates, truth: Truth) -> dict[str, np.ndarray]:
+    """Errors (n, 3) [m] grouped by the truth's manoeuvre phase (names from PHASES), in
+    PHASES order; phases without estimates are left out. The phase of an estimate is the
+    truth's at the nearest truth sample at or after its stamp."""
+    from emfusion.simulation.truth import PHASES
+
+    m = est.valid & (est.t_ns >= truth.t_ns[0]) & (est.t_ns <= truth.t_ns[-1])
+    t = est.t_ns[m]
+    ph = np.asarray(truth.phase)[truth_index(truth, t)]
+    err = est.position[m] - truth.interp_r(t)
+    return {name: err[ph == k] for k, name in enumerate(PHASES) if np.any(ph == k)}
+
+
+def phase_stats(est: PoseEstimates, truth: Truth) -> dict[str, ErrorStats]:
+    """{"all": stats over every valid estimate inside the truth, phase name: stats, ...}."""
+    out = {"all": error_stats(position_errors(est, truth))}
+    out.update({k: error_stats(e) for k, e in phase_errors(est, truth).items()})
+    return out

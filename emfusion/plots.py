@@ -8,12 +8,17 @@ reproduction (:mod:`emfusion.reproduce`): :func:`static_figure`, :func:`dynamic_
 
 from __future__ import annotations
 
+import itertools
 from pathlib import Path
 
 import numpy as np
 
-COLORS = {"printed": "tab:red", "lagcomp": "tab:blue", "truth": "black"}
-LABELS = {"printed": "baseline (as printed)", "lagcomp": "baseline (lag-compensated)"}
+COLORS = {"printed": "tab:red", "lagcomp": "tab:blue", "truth": "black",
+          "baseline": "tab:red", "baseline_lagcomp": "tab:blue", "filter": "tab:green",
+          "online": "tab:orange", "batch": "tab:purple"}
+LABELS = {"printed": "baseline (as printed)", "lagcomp": "baseline (lag-compensated)",
+          "baseline": "baseline (as printed)", "baseline_lagcomp": "baseline (lag-compensated)",
+          "filter": "EKF", "online": "online smoother", "batch": "batch smoother"}
 
 
 def _plt():
@@ -127,3 +132,136 @@ def range_figure(range_rows, limits, path: str | Path) -> Path:
     error_vs_range(ax, series, limits, "Range test: 13 points, 600 solutions each")
     ax.legend(fontsize=8)
     return _save(fig, path)
+
+
+# ----------------------------------------------------------------------------- comparison
+
+def _rel_s(t_ns: np.ndarray, t0_ns: int) -> np.ndarray:
+    return (np.asarray(t_ns, dtype=np.int64) - int(t0_ns)).astype(float) * 1e-9
+
+
+def _shade_phases(ax, truth, t0_ns: int) -> None:
+    """Light bands for the truth's manoeuvre phases, named at the top."""
+    from emfusion.simulation.truth import PHASES
+
+    ph = np.asarray(truth.phase)
+    t = _rel_s(truth.t_ns, t0_ns)
+    edges = np.concatenate([[0], np.flatnonzero(np.diff(ph)) + 1, [len(ph)]])
+    for k, (a, b) in enumerate(itertools.pairwise(edges)):
+        ax.axvspan(t[a], t[b - 1], color="0.92" if k % 2 else "0.97", zorder=0)
+        ax.text(0.5 * (t[a] + t[b - 1]), 1.0, PHASES[ph[a]], transform=ax.get_xaxis_transform(),
+                ha="center", va="bottom", fontsize=7)
+
+
+def _range_bins(r_true: np.ndarray, err: np.ndarray, width: float = 0.1):
+    d = np.linalg.norm(r_true, axis=1)
+    e = np.linalg.norm(err, axis=1)
+    k = np.floor(d / width).astype(int)
+    ks = [b for b in np.unique(k) if np.sum(k == b) >= 3]
+    return (np.array([(b + 0.5) * width for b in ks]), np.array([e[k == b].mean() for b in ks]),
+            np.array([e[k == b].std() for b in ks]))
+
+
+def compare_figures(res, out_dir: str | Path, t0_ns: int) -> list[Path]:
+    """PNG figures of a :class:`emfusion.compare.CompareResult`; returns their paths."""
+    plt = _plt()
+    d = Path(out_dir)
+    files = []
+    est, truth = res.estimates, res.truth
+    valid = {k: e for k, e in est.items() if e.valid.any()}
+    # 3-D trajectories and top view
+    fig = plt.figure(figsize=(12, 5.5))
+    ax3 = fig.add_subplot(1, 2, 1, projection="3d")
+    for k, e in valid.items():
+        p = e.position[e.valid]
+        ax3.plot(p[:, 0], p[:, 1], p[:, 2], ".", ms=1.0, alpha=0.5, color=COLORS.get(k),
+                 label=LABELS.get(k, k))
+    if truth is not None:
+        ax3.plot(*truth.r_D.T, "-", lw=1.2, color="black", label="truth")
+    ax3.plot([0], [0], [0], "k*", ms=10)
+    ax3.set_xlabel("x_D [m]")
+    ax3.set_ylabel("y_D [m]")
+    ax3.set_zlabel("z_D [m]")
+    ax3.set_title("trajectories in the dock frame", fontsize=9)
+    ax = fig.add_subplot(1, 2, 2)
+    top_view(ax, truth.r_D[:, :2] if truth is not None else None,
+             {k: e.position[e.valid, :2] for k, e in valid.items()}, title="top view")
+    ax.legend(fontsize=7, markerscale=4)
+    files.append(_save(fig, d / "trajectories.png"))
+    # errors (with truth) or differences to the reference (without)
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
+    series, rng = {}, {}
+    for k, e in valid.items():
+        m = e.valid
+        if truth is not None:
+            m = m & (e.t_ns >= truth.t_ns[0]) & (e.t_ns <= truth.t_ns[-1])
+            rt = truth.interp_r(e.t_ns[m])
+            err = e.position[m] - rt
+            rng[k] = _range_bins(rt, err)
+        elif k != res.reference:
+            from emfusion.compare import _interp_positions
+
+            ref = est[res.reference]
+            rv = ref.t_ns[ref.valid]
+            m = m & (e.t_ns >= rv[0]) & (e.t_ns <= rv[-1])
+            err = e.position[m] - _interp_positions(ref, e.t_ns[m])
+            rng[k] = _range_bins(_interp_positions(ref, e.t_ns[m]), err)
+        else:
+            continue
+        series[k] = (_rel_s(e.t_ns[m], t0_ns), np.linalg.norm(err, axis=1))
+    what = "error" if truth is not None else f"difference to {res.reference}"
+    error_vs_time(axes[0], series, f"|{what}| against time")
+    axes[0].set_yscale("log")
+    if truth is not None:
+        _shade_phases(axes[0], truth, t0_ns)
+    axes[0].legend(fontsize=7)
+    error_vs_range(axes[1], rng, title=f"mean |{what}| +- std against range (0.1 m bins)")
+    axes[1].legend(fontsize=7)
+    files.append(_save(fig, d / "errors.png"))
+    # reported std against time
+    fig, ax = plt.subplots(figsize=(8, 3.6))
+    for k, e in valid.items():
+        s = np.sqrt(np.trace(e.cov[e.valid, :3, :3], axis1=1, axis2=2))
+        ax.plot(_rel_s(e.t_ns[e.valid], t0_ns), 100 * s, lw=0.8, color=COLORS.get(k),
+                label=LABELS.get(k, k))
+    ax.set_yscale("log")
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("reported σ = sqrt(trace P_pos) [cm]")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=7)
+    files.append(_save(fig, d / "covariance.png"))
+    # dock heave
+    heave = {k: e for k, e in valid.items() if e.dock_z is not None}
+    if heave:
+        fig, ax = plt.subplots(figsize=(8, 3.6))
+        for k, e in heave.items():
+            ax.plot(_rel_s(e.t_ns[e.valid], t0_ns), 100 * e.dock_z[e.valid], lw=0.9,
+                    color=COLORS.get(k), label=LABELS.get(k, k))
+        if truth is not None:
+            ax.plot(_rel_s(truth.t_ns, t0_ns), 100 * truth.p_WD[:, 2], "k-", lw=1.2, label="truth")
+        ax.set_xlabel("time [s]")
+        ax.set_ylabel("dock heave z_WD [cm]")
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=7)
+        files.append(_save(fig, d / "heave.png"))
+    # lock-in amplitudes, signed components and sign flips
+    lo = res.lockin
+    if lo is not None:
+        n = lo.signed.shape[1]
+        fig, axes = plt.subplots(n, 1, figsize=(10, 2.4 * n), sharex=True, squeeze=False)
+        step = max(1, len(lo.t_s) // 4000)
+        for i in range(n):
+            ax = axes[i][0]
+            ax.plot(lo.t_s[::step], 1e6 * lo.amplitude[::step, i], "k-", lw=1.0, label="|Z|")
+            for j, c in enumerate("xyz"):
+                ax.plot(lo.t_s[::step], 1e6 * lo.signed[::step, i, j], lw=0.7, label=f"signed {c}")
+                for tf in lo.flips[i][j]:
+                    ax.axvline(tf, color=f"C{j}", lw=0.6, ls=":")
+            ax.set_yscale("symlog", linthresh=0.5)
+            ax.set_ylabel(f"coil {i + 1} [µT]")
+            ax.grid(True, alpha=0.3)
+            ax.set_title(f"coil {i + 1}: sign flips (dotted) {lo.flip_counts()[i]}", fontsize=8)
+        axes[0][0].legend(fontsize=7, ncol=4)
+        axes[-1][0].set_xlabel("time [s]")
+        files.append(_save(fig, d / "lockin.png"))
+    return files

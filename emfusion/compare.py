@@ -1,0 +1,266 @@
+"""Run every estimator on one dive and compare them: ``compare_dive(dive, cfg, hs, truth)``.
+
+Estimators (labels): ``baseline`` (the paper's Algorithm 2 as printed, stamped at the
+lock-in output), ``baseline_lagcomp`` (the same solutions shifted back by the lock-in
+group delay), ``filter`` (the conventional error-state EKF peer), ``online`` (the iSAM2
+fixed-lag smoother in arrival order) and ``batch`` (the whole-dive smoother). The front
+end runs once: the windowed measurements feed the filter and both smoothers, the lock-in
+chain feeds the baseline (and the lock-in plot).
+
+With truth: errors of r (magnetometer position in D, m) at each estimator's valid stamps
+against the interpolated truth (:mod:`emfusion.evaluation`), per manoeuvre phase. Without
+truth: each estimator against the reference (``batch`` if run) and its reported position
+std. :func:`write_outputs` writes estimates.mcap (+ ``/emfusion/truth/pose``), one TUM
+file per estimator and truth.tum (evo-ready), PNG plots and report.md / report.html.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from emfusion.config import Config
+from emfusion.dive import Dive
+from emfusion.errors import EstimationError
+from emfusion.evaluation import ErrorStats, error_stats, phase_stats
+from emfusion.io.estimates import PoseEstimates
+
+log = logging.getLogger(__name__)
+
+ESTIMATORS = ("baseline", "baseline_lagcomp", "filter", "online", "batch")
+TITLES = {"baseline": "baseline (as printed)", "baseline_lagcomp": "baseline (lag-compensated)",
+          "filter": "EKF (conventional peer)", "online": "online smoother (iSAM2)",
+          "batch": "batch smoother", "truth": "truth"}
+
+
+@dataclass
+class LockInTrace:
+    """The baseline front end's signed lock-in outputs (frame H) and detected sign flips."""
+
+    t_s: np.ndarray  # (N,) dive-relative s
+    signed: np.ndarray  # (N, n_coils, 3) T
+    valid: np.ndarray  # (N, n_coils)
+    flips: list[list[np.ndarray]]  # [coil][component] -> flip times, s
+
+    @property
+    def amplitude(self) -> np.ndarray:
+        return np.linalg.norm(self.signed, axis=2)
+
+    def flip_counts(self) -> list[int]:
+        return [int(sum(len(f) for f in coil)) for coil in self.flips]
+
+
+@dataclass
+class CompareResult:
+    estimates: dict[str, PoseEstimates]
+    stats: dict[str, dict[str, ErrorStats]]  # label -> "all"/phase -> stats (with truth)
+    mutual: dict[str, ErrorStats]  # label -> stats of the difference to ``reference``
+    reference: str | None
+    sigma_m: dict[str, float]  # label -> RMS of the reported position std sqrt(trace)
+    heave_rmse_m: dict[str, float]
+    timings_s: dict[str, float]
+    dive_s: float
+    source: str
+    handshake: dict = field(default_factory=dict)
+    lockin: LockInTrace | None = None
+    truth: object | None = None
+    files: list[Path] = field(default_factory=list)
+
+
+def _online(dive, cfg, hs, fm, params, use_images: bool) -> PoseEstimates:
+    from emfusion.smoother.batch import replay
+    from emfusion.smoother.online import OnlineSmoother
+
+    grid = (int(fm.t_ns[0]), int(np.median(np.diff(fm.t_ns)))) if len(fm) > 1 else None
+    sm = OnlineSmoother(cfg, hs, params, measurement_grid=grid, camera_info=dive.camera_info)
+    replay(sm, dive, fm, use_images=use_images)
+    return sm.estimates("online")
+
+
+def run_estimators(dive: Dive, cfg: Config, hs, estimators=ESTIMATORS, params=None,
+                   iterations: int = 10, use_images: bool = False, progress: bool = False,
+                   ) -> tuple[dict[str, PoseEstimates], dict[str, float], object]:
+    """Run the chosen estimators with a shared front end.
+
+    Returns (label -> estimates, stage -> CPU seconds, baseline FieldMeasurements or None).
+    """
+    from emfusion.frontend.pipeline import baseline_measurements, smoother_measurements
+    from emfusion.smoother.graph import SmootherParams
+
+    unknown = [e for e in estimators if e not in ESTIMATORS]
+    if unknown:
+        raise EstimationError(f"unknown estimator(s) {unknown}; use {', '.join(ESTIMATORS)}")
+    params = params or SmootherParams()
+    want = set(estimators)
+    steps = []
+    if want & {"baseline", "baseline_lagcomp"}:
+        steps += ["frontend_lockin", "baseline"]
+    if want & {"filter", "online", "batch"}:
+        steps.append("frontend_windowed")
+    steps += [e for e in ("filter", "online", "batch") if e in want]
+    out: dict[str, PoseEstimates] = {}
+    cpu: dict[str, float] = {}
+    bm = fm = None
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(steps), desc="compare", unit="stage")
+    for step in steps:
+        if bar is not None:
+            bar.set_postfix_str(step)
+        c = time.process_time()
+        if step == "frontend_lockin":
+            bm = baseline_measurements(dive, cfg, hs)
+        elif step == "baseline":
+            from emfusion.baseline.dive import run_baseline_dive
+
+            printed, lagcomp, _ = run_baseline_dive(dive, cfg, hs, measurements=bm)
+            out.update({k: v for k, v in (("baseline", printed), ("baseline_lagcomp", lagcomp))
+                        if k in want})
+        elif step == "frontend_windowed":
+            fm = smoother_measurements(dive, cfg, hs)
+        elif step == "filter":
+            from emfusion.filter.dive import run_filter
+
+            out["filter"] = run_filter(dive, cfg, hs, measurements=fm)
+        elif step == "online":
+            out["online"] = _online(dive, cfg, hs, fm, params, use_images)
+        elif step == "batch":
+            from emfusion.smoother.batch import smooth
+
+            out["batch"] = smooth(dive, cfg, hs, fm, params, max_iter=iterations,
+                                  use_images=use_images).estimates("batch")
+        cpu[step] = time.process_time() - c
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+    return {k: out[k] for k in ESTIMATORS if k in out}, cpu, bm
+
+
+def lockin_trace(bm, t0_ns: int) -> LockInTrace:
+    """Signed outputs and sign flips (a component's sign changing between consecutive valid
+    samples with both above 3 sigma) of the baseline's FieldMeasurements."""
+    t_s = (bm.t_ns - t0_ns) * 1e-9
+    b, sig = bm.b, bm.sigma
+    flips = []
+    for i in range(b.shape[1]):
+        ok = np.flatnonzero(bm.valid[:, i])
+        coil = []
+        for j in range(3):
+            v, s = b[ok, i, j], sig[ok, i, j]
+            strong = np.abs(v) > 3.0 * s
+            k = np.flatnonzero(strong)
+            change = np.flatnonzero(np.sign(v[k][1:]) != np.sign(v[k][:-1])) + 1
+            coil.append(t_s[ok[k[change]]])
+        flips.append(coil)
+    return LockInTrace(t_s, b, bm.valid, flips)
+
+
+def _interp_positions(ref: PoseEstimates, t_ns: np.ndarray) -> np.ndarray:
+    m = ref.valid
+    tr = (ref.t_ns[m] - ref.t_ns[0]).astype(float)
+    tq = (t_ns - ref.t_ns[0]).astype(float)
+    return np.column_stack([np.interp(tq, tr, ref.position[m, k]) for k in range(3)])
+
+
+def mutual_stats(estimates: dict[str, PoseEstimates], reference: str) -> dict[str, ErrorStats]:
+    """Stats of each estimator's position minus the reference's (interpolated), inside the
+    reference's valid span."""
+    ref = estimates[reference]
+    rt = ref.t_ns[ref.valid]
+    out = {}
+    for k, e in estimates.items():
+        if k == reference or len(rt) < 2:
+            continue
+        m = e.valid & (e.t_ns >= rt[0]) & (e.t_ns <= rt[-1])
+        out[k] = error_stats(e.position[m] - _interp_positions(ref, e.t_ns[m]))
+    return out
+
+
+def reported_sigma(e: PoseEstimates) -> float:
+    """RMS over valid estimates of sqrt(trace) of the reported position covariance [m]."""
+    c = e.cov[e.valid, :3, :3]
+    tr = np.trace(c, axis1=1, axis2=2)
+    tr = tr[np.isfinite(tr)]
+    return float(np.sqrt(np.mean(tr))) if len(tr) else float("nan")
+
+
+def heave_rmse(e: PoseEstimates, truth) -> float:
+    """RMSE [m] of the dock heave estimate z_WD against the truth's p_WD z."""
+    if e.dock_z is None or truth is None:
+        return float("nan")
+    m = e.valid & np.isfinite(e.dock_z) & (e.t_ns >= truth.t_ns[0]) & (e.t_ns <= truth.t_ns[-1])
+    if not m.any():
+        return float("nan")
+    zt = np.interp((e.t_ns[m] - truth.t_ns[0]).astype(float),
+                   (truth.t_ns - truth.t_ns[0]).astype(float), truth.p_WD[:, 2])
+    return float(np.sqrt(np.mean((e.dock_z[m] - zt) ** 2)))
+
+
+def compare_dive(dive: Dive, cfg: Config, hs, truth=None, estimators=ESTIMATORS, params=None,
+                 iterations: int = 10, use_images: bool = False,
+                 progress: bool = False) -> CompareResult:
+    """Run and evaluate the estimators on ``dive`` (``truth``: a Truth or None)."""
+    wall = time.perf_counter()
+    est, cpu, bm = run_estimators(dive, cfg, hs, estimators, params, iterations, use_images,
+                                  progress)
+    stats = {k: phase_stats(e, truth) for k, e in est.items()} if truth is not None else {}
+    reference = "batch" if "batch" in est else (next(iter(est)) if est else None)
+    mutual = mutual_stats(est, reference) if reference else {}
+    span = (int(dive.imu.t_ns[-1]) - int(hs.t_ns)) * 1e-9 if len(dive.imu.t_ns) else 0.0
+    cpu["total_wall"] = time.perf_counter() - wall
+    return CompareResult(
+        estimates=est, stats=stats, mutual=mutual, reference=reference,
+        sigma_m={k: reported_sigma(e) for k, e in est.items()},
+        heave_rmse_m={k: heave_rmse(e, truth) for k, e in est.items() if e.dock_z is not None},
+        timings_s=cpu, dive_s=span, source=str(dive.source), handshake=hs.to_dict(dive.t0_ns),
+        lockin=lockin_trace(bm, dive.t0_ns) if bm is not None and len(bm) else None,
+        truth=truth)
+
+
+def truth_estimates(truth) -> PoseEstimates:
+    """The truth's relative pose (r_D, q_DB) and heave as an estimate set labelled ``truth``."""
+    n = len(truth.t_ns)
+    return PoseEstimates(truth.t_ns, truth.r_D, truth.q_DB, np.zeros((n, 6, 6)),
+                         dock_z=truth.p_WD[:, 2], label="truth")
+
+
+def write_outputs(result: CompareResult, out_dir: str | Path, t0_ns: int,
+                  plots: bool = True) -> list[Path]:
+    """estimates.mcap, <label>.tum, truth.tum, PNG plots, report.md, report.html, summary.json."""
+    import json
+
+    from emfusion.io.estimates import write_estimates
+    from emfusion.io.tum import write_tum
+    from emfusion.report import summary_dict, write_html, write_markdown
+
+    d = Path(out_dir)
+    d.mkdir(parents=True, exist_ok=True)
+    sets = list(result.estimates.values())
+    if result.truth is not None:
+        sets.append(truth_estimates(result.truth))
+    files = [d / "estimates.mcap"]
+    write_estimates(files[0], sets)
+    for e in sets:
+        ok = e.valid & np.all(np.isfinite(e.position), 1) & np.all(np.isfinite(e.quat_DB), 1)
+        write_tum(d / f"{e.label}.tum", e.t_ns[ok], e.position[ok], e.quat_DB[ok])
+        files.append(d / f"{e.label}.tum")
+    if plots:
+        from emfusion.plots import compare_figures
+
+        files += compare_figures(result, d, t0_ns)
+    result.files = files
+    files.append(write_markdown(result, d / "report.md"))
+    files.append(write_html(result, d / "report.html"))
+    (d / "summary.json").write_text(json.dumps(summary_dict(result), indent=2) + "\n",
+                                    encoding="utf-8")
+    files.append(d / "summary.json")
+    result.files = files
+    log.info("compare: %d files -> %s", len(files), d)
+    return files
