@@ -102,6 +102,15 @@ class SmootherParams:
     relinearize_skip: int = 1
     marginalise_every_s: float = 1.0
     wildfire_threshold: float = 1e-6
+    field_rel_floor: float = 0.01  # model-error floor: cov += (rel |b_i|)^2 I per coil
+    residual_windows: bool = True  # use windows flagged only for a high fit residual
+    reacquire_gap_s: float = 1.0  # a field window after a longer gap gets extra iterations
+    reacquire_iterations: int = 4
+    reacquire_sigma_m: float = 0.01  # std of the re-acquisition position prior
+    reacquire_max_rms: float = 30.0  # whitened RMS for accepting a window-only re-fix
+    diverge_speed_factor: float = 5.0  # online: |V| above this x the speed limit -> reset
+    hover_s: float = 1.0  # keyframes this close to the handshake get a hover velocity prior
+    hover_sigma: float = 0.01  # m/s, std of that prior (levels roll/pitch via gravity)
     heave: HeaveParams = field(default_factory=HeaveParams)
 
     def __post_init__(self) -> None:
@@ -173,7 +182,7 @@ class GraphBuilder:
         g.add(make_dock_anchor(D(0), hp))
         g.add(make_heave_rate_prior(H(0), hp))
         g.add(make_aruco_factor(D(0), X(0), T_DB, cov))
-        sv = self.p.velocity_prior_sigma or self.vmax
+        sv = self.p.velocity_prior_sigma or (self.p.hover_sigma if self.p.hover_s > 0 else self.vmax)
         g.add(gtsam.PriorFactorVector(V(0), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, sv)))
         g.add(bias_prior(B(0), self.cfg.imu))
         g.add(make_speed_limit_factor(V(0), self.vmax, self.p.speed_sigma))
@@ -184,11 +193,15 @@ class GraphBuilder:
         v.insert(H(0), np.zeros(1))
         return g, v
 
-    def next(self, k: int, dt_s: float, pim, prev: dict) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+    def next(self, k: int, dt_s: float, pim, prev: dict, since_start_s: float = math.inf
+             ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
         """Factors linking keyframe k-1 -> k over dt_s and k's predicted initial values.
 
         ``prev`` holds the current estimates of keyframe k-1: x (Pose3), v (3,), b
-        (ConstantBias), d (Pose3), h (float).
+        (ConstantBias), d (Pose3), h (float). ``since_start_s`` (keyframe time minus the
+        handshake) <= ``hover_s`` adds the hover prior V_k = 0 (std ``hover_sigma``): the
+        vehicle hovers at the handshake, so the accelerometer levels roll and pitch (the
+        ArUco handshake attitude is only good to ~2 deg, i.e. 0.3 m/s^2 of gravity leak).
         """
         g = gtsam.NonlinearFactorGraph()
         vals = gtsam.Values()
@@ -202,6 +215,9 @@ class GraphBuilder:
             g.add(gtsam.BetweenFactorVector(H(k - 1), H(k), np.zeros(1),
                                             gtsam.noiseModel.Isotropic.Sigma(1, 1.0)))
         g.add(make_speed_limit_factor(V(k), self.vmax, self.p.speed_sigma))
+        if since_start_s <= self.p.hover_s:
+            g.add(gtsam.PriorFactorVector(V(k), np.zeros(3),
+                                          gtsam.noiseModel.Isotropic.Sigma(3, self.p.hover_sigma)))
         nav = pim.predict(gtsam.NavState(prev["x"], prev["v"]), prev["b"])
         vals.insert(X(k), nav.pose())
         vals.insert(V(k), np.asarray(nav.velocity()))
@@ -219,12 +235,17 @@ class GraphBuilder:
         for i in range(len(beacon.coils)):
             if not valid[i] or not np.all(np.isfinite(b[i])):
                 continue
+            # model-error floor: near the beacon the fields are ~1000x the noise, so 0.1 %
+            # model errors (dipole vs coil, window averaging, dock tilt) are sigmas
+            ci = np.asarray(cov[i], dtype=float)
+            if self.p.field_rel_floor > 0:
+                ci = ci + (self.p.field_rel_floor**2 * float(b[i] @ b[i])) * np.eye(3)
             # the configured model is the truth; with "loop", use the dipole where it is
             # indistinguishable (10x cheaper)
             model = ("dipole" if beacon.model == "dipole"
-                     else choose_model(r_hint, beacon, cov[i], self.p.loop_ratio))
+                     else choose_model(r_hint, beacon, ci, self.p.loop_ratio))
             self.models_used[model] += 1
-            out.append(make_dipole_factor(X(k), D(k), i, b[i], cov[i], beacon, model=model,
+            out.append(make_dipole_factor(X(k), D(k), i, b[i], ci, beacon, model=model,
                                           robust=self.p.robust, k=self.p.robust_k,
                                           R_BM=self.R_BM, frame="W" if frame in ("W", "H") else "M"))
         return out

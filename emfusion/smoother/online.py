@@ -24,8 +24,10 @@ import numpy as np
 
 from emfusion.config import Config
 from emfusion.errors import EstimationError
-from emfusion.factors.imu import integrate_imu, make_preintegrated
+from emfusion.factors.heave import make_heave_rate_prior
+from emfusion.factors.imu import bias_prior, integrate_imu, make_preintegrated
 from emfusion.factors.motion import pressure_to_depth
+from emfusion.frontend.demodulator import FLAG_FEW, FLAG_RESIDUAL, FLAG_SATURATED
 from emfusion.frontend.measurements import FieldMeasurements
 from emfusion.smoother.graph import (
     O_KEY,
@@ -43,6 +45,8 @@ from emfusion.smoother.graph import (
 from emfusion.smoother.output import Estimate, EstimateLog, make_estimate
 
 log = logging.getLogger(__name__)
+
+_HARD = FLAG_FEW | FLAG_SATURATED  # window flags that no covariance inflation can repair
 
 
 class OnlineSmoother:
@@ -72,6 +76,7 @@ class OnlineSmoother:
         self.hs = handshake
         self.builder = GraphBuilder(cfg, self.p)
         self.t0 = int(handshake.t_ns)
+        self.vmax = cfg.limits.max_speed_m_s
         dt_ns = round(self.p.keyframe_dt_s * 1e9)
         if frontend == "auto":
             from emfusion.frontend.pipeline import FieldFrontend
@@ -90,18 +95,7 @@ class OnlineSmoother:
             grids = [(self.t0, dt_ns), (int(measurement_grid[0]), int(measurement_grid[1]))]
         self.schedule = Schedule(self.t0, grids)
         self.times: list[int] = [self.t0]
-        ip = gtsam.ISAM2Params()
-        ip.setRelinearizeThreshold(self.p.relinearize_threshold)
-        ip.relinearizeSkip = self.p.relinearize_skip
-        gn = gtsam.ISAM2GaussNewtonParams()
-        # biases (1e-3 m/s^2) are below the default wildfire threshold (1e-3): without
-        # this, their updates stop propagating and consecutive biases jump (50 sigma)
-        gn.setWildfireThreshold(self.p.wildfire_threshold)
-        ip.setOptimizationParams(gn)
-        lag = self.p.lag_s if math.isfinite(self.p.lag_s) else 1e9
-        self.smoother = gtsam.IncrementalFixedLagSmoother(lag, ip)
-        self._isam = self.smoother.getISAM2()  # a reference (checked in the tests)
-        self._lp = None
+        self._new_smoother()
         self.record = record
         self.graph_all = gtsam.NonlinearFactorGraph() if record else None
         self.values_all = gtsam.Values() if record else None
@@ -123,6 +117,7 @@ class OnlineSmoother:
         self._fe_mag: list = []
         self._t_next = self.schedule.after(self.t0)
         self._last_field_t: int | None = None
+        self._reacquire = False
         self._camera_info = camera_info
         self._aruco_dt_ns = round(aruco_min_interval_s * 1e9)
         self._last_aruco_t = self.t0
@@ -133,6 +128,66 @@ class OnlineSmoother:
                     "d": gtsam.Pose3(), "h": 0.0}
         self._update(g, v, {k: 0.0 for k in keyframe_keys(0)})
         self._emit(0)
+
+    def _new_smoother(self) -> None:
+        ip = gtsam.ISAM2Params()
+        ip.setRelinearizeThreshold(self.p.relinearize_threshold)
+        ip.relinearizeSkip = self.p.relinearize_skip
+        gn = gtsam.ISAM2GaussNewtonParams()
+        # biases (1e-3 m/s^2) are below the default wildfire threshold (1e-3): without
+        # this, their updates stop propagating and consecutive biases jump (50 sigma)
+        gn.setWildfireThreshold(self.p.wildfire_threshold)
+        ip.setOptimizationParams(gn)
+        lag = self.p.lag_s if math.isfinite(self.p.lag_s) else 1e9
+        self.smoother = gtsam.IncrementalFixedLagSmoother(lag, ip)
+        self._isam = self.smoother.getISAM2()  # a reference (checked in the tests)
+        self._lp = None
+
+    def _reset(self, k: int, v, why: str) -> None:
+        """Restart the fixed-lag smoother at keyframe k from the values ``v`` (the
+        prediction from the last good state) with broad priors: a failed or diverged
+        update must not end the dive."""
+        self.counts["reset"] += 1
+        log.warning("online smoother reset at keyframe %d (%s)", k, why)
+        o = None
+        if self._has_origin:
+            try:
+                o = np.asarray(self._isam.calculateEstimateVector(O_KEY))
+            except RuntimeError:
+                o = self._origin_values.atVector(O_KEY)
+            if not np.all(np.isfinite(o)):
+                o = self._origin_values.atVector(O_KEY)
+        self._new_smoother()
+        self._pending = gtsam.NonlinearFactorGraph()
+        self._await_depth = []
+        g = gtsam.NonlinearFactorGraph()
+        vals = gtsam.Values()
+        for key in keyframe_keys(k):
+            vals.insert(key, v.atPose3(key) if key in (X(k), D(k)) else
+                        (v.atConstantBias(key) if key == B(k) else v.atVector(key)))
+        Dg = gtsam.noiseModel.Diagonal.Sigmas
+        r2, r1 = math.radians(2.0), math.radians(1.0)
+        g.add(gtsam.PriorFactorPose3(X(k), vals.atPose3(X(k)), Dg(np.r_[r2, r2, r2, 0.05, 0.05, 0.05])))
+        g.add(gtsam.PriorFactorPose3(D(k), vals.atPose3(D(k)), Dg(np.r_[r1, r1, r2, 0.05, 0.05, 0.1])))
+        g.add(gtsam.PriorFactorVector(V(k), vals.atVector(V(k)), gtsam.noiseModel.Isotropic.Sigma(3, 0.05)))
+        g.add(bias_prior(B(k), self.cfg.imu, vals.atConstantBias(B(k))))
+        g.add(make_heave_rate_prior(H(k), self.p.heave, float(vals.atVector(H(k))[0])))
+        stamps = {key: self._stamp(self.times[k]) for key in keyframe_keys(k)}
+        if o is not None:
+            vals.insert(O_KEY, o)
+            g.add(gtsam.PriorFactorVector(O_KEY, o, gtsam.noiseModel.Isotropic.Sigma(1, 0.05)))
+            stamps[O_KEY] = stamps[X(k)]
+        ts = gtsam.FixedLagSmootherKeyTimestampMap()
+        for key, st in stamps.items():
+            ts.insert((key, st))
+        self.smoother.update(g, vals, ts)
+        self._lp = self.smoother.getLinearizationPoint()
+
+    def _diverged(self, k: int) -> bool:
+        x = self._isam.calculateEstimatePose3(X(k))
+        vel = np.asarray(self._isam.calculateEstimateVector(V(k)))
+        return not (np.all(np.isfinite(x.matrix())) and np.all(np.isfinite(vel))
+                    and float(np.linalg.norm(vel)) < self.p.diverge_speed_factor * self.vmax)
 
     # ------------------------------------------------------------------ input
     def push(self, kind: str, record) -> None:
@@ -209,13 +264,23 @@ class OnlineSmoother:
         """Field windows (signed coil fields with covariance) at their centre stamps."""
         for w in range(len(fm)):
             t = int(fm.t_ns[w])
-            if not np.any(fm.valid[w]):
+            valid = np.asarray(fm.valid[w])
+            if not np.any(valid) and self.p.residual_windows and int(fm.flags[w]) & _HARD == 0 \
+                    and int(fm.flags[w]) & FLAG_RESIDUAL:
+                # flagged only for a high fit residual: the field changed within the window
+                # (fast rise near the beacon); its centre value is still good to ~0.5 %,
+                # which the relative model-error floor covers
+                c = np.asarray(fm.cov[w])
+                valid = (np.all(np.isfinite(fm.b[w]), axis=1) & np.all(np.isfinite(c), axis=(1, 2))
+                         & (np.einsum("nii->ni", np.nan_to_num(c)) > 0).all(axis=1))
+                self.counts["window_residual_used"] += 1
+            if not np.any(valid):
                 self.counts["window_invalid"] += 1
                 continue
             if self._saturated(t):
                 self.counts["window_saturated"] += 1
                 continue
-            item = (t, np.asarray(fm.b[w]), np.asarray(fm.cov[w]), np.asarray(fm.valid[w]), fm.frame)
+            item = (t, np.asarray(fm.b[w]), np.asarray(fm.cov[w]), valid, fm.frame)
             if t > self.times[-1]:
                 self._future_fields.append(item)
             else:
@@ -326,12 +391,21 @@ class OnlineSmoother:
         x = self._isam.calculateEstimatePose3(X(k))
         d = self._isam.calculateEstimatePose3(D(k))
         r = d.transformTo(x.translation())
+        last = self._last_field_t
+        if frame == "M" and last is not None and (t - last) * 1e-9 > self.p.reacquire_gap_s:
+            self._reacquire_prior(k, x, d, b, cov, valid, np.asarray(r))
         fs = self.builder.field_factors(k, b, cov, valid, np.asarray(r), frame)
         for f in fs:
             self._pending.add(f)
         if fs:
-            self.counts["field_factors"] += len(fs)
-            self._last_field_t = t if self._last_field_t is None else max(self._last_field_t, t)
+            self._note_field(t, len(fs))
+
+    def _note_field(self, t: int, n: int) -> None:
+        self.counts["field_factors"] += n
+        last = self._last_field_t
+        if last is None or (t - last) * 1e-9 > self.p.reacquire_gap_s:
+            self._reacquire = True  # IMU-only drift: the new window may be far off
+        self._last_field_t = t if last is None else max(last, t)
 
     def _attach_aruco(self, bid) -> None:
         k, off = self._nearest(int(bid.t_ns))
@@ -374,7 +448,7 @@ class OnlineSmoother:
         pim = make_preintegrated(self.builder.pim_params, self.cur["b"])
         ts = np.array(self._imu_t, dtype=np.int64)
         integrate_imu(pim, ts, np.array(self._imu_g), np.array(self._imu_a), t0, t1)
-        g, v = self.builder.next(k, (t1 - t0) * 1e-9, pim, self.cur)
+        g, v = self.builder.next(k, (t1 - t0) * 1e-9, pim, self.cur, (t1 - self.t0) * 1e-9)
         self.times.append(t1)
         # keep the sample in force at t1 and later ones
         j = max(int(np.searchsorted(ts, t1, side="right")) - 1, 0)
@@ -418,12 +492,48 @@ class OnlineSmoother:
             self._attach_field(item)
             return
         r = v.atPose3(D(k)).transformTo(v.atPose3(X(k)).translation())
+        last = self._last_field_t
+        if frame == "M" and last is not None and (t - last) * 1e-9 > self.p.reacquire_gap_s:
+            r = self._reinit(k, v, b, cov, valid, np.asarray(r))
         fs = self.builder.field_factors(k, b, cov, valid, np.asarray(r), frame)
         for f in fs:
             self._pending.add(f)
         if fs:
-            self.counts["field_factors"] += len(fs)
-            self._last_field_t = t if self._last_field_t is None else max(self._last_field_t, t)
+            self._note_field(t, len(fs))
+
+    def _reinit(self, k: int, v, b, cov, valid, r_pred: np.ndarray) -> np.ndarray:
+        """Move the new keyframe's initial X_k to the window-only position solution."""
+        from emfusion.smoother.reacquire import window_position
+
+        x, d = v.atPose3(X(k)), v.atPose3(D(k))
+        R_AD = x.rotation().matrix().T @ d.rotation().matrix()
+        if self.builder.R_BM is not None:
+            R_AD = self.builder.R_BM.matrix().T @ R_AD
+        r, rms = window_position(b, cov, valid, R_AD, r_pred, self.cfg.beacon)
+        if not (np.all(np.isfinite(r)) and rms < self.p.reacquire_max_rms):
+            return r_pred
+        self.counts["reinit"] += 1
+        log.info("re-acquired at keyframe %d: moved %.1f mm (window RMS %.1f sigma)", k,
+                 1e3 * float(np.linalg.norm(r - r_pred)), rms)
+        v.update(X(k), gtsam.Pose3(x.rotation(), d.transformFrom(r)))
+        return r
+
+    def _reacquire_prior(self, k: int, x, d, b, cov, valid, r_pred: np.ndarray) -> None:
+        """Keyframe k already in iSAM2: a soft prior D_k -> X_k at the window-only position
+        (``reacquire_sigma_m``; attitude left free) steers the next steps into the right
+        basin; it re-counts one window at a far coarser std than the window's own."""
+        from emfusion.smoother.reacquire import window_position
+
+        R_AD = x.rotation().matrix().T @ d.rotation().matrix()
+        if self.builder.R_BM is not None:
+            R_AD = self.builder.R_BM.matrix().T @ R_AD
+        r, rms = window_position(b, cov, valid, R_AD, r_pred, self.cfg.beacon)
+        if not (np.all(np.isfinite(r)) and rms < self.p.reacquire_max_rms):
+            return
+        self.counts["reacquire_prior"] += 1
+        T = gtsam.Pose3(d.between(x).rotation(), r)
+        sig = np.r_[np.full(3, 1.0), np.full(3, self.p.reacquire_sigma_m)]
+        self._pending.add(gtsam.BetweenFactorPose3(D(k), X(k), T, gtsam.noiseModel.Diagonal.Sigmas(sig)))
 
     def _update(self, g, v, stamps: dict, new_k: int | None = None, depth=None) -> None:
         start = time.perf_counter()
@@ -448,10 +558,21 @@ class OnlineSmoother:
             self.smoother.update(g, v, ts)
         except RuntimeError as exc:  # IndeterminantLinearSystemException and friends
             self.counts["indeterminant"] += 1
-            log.warning("iSAM2 update failed (%s); retrying without new factors", exc)
-            raise EstimationError(f"smoother update failed at keyframe {len(self.times) - 1}: {exc}") from exc
+            if new_k is None or new_k == 0:
+                raise EstimationError(f"smoother update failed at keyframe {len(self.times) - 1}: {exc}") from exc
+            self._reset(new_k, v, f"update failed: {exc}")
         if self._lp is None:
             self._lp = self.smoother.getLinearizationPoint()  # keep alive: no Values copy per callback
+        if self._reacquire:
+            # fields back after an IMU-only stretch: one GN step of iSAM2 from a state that
+            # drifted centimetres next to the beacon (1000x the noise) can overshoot, so
+            # iterate (re-linearising) before emitting
+            self._reacquire = False
+            self.counts["reacquire"] += 1
+            for _ in range(self.p.reacquire_iterations):
+                self.smoother.update()
+        if new_k is not None and new_k > 0 and self._diverged(new_k):
+            self._reset(new_k, v, "diverged (non-finite or speed far above the limit)")
         self.latency_s.append(time.perf_counter() - start)
 
     def _add_depth_into(self, g, k: int, depth: float, v) -> None:

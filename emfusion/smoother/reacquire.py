@@ -1,0 +1,37 @@
+"""Re-acquisition after an IMU-only stretch: the relative position from one field window.
+
+Next to the beacon the fields are ~1000x the noise, so after seconds without fields (the
+front end flags saturated windows) the drifted state is hundreds of sigma off, and one
+Gauss-Newton step of iSAM2 from there can land in another basin of the dipole field
+(measured: 1 m jumps at 0.2 m range). :func:`window_position` solves the window alone for
+r (m, dock frame) with the attitude held at its prediction (gyro drift over seconds is
+tiny); the online smoother uses it as the new keyframe's initial value.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from emfusion.config import Beacon
+from emfusion.physics.beacon import coil_field_jacobians, coil_fields
+
+
+def window_position(b: np.ndarray, cov: np.ndarray, valid: np.ndarray, R_AD: np.ndarray,
+                    r0: np.ndarray, beacon: Beacon) -> tuple[np.ndarray, float]:
+    """(r (3,) [m, D], whitened RMS residual) fitting the window's coil fields b (n, 3) in
+    frame A (R_AD: D -> A) with covariance cov (n, 3, 3), from the start r0 (3,)."""
+    idx = np.flatnonzero(np.asarray(valid) & np.all(np.isfinite(b), axis=1))
+    L = np.array([np.linalg.inv(np.linalg.cholesky(cov[i])) for i in idx])  # whitening
+    z = np.asarray(b, dtype=float)[idx]
+
+    def res(r):
+        B = coil_fields(r[None], beacon, "dipole")[0][idx] @ R_AD.T
+        return np.einsum("nij,nj->ni", L, B - z).ravel()
+
+    def jac(r):
+        J = coil_field_jacobians(r[None], beacon, "dipole")[0][idx]  # (n, 3, 3)
+        return np.einsum("nij,jk,nkl->nil", L, R_AD, J).reshape(-1, 3)
+
+    sol = least_squares(res, np.asarray(r0, dtype=float), jac=jac, method="lm", max_nfev=50)
+    return sol.x, float(np.sqrt(np.mean(sol.fun**2)))
