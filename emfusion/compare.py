@@ -9,7 +9,7 @@ chain feeds the baseline (and the lock-in plot).
 
 With truth: errors of r (magnetometer position in D, m) at each estimator's valid stamps
 against the interpolated truth (:mod:`emfusion.evaluation`), per manoeuvre phase. Without
-truth: each estimator against the reference (``batch`` if run) and its reported position
+truth: each estimator against the reference (``batch``, else ``online``, ``filter``) and its reported position
 std. :func:`write_outputs` writes estimates.mcap (+ ``/emfusion/truth/pose``), one TUM
 file per estimator and truth.tum (evo-ready), PNG plots and report.md / report.html.
 """
@@ -81,6 +81,15 @@ def _online(dive, cfg, hs, fm, params, use_images: bool) -> PoseEstimates:
     return sm.estimates("online")
 
 
+def _with_data(fm):
+    """Drop windows without data (no valid coil and a zero covariance, e.g. the partial
+    window after the last sample): they carry no information, and the smoothers' factor
+    builder rejects a zero covariance."""
+    tr = np.trace(fm.cov, axis1=2, axis2=3)
+    keep = fm.valid.any(axis=1) | np.all(tr > 0, axis=1)
+    return fm if keep.all() else fm.select(np.flatnonzero(keep))
+
+
 def run_estimators(dive: Dive, cfg: Config, hs, estimators=ESTIMATORS, params=None,
                    iterations: int = 10, use_images: bool = False, progress: bool = False,
                    ) -> tuple[dict[str, PoseEstimates], dict[str, float], object]:
@@ -123,7 +132,7 @@ def run_estimators(dive: Dive, cfg: Config, hs, estimators=ESTIMATORS, params=No
             out.update({k: v for k, v in (("baseline", printed), ("baseline_lagcomp", lagcomp))
                         if k in want})
         elif step == "frontend_windowed":
-            fm = smoother_measurements(dive, cfg, hs)
+            fm = _with_data(smoother_measurements(dive, cfg, hs))
         elif step == "filter":
             from emfusion.filter.dive import run_filter
 
@@ -211,7 +220,8 @@ def compare_dive(dive: Dive, cfg: Config, hs, truth=None, estimators=ESTIMATORS,
     est, cpu, bm = run_estimators(dive, cfg, hs, estimators, params, iterations, use_images,
                                   progress)
     stats = {k: phase_stats(e, truth) for k, e in est.items()} if truth is not None else {}
-    reference = "batch" if "batch" in est else (next(iter(est)) if est else None)
+    reference = next((k for k in ("batch", "online", "filter") if k in est),
+                     next(iter(est), None))
     mutual = mutual_stats(est, reference) if reference else {}
     span = (int(dive.imu.t_ns[-1]) - int(hs.t_ns)) * 1e-9 if len(dive.imu.t_ns) else 0.0
     cpu["total_wall"] = time.perf_counter() - wall

@@ -25,6 +25,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "reproduce": ("emfusion.cli.reproduce", "the paper's simulation table and range test, baseline"),
     "calibrate": ("emfusion.cli.calibrate", "estimate coil moments, misalignment, frequencies -> config"),
     "crlb": ("emfusion.cli.crlb", "Cramér-Rao bound of the position fix against range"),
+    "compare": ("emfusion.cli.compare", "all estimators on one dive: error table, plots, MCAP/TUM"),
+    "bench": ("emfusion.cli.bench", "CPU time and peak memory of each stage, x real time"),
+    "campaign": ("emfusion.cli.campaign", "Monte Carlo campaign of seeded dives on Dask"),
 }
 
 
