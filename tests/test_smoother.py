@@ -197,6 +197,29 @@ def test_saturated_window_gives_no_factor(dyn):
     assert sm.poll().health & 2  # SATURATED health bit
 
 
+def test_residual_flagged_windows_used_only_when_repairable(dyn):
+    """A window flagged only for a high fit residual is used (with the relative floor);
+    one flagged saturated or short is not."""
+    import dataclasses
+
+    from emfusion.frontend.demodulator import FLAG_FEW, FLAG_RESIDUAL, FLAG_SATURATED
+
+    dive, _truth, fm, hs = dyn
+    sel = fm.select(np.array([1, 2, 3]))
+    flags = np.array([FLAG_RESIDUAL, FLAG_RESIDUAL | FLAG_SATURATED, FLAG_FEW | FLAG_RESIDUAL], np.uint16)
+    bad = dataclasses.replace(sel, valid=np.zeros_like(sel.valid), flags=flags)
+    sm = OnlineSmoother(CFG, hs, measurement_grid=(int(fm.t_ns[0]), WIN))
+    for i in range(np.searchsorted(dive.imu.t_ns, int(fm.t_ns[3]) + WIN)):
+        sm.push_imu(dive.imu.t_ns[i], dive.imu.gyro[i], dive.imu.accel[i])
+    sm.push_field(bad)
+    assert sm.counts["window_residual_used"] == 1
+    assert sm.counts["window_invalid"] == 2
+    assert sm.counts["field_factors"] == 3
+    off = OnlineSmoother(CFG, hs, SmootherParams(residual_windows=False), measurement_grid=(int(fm.t_ns[0]), WIN))
+    off.push_field(bad)
+    assert off.counts["window_invalid"] == 3
+
+
 @pytest.mark.parametrize("command", ["run", "smooth"])
 def test_cli_end_to_end(tmp_path, command):
     from emfusion.cli import main
@@ -242,7 +265,7 @@ def test_gauss_newton_step_halving_path():
     v = gtsam.Values()
     v.insert(1, gtsam.Pose3(gtsam.Rot3.Rx(2.5), np.array([3.0, -2, 1])))
     v.insert(2, gtsam.Pose3(gtsam.Rot3.Ry(-2.5), np.array([-3.0, 2, 1])))
-    out, it, e0, e1 = gauss_newton(g, v, 50, 1e-12)
+    _out, it, e0, e1 = gauss_newton(g, v, 50, 1e-12)
     assert e1 < 1e-9 * e0 and it >= 2
     d = gtsam.VectorValues()
     d.insert(1, np.ones(6))
