@@ -136,11 +136,13 @@ def make_client(scheduler: str | None = None, workers: int | None = None):
     ``workers`` (default: CPU count) single-threaded processes."""
     from dask.distributed import Client, LocalCluster
 
+    if not log.isEnabledFor(logging.DEBUG):  # dask's INFO chatter would hide the progress bar
+        logging.getLogger("distributed").setLevel(logging.WARNING)
     if scheduler:
         return Client(scheduler), None
     n = workers or os.cpu_count() or 1
     cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                           dashboard_address=None, silence_logs=logging.WARNING)
+                           dashboard_address=":0", silence_logs=logging.WARNING)
     return Client(cluster), cluster
 
 
