@@ -107,6 +107,7 @@ class SmootherParams:
     reacquire_gap_s: float = 1.0  # a field window after a longer gap gets extra iterations
     reacquire_iterations: int = 4
     reacquire_sigma_m: float = 0.01  # std of the re-acquisition position prior
+    reacquire_min_rms: float = 10.0  # ... only if the prediction is this far off (whitened RMS)
     reacquire_max_rms: float = 30.0  # whitened RMS for accepting a window-only re-fix
     diverge_speed_factor: float = 5.0  # online: |V| above this x the speed limit -> reset
     hover_s: float = 1.0  # keyframes this close to the handshake get a hover velocity prior

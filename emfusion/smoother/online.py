@@ -509,8 +509,11 @@ class OnlineSmoother:
         R_AD = x.rotation().matrix().T @ d.rotation().matrix()
         if self.builder.R_BM is not None:
             R_AD = self.builder.R_BM.matrix().T @ R_AD
-        r, rms = window_position(b, cov, valid, R_AD, r_pred, self.cfg.beacon)
-        if not (np.all(np.isfinite(r)) and rms < self.p.reacquire_max_rms):
+        r, rms, rms0 = window_position(b, cov, valid, R_AD, r_pred, self.cfg.beacon)
+        # only when the drifted prediction is far outside the window's noise (near the
+        # beacon); far away the window alone is too coarse for a 1 cm prior
+        if not (np.all(np.isfinite(r)) and rms < self.p.reacquire_max_rms
+                and rms0 > self.p.reacquire_min_rms):
             return r_pred
         self.counts["reinit"] += 1
         log.info("re-acquired at keyframe %d: moved %.1f mm (window RMS %.1f sigma)", k,
@@ -527,8 +530,11 @@ class OnlineSmoother:
         R_AD = x.rotation().matrix().T @ d.rotation().matrix()
         if self.builder.R_BM is not None:
             R_AD = self.builder.R_BM.matrix().T @ R_AD
-        r, rms = window_position(b, cov, valid, R_AD, r_pred, self.cfg.beacon)
-        if not (np.all(np.isfinite(r)) and rms < self.p.reacquire_max_rms):
+        r, rms, rms0 = window_position(b, cov, valid, R_AD, r_pred, self.cfg.beacon)
+        # only when the drifted prediction is far outside the window's noise (near the
+        # beacon); far away the window alone is too coarse for a 1 cm prior
+        if not (np.all(np.isfinite(r)) and rms < self.p.reacquire_max_rms
+                and rms0 > self.p.reacquire_min_rms):
             return
         self.counts["reacquire_prior"] += 1
         T = gtsam.Pose3(d.between(x).rotation(), r)

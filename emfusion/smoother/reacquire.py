@@ -18,8 +18,8 @@ from emfusion.physics.beacon import coil_field_jacobians, coil_fields
 
 
 def window_position(b: np.ndarray, cov: np.ndarray, valid: np.ndarray, R_AD: np.ndarray,
-                    r0: np.ndarray, beacon: Beacon) -> tuple[np.ndarray, float]:
-    """(r (3,) [m, D], whitened RMS residual) fitting the window's coil fields b (n, 3) in
+                    r0: np.ndarray, beacon: Beacon) -> tuple[np.ndarray, float, float]:
+    """(r (3,) [m, D], whitened RMS residual at r, at r0) fitting the window's coil fields b (n, 3) in
     frame A (R_AD: D -> A) with covariance cov (n, 3, 3), from the start r0 (3,)."""
     idx = np.flatnonzero(np.asarray(valid) & np.all(np.isfinite(b), axis=1))
     L = np.array([np.linalg.inv(np.linalg.cholesky(cov[i])) for i in idx])  # whitening
@@ -33,5 +33,7 @@ def window_position(b: np.ndarray, cov: np.ndarray, valid: np.ndarray, R_AD: np.
         J = coil_field_jacobians(r[None], beacon, "dipole")[0][idx]  # (n, 3, 3)
         return np.einsum("nij,jk,nkl->nil", L, R_AD, J).reshape(-1, 3)
 
-    sol = least_squares(res, np.asarray(r0, dtype=float), jac=jac, method="lm", max_nfev=50)
-    return sol.x, float(np.sqrt(np.mean(sol.fun**2)))
+    r0 = np.asarray(r0, dtype=float)
+    rms0 = float(np.sqrt(np.mean(res(r0) ** 2)))
+    sol = least_squares(res, r0, jac=jac, method="lm", max_nfev=50)
+    return sol.x, float(np.sqrt(np.mean(sol.fun**2))), rms0
