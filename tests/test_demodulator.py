@@ -123,10 +123,12 @@ def test_centre_stamp_has_no_lag_while_lockin_lags_a_second():
 
 def test_residual_and_fill_flags():
     t_ns, b, _ = dive(5.0, seed=4)
-    b[250] += 5e-6  # a 50 mG spike: the window's residual is far above the noise
+    b[250] += 5e-6  # an isolated 50 mG spike: removed and the window refitted
+    b[300:320] += 5e-6 * np.sin(np.arange(20))[:, None]  # 20 % of window 3 disturbed
     keep = np.ones(len(t_ns), bool)
     keep[520:600] = False  # window 5 keeps 20 of 100 samples
     d = D.demodulate_windows(CFG, t_ns[keep], b[keep], t0_ns=T0)
-    assert d.flags[2] & D.FLAG_RESIDUAL and not d.valid[2]
+    assert d.flags[2] & D.FLAG_OUTLIERS and d.valid[2]
+    assert d.flags[3] & D.FLAG_RESIDUAL and not d.valid[3]
     assert d.flags[5] & D.FLAG_FEW and d.n[5] == 20
-    assert d.valid[[0, 1, 3, 4, 6]].all()
+    assert d.valid[[0, 1, 2, 4, 6]].all()

@@ -14,7 +14,7 @@ from emfusion.baseline.positioning import BaselineOptions, BaselineResult, run_b
 from emfusion.config import Config
 from emfusion.dive import Dive
 from emfusion.errors import EstimationError
-from emfusion.frontend.attitude import integrate_gyro, interpolate_rotations
+from emfusion.frontend.attitude import integrate_gyro, interpolate_rotations, usable_imu
 from emfusion.frontend.handshake import Handshake
 from emfusion.frontend.measurements import FieldMeasurements
 from emfusion.frontend.pipeline import baseline_measurements
@@ -36,8 +36,10 @@ def to_estimates(res: BaselineResult, dive: Dive, hs: Handshake, label: str,
     """Baseline solutions -> PoseEstimates (ROS covariance order, dock frame)."""
     n = len(res.t_ns)
     t_sol = res.t_ns + shift_ns  # the stamps the solutions were computed at
-    R_HB_imu = integrate_gyro(dive.imu.t_ns, dive.imu.gyro, hs.R_DB, int(hs.t_ns))
-    R_HB = interpolate_rotations(dive.imu.t_ns, R_HB_imu, t_sol) if n else np.zeros((0, 3, 3))
+    ok = usable_imu(dive.imu.t_ns, dive.imu.gyro)
+    t_imu = dive.imu.t_ns[ok]
+    R_HB_imu = integrate_gyro(t_imu, dive.imu.gyro[ok], hs.R_DB, int(hs.t_ns))
+    R_HB = interpolate_rotations(t_imu, R_HB_imu, t_sol) if n else np.zeros((0, 3, 3))
     R_DB = np.einsum("nji,njk->nik", np.array([rot_z(y) for y in res.yaw]).reshape(n, 3, 3), R_HB)
     cov = np.zeros((n, 6, 6))
     cov[:, :3, :3] = res.cov[:, :3, :3]

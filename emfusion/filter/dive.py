@@ -113,11 +113,18 @@ def filter_dive(dive: Dive, cfg: Config, hs: Handshake, measurements: FieldMeasu
     depth = None
     if dive.pressure is not None and len(dive.pressure.t_ns):
         depth = pressure_to_depth(dive.pressure.pressure_pa, cfg.depth)
+    # non-finite IMU samples are skipped (the previous sample stays in force), as are
+    # samples stamped at or before an earlier one
+    imu_ok = np.isfinite(imu.gyro).all(axis=1) & np.isfinite(imu.accel).all(axis=1)
+    imu_ok[1:] &= imu.t_ns[1:] > np.maximum.accumulate(imu.t_ns)[:-1]
+    counts["imu_skipped"] = int((~imu_ok).sum())
     i0 = max(int(np.searchsorted(imu.t_ns, t0, side="right")) - 1, 0)
+    while i0 > 0 and not imu_ok[i0]:
+        i0 -= 1
     streams = [
         ((int(fm.t_ns[w]) + half, _ARRIVE, w) for w in wins),
         ((int(fm.t_ns[w]), _CKPT, w) for w in wins),
-        ((int(imu.t_ns[i]), _IMU, i) for i in range(i0 + 1, len(imu.t_ns))),
+        ((int(imu.t_ns[i]), _IMU, i) for i in range(i0 + 1, len(imu.t_ns)) if imu_ok[i]),
         ((int(t), _OUT, k) for k, t in enumerate(outs)),
     ]
     if depth is not None:
@@ -126,7 +133,7 @@ def filter_dive(dive: Dive, cfg: Config, hs: Handshake, measurements: FieldMeasu
                         for j in range(j0, len(dive.pressure.t_ns)) if np.isfinite(depth[j]))
     if p.level_s > 0:  # levelling at the end of the handshake hover (uses samples <= then)
         t_lv = t0 + round(p.level_s * 1e9)
-        sel = (imu.t_ns >= t0) & (imu.t_ns <= t_lv)
+        sel = (imu.t_ns >= t0) & (imu.t_ns <= t_lv) & imu_ok
         if sel.sum() >= 2:
             f_level = imu.accel[sel].mean(axis=0)
             streams.append(iter([(t_lv, _GRAV, 0)]))

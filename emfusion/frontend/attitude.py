@@ -57,16 +57,36 @@ def _prefix_products(D: np.ndarray) -> np.ndarray:
     return P
 
 
+def usable_imu(t_ns: np.ndarray, *arrays: np.ndarray) -> np.ndarray:
+    """(N,) mask of IMU samples to use: finite values and a stamp later than every earlier
+    one (duplicated, out-of-order and non-finite samples are skipped)."""
+    t = np.asarray(t_ns, dtype=np.int64)
+    ok = np.ones(len(t), bool)
+    for a in arrays:
+        ok &= np.isfinite(np.asarray(a, dtype=float)).reshape(len(t), -1).all(axis=1)
+    if len(t) > 1:
+        ok[1:] &= t[1:] > np.maximum.accumulate(t)[:-1]
+    return ok
+
+
 def integrate_gyro(t_ns: np.ndarray, gyro: np.ndarray, R_HB_h: np.ndarray,
                    t_h_ns: int) -> np.ndarray:
     """R_HB (N, 3, 3) at the IMU stamps from gyro (N, 3) [rad/s, body] and R_HB at t_h.
 
     t_h_ns is the handshake stamp; the nearest IMU sample at or after it carries R_HB_h.
+    Samples :func:`usable_imu` rejects are skipped; their rows repeat the last good one.
     """
     t = np.asarray(t_ns, dtype=np.int64)
     g = np.asarray(gyro, dtype=float)
+    ok = usable_imu(t, g)
+    if not ok.all() and ok.sum() >= 2:
+        R_ok = integrate_gyro(t[ok], g[ok], R_HB_h, t_h_ns)
+        src = np.maximum.accumulate(np.where(ok, np.arange(len(t)), -1))
+        src = np.where(src < 0, np.flatnonzero(ok)[0], src)
+        pos = np.cumsum(ok) - 1
+        return R_ok[np.maximum(pos[src], 0)]
     if len(t) < 2 or np.any(np.diff(t) <= 0):
-        raise DiveError("attitude: IMU stamps must be strictly increasing (>= 2 samples)")
+        raise DiveError("attitude: need >= 2 IMU samples with finite gyro and increasing stamps")
     dt = np.diff(t).astype(float) * 1e-9
     inc = so3_exp_batch(0.5 * (g[:-1] + g[1:]) * dt[:, None])  # R_{k}^T R_{k+1}
     h = int(np.clip(np.searchsorted(t, t_h_ns), 0, len(t) - 1))
@@ -86,7 +106,7 @@ def interpolate_rotations(t_src_ns: np.ndarray, R_src: np.ndarray,
     ts = np.asarray(t_src_ns, dtype=np.int64)
     t = np.asarray(t_ns, dtype=np.int64)
     k = np.clip(np.searchsorted(ts, t, side="right") - 1, 0, len(ts) - 2)
-    span = (ts[k + 1] - ts[k]).astype(float)
+    span = np.maximum((ts[k + 1] - ts[k]).astype(float), 1.0)
     u = np.clip((t - ts[k]).astype(float) / span, 0.0, 1.0)
     rel = np.einsum("nji,njk->nik", R_src[k], R_src[k + 1])
     return R_src[k] @ so3_exp_batch(so3_log_batch(rel) * u[:, None])
@@ -95,8 +115,11 @@ def interpolate_rotations(t_src_ns: np.ndarray, R_src: np.ndarray,
 def handshake_rotations(mag_t_ns: np.ndarray, imu_t_ns: np.ndarray, gyro: np.ndarray,
                         R_HB_h: np.ndarray, t_h_ns: int,
                         R_BM: np.ndarray | None = None) -> np.ndarray:
-    """R_HM (N, 3, 3) per magnetometer sample: gyro-integrated R_HB times R_BM."""
-    R_HB = interpolate_rotations(imu_t_ns, integrate_gyro(imu_t_ns, gyro, R_HB_h, t_h_ns),
+    """R_HM (N, 3, 3) per magnetometer sample: gyro-integrated R_HB times R_BM
+    (unusable IMU samples skipped, see :func:`usable_imu`)."""
+    ok = usable_imu(imu_t_ns, gyro)
+    t_ok = np.asarray(imu_t_ns, dtype=np.int64)[ok]
+    R_HB = interpolate_rotations(t_ok, integrate_gyro(t_ok, np.asarray(gyro)[ok], R_HB_h, t_h_ns),
                                  mag_t_ns)
     return R_HB if R_BM is None else R_HB @ np.asarray(R_BM)
 

@@ -31,9 +31,11 @@ FLAG_FEW = 1  # fewer than min_fill of the expected samples (gap, NaNs)
 FLAG_SATURATED = 2  # saturated samples in the window (dropped from the fit)
 FLAG_RESIDUAL = 4  # residual std > residual_factor x the expected noise (model mismatch)
 FLAG_DROPPED = 8  # NaN or out-of-order samples were dropped (informational)
+FLAG_OUTLIERS = 16  # isolated spikes (> outlier_sigma x the expected noise) removed, refitted
+FLAG_STUCK = 32  # residual far below the sensor's noise: frozen / repeated values
 FLAGS = {"few": FLAG_FEW, "saturated": FLAG_SATURATED, "residual": FLAG_RESIDUAL,
-         "dropped": FLAG_DROPPED}
-INVALID = FLAG_FEW | FLAG_SATURATED | FLAG_RESIDUAL
+         "dropped": FLAG_DROPPED, "outliers": FLAG_OUTLIERS, "stuck": FLAG_STUCK}
+INVALID = FLAG_FEW | FLAG_SATURATED | FLAG_RESIDUAL | FLAG_STUCK
 
 
 @dataclass
@@ -86,11 +88,19 @@ class WindowedDemodulator:
     noise_std : if given, covariance uses this per-axis std [T] instead of the residual.
     min_fill : fraction of the expected samples a window needs to be valid.
     residual_factor : residual std above this times the expected noise flags the window.
+    outlier_sigma, max_outliers : samples whose residual exceeds ``outlier_sigma`` times
+        the expected noise are dropped and the window refitted, if they are at most
+        ``max_outliers`` of it (isolated spikes); more flag the window (RESIDUAL).
+    stuck_factor : residual std below this times the expected noise on every axis flags
+        the window STUCK (a frozen driver repeats one value; its zero residual would
+        claim infinite precision).
     """
 
     def __init__(self, cfg: Config, t0_ns: int | None = None,
                  frequencies_hz: np.ndarray | None = None, noise_std: float | None = None,
-                 min_fill: float = 0.8, residual_factor: float = 2.0) -> None:
+                 min_fill: float = 0.8, residual_factor: float = 2.0,
+                 outlier_sigma: float = 8.0, max_outliers: float = 0.05,
+                 stuck_factor: float = 0.05) -> None:
         fe, mag = cfg.frontend, cfg.magnetometer
         self.f = np.asarray(cfg.beacon.frequencies_hz if frequencies_hz is None
                             else frequencies_hz, dtype=float)
@@ -103,6 +113,9 @@ class WindowedDemodulator:
         self.min_fill = min_fill
         self.sigma_expected = float(np.hypot(mag.noise_std_tesla, mag.resolution_tesla / 12**0.5))
         self.residual_factor = residual_factor
+        self.outlier_sigma = outlier_sigma
+        self.max_outliers = max_outliers
+        self.stuck_factor = stuck_factor
         self.sat_level = mag.range_tesla - 0.5 * mag.resolution_tesla
         self._buf: list[tuple[np.ndarray, ...]] = []
         self._t_max: int | None = None
@@ -188,6 +201,19 @@ class WindowedDemodulator:
         q, r = np.linalg.qr(A)
         coef = np.linalg.solve(r, q.T @ xx)  # (k, 3)
         res = xx - A @ coef
+        out = np.any(np.abs(res) > self.outlier_sigma * self.sigma_expected, axis=1)
+        n_out = int(out.sum())
+        if 0 < n_out <= self.max_outliers * n and n - n_out > k + 1:
+            # isolated spikes: one LS fit spreads a spike over the window; drop and refit
+            # (outliers of that fit are judged by the expected noise, not the inflated residual)
+            flags |= FLAG_OUTLIERS
+            keep = ~out
+            A, xx, n = A[keep], xx[keep], n - n_out
+            if n < self.min_fill * self.expected:
+                flags |= FLAG_FEW
+            q, r = np.linalg.qr(A)
+            coef = np.linalg.solve(r, q.T @ xx)
+            res = xx - A @ coef
         s2 = np.sum(res**2, axis=0) / (n - k)
         sigma = np.sqrt(s2)
         rinv = np.linalg.inv(r)
@@ -197,6 +223,8 @@ class WindowedDemodulator:
         z = (coef[0:m:2] + 1j * coef[1:m:2])  # (nc, 3)
         if np.any(sigma > self.residual_factor * self.sigma_expected):
             flags |= FLAG_RESIDUAL
+        if np.all(sigma < self.stuck_factor * self.sigma_expected):
+            flags |= FLAG_STUCK
         return WindowedDemod(np.array([tc]), z[None], cov[None], sigma[None], np.array([n]),
                              np.array([flags], np.uint16))
 

@@ -35,6 +35,7 @@ from emfusion.frontend.attitude import (
     handshake_rotations,
     interpolate_rotations,
     so3_exp_batch,
+    usable_imu,
 )
 from emfusion.frontend.demodulator import WindowedDemod, WindowedDemodulator
 from emfusion.frontend.handshake import Handshake
@@ -142,6 +143,8 @@ class FieldFrontend:
         sig = _window_sigma(cfg)
         self.tracker = CarrierSignTracker(cfg.beacon.moments, sig, WINDOW_TRACKER)
         self.tracker.handshake(hs.r_D, hs.t_ns)
+        ok = usable_imu(imu_t, imu_g)
+        imu_t, imu_g = imu_t[ok], imu_g[ok]
         if len(imu_t) >= 2:
             from emfusion.frontend.attitude import integrate_gyro
 
@@ -173,7 +176,8 @@ class FieldFrontend:
                 vs.pop(0)
 
     def _integrate(self, t: np.ndarray, g: np.ndarray) -> None:
-        keep = t > self._t_last
+        keep = (t > np.maximum.accumulate(np.concatenate([[self._t_last], t]))[:-1]) \
+            & np.isfinite(g).all(axis=1)
         t, g = t[keep], g[keep]
         if len(t) == 0:
             return
@@ -225,7 +229,14 @@ class FieldFrontend:
         cov = np.zeros((W, self.n, 3, 3))
         valid = np.zeros((W, self.n), bool)
         Cc = wM.cov_coil  # (W, n, 3, 2, 2)
+        k_min = 2 * self.n + self.cfg.frontend.ls_poly_order + 2
         for w in range(W):
+            if wH.n[w] <= k_min or wM.n[w] <= k_min or not wH.valid[w]:
+                # nothing was fitted (a gap's edge), or the window is flagged (interference,
+                # frozen values, saturation, too few samples): the carrier tracker coasts and
+                # the output is an invalid zero
+                b[w] = 0.0
+                continue
             s = self.tracker.update(wH.z[w], int(wH.t_ns[w]))
             phi = self.tracker.carrier_phase
             u = np.stack([np.cos(phi), np.sin(phi)], axis=1)  # (n, 2)
@@ -275,6 +286,20 @@ def baseline_measurements(dive: Dive, cfg: Config, hs: Handshake, track: bool = 
     mag, imu = dive.mag, dive.imu
     if len(imu.t_ns) < 2:
         raise EstimationError(f"{dive.source}: need IMU samples to rotate into the handshake frame")
+    if not usable_imu(mag.t_ns).all():
+        # a batch tool may reorder: stamps are sensor time; out-of-order deliveries are sorted
+        # in, repeated stamps skipped (the streaming lock-in drops both)
+        order = np.argsort(mag.t_ns, kind="stable")
+        ts = mag.t_ns[order]
+        keep = np.concatenate([[True], np.diff(ts) > 0])
+        n_ooo = int(np.sum(np.diff(mag.t_ns) < 0))
+        first = int(mag.t_ns[1:][np.diff(mag.t_ns) <= 0][0])
+        log.warning("%s: magnetometer stamps on %s not increasing (first at stamp %d ns): %d "
+                    "out-of-order samples sorted in, %d repeated stamps skipped", dive.source,
+                    cfg.topics.mag, first, n_ooo, int((~keep).sum()))
+        mag = type(mag)(ts[keep], mag.field[order][keep])
+    if usable_imu(imu.t_ns, imu.gyro).sum() < 2:
+        raise EstimationError(f"{dive.source}: fewer than 2 usable IMU samples on {cfg.topics.imu}")
     R_HM = handshake_rotations(mag.t_ns, imu.t_ns, imu.gyro, hs.R_DB, int(hs.t_ns), config_R_BM(cfg))
     lo = lockin_batch(cfg, mag.t_ns, mag.field, R_HM, t0_ns=int(mag.t_ns[0]), track=track)
     start = int(np.searchsorted(lo.t_ns, hs.t_ns))

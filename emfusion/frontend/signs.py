@@ -335,6 +335,8 @@ class CarrierSignTracker(_SignTracker):
 
     def update(self, Z: np.ndarray, t_ns: int) -> SignedField:
         Z = self._check(Z)
+        if not np.all(np.isfinite(Z)):  # no information: coast (the loop sees zero SNR)
+            Z = np.where(np.isfinite(Z), Z, 0.0)
         t_ns = int(t_ns)
         dt = self._dt(t_ns)
         cfg = self.cfg
@@ -347,7 +349,8 @@ class CarrierSignTracker(_SignTracker):
         if dt > 0:
             beta = min(1.0, dt / cfg.gate_tau_s)
             self.noise_fast = (1.0 - beta) * self.noise_fast + beta * 0.75 * (total - np.abs(w))
-        noise_power = 2.0 * self.noise_fast
+        # floored: an all-zero window (no samples fitted) must not give 0 / 0
+        noise_power = np.maximum(2.0 * self.noise_fast, 1e-6 * self.noise_std**2)
         # debiased |a|^2 / noise power: |w| alone is O(noise power) on pure noise
         snr2 = np.maximum(total - noise_power, 0.0) / noise_power
         fresh = np.isnan(self.theta)
