@@ -161,6 +161,7 @@ class Frontend:
     output_rate_hz: float = 20.0  # decimated lock-in output rate for consumers
     tracker_time_s: float = 30.0  # memory of the carrier phase/frequency tracker
     ls_poly_order: int = 2  # background polynomial order of the windowed LS demodulator
+    ls_amplitude_slope: bool = True  # fit a linear amplitude change per tone within a window
 
 
 @dataclass(frozen=True)
@@ -176,7 +177,7 @@ class Config:
     frontend: Frontend = field(default_factory=Frontend)
     source: str = "<defaults>"
 
-    def replace(self, **changes: Any) -> "Config":
+    def replace(self, **changes: Any) -> Config:
         return dataclasses.replace(self, **changes)
 
 

@@ -132,3 +132,33 @@ def test_residual_and_fill_flags():
     assert d.flags[3] & D.FLAG_RESIDUAL and not d.valid[3]
     assert d.flags[5] & D.FLAG_FEW and d.n[5] == 20
     assert d.valid[[0, 1, 2, 4, 6]].all()
+
+
+def test_amplitude_slope_follows_a_vehicle_moving_near_the_beacon():
+    """0.1 m/s past the beacon at 0.35-0.5 m: the field changes ~30 % within a 0.5 s window.
+    With the amplitude slope the windows are valid and their centre values N(0, 1) against
+    their covariance; a constant amplitude averages a linear change to the same centre
+    value but leaves it in the residual: the windows are flagged and their covariance,
+    from the inflated residual, is larger."""
+    import dataclasses
+
+    def r_of_t(t):
+        return np.column_stack([0.5 - 0.1 * t, np.full_like(t, 0.3), np.full_like(t, 0.2)])
+
+    t_ns, b, _ = dive(8.0, seed=5, r_of_t=r_of_t)
+    results = {}
+    for slope in (False, True):
+        cfg = CFG.replace(frontend=dataclasses.replace(CFG.frontend, ls_amplitude_slope=slope))
+        w = D.demodulate_windows(cfg, t_ns, b, t0_ns=T0)
+        full = np.arange(len(w)) < 16  # the complete windows of the 8 s run
+        tc = (w.t_ns[full] - T0) * 1e-9
+        ztrue = coil_fields(r_of_t(tc), CFG.beacon) * np.exp(1j * PHASES)[None, :, None]
+        sd = np.sqrt(np.stack([w.cov_coil[full][:, :, :, 0, 0], w.cov_coil[full][:, :, :, 1, 1]], -1))
+        err = np.stack([(w.z[full] - ztrue).real, (w.z[full] - ztrue).imag], -1) / sd
+        results[slope] = (err, w.valid[full], sd)
+    err, valid, sd = results[True]
+    assert valid.all()
+    assert np.abs(err).max() < 5.0 and 0.8 < err.std() < 1.25
+    _, valid0, sd0 = results[False]
+    assert valid0.mean() < 0.5
+    assert np.median(sd0 / sd) > 1.5

@@ -4,11 +4,16 @@ The paper's lock-in output at 200 Hz behind a 0.4 Hz low-pass is strongly correl
 (0.82 independent looks per second) and lags by ~1 s. This demodulator instead fits, on
 non-overlapping windows of ``window_s`` (default 0.5 s) on a fixed grid from t0, per axis
 
-    b(t) = sum_i [X_i sin(theta_i(t)) + Y_i cos(theta_i(t))] + sum_j c_j P_j(u) + e
+    b(t) = sum_i [(X_i + X'_i u) sin(theta_i(t)) + (Y_i + Y'_i u) cos(theta_i(t))]
+           + sum_j c_j P_j(u) + e
 
 with theta_i(t) = 2 pi f_i t + psi_i(t) at the actual dive-relative stamps (psi: optional
 tracked carrier phase), P_j Legendre polynomials of u = (t - t_c) / (window / 2) (Earth
-field rotated by vehicle motion, bias; order ``ls_poly_order``), by linear least squares
+field rotated by vehicle motion, bias; order ``ls_poly_order``) and, with
+``ls_amplitude_slope``, a linear change of each tone's amplitude across the window (the
+field of a vehicle moving at 0.1 m/s 0.5 m from the beacon changes by ~30 % in 0.5 s,
+which a constant amplitude cannot follow: the fit residual flags the window and the
+centre value is biased), by linear least squares
 on the raw (optionally rotated into H) samples; no band-pass, so no gain correction. The
 output Z_i = X_i + i Y_i matches the lock-in's convention (b = A sin(theta + phi) gives
 Z = A e^{i phi}), stamped at the window centre (the time it represents). Covariance is
@@ -108,6 +113,7 @@ class WindowedDemodulator:
         self.t0_ns = None if t0_ns is None else int(t0_ns)
         self.win_ns = round(fe.window_s * 1e9)
         self.order = fe.ls_poly_order
+        self.slope = fe.ls_amplitude_slope
         self.noise_std = noise_std
         self.expected = fe.window_s * mag.rate_hz
         self.min_fill = min_fill
@@ -180,7 +186,8 @@ class WindowedDemodulator:
         if sat.any():
             flags |= FLAG_SATURATED
         m = 2 * self.nc
-        k = m + self.order + 1
+        ms = m if self.slope else 0  # amplitude-slope columns
+        k = m + ms + self.order + 1
         n = int(use.sum())
         z = np.zeros((self.nc, 3), complex)
         cov = np.zeros((3, m, m))
@@ -197,7 +204,9 @@ class WindowedDemodulator:
         A = np.empty((n, k))
         A[:, 0:m:2] = np.sin(theta)
         A[:, 1:m:2] = np.cos(theta)
-        A[:, m:] = legendre.legvander(u, self.order)
+        if ms:  # linearly varying amplitudes; the centre value (u = 0) stays coefficient 0..m
+            A[:, m:m + ms] = A[:, :m] * u[:, None]
+        A[:, m + ms:] = legendre.legvander(u, self.order)
         q, r = np.linalg.qr(A)
         coef = np.linalg.solve(r, q.T @ xx)  # (k, 3)
         res = xx - A @ coef
