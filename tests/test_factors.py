@@ -18,6 +18,11 @@ from gtsam.utils.numerical_derivative import (
     numericalDerivative42,
     numericalDerivative43,
     numericalDerivative44,
+    numericalDerivative51,
+    numericalDerivative52,
+    numericalDerivative53,
+    numericalDerivative54,
+    numericalDerivative55,
 )
 
 from emfusion.config import load_config
@@ -28,6 +33,7 @@ from emfusion.factors.heave import (
     make_dock_anchor,
     make_dock_between,
     make_dock_level_prior,
+    make_dock_xy_factor,
     make_heave_factor,
     make_heave_rate_prior,
     oscillator_transition,
@@ -362,6 +368,41 @@ def test_heave_factor_jacobians():
     args = [random_pose(rng, 0.05), np.array([0.03]), random_pose(rng, 0.05), np.array([-0.02])]
     check_jacobians(f, args, [numericalDerivative41, numericalDerivative42, numericalDerivative43,
                               numericalDerivative44])
+
+
+def test_heave_factor_with_mean_depth_jacobians_and_zero():
+    rng = np.random.default_rng(11)
+    p = HeaveParams()
+    f = make_heave_factor(1, 2, 3, 4, 0.1, p, key_mean=5)
+    args = [random_pose(rng, 0.05), np.array([0.03]), random_pose(rng, 0.05), np.array([-0.02]),
+            np.array([0.07])]
+    check_jacobians(f, args, [numericalDerivative51, numericalDerivative52, numericalDerivative53,
+                              numericalDerivative54, numericalDerivative55])
+    # z = m + h: the error depends on z - m only, so a common shift of z and m changes nothing
+    Phi, _ = oscillator_transition(p.omega, p.damping, p.amplitude_m, 0.1)
+    h0 = np.array([0.02, 0.05])
+    h1 = Phi @ h0
+    for m in (0.0, 0.07):
+        v = gtsam.Values()
+        v.insert(1, gtsam.Pose3(gtsam.Rot3(), [0, 0, m + h0[0]]))
+        v.insert(2, h0[1:])
+        v.insert(3, gtsam.Pose3(gtsam.Rot3(), [0, 0, m + h1[0]]))
+        v.insert(4, h1[1:])
+        v.insert(5, np.array([m]))
+        np.testing.assert_allclose(f.unwhitenedError(v), 0.0, atol=1e-12)
+
+
+def test_dock_xy_factor_jacobians_and_stationary_std():
+    rng = np.random.default_rng(12)
+    p = HeaveParams(xy_sigma_m=0.02, xy_tau_s=10.0)
+    f = make_dock_xy_factor(1, 2, 0.1, p)
+    check_jacobians(f, [random_pose(rng, 0.2), random_pose(rng, 0.2)],
+                    [numericalDerivative21, numericalDerivative22])
+    # chain of n factors from x_0 = 0: Var(x_n) = s^2 (1 - a^(2n)) -> s^2 (Gauss-Markov)
+    a = np.exp(-0.1 / 10.0)
+    q = f.noiseModel().sigmas()[0] ** 2
+    n = 1000
+    np.testing.assert_allclose(q * (1 - a ** (2 * n)) / (1 - a * a), 0.02**2 * (1 - a ** (2 * n)), rtol=1e-9)
 
 
 def test_heave_estimated_from_field():

@@ -3,7 +3,10 @@
 Variables per keyframe k (stamp t_k, int64 ns): X_k = T_WB (Pose3), V_k world velocity of
 B (Vector3, m/s), B_k IMU bias (ConstantBias), D_k = T_WD (Pose3) and H_k the dock's heave
 rate (Vector1, m/s, oscillator model). One global O (Vector1, m): the depth of W's origin
-below the surface (the dock's depth at the handshake), created with the first depth factor.
+below the surface (the dock's depth at the handshake), created with the first depth factor;
+with the oscillator heave model and ``HeaveParams.mean_depth``, one global M (Vector1, m):
+the dock's mean depth in W (z_WD = M + heave; W is the dock at the handshake, so M is minus
+the heave at that instant).
 W is the dock frame at the handshake, so keyframe 0 sits at the handshake stamp and D_0 is
 anchored to the identity.
 
@@ -33,8 +36,10 @@ from emfusion.factors.heave import (
     make_dock_anchor,
     make_dock_between,
     make_dock_level_prior,
+    make_dock_xy_factor,
     make_heave_factor,
     make_heave_rate_prior,
+    make_mean_depth_prior,
 )
 from emfusion.factors.imu import bias_prior, imu_params, make_imu_factor
 from emfusion.factors.motion import (
@@ -49,6 +54,7 @@ from emfusion.io.estimates import ros_cov_to_gtsam
 log = logging.getLogger(__name__)
 
 O_KEY = gtsam.symbol("o", 0)
+M_KEY = gtsam.symbol("m", 0)  # the dock's mean depth in W (heave oscillator about it)
 
 
 def X(k: int) -> int:
@@ -98,7 +104,7 @@ class SmootherParams:
     attach_tol_s: float = 0.002
     field_timeout_s: float = 2.0
     valid_max_std_m: float = 0.1
-    relinearize_threshold: float = 0.01
+    relinearize_threshold: float = 0.05
     relinearize_skip: int = 1
     marginalise_every_s: float = 1.0
     wildfire_threshold: float = 1e-6
@@ -112,9 +118,12 @@ class SmootherParams:
     diverge_speed_factor: float = 5.0  # online: |V| above this x the speed limit -> reset
     hover_s: float = 1.0  # keyframes this close to the handshake get a hover velocity prior
     hover_sigma: float = 0.01  # m/s, std of that prior (levels roll/pitch via gravity)
+    cov_every: int = 5  # online: joint (X, D) marginal every n keyframes (and after fields)
     heave: HeaveParams = field(default_factory=HeaveParams)
 
     def __post_init__(self) -> None:
+        if not (isinstance(self.cov_every, int) and self.cov_every >= 1):
+            raise EstimationError(f"SmootherParams.cov_every must be an int >= 1, got {self.cov_every}")
         for name in ("keyframe_dt_s", "lag_s", "speed_sigma", "origin_depth_sigma",
                      "attach_tol_s", "field_timeout_s", "valid_max_std_m", "marginalise_every_s"):
             if not getattr(self, name) > 0:
@@ -172,6 +181,7 @@ class GraphBuilder:
         self.depth_sigma = depth_sigma(cfg.depth)
         self.vmax = cfg.limits.max_speed_m_s
         self.models_used: dict[str, int] = {"dipole": 0, "loop": 0}
+        self.has_mean = params.heave.model == "oscillator" and params.heave.mean_depth
 
     # ---------------------------------------------------------------- keyframes
     def first(self, handshake) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
@@ -182,6 +192,9 @@ class GraphBuilder:
         hp = self.p.heave
         g.add(make_dock_anchor(D(0), hp))
         g.add(make_heave_rate_prior(H(0), hp))
+        if self.has_mean:
+            g.add(make_mean_depth_prior(M_KEY, hp))
+            v.insert(M_KEY, np.zeros(1))
         g.add(make_aruco_factor(D(0), X(0), T_DB, cov))
         sv = self.p.velocity_prior_sigma or (self.p.hover_sigma if self.p.hover_s > 0 else self.vmax)
         g.add(gtsam.PriorFactorVector(V(0), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, sv)))
@@ -210,8 +223,11 @@ class GraphBuilder:
         g.add(make_imu_factor(X(k - 1), V(k - 1), X(k), V(k), B(k - 1), pim, B(k)))
         g.add(make_dock_between(D(k - 1), D(k), dt_s, hp))
         g.add(make_dock_level_prior(D(k), hp))
+        if hp.xy_model == "stationary":
+            g.add(make_dock_xy_factor(D(k - 1), D(k), dt_s, hp))
         if hp.model == "oscillator":
-            g.add(make_heave_factor(D(k - 1), H(k - 1), D(k), H(k), dt_s, hp))
+            g.add(make_heave_factor(D(k - 1), H(k - 1), D(k), H(k), dt_s, hp,
+                                    M_KEY if self.has_mean else None))
         else:
             g.add(gtsam.BetweenFactorVector(H(k - 1), H(k), np.zeros(1),
                                             gtsam.noiseModel.Isotropic.Sigma(1, 1.0)))

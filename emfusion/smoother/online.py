@@ -24,12 +24,14 @@ import numpy as np
 
 from emfusion.config import Config
 from emfusion.errors import EstimationError
-from emfusion.factors.heave import make_heave_rate_prior
-from emfusion.factors.imu import bias_prior, integrate_imu, make_preintegrated
+from emfusion.factors.imu import integrate_imu, make_preintegrated
 from emfusion.factors.motion import pressure_to_depth
-from emfusion.frontend.demodulator import FLAG_FEW, FLAG_RESIDUAL, FLAG_SATURATED
 from emfusion.frontend.measurements import FieldMeasurements
+from emfusion.smoother import recovery
+from emfusion.smoother.depth import DepthBuffer
+from emfusion.smoother.feed import FrontendFeed, window_valid
 from emfusion.smoother.graph import (
+    M_KEY,
     O_KEY,
     B,
     D,
@@ -43,10 +45,11 @@ from emfusion.smoother.graph import (
     keyframe_keys,
 )
 from emfusion.smoother.output import Estimate, EstimateLog, make_estimate
+from emfusion.smoother.reacquire import window_fix
+from emfusion.smoother.record import Recorder
 
 log = logging.getLogger(__name__)
 
-_HARD = FLAG_FEW | FLAG_SATURATED  # window flags that no covariance inflation can repair
 
 
 class OnlineSmoother:
@@ -97,8 +100,7 @@ class OnlineSmoother:
         self.times: list[int] = [self.t0]
         self._new_smoother()
         self.record = record
-        self.graph_all = gtsam.NonlinearFactorGraph() if record else None
-        self.values_all = gtsam.Values() if record else None
+        self.recorder = Recorder() if record else None
         self.log = EstimateLog(keep_history)
         self.latency_s: list[float] = []
         self.counts = collections.Counter()
@@ -109,15 +111,17 @@ class OnlineSmoother:
         self._future_fields: list[tuple[int, np.ndarray, np.ndarray, np.ndarray, str]] = []
         self._future_aruco: list = []
         self._await_depth: list[int] = []
-        self._pressure: collections.deque = collections.deque(maxlen=64)
+        self._depth = DepthBuffer(3.0 / cfg.depth.rate_hz)
         self._sat: collections.deque = collections.deque(maxlen=4096)
         self._has_origin = False
-        self._stored = 0
-        self._fe_imu: list = []
-        self._fe_mag: list = []
+        self.feed = FrontendFeed(frontend, handshake, self.t0) if frontend is not None else None
         self._t_next = self.schedule.after(self.t0)
         self._last_field_t: int | None = None
         self._reacquire = False
+        self._latest = None  # (k, estimates of keyframe k) fetched after its update
+        self._joint = None
+        self._joint_k = -1
+        self._fields_new = False  # field factors added since the last joint marginal
         self._camera_info = camera_info
         self._aruco_dt_ns = round(aruco_min_interval_s * 1e9)
         self._last_aruco_t = self.t0
@@ -144,50 +148,15 @@ class OnlineSmoother:
         self._lp = None
 
     def _reset(self, k: int, v, why: str) -> None:
-        """Restart the fixed-lag smoother at keyframe k from the values ``v`` (the
-        prediction from the last good state) with broad priors: a failed or diverged
-        update must not end the dive."""
-        self.counts["reset"] += 1
-        log.warning("online smoother reset at keyframe %d (%s)", k, why)
-        o = None
-        if self._has_origin:
-            try:
-                o = np.asarray(self._isam.calculateEstimateVector(O_KEY))
-            except RuntimeError:
-                o = self._origin_values.atVector(O_KEY)
-            if not np.all(np.isfinite(o)):
-                o = self._origin_values.atVector(O_KEY)
-        self._new_smoother()
-        self._pending = gtsam.NonlinearFactorGraph()
-        self._await_depth = []
-        g = gtsam.NonlinearFactorGraph()
-        vals = gtsam.Values()
-        for key in keyframe_keys(k):
-            vals.insert(key, v.atPose3(key) if key in (X(k), D(k)) else
-                        (v.atConstantBias(key) if key == B(k) else v.atVector(key)))
-        Dg = gtsam.noiseModel.Diagonal.Sigmas
-        r2, r1 = math.radians(2.0), math.radians(1.0)
-        g.add(gtsam.PriorFactorPose3(X(k), vals.atPose3(X(k)), Dg(np.r_[r2, r2, r2, 0.05, 0.05, 0.05])))
-        g.add(gtsam.PriorFactorPose3(D(k), vals.atPose3(D(k)), Dg(np.r_[r1, r1, r2, 0.05, 0.05, 0.1])))
-        g.add(gtsam.PriorFactorVector(V(k), vals.atVector(V(k)), gtsam.noiseModel.Isotropic.Sigma(3, 0.05)))
-        g.add(bias_prior(B(k), self.cfg.imu, vals.atConstantBias(B(k))))
-        g.add(make_heave_rate_prior(H(k), self.p.heave, float(vals.atVector(H(k))[0])))
-        stamps = {key: self._stamp(self.times[k]) for key in keyframe_keys(k)}
-        if o is not None:
-            vals.insert(O_KEY, o)
-            g.add(gtsam.PriorFactorVector(O_KEY, o, gtsam.noiseModel.Isotropic.Sigma(1, 0.05)))
-            stamps[O_KEY] = stamps[X(k)]
-        ts = gtsam.FixedLagSmootherKeyTimestampMap()
-        for key, st in stamps.items():
-            ts.insert((key, st))
-        self.smoother.update(g, vals, ts)
-        self._lp = self.smoother.getLinearizationPoint()
+        recovery.reset(self, k, v, why)
 
-    def _diverged(self, k: int) -> bool:
-        x = self._isam.calculateEstimatePose3(X(k))
-        vel = np.asarray(self._isam.calculateEstimateVector(V(k)))
-        return not (np.all(np.isfinite(x.matrix())) and np.all(np.isfinite(vel))
-                    and float(np.linalg.norm(vel)) < self.p.diverge_speed_factor * self.vmax)
+    def _fetch(self, k: int) -> dict:
+        """Current estimates of keyframe k's variables (one iSAM2 back-substitution each)."""
+        isam = self._isam
+        return {"x": isam.calculateEstimatePose3(X(k)), "d": isam.calculateEstimatePose3(D(k)),
+                "v": np.asarray(isam.calculateEstimateVector(V(k))),
+                "h": float(isam.calculateEstimateVector(H(k))[0]),
+                "b": isam.calculateEstimateConstantBias(B(k))}
 
     # ------------------------------------------------------------------ input
     def push(self, kind: str, record) -> None:
@@ -216,8 +185,8 @@ class OnlineSmoother:
         if self._imu_t and t <= self._imu_t[-1]:
             self.counts["imu_out_of_order"] += 1
             return
-        if self.frontend is not None:
-            self._fe_imu.append((t, g))
+        if self.feed is not None:
+            self.feed.imu.append((t, g))
         if t < self.t0 - 10**9:  # long before the handshake: only the front end needs it
             return
         self._imu_t.append(t)
@@ -236,9 +205,9 @@ class OnlineSmoother:
         if np.any(np.abs(f) >= self._sat_level):
             self._sat.append(int(t_ns))
             self.counts["mag_saturated"] += 1
-        if self.frontend is not None:
-            self._fe_mag.append((int(t_ns), f))
-            if len(self._fe_mag) >= 200:
+        if self.feed is not None:
+            self.feed.mag.append((int(t_ns), f))
+            if len(self.feed.mag) >= 200:
                 self._feed_frontend()
 
     def push_pressure(self, t_ns: int, pressure_pa: float) -> None:
@@ -246,33 +215,25 @@ class OnlineSmoother:
         if not math.isfinite(d):
             self.counts["pressure_nonfinite"] += 1
             return
-        t = int(t_ns)
-        if self._pressure and t <= self._pressure[-1][0]:
+        if not self._depth.push(int(t_ns), d):
             self.counts["pressure_out_of_order"] += 1
             return
-        self._pressure.append((t, d))
         keep = []
         for k in self._await_depth:
-            r = self._depth_at(self.times[k])
+            r = self._depth.at(self.times[k])
             if r == "later":
                 keep.append(k)
-            elif r is not None:
-                self._add_depth(k, r)
+            elif r is not None and self._alive(k):
+                z = self._isam.calculateEstimatePose3(X(k)).translation()[2] if k else self.cur["x"].translation()[2]
+                self._depth_factors(self._pending, k, r, float(z))
         self._await_depth = keep
 
     def push_field(self, fm: FieldMeasurements) -> None:
         """Field windows (signed coil fields with covariance) at their centre stamps."""
         for w in range(len(fm)):
             t = int(fm.t_ns[w])
-            valid = np.asarray(fm.valid[w])
-            if not np.any(valid) and self.p.residual_windows and int(fm.flags[w]) & _HARD == 0 \
-                    and int(fm.flags[w]) & FLAG_RESIDUAL:
-                # flagged only for a high fit residual: the field changed within the window
-                # (fast rise near the beacon); its centre value is still good to ~0.5 %,
-                # which the relative model-error floor covers
-                c = np.asarray(fm.cov[w])
-                valid = (np.all(np.isfinite(fm.b[w]), axis=1) & np.all(np.isfinite(c), axis=(1, 2))
-                         & (np.einsum("nii->ni", np.nan_to_num(c)) > 0).all(axis=1))
+            valid, residual = window_valid(fm, w, self.p.residual_windows)
+            if residual:
                 self.counts["window_residual_used"] += 1
             if not np.any(valid):
                 self.counts["window_invalid"] += 1
@@ -323,39 +284,14 @@ class OnlineSmoother:
     def num_variables(self) -> int:
         return int(self.smoother.calculateEstimate().size())
 
-    def _feed_frontend(self) -> None:
-        """Pass buffered gyro then magnetometer samples to the front end (in chunks: the
-        front end's windows do not depend on how samples are chunked)."""
-        fe = self.frontend
-        if fe is None or not (self._fe_mag or self._fe_imu):
-            return
-        if self._fe_imu:
-            fe.push_imu(np.array([x[0] for x in self._fe_imu], np.int64),
-                        np.array([x[1] for x in self._fe_imu]))
-            self._fe_imu = []
-        if getattr(fe, "hs", True) is None and self._fe_mag and self._fe_mag[-1][0] >= self.t0:
-            pre = [m for m in self._fe_mag if m[0] < self.t0]
-            self._fe_mag = [m for m in self._fe_mag if m[0] >= self.t0]
-            if pre:
-                fe.push_mag(np.array([m[0] for m in pre], np.int64), np.array([m[1] for m in pre]))
-            self._push_fm(fe.set_handshake(self.hs))
-        if self._fe_mag:
-            t = np.array([m[0] for m in self._fe_mag], np.int64)
-            b = np.array([m[1] for m in self._fe_mag])
-            self._fe_mag = []
-            self._push_fm(fe.push_mag(t, b))
-
-    def _push_fm(self, fm) -> None:
-        if fm is not None and len(fm):
-            self.push_field(fm)
+    def _feed_frontend(self, flush: bool = False) -> None:
+        if self.feed is not None:
+            for fm in (self.feed.flush() if flush else self.feed.feed()):
+                self.push_field(fm)
 
     def finish(self) -> None:
         """Flush the front end (its last window) and apply pending factors."""
-        self._feed_frontend()
-        if self.frontend is not None and getattr(self.frontend, "hs", True) is not None:
-            fm = self.frontend.flush()
-            if fm is not None and len(fm):
-                self.push_field(fm)
+        self._feed_frontend(flush=True)
         if self._pending.size():
             self._update(gtsam.NonlinearFactorGraph(), gtsam.Values(), {})
 
@@ -377,10 +313,13 @@ class OnlineSmoother:
         return self._isam.valueExists(X(k)) and (
             (self.times[-1] - self.times[k]) * 1e-9 < self.p.lag_s - self.p.keyframe_dt_s)
 
-    def _attach_field(self, item) -> None:
+    def _attach_field(self, item, k_new: int | None = None, v=None) -> None:
+        """Field factors of one window on its keyframe; ``k_new``/``v``: the keyframe being
+        created and its predicted values (not in iSAM2 yet)."""
         t, b, cov, valid, frame = item
         k, off = self._nearest(t)
-        if not self._alive(k):
+        pred = k_new is not None and k == k_new
+        if not pred and not self._alive(k):
             self.counts["window_too_old"] += 1
             return
         if abs(off) > self.p.attach_tol_s * 1e9:
@@ -388,20 +327,42 @@ class OnlineSmoother:
             if self.counts["window_off_grid"] == 1:
                 log.warning("field window at %d ns is %.1f ms from the nearest keyframe; pass "
                             "measurement_grid so windows get their own keyframes", t, off * 1e-6)
-        x = self._isam.calculateEstimatePose3(X(k))
-        d = self._isam.calculateEstimatePose3(D(k))
-        r = d.transformTo(x.translation())
+        if pred:
+            x, d = v.atPose3(X(k)), v.atPose3(D(k))
+        else:
+            x, d = self._isam.calculateEstimatePose3(X(k)), self._isam.calculateEstimatePose3(D(k))
+        r = np.asarray(d.transformTo(x.translation()))
         last = self._last_field_t
         if frame == "M" and last is not None and (t - last) * 1e-9 > self.p.reacquire_gap_s:
-            self._reacquire_prior(k, x, d, b, cov, valid, np.asarray(r))
-        fs = self.builder.field_factors(k, b, cov, valid, np.asarray(r), frame)
+            r = self._refix(k, x, d, b, cov, valid, r, v if pred else None)
+        fs = self.builder.field_factors(k, b, cov, valid, r, frame)
         for f in fs:
             self._pending.add(f)
         if fs:
             self._note_field(t, len(fs))
 
+    def _refix(self, k: int, x, d, b, cov, valid, r_pred: np.ndarray, v=None) -> np.ndarray:
+        """After a field gap, the window-only position (if the prediction is far off): a new
+        keyframe (``v`` given) starts there; one already in iSAM2 gets a soft prior
+        D_k -> X_k at it (``reacquire_sigma_m``, attitude free) that steers the next steps
+        into the right basin (it re-counts one window at a far coarser std than its own)."""
+        r = window_fix(x, d, b, cov, valid, r_pred, self.cfg.beacon, self.builder.R_BM, self.p)
+        if r is None:
+            return r_pred
+        if v is not None:
+            self.counts["reinit"] += 1
+            log.info("re-acquired at keyframe %d: moved %.1f mm", k, 1e3 * float(np.linalg.norm(r - r_pred)))
+            v.update(X(k), gtsam.Pose3(x.rotation(), d.transformFrom(r)))
+            return r
+        self.counts["reacquire_prior"] += 1
+        T = gtsam.Pose3(d.between(x).rotation(), r)
+        sig = np.r_[np.full(3, 1.0), np.full(3, self.p.reacquire_sigma_m)]
+        self._pending.add(gtsam.BetweenFactorPose3(D(k), X(k), T, gtsam.noiseModel.Diagonal.Sigmas(sig)))
+        return r_pred
+
     def _note_field(self, t: int, n: int) -> None:
         self.counts["field_factors"] += n
+        self._fields_new = True
         last = self._last_field_t
         if last is None or (t - last) * 1e-9 > self.p.reacquire_gap_s:
             self._reacquire = True  # IMU-only drift: the new window may be far off
@@ -412,35 +373,6 @@ class OnlineSmoother:
         if not self._alive(k):
             return
         self._pending.add(self.builder.aruco_factor(k, bid.r_D, bid.R_DB, bid.cov, off * 1e-9))
-
-    def _depth_at(self, tk: int):
-        """Pressure depth linearly interpolated at tk; "later" if not bracketed yet."""
-        ps = self._pressure
-        if not ps or ps[-1][0] < tk:
-            return "later"
-        ts = [p[0] for p in ps]
-        i = bisect.bisect_left(ts, tk)
-        if ts[i] == tk:
-            return ps[i][1]
-        if i == 0:
-            return None
-        (ta, da), (tb, db) = ps[i - 1], ps[i]
-        if (tb - ta) * 1e-9 > 3.0 / self.cfg.depth.rate_hz:
-            return None  # gap: no depth here
-        w = (tk - ta) / (tb - ta)
-        return (1.0 - w) * da + w * db
-
-    def _add_depth(self, k: int, depth: float) -> None:
-        if not self._alive(k):
-            return
-        if not self._has_origin:
-            z = self._isam.calculateEstimatePose3(X(k)).translation()[2] if k else self.cur["x"].translation()[2]
-            self._pending.add(self.builder.origin_prior(depth, float(z)))
-            self._origin_values = gtsam.Values()
-            self._origin_values.insert(O_KEY, np.array([depth + float(z)]))
-            self._has_origin = True
-        self._pending.add(self.builder.depth_factor(k, depth))
-        self.counts["depth_factors"] += 1
 
     def _keyframe(self, t1: int) -> None:
         k = len(self.times)
@@ -462,7 +394,7 @@ class OnlineSmoother:
         # the new keyframe's values are not in iSAM2 yet: attach using the prediction
         for item in fut:
             if item[0] <= tk:
-                self._attach_field_pred(item, k, v)
+                self._attach_field(item, k, v)
             else:
                 still.append(item)
         self._future_fields = still
@@ -473,7 +405,7 @@ class OnlineSmoother:
                 self._pending.add(self.builder.aruco_factor(kk, bid.r_D, bid.R_DB, bid.cov, off * 1e-9))
             else:
                 self._future_aruco.append(bid)
-        r = self._depth_at(tk)
+        r = self._depth.at(tk)
         stamps = {key: self._stamp(tk) for key in keyframe_keys(k)}
         self._update(g, v, stamps, new_k=k, depth=r)
         self._emit(k)
@@ -485,62 +417,6 @@ class OnlineSmoother:
         q = round(self.p.marginalise_every_s * 1e9)
         return float((int(t_ns) - self.t0) // q * q) * 1e-9
 
-    def _attach_field_pred(self, item, k: int, v) -> None:
-        t, b, cov, valid, frame = item
-        kk, _off = self._nearest(t)
-        if kk != k:
-            self._attach_field(item)
-            return
-        r = v.atPose3(D(k)).transformTo(v.atPose3(X(k)).translation())
-        last = self._last_field_t
-        if frame == "M" and last is not None and (t - last) * 1e-9 > self.p.reacquire_gap_s:
-            r = self._reinit(k, v, b, cov, valid, np.asarray(r))
-        fs = self.builder.field_factors(k, b, cov, valid, np.asarray(r), frame)
-        for f in fs:
-            self._pending.add(f)
-        if fs:
-            self._note_field(t, len(fs))
-
-    def _reinit(self, k: int, v, b, cov, valid, r_pred: np.ndarray) -> np.ndarray:
-        """Move the new keyframe's initial X_k to the window-only position solution."""
-        from emfusion.smoother.reacquire import window_position
-
-        x, d = v.atPose3(X(k)), v.atPose3(D(k))
-        R_AD = x.rotation().matrix().T @ d.rotation().matrix()
-        if self.builder.R_BM is not None:
-            R_AD = self.builder.R_BM.matrix().T @ R_AD
-        r, rms, rms0 = window_position(b, cov, valid, R_AD, r_pred, self.cfg.beacon)
-        # only when the drifted prediction is far outside the window's noise (near the
-        # beacon); far away the window alone is too coarse for a 1 cm prior
-        if not (np.all(np.isfinite(r)) and rms < self.p.reacquire_max_rms
-                and rms0 > self.p.reacquire_min_rms):
-            return r_pred
-        self.counts["reinit"] += 1
-        log.info("re-acquired at keyframe %d: moved %.1f mm (window RMS %.1f sigma)", k,
-                 1e3 * float(np.linalg.norm(r - r_pred)), rms)
-        v.update(X(k), gtsam.Pose3(x.rotation(), d.transformFrom(r)))
-        return r
-
-    def _reacquire_prior(self, k: int, x, d, b, cov, valid, r_pred: np.ndarray) -> None:
-        """Keyframe k already in iSAM2: a soft prior D_k -> X_k at the window-only position
-        (``reacquire_sigma_m``; attitude left free) steers the next steps into the right
-        basin; it re-counts one window at a far coarser std than the window's own."""
-        from emfusion.smoother.reacquire import window_position
-
-        R_AD = x.rotation().matrix().T @ d.rotation().matrix()
-        if self.builder.R_BM is not None:
-            R_AD = self.builder.R_BM.matrix().T @ R_AD
-        r, rms, rms0 = window_position(b, cov, valid, R_AD, r_pred, self.cfg.beacon)
-        # only when the drifted prediction is far outside the window's noise (near the
-        # beacon); far away the window alone is too coarse for a 1 cm prior
-        if not (np.all(np.isfinite(r)) and rms < self.p.reacquire_max_rms
-                and rms0 > self.p.reacquire_min_rms):
-            return
-        self.counts["reacquire_prior"] += 1
-        T = gtsam.Pose3(d.between(x).rotation(), r)
-        sig = np.r_[np.full(3, 1.0), np.full(3, self.p.reacquire_sigma_m)]
-        self._pending.add(gtsam.BetweenFactorPose3(D(k), X(k), T, gtsam.noiseModel.Diagonal.Sigmas(sig)))
-
     def _update(self, g, v, stamps: dict, new_k: int | None = None, depth=None) -> None:
         start = time.perf_counter()
         g.push_back(self._pending)
@@ -549,17 +425,19 @@ class OnlineSmoother:
             if depth == "later":
                 self._await_depth.append(new_k)
             else:
-                self._add_depth_into(g, new_k, depth, v)
+                self._depth_factors(g, new_k, depth, float(v.atPose3(X(new_k)).translation()[2]))
+        latest = max(stamps.values(), default=self._stamp(self.times[-1]))
         if self._has_origin:
             if not self._isam.valueExists(O_KEY) and not v.exists(O_KEY):
                 v.insert(O_KEY, self._origin_values.atVector(O_KEY))
-            stamps[O_KEY] = max(stamps.values(), default=(self.times[-1] - self.t0) * 1e-9)
+            stamps[O_KEY] = latest
+        if self.builder.has_mean:
+            stamps[M_KEY] = latest  # global: never marginalised
         ts = gtsam.FixedLagSmootherKeyTimestampMap()
         for key, s in stamps.items():
             ts.insert((key, s))
         if self.record:
-            self.graph_all.push_back(g)
-            self.values_all.insert(v)
+            self.recorder.add(g, v)
         try:
             self.smoother.update(g, v, ts)
         except RuntimeError as exc:  # IndeterminantLinearSystemException and friends
@@ -577,13 +455,17 @@ class OnlineSmoother:
             self.counts["reacquire"] += 1
             for _ in range(self.p.reacquire_iterations):
                 self.smoother.update()
-        if new_k is not None and new_k > 0 and self._diverged(new_k):
-            self._reset(new_k, v, "diverged (non-finite or speed far above the limit)")
+        if new_k is not None and new_k > 0:
+            st = self._fetch(new_k)
+            if recovery.diverged(st, self.p.diverge_speed_factor * self.vmax):
+                self._reset(new_k, v, "diverged (non-finite or speed far above the limit)")
+                st = self._fetch(new_k)
+            self._latest = (new_k, st)
         self.latency_s.append(time.perf_counter() - start)
 
-    def _add_depth_into(self, g, k: int, depth: float, v) -> None:
+    def _depth_factors(self, g, k: int, depth: float, z: float) -> None:
+        """Depth factor of keyframe k (and, first, the origin prior; z = z_WB estimate) into g."""
         if not self._has_origin:
-            z = float(v.atPose3(X(k)).translation()[2])
             g.add(self.builder.origin_prior(depth, z))
             self._origin_values = gtsam.Values()
             self._origin_values.insert(O_KEY, np.array([depth + z]))
@@ -593,14 +475,19 @@ class OnlineSmoother:
 
     def _emit(self, k: int) -> None:
         start = time.perf_counter()
-        isam = self._isam
-        x = isam.calculateEstimatePose3(X(k))
-        d = isam.calculateEstimatePose3(D(k))
-        vel = np.asarray(isam.calculateEstimateVector(V(k)))
-        h = float(isam.calculateEstimateVector(H(k))[0])
-        b = isam.calculateEstimateConstantBias(B(k))
-        self.cur = {"x": x, "v": vel, "b": b, "d": d, "h": h}
-        joint = joint_xd(isam, X(k), D(k))
+        st = self._latest[1] if self._latest is not None and self._latest[0] == k else self._fetch(k)
+        self._latest = None
+        self.cur = st
+        x, d, vel, h = st["x"], st["d"], st["v"], st["h"]
+        # the joint (X, D) marginal costs about a third of an update: every cov_every-th
+        # keyframe and at every keyframe carrying field factors; in between the last one
+        # is reused (it misses at most cov_every - 1 keyframes of IMU-only growth)
+        if (self._joint is None or k - self._joint_k >= self.p.cov_every
+                or self._fields_new):
+            self._joint = joint_xd(self._isam, X(k), D(k))
+            self._joint_k = k
+            self._fields_new = False
+        joint = self._joint
         stale = (self._last_field_t is None
                  or (self.times[k] - self._last_field_t) * 1e-9 > self.p.field_timeout_s)
         i = bisect.bisect_right(self._sat, self.times[k])  # samples up to t_k only
@@ -611,33 +498,10 @@ class OnlineSmoother:
         if self.latency_s:
             self.latency_s[-1] += time.perf_counter() - start
         if self.record:
-            self._snapshot_old()
-
-    def _snapshot_old(self) -> None:
-        """Store the latest estimates of keyframes about to leave the lag window (batch init)."""
-        if not math.isfinite(self.p.lag_s):
-            return  # nothing is marginalised; recorded() reads every keyframe at the end
-        horizon = self.times[-1] - round((self.p.lag_s - 2 * self.p.keyframe_dt_s) * 1e9)
-        k_hi = bisect.bisect_left(self.times, horizon)
-        for k in range(self._stored, min(k_hi, len(self.times))):
-            if self._isam.valueExists(X(k)):
-                self._store(k)
-        self._stored = max(self._stored, k_hi)
-
-    def _store(self, k: int) -> None:
-        isam = self._isam
-        for key, get in ((X(k), isam.calculateEstimatePose3), (D(k), isam.calculateEstimatePose3),
-                         (V(k), isam.calculateEstimateVector), (H(k), isam.calculateEstimateVector),
-                         (B(k), isam.calculateEstimateConstantBias)):
-            self.values_all.update(key, get(key))
+            self.recorder.snapshot_old(self)
 
     def recorded(self) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
         """(all factors, best values) for batch polishing; needs ``record=True``."""
         if not self.record:
             raise EstimationError("OnlineSmoother was created without record=True")
-        for k in range(len(self.times)):
-            if self._isam.valueExists(X(k)):
-                self._store(k)
-        if self._has_origin and self._isam.valueExists(O_KEY):
-            self.values_all.update(O_KEY, self._isam.calculateEstimateVector(O_KEY))
-        return self.graph_all, self.values_all
+        return self.recorder.finish(self)

@@ -37,3 +37,18 @@ def window_position(b: np.ndarray, cov: np.ndarray, valid: np.ndarray, R_AD: np.
     rms0 = float(np.sqrt(np.mean(res(r0) ** 2)))
     sol = least_squares(res, r0, jac=jac, method="lm", max_nfev=50)
     return sol.x, float(np.sqrt(np.mean(sol.fun**2))), rms0
+
+
+def window_fix(x, d, b, cov, valid, r_pred: np.ndarray, beacon: Beacon, R_BM, params):
+    """Window-only position r (3,) [m, D] at a keyframe with poses x = T_WB, d = T_WD
+    (gtsam.Pose3, attitude held), or None when it should not be used: not finite, a poor
+    fit (whitened RMS >= ``params.reacquire_max_rms``) or a prediction already consistent
+    with the window (RMS at r_pred <= ``params.reacquire_min_rms``; far from the beacon one
+    window is too coarse for a 1 cm prior). ``R_BM`` (gtsam.Rot3 or None) for frame M."""
+    R_AD = x.rotation().matrix().T @ d.rotation().matrix()
+    if R_BM is not None:
+        R_AD = R_BM.matrix().T @ R_AD
+    r, rms, rms0 = window_position(b, cov, valid, R_AD, r_pred, beacon)
+    if not (np.all(np.isfinite(r)) and rms < params.reacquire_max_rms and rms0 > params.reacquire_min_rms):
+        return None
+    return r

@@ -1,0 +1,41 @@
+"""Pressure-depth buffer of the online smoother: depth interpolated to keyframe stamps."""
+
+from __future__ import annotations
+
+import bisect
+import collections
+
+
+class DepthBuffer:
+    """The last ``maxlen`` (stamp ns, depth m) samples, in stamp order.
+
+    :meth:`at` linearly interpolates the depth at a keyframe stamp: "later" if the stamp is
+    not bracketed yet, None across a gap longer than ``max_gap_s`` or before the first sample.
+    """
+
+    def __init__(self, max_gap_s: float, maxlen: int = 64) -> None:
+        self.max_gap_ns = max_gap_s * 1e9
+        self.samples: collections.deque = collections.deque(maxlen=maxlen)
+
+    def push(self, t_ns: int, depth_m: float) -> bool:
+        """Append a sample; False (dropped) if not after the previous one."""
+        if self.samples and t_ns <= self.samples[-1][0]:
+            return False
+        self.samples.append((int(t_ns), float(depth_m)))
+        return True
+
+    def at(self, tk: int):
+        ps = self.samples
+        if not ps or ps[-1][0] < tk:
+            return "later"
+        ts = [p[0] for p in ps]
+        i = bisect.bisect_left(ts, tk)
+        if ts[i] == tk:
+            return ps[i][1]
+        if i == 0:
+            return None
+        (ta, da), (tb, db) = ps[i - 1], ps[i]
+        if tb - ta > self.max_gap_ns:
+            return None  # gap: no depth here
+        w = (tk - ta) / (tb - ta)
+        return (1.0 - w) * da + w * db

@@ -1,0 +1,73 @@
+"""Inputs of the online smoother from a streaming front end: sample buffering, window screening.
+
+:class:`FrontendFeed` buffers gyro and magnetometer samples and passes them to the front end
+in chunks (its windows do not depend on the chunking), hands it the handshake once the
+magnetometer stream passes the handshake stamp, and returns the field windows it produced.
+:func:`window_valid` decides which coils of a window can give factors.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from emfusion.frontend.demodulator import FLAG_FEW, FLAG_RESIDUAL, FLAG_SATURATED
+
+_HARD = FLAG_FEW | FLAG_SATURATED  # window flags that no covariance inflation can repair
+
+
+def window_valid(fm, w: int, residual_windows: bool) -> tuple[np.ndarray, bool]:
+    """(valid coils (n,) bool, True if only usable as a residual-flagged window) of window w.
+
+    A window flagged only for a high fit residual (the field changed within the window:
+    fast rise near the beacon) still has a centre value good to ~0.5 %, which the relative
+    model-error floor covers; with ``residual_windows`` its finite coils are used.
+    """
+    valid = np.asarray(fm.valid[w])
+    flags = int(fm.flags[w])
+    if np.any(valid) or not residual_windows or flags & _HARD or not flags & FLAG_RESIDUAL:
+        return valid, False
+    c = np.asarray(fm.cov[w])
+    valid = (np.all(np.isfinite(fm.b[w]), axis=1) & np.all(np.isfinite(c), axis=(1, 2))
+             & (np.einsum("nii->ni", np.nan_to_num(c)) > 0).all(axis=1))
+    return valid, True
+
+
+class FrontendFeed:
+    """Chunked gyro (rad/s, B) and magnetometer (T, M) samples into ``frontend``."""
+
+    def __init__(self, frontend, handshake, t0_ns: int) -> None:
+        self.fe = frontend
+        self.hs = handshake
+        self.t0 = int(t0_ns)
+        self.imu: list = []
+        self.mag: list = []
+
+    def feed(self) -> list:
+        """Pass the buffered samples on; returns the field windows produced (possibly [])."""
+        fe, out = self.fe, []
+        if not (self.mag or self.imu):
+            return out
+        if self.imu:
+            fe.push_imu(np.array([x[0] for x in self.imu], np.int64), np.array([x[1] for x in self.imu]))
+            self.imu = []
+        if getattr(fe, "hs", True) is None and self.mag and self.mag[-1][0] >= self.t0:
+            pre = [m for m in self.mag if m[0] < self.t0]
+            self.mag = [m for m in self.mag if m[0] >= self.t0]
+            if pre:
+                fe.push_mag(np.array([m[0] for m in pre], np.int64), np.array([m[1] for m in pre]))
+            out.append(fe.set_handshake(self.hs))
+        if self.mag:
+            t = np.array([m[0] for m in self.mag], np.int64)
+            b = np.array([m[1] for m in self.mag])
+            self.mag = []
+            out.append(fe.push_mag(t, b))
+        return [fm for fm in out if fm is not None and len(fm)]
+
+    def flush(self) -> list:
+        """Everything buffered, then the front end's last window."""
+        out = self.feed()
+        if getattr(self.fe, "hs", True) is not None:
+            fm = self.fe.flush()
+            if fm is not None and len(fm):
+                out.append(fm)
+        return out

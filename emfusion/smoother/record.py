@@ -1,0 +1,55 @@
+"""Recording of the online smoother's factors and best values (for batch polishing).
+
+Each keyframe's latest fixed-lag estimate is stored just before it leaves the lag window
+(the best linearisation point the batch Gauss-Newton can start from).
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+
+import gtsam
+
+from emfusion.smoother.graph import M_KEY, O_KEY, B, D, H, V, X
+
+
+class Recorder:
+    """Every factor and keyframe value an OnlineSmoother ``sm`` handed to iSAM2."""
+
+    def __init__(self) -> None:
+        self.graph = gtsam.NonlinearFactorGraph()
+        self.values = gtsam.Values()
+        self.stored = 0
+
+    def add(self, g: gtsam.NonlinearFactorGraph, v: gtsam.Values) -> None:
+        self.graph.push_back(g)
+        self.values.insert(v)
+
+    def snapshot_old(self, sm) -> None:
+        """Store the latest estimates of keyframes about to leave the lag window."""
+        if not math.isfinite(sm.p.lag_s):
+            return  # nothing is marginalised; finish() reads every keyframe at the end
+        horizon = sm.times[-1] - round((sm.p.lag_s - 2 * sm.p.keyframe_dt_s) * 1e9)
+        k_hi = bisect.bisect_left(sm.times, horizon)
+        for k in range(self.stored, min(k_hi, len(sm.times))):
+            if sm._isam.valueExists(X(k)):
+                self.store(sm, k)
+        self.stored = max(self.stored, k_hi)
+
+    def store(self, sm, k: int) -> None:
+        isam = sm._isam
+        for key, get in ((X(k), isam.calculateEstimatePose3), (D(k), isam.calculateEstimatePose3),
+                         (V(k), isam.calculateEstimateVector), (H(k), isam.calculateEstimateVector),
+                         (B(k), isam.calculateEstimateConstantBias)):
+            self.values.update(key, get(key))
+
+    def finish(self, sm) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+        """(all factors, best values): live keyframes and the global variables updated."""
+        for k in range(len(sm.times)):
+            if sm._isam.valueExists(X(k)):
+                self.store(sm, k)
+        for key in (O_KEY, M_KEY):
+            if sm._isam.valueExists(key) and self.values.exists(key):
+                self.values.update(key, sm._isam.calculateEstimateVector(key))
+        return self.graph, self.values

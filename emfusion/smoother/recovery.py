@@ -1,0 +1,77 @@
+"""Recovery of the online smoother: divergence check and restart after a failed update.
+
+A failed iSAM2 update (IndeterminantLinearSystemException and friends) or a diverged one
+(non-finite state, or a speed far above the configured limit) must not end the dive:
+:func:`reset` restarts the fixed-lag smoother at the new keyframe from its IMU prediction
+with broad priors (2 deg / 5 cm on the vehicle, 1-2 deg / 5-10 cm on the dock, 5 cm/s),
+keeping the global variables (origin depth O, dock mean depth M) at their last finite
+estimates under 5 cm priors.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import gtsam
+import numpy as np
+
+from emfusion.factors.heave import make_heave_rate_prior, make_mean_depth_prior
+from emfusion.factors.imu import bias_prior
+from emfusion.smoother.graph import M_KEY, O_KEY, B, D, H, V, X, keyframe_keys
+
+log = logging.getLogger(__name__)
+
+
+def diverged(st: dict, max_speed: float) -> bool:
+    """True if keyframe estimates ``st`` (x Pose3, v (3,) m/s) are not finite or |v| >= max_speed."""
+    vel = st["v"]
+    return not (np.all(np.isfinite(st["x"].matrix())) and np.all(np.isfinite(vel))
+                and float(np.linalg.norm(vel)) < max_speed)
+
+
+def _global(isam, key, fallback):
+    try:
+        val = np.asarray(isam.calculateEstimateVector(key))
+    except RuntimeError:
+        return fallback
+    return val if np.all(np.isfinite(val)) else fallback
+
+
+def reset(sm, k: int, v: gtsam.Values, why: str) -> None:
+    """Restart ``sm`` (an OnlineSmoother) at keyframe k from the values ``v`` of keyframe
+    k's variables (the prediction from the last good state)."""
+    sm.counts["reset"] += 1
+    log.warning("online smoother reset at keyframe %d (%s)", k, why)
+    o = _global(sm._isam, O_KEY, sm._origin_values.atVector(O_KEY)) if sm._has_origin else None
+    m = _global(sm._isam, M_KEY, np.zeros(1)) if sm.builder.has_mean else None
+    sm._new_smoother()
+    sm._pending = gtsam.NonlinearFactorGraph()
+    sm._await_depth = []
+    g = gtsam.NonlinearFactorGraph()
+    vals = gtsam.Values()
+    for key in keyframe_keys(k):
+        vals.insert(key, v.atPose3(key) if key in (X(k), D(k)) else
+                    (v.atConstantBias(key) if key == B(k) else v.atVector(key)))
+    Dg = gtsam.noiseModel.Diagonal.Sigmas
+    r2, r1 = math.radians(2.0), math.radians(1.0)
+    g.add(gtsam.PriorFactorPose3(X(k), vals.atPose3(X(k)), Dg(np.r_[r2, r2, r2, 0.05, 0.05, 0.05])))
+    g.add(gtsam.PriorFactorPose3(D(k), vals.atPose3(D(k)), Dg(np.r_[r1, r1, r2, 0.05, 0.05, 0.1])))
+    g.add(gtsam.PriorFactorVector(V(k), vals.atVector(V(k)), gtsam.noiseModel.Isotropic.Sigma(3, 0.05)))
+    g.add(bias_prior(B(k), sm.cfg.imu, vals.atConstantBias(B(k))))
+    g.add(make_heave_rate_prior(H(k), sm.p.heave, float(vals.atVector(H(k))[0])))
+    stamp = sm._stamp(sm.times[k])
+    stamps = {key: stamp for key in keyframe_keys(k)}
+    if o is not None:
+        vals.insert(O_KEY, o)
+        g.add(gtsam.PriorFactorVector(O_KEY, o, gtsam.noiseModel.Isotropic.Sigma(1, 0.05)))
+        stamps[O_KEY] = stamp
+    if m is not None:
+        vals.insert(M_KEY, m)
+        g.add(make_mean_depth_prior(M_KEY, sm.p.heave, float(m[0]), sigma=0.05))
+        stamps[M_KEY] = stamp
+    ts = gtsam.FixedLagSmootherKeyTimestampMap()
+    for key, st in stamps.items():
+        ts.insert((key, st))
+    sm.smoother.update(g, vals, ts)
+    sm._lp = sm.smoother.getLinearizationPoint()
