@@ -55,6 +55,11 @@ def _perturb(x, d):
     return x
 
 
+def _rejected(res) -> int:
+    c = res.counts
+    return c["field_rejected"] + c["field_inconsistent"] + c["field_rejected_iterated"]
+
+
 @pytest.mark.parametrize("model", ["dipole", "loop"])
 def test_field_jacobian_matches_finite_differences(model):
     import dataclasses
@@ -111,7 +116,10 @@ def test_gating_rejects_injected_outlier(dyn):
     b[w, 1] *= -1.0  # a sign slip of one coil (the front end's typical gross error)
     bad = FieldMeasurements(fm.t_ns, b, fm.cov, fm.valid, fm.flags, fm.frame, fm.source)
     r2 = filter_dive(dive, CFG, hs, bad)
-    assert r2.counts["field_rejected"] == res.counts["field_rejected"] + 1
+    # no position fits a window with one coil's sign flipped (its own fit's RMS is far
+    # above the limit), so it is rejected before the NIS gate is even needed
+    assert r2.counts["field_inconsistent"] == res.counts["field_inconsistent"] + 1
+    assert _rejected(r2) == _rejected(res) + 1
     # rejected = as if the window had not been there (no update, same state afterwards)
     valid = fm.valid.copy()
     valid[w] = False

@@ -5,7 +5,9 @@ measurements (:func:`emfusion.frontend.pipeline.smoother_measurements`, in M, st
 the window centre), FluidPressure depth, the handshake. A window centred at t_c is only
 available when it ends (t_c + window/2), so the filter checkpoints its state at t_c,
 and when the window arrives it rewinds to the checkpoint, applies the field update and
-re-propagates the (buffered) IMU and depth samples up to the present. Estimates are
+re-propagates the (buffered) IMU and depth samples up to the present. An IMU sample is
+held for at most ``FilterParams.imu_gap_s``; over a longer IMU outage the state coasts
+(constant velocity and attitude, grown covariance), so no stale sample is integrated. Estimates are
 emitted on the smoother's keyframe schedule (10 Hz grid from the handshake plus the
 window centres), each from data that arrived by its stamp: the same causality as
 ``emfusion run``. Windows touching a saturated magnetometer sample give no update.
@@ -143,10 +145,18 @@ def filter_dive(dive: Dive, cfg: Config, hs: Handshake, measurements: FieldMeasu
     rows = {"t": [], "r": [], "q": [], "cov": [], "v": [], "z": [], "ok": []}
     nis: list[float] = []
 
+    gap_ns = round(p.imu_gap_s * 1e9)
+
     def advance(t: int) -> None:
+        """Propagate to t: the IMU sample in force is held for at most ``imu_gap_s``;
+        beyond that (an IMU outage) the state coasts on grown covariance."""
         if t > state["t"]:
             i = state["i"]
-            ekf.propagate((t - state["t"]) * 1e-9, imu.gyro[i], imu.accel[i])
+            hold_end = int(imu.t_ns[i]) + gap_ns
+            if state["t"] < hold_end:
+                ekf.propagate((min(t, hold_end) - state["t"]) * 1e-9, imu.gyro[i], imu.accel[i])
+            if t > hold_end:
+                ekf.coast((t - max(state["t"], hold_end)) * 1e-9)
             state["t"] = t
 
     def apply(t: int, kind: int, idx: int, replaying: bool) -> None:

@@ -17,8 +17,16 @@ the smoother's preintegration), gravity (0, 0, -9.81); continuous noise densitie
 (:func:`emfusion.factors.heave.oscillator_transition`) from
 :class:`emfusion.factors.heave.HeaveParams`. Field update: the smoother's measurement
 b_M,i = R_BM^T R_WB^T R_WD B_i(r), r = R_WD^T (p_WB - p_WD), B_i and dB_i/dr from
-:mod:`emfusion.physics.beacon`, all valid coils of a window stacked; innovation gating on
-the chi-square of the NIS (reject) and a Huber down-weighting (R inflated) per coil.
+:mod:`emfusion.physics.beacon`, all valid coils of a window stacked; R of each coil is the front end's covariance plus a
+relative model-error floor (``field_rel_floor`` |b_i|)^2 I, as in the smoother; innovation
+gating on the chi-square of the NIS (reject), a Huber down-weighting (R inflated) per coil,
+and an iterated update (IEKF: Gauss-Newton relinearisation of the field model at the
+updated state, ``iterations`` times; the dipole field changes by ~3 dr/r over a step dr).
+Re-acquisition (:mod:`emfusion.filter.reacquire`): after ``max_rejections`` windows in a
+row or once the position std exceeds ``reacquire_std_m``, the position is reset to the
+window-only solution. Over IMU gaps longer than ``imu_gap_s`` the state coasts
+(:meth:`ErrorStateEKF.coast`: constant velocity and attitude, grown covariance) instead of
+holding the last sample.
 """
 
 from __future__ import annotations
@@ -75,8 +83,19 @@ class FilterParams:
     """Filter tuning (SI). Defaults mirror :class:`emfusion.smoother.graph.SmootherParams`.
 
     gate_prob: a window whose NIS exceeds the chi-square quantile at this probability
-    (dof = 3 x valid coils) is rejected, unless ``max_rejections`` windows in a row were
-    (then it is applied with R inflated so that its NIS equals the gate); huber_k: per-coil innovation norm (whitened by
+    (dof = 3 x valid coils) is rejected; after ``max_rejections`` rejected windows in a row
+    the next one is tried for re-acquisition (window-only position fix, accepted if its
+    whitened RMS residual is <= ``reacquire_max_rms``; the fix's covariance is scaled by
+    max(1, rms^2)); ``reacquire_std_m``: a window arriving while the position std is larger
+    is tried for re-acquisition first (used if the fix is at least twice as precise); a
+    reset needs two consecutive agreeing fixes (``reacquire_confirm_m`` beyond 3 sigma);
+    field_rel_floor: relative model-error floor, cov_i += (floor |b_i|)^2 I (the smoother's
+    ``field_rel_floor``); variance_factor_windows: R is scaled by the median a-posteriori
+    variance factor of the window-only fits (:mod:`emfusion.filter.reacquire`) of the last
+    this many consistent windows (0: off); iterations: IEKF iterations per field window (1 = plain EKF);
+    imu_gap_s: an IMU sample older than this is not held: the state coasts with the
+    vehicle's acceleration std ``gap_accel_sigma`` (m/s^2) and rate std ``gap_gyro_sigma``
+    (rad/s) as white noise; huber_k: per-coil innovation norm (whitened by
     its innovation covariance) above which that coil's R is inflated by (d / k); 3.37 is
     the 99 % point of a 3-dof chi; speed_limit: soft |v| <= v_max pseudo-measurement
     (std ``speed_sigma``) at every output stamp; valid_max_std_m: outputs with a larger
@@ -88,7 +107,16 @@ class FilterParams:
     keyframe_dt_s: float = 0.1
     gate_prob: float = 0.9999
     huber_k: float = 3.37
-    max_rejections: int = 4
+    max_rejections: int = 3
+    reacquire_max_rms: float = 10.0
+    reacquire_std_m: float = 0.25
+    reacquire_confirm_m: float = 0.1
+    field_rel_floor: float = 0.01
+    variance_factor_windows: int = 5
+    iterations: int = 3
+    imu_gap_s: float = 0.05
+    gap_accel_sigma: float = 0.1
+    gap_gyro_sigma: float = 0.1
     level_s: float = 0.5  # 0: no levelling update after the handshake hover
     level_sigma: float = 0.02
     speed_limit: bool = True
@@ -102,12 +130,17 @@ class FilterParams:
 
     def __post_init__(self) -> None:
         for name in ("keyframe_dt_s", "huber_k", "speed_sigma", "origin_depth_sigma",
-                     "valid_max_std_m", "cov_step_s"):
+                     "valid_max_std_m", "cov_step_s", "reacquire_max_rms", "reacquire_std_m",
+                     "imu_gap_s", "gap_accel_sigma", "gap_gyro_sigma"):
             if not getattr(self, name) > 0:
                 raise EstimationError(f"FilterParams.{name} must be > 0, got {getattr(self, name)}")
         for name in ("gate_prob", "depth_gate_prob"):
             if not 0.0 < getattr(self, name) < 1.0:
                 raise EstimationError(f"FilterParams.{name} must be in (0, 1), got {getattr(self, name)}")
+        if (self.iterations < 1 or self.max_rejections < 1 or self.field_rel_floor < 0
+                or self.variance_factor_windows < 0):
+            raise EstimationError("FilterParams: iterations and max_rejections must be >= 1, "
+                                  "field_rel_floor and variance_factor_windows >= 0")
 
 
 @dataclass
@@ -179,11 +212,17 @@ class ErrorStateEKF:
         self.ekf.P = P
         self.ekf.x = np.zeros(DIM)
         self._blk = self._new_block()
-        self.counts = {"predict": 0, "cov_steps": 0, "field_updates": 0, "field_rejected": 0, "field_reopened": 0, "coils_downweighted": 0,
+        self.counts = {"predict": 0, "cov_steps": 0, "field_updates": 0, "field_rejected": 0, "coils_downweighted": 0,
+                       "reacquired": 0, "reacquire_failed": 0, "field_inconsistent": 0,
+                       "reacquire_unconfirmed": 0, "field_rejected_iterated": 0, "iekf_iterations": 0,
+                       "coast_steps": 0,
                        "depth_updates": 0, "depth_rejected": 0, "speed_updates": 0,
                        "gravity_updates": 0}
         self.last_nis = float("nan")
         self._rejected = 0  # consecutive rejected windows
+        self.variance_factors: list[float] = []  # per consistent window with >= 2 coils
+        self.scale = 1.0  # the R scale in force (median of the last variance factors)
+        self.pending_fix = None  # the last unconfirmed re-acquisition fix
 
     # ---------------------------------------------------------------- state I/O
     def snapshot(self) -> tuple[Nominal, np.ndarray]:
@@ -240,7 +279,7 @@ class ErrorStateEKF:
             return
         A = Rs @ skew(a_sum / T)  # sum of R [a]x dt, R and a taken as mean over the block
         self._blk = self._new_block()
-        x, hp, I3 = self.x, self.p.heave, np.eye(3)
+        I3 = np.eye(3)
         F = np.eye(DIM)
         F[P_, V_] = I3 * T
         F[P_, TH] = -0.5 * T * A
@@ -249,12 +288,19 @@ class ErrorStateEKF:
         F[V_, BA] = -Rs
         F[TH, TH] = dR.T
         F[TH, BG] = -I3 * T
+        self._predict_cov(T, F, self._qc[3], self._qc[6])
+
+    def _predict_cov(self, T: float, F: np.ndarray, qa: float, qg: float) -> None:
+        """Covariance step over T [s] with the IMU block of F given; qa, qg: the PSDs of
+        the velocity and attitude noise [m^2/s^3, rad^2/s]; the dock heave is propagated."""
+        x, hp, I3 = self.x, self.p.heave, np.eye(3)
         Phi, Qh = oscillator_transition(hp.omega, hp.damping, hp.amplitude_m, round(T, 6))
         F[DZ:DH + 1, DZ:DH + 1] = Phi
         Q = np.diag(self._qc * T)
-        qa = self._qc[3]
         Q[P_, P_] = I3 * qa * T**3 / 3.0
         Q[P_, V_] = Q[V_, P_] = I3 * qa * T**2 / 2.0
+        Q[V_, V_] = I3 * qa * T
+        Q[TH, TH] = I3 * qg * T
         Q[DZ:DH + 1, DZ:DH + 1] = Qh
         zh = Phi @ np.array([x.pD[2], x.heave_rate])
         x.pD = np.array([x.pD[0], x.pD[1], zh[0]])
@@ -263,19 +309,40 @@ class ErrorStateEKF:
         self.ekf.predict()
         self.counts["cov_steps"] += 1
 
+    def coast(self, dt: float) -> None:
+        """Bridge an IMU gap of dt [s]: constant velocity and attitude (no stale sample is
+        integrated), the vehicle's acceleration and turn rate as white noise of std
+        ``gap_accel_sigma`` and ``gap_gyro_sigma`` (added to the sensor PSDs)."""
+        self.flush()
+        n = max(1, math.ceil(dt / self.p.cov_step_s - 1e-9))
+        h = dt / n
+        for _ in range(n):
+            self.x.p = self.x.p + self.x.v * h
+            F = np.eye(DIM)
+            F[P_, V_] = np.eye(3) * h
+            self._predict_cov(h, F, self._qc[3] + self.p.gap_accel_sigma**2,
+                              self._qc[6] + self.p.gap_gyro_sigma**2)
+            self.counts["coast_steps"] += 1
+
     # ------------------------------------------------------------------ updates
-    def _inject(self) -> None:
-        d, x = self.ekf.x, self.x
-        x.p = x.p + d[P_]
-        x.v = x.v + d[V_]
-        x.R = x.R @ so3_exp(d[TH])
-        x.ba = x.ba + d[BA]
-        x.bg = x.bg + d[BG]
-        x.pD = x.pD + d[DP]
-        x.heave_rate += float(d[DH])
-        x.yaw_D += float(d[DY])
+    @staticmethod
+    def boxplus(x: Nominal, d: np.ndarray) -> Nominal:
+        """The nominal state x with the error d (DIM,) injected (a new object)."""
+        y = x.copy()
+        y.p = x.p + d[P_]
+        y.v = x.v + d[V_]
+        y.R = x.R @ so3_exp(d[TH])
+        y.ba = x.ba + d[BA]
+        y.bg = x.bg + d[BG]
+        y.pD = x.pD + d[DP]
+        y.heave_rate += float(d[DH])
+        y.yaw_D += float(d[DY])
         if math.isfinite(x.origin_depth):
-            x.origin_depth += float(d[DO])
+            y.origin_depth += float(d[DO])
+        return y
+
+    def _inject(self) -> None:
+        self.x = self.boxplus(self.x, self.ekf.x)
         self.ekf.x = np.zeros(DIM)
 
     def _update(self, z: np.ndarray, h: np.ndarray, H: np.ndarray, Rm: np.ndarray) -> None:
@@ -300,18 +367,50 @@ class ErrorStateEKF:
             H[i, :, DY] = R_MD @ (np.cross(EZ, B[i]) + J[i] @ np.cross(r, EZ))
         return pred, H
 
+    def _field_stack(self, x: Nominal, idx: list[int]) -> tuple[np.ndarray, np.ndarray]:
+        pred, Hall = self.field_model(x)
+        return np.concatenate([pred[i] for i in idx]), np.concatenate([Hall[i] for i in idx])
+
+    def field_cov(self, b: np.ndarray, cov: np.ndarray) -> np.ndarray:
+        """(n, 3, 3) [T^2]: the front end's covariance plus the model-error floor."""
+        f2 = self.p.field_rel_floor**2 * np.einsum("ni,ni->n", b, b)
+        return np.asarray(cov, float) + f2[:, None, None] * np.eye(3)
+
     def update_field(self, b: np.ndarray, cov: np.ndarray, valid: np.ndarray) -> bool:
-        """One window: b (n, 3) [T] in M, cov (n, 3, 3) [T^2], valid (n,). True if applied."""
+        """One window: b (n, 3) [T] in M, cov (n, 3, 3) [T^2], valid (n,). True if used
+        (applied as an update or as a re-acquisition)."""
+        from emfusion.filter.reacquire import try_reacquire, window_fix
+
         idx = [i for i in range(len(valid)) if valid[i] and np.all(np.isfinite(b[i]))]
         if not idx:
             return False
         self.flush()
-        pred, Hall = self.field_model()
+        cov = self.field_cov(np.where(np.isfinite(b), b, 0.0), cov)
+        fix = window_fix(self, b, cov, valid)  # None with fewer than 2 coils
+        if fix is not None and not fix[2] <= self.p.reacquire_max_rms:
+            self._rejected += 1  # no position fits the window: a gross error
+            self.counts["field_inconsistent"] += 1
+            return False
+        if fix is not None and self.p.variance_factor_windows > 0:
+            # model error is a property of the hardware, not of one window: R is scaled by
+            # the median a-posteriori variance factor of the last consistent windows (a
+            # single faded or disturbed window does not widen its own gate)
+            self.variance_factors.append(fix[3])
+            k = self.p.variance_factor_windows
+            self.scale = float(np.median(self.variance_factors[-k:]))
+        cov = cov * self.scale
+        forced = self._rejected >= self.p.max_rejections
+        pos_std = math.sqrt(max(float(np.max(np.linalg.eigvalsh(self.ekf.P[P_, P_]))), 0.0))
+        # the gate has shut the field out, or the IMU-only state is too uncertain for a
+        # linearisation at its prediction: try the window alone
+        if (forced or pos_std > self.p.reacquire_std_m) and try_reacquire(self, fix, forced):
+            self._rejected = 0
+            self.last_nis = float("nan")
+            return True
         P = self.ekf.P
         m = 3 * len(idx)
         z = np.concatenate([b[i] for i in idx])
-        h = np.concatenate([pred[i] for i in idx])
-        H = np.concatenate([Hall[i] for i in idx])
+        h, H = self._field_stack(self.x, idx)
         Rm = np.zeros((m, m))
         for j, i in enumerate(idx):
             Rm[3 * j:3 * j + 3, 3 * j:3 * j + 3] = cov[i]
@@ -322,24 +421,41 @@ class ErrorStateEKF:
         except np.linalg.LinAlgError:
             raise EstimationError("field update: singular innovation covariance") from None
         self.last_nis = nis
-        gate = _chi2_gate(self.p.gate_prob, m)
-        if not nis <= gate:
-            if self._rejected < self.p.max_rejections:
-                self._rejected += 1
-                self.counts["field_rejected"] += 1
-                return False
-            # a run of rejections means the state has drifted, not the data: accept with
-            # the window's R inflated to make its NIS the gate (no death spiral of gating)
-            Rm = Rm * (nis / gate)
-            self.counts["field_reopened"] += 1
+        if not nis <= _chi2_gate(self.p.gate_prob, m):
+            self._rejected += 1
+            self.counts["field_rejected"] += 1
+            return False
         self._rejected = 0
+        self.pending_fix = None
         for j in range(len(idx)):  # Huber: inflate R of coils with a large innovation
             s = slice(3 * j, 3 * j + 3)
             d = math.sqrt(max(float(y[s] @ np.linalg.solve(S[s, s], y[s])), 0.0))
             if d > self.p.huber_k:
                 Rm[s, s] *= d / self.p.huber_k
                 self.counts["coils_downweighted"] += 1
-        self._update(z, h, H, Rm)
+        # IEKF: Gauss-Newton on the prior + this window, relinearised at each iterate dx
+        dx = np.zeros(DIM)
+        for it in range(self.p.iterations - 1):
+            K = np.linalg.solve(H @ P @ H.T + Rm, H @ P).T
+            dx_new = K @ (z - h + H @ dx)
+            self.counts["iekf_iterations"] += 1
+            step = float(np.linalg.norm(dx_new[P_] - dx[P_]))
+            dx = dx_new
+            h, H = self._field_stack(self.boxplus(self.x, dx), idx)
+            if step < 1e-5:  # 10 um: converged
+                break
+        if self.p.iterations > 1:
+            # the gate again on the iterated solution's cost (prior + window; equal to the
+            # NIS for a linear model): the linearisation at an uncertain prediction can
+            # understate how far the window pulls the state
+            yj = z - h
+            cost = float(dx @ np.linalg.solve(P, dx) + yj @ np.linalg.solve(Rm, yj))
+            if not cost <= _chi2_gate(self.p.gate_prob, m):
+                self._rejected += 1
+                self.counts["field_rejected_iterated"] += 1
+                return False
+        # final (Joseph-form) update at the last linearisation: x = K (z - (h - H dx))
+        self._update(z, h - H @ dx, H, Rm)
         self.counts["field_updates"] += 1
         return True
 
