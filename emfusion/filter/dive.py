@@ -43,6 +43,9 @@ class FilterResult:
     counts: dict = field(default_factory=dict)
     cpu_s: float = 0.0
     nis: np.ndarray = field(default_factory=lambda: np.zeros(0))  # per applied/rejected window
+    # a-posteriori variance factor of each consistent window's own fit (>= 1; ~1 when the
+    # field model and the front end's covariance are right): the model error, made visible
+    variance_factors: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
 def output_stamps(cfg: Config, hs: Handshake, fm: FieldMeasurements, t_end_ns: int,
@@ -230,9 +233,12 @@ def filter_dive(dive: Dive, cfg: Config, hs: Handshake, measurements: FieldMeasu
                         velocity=np.array(rows["v"]).reshape(n, 3), dock_z=np.array(rows["z"]),
                         valid=np.array(rows["ok"], bool), label=label)
     counts.update(ekf.counts)
-    log.info("filter: %d estimates, %d field updates (%d rejected), %.2f s CPU", n,
-             counts["field_updates"], counts["field_rejected"], cpu)
-    return FilterResult(est, counts, cpu, np.array(nis))
+    vf = np.median(ekf.variance_factors) if ekf.variance_factors else float("nan")
+    counts["variance_factor_median"] = float(vf)
+    log.info("filter: %d estimates, %d field updates (%d rejected, %d re-acquisitions), "
+             "median window variance factor %.2f, %.2f s CPU", n, counts["field_updates"],
+             counts["field_rejected"], counts["reacquired"], vf, cpu)
+    return FilterResult(est, counts, cpu, np.array(nis), np.array(ekf.variance_factors))
 
 
 def run_filter(dive: Dive, cfg: Config, hs: Handshake, measurements: FieldMeasurements | None = None,
