@@ -6,11 +6,15 @@ depth, and the same handshake (truth plus a draw from its 1 cm / 2 deg covarianc
 camera is not rendered, so no later marker sightings either). Cases: dynamic (25 s, 0.1
 m/s line at 0.43-0.87 m), docking (the full manoeuvre from the 1.4 m handshake), range
 (the first three dwell points: 1.5, 1.4, 1.3 m), a dynamic dive with a 3 s magnetometer
-dropout during the cruise (samples removed from the Dive), and a dynamic dive with 10 %
-coil-moment errors (truth only; the estimators keep nominal moments). 2 seeds each.
+dropout during the cruise (samples removed from the Dive), a dynamic dive with 10 %
+coil-moment errors (truth only; the estimators keep nominal moments), a dynamic dive that
+leaves the detection range for 4 s during the cruise (``faults.leave_range``: the beacon
+signal fades to its 3 m level) and one with a 1 s IMU outage (``faults.dropout``, stream
+imu). 2 seeds each. An estimator that raises is reported as failed.
 CPU time (process time) excludes the front end, which all three share.
 
-Run: ``python benchmarks/filter_vs_smoother.py`` -> benchmarks/filter.md (~4 min).
+Run: ``python benchmarks/filter_vs_smoother.py`` -> benchmarks/filter.md (~6 min). The
+hand-written findings after the tables are kept (everything from "## Findings" on).
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ from emfusion.filter.dive import filter_dive
 from emfusion.frontend.handshake import manual_handshake
 from emfusion.frontend.pipeline import smoother_measurements
 from emfusion.geometry import quat_to_matrix, so3_exp
+from emfusion.simulation import faults
 from emfusion.simulation.impairments import Impairments
 from emfusion.simulation.simulate import SimOptions, simulate
 from emfusion.smoother.batch import replay, smooth
@@ -36,6 +41,8 @@ from emfusion.smoother.online import OnlineSmoother
 CFG = load_config()
 SEEDS = (1, 2)
 DROP = (12.0, 15.0)  # dropout interval, s after the dive start (cruise)
+LEAVE = (12.0, 16.0)  # out of range (signal back at the end), s
+IMU_DROP = (12.0, 13.0)  # IMU outage, s
 
 
 def handshake(truth, seed):
@@ -50,7 +57,7 @@ def handshake(truth, seed):
 def make_case(name, seed):
     opt = SimOptions(camera=False)
     imp = None
-    if name in ("dynamic", "dropout", "moment10"):
+    if name in ("dynamic", "dropout", "moment10", "leave_range", "imu_dropout"):
         opt = dataclasses.replace(opt, duration_s=25.0)
         scen = "dynamic"
         if name == "moment10":
@@ -60,7 +67,11 @@ def make_case(name, seed):
     else:
         scen = "docking"
     dive, truth = simulate(scen, CFG, seed=seed, impairments=imp, options=opt)
-    if name == "dropout":
+    if name == "leave_range":
+        dive, _ = faults.leave_range(dive, truth, LEAVE[0], LEAVE[1] - LEAVE[0], cfg=CFG)
+    elif name == "imu_dropout":
+        dive, _ = faults.dropout(dive, truth, IMU_DROP[0], IMU_DROP[1] - IMU_DROP[0], stream="imu")
+    elif name == "dropout":
         t = (dive.mag.t_ns - dive.t0_ns) * 1e-9
         keep = (t < DROP[0]) | (t >= DROP[1])
         dive = dataclasses.replace(dive, mag=dataclasses.replace(
@@ -72,9 +83,13 @@ def metrics(est, truth, name):
     e = np.linalg.norm(est.position - truth.interp_r(est.t_ns), axis=1)
     t = (est.t_ns - truth.t_ns[0]) * 1e-9
     out = {"rmse": float(np.sqrt(np.mean(e[t > 5.0] ** 2))), "max": float(np.max(e[t > 5.0]))}
-    if name == "dropout":
-        m = (t >= DROP[0]) & (t < DROP[1] + 3.0)
+    if name in ("dropout", "leave_range", "imu_dropout"):
+        a, b = {"dropout": DROP, "leave_range": LEAVE, "imu_dropout": IMU_DROP}[name]
+        m = (t >= a) & (t < b + 3.0)
         out["window"] = float(np.sqrt(np.mean(e[m] ** 2)))
+        if name == "leave_range":  # after the signal is back
+            m = (t >= b) & (t < b + 3.0)
+            out["window"] = float(np.sqrt(np.mean(e[m] ** 2)))
     elif name == "range":
         seg = truth.segment[np.clip(np.searchsorted(truth.t_ns, est.t_ns), 0, len(truth.t_ns) - 1)]
         m = seg == 0  # the 1.5 m dwell
@@ -94,24 +109,30 @@ def run_all(dive, truth, seed):
     hs = handshake(truth, seed)
     fm = smoother_measurements(dive, CFG, hs)
     res = {}
-    c = time.process_time()
-    fr = filter_dive(dive, CFG, hs, fm)
-    res["filter"] = (fr.estimates, time.process_time() - c)
-    c = time.process_time()
-    sm = OnlineSmoother(CFG, hs, SmootherParams(), measurement_grid=(int(fm.t_ns[0]), int(np.median(np.diff(fm.t_ns)))))
-    replay(sm, dive, fm)
-    res["online"] = (sm.estimates("online"), time.process_time() - c)
-    c = time.process_time()
-    b = smooth(dive, CFG, hs, fm)
-    res["batch"] = (b.estimates("batch"), time.process_time() - c)
+
+    def online():
+        sm = OnlineSmoother(CFG, hs, SmootherParams(),
+                            measurement_grid=(int(fm.t_ns[0]), int(np.median(np.diff(fm.t_ns)))))
+        replay(sm, dive, fm)
+        return sm.estimates("online")
+
+    runs = {"filter": lambda: filter_dive(dive, CFG, hs, fm).estimates, "online": online,
+            "batch": lambda: smooth(dive, CFG, hs, fm).estimates("batch")}
+    for name, fn in runs.items():
+        c = time.process_time()
+        try:
+            res[name] = (fn(), time.process_time() - c)
+        except Exception as exc:  # noqa: BLE001 - a benchmark reports failures, it does not stop
+            res[name] = (f"failed: {type(exc).__name__}: {exc}"[:120], time.process_time() - c)
     return res
 
 
-WINDOW_LABEL = {"dropout": "dropout + 3 s", "range": "at 1.5 m", "docking": "inside 0.6 m"}
+WINDOW_LABEL = {"dropout": "dropout + 3 s", "range": "at 1.5 m", "docking": "inside 0.6 m",
+                "leave_range": "3 s after return", "imu_dropout": "outage + 3 s"}
 
 
 def main() -> int:
-    cases = ("dynamic", "docking", "range", "dropout", "moment10")
+    cases = ("dynamic", "docking", "range", "dropout", "moment10", "leave_range", "imu_dropout")
     rows = []
     wall = time.perf_counter()
     for name in cases:
@@ -119,6 +140,10 @@ def main() -> int:
             dive, truth = make_case(name, seed)
             dur = (int(dive.imu.t_ns[-1]) - int(dive.imu.t_ns[0])) * 1e-9
             for est_name, (est, cpu) in run_all(dive, truth, seed).items():
+                if isinstance(est, str):
+                    rows.append((name, seed, est_name, dur, cpu, {"failed": est}))
+                    print(name, seed, est_name, est, file=sys.stderr)
+                    continue
                 m = metrics(est, truth, name)
                 rows.append((name, seed, est_name, dur, cpu, m))
                 print(name, seed, est_name, f"{m['rmse'] * 100:.2f} cm", f"{cpu:.2f} s", file=sys.stderr)
@@ -132,6 +157,9 @@ def main() -> int:
              "| case | seed | estimator | RMSE cm | max cm | window | window RMSE cm | NEES | CPU s | CPU / dive s |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for name, seed, est_name, dur, cpu, m in rows:
+        if "failed" in m:
+            lines.append(f"| {name} | {seed} | {est_name} | {m['failed']} | | | | | {cpu:.2f} | |")
+            continue
         w = f"{m['window'] * 100:.2f}" if "window" in m else "-"
         lines.append(f"| {name} | {seed} | {est_name} | {m['rmse'] * 100:.2f} | {m['max'] * 100:.2f} | "
                      f"{WINDOW_LABEL.get(name, '-')} | {w} | {m['nees']:.1f} | {cpu:.2f} | {cpu / dur:.3f} |")
@@ -142,7 +170,7 @@ def main() -> int:
         sel = {e: [r for r in rows if r[0] == name and r[2] == e] for e in ("filter", "online", "batch")}
 
         def mean(e, key, sel=sel):
-            v = [r[5].get(key, np.nan) for r in sel[e]]
+            v = [r[5].get(key, np.nan) for r in sel[e]]  # a failed run makes the mean nan
             return float(np.mean(v)) * 100
 
         def cpu(e, sel=sel):
@@ -154,7 +182,9 @@ def main() -> int:
                      f"{cpu('filter'):.2f} | {cpu('online'):.2f} | {cpu('batch'):.2f} |")
     lines += ["", f"Total wall time {wall:.0f} s on this machine (2 cores, shared).", ""]
     out = Path(__file__).with_name("filter.md")
-    out.write_text("\n".join(lines), encoding="utf-8")
+    old = out.read_text(encoding="utf-8") if out.exists() else ""
+    keep = old[old.index("## Findings"):] if "## Findings" in old else ""
+    out.write_text("\n".join(lines) + keep, encoding="utf-8")
     print(f"wrote {out}", file=sys.stderr)
     return 0
 

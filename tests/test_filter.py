@@ -264,7 +264,7 @@ def test_reacquires_within_3s_after_leaving_range(fault_dive):
     level = float(np.median(e[(t > 1.0) & (t < 3.0)]))
     thr = max(3 * level, 0.02)
     rec = _settle_s(est, truth, 7.0, thr)
-    assert rec <= 3.0, (rec, thr)  # 1.55 s measured
+    assert rec <= 3.0, (rec, thr)  # 0.55 s measured
     assert res.counts["reacquired"] >= 1
     # the reported std grew while the signal was lost and is back at its level after
     std = np.sqrt(np.trace(est.cov[:, :3, :3], axis1=1, axis2=2))

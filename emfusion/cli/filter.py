@@ -2,7 +2,8 @@
 
 Same inputs as ``emfusion run``/``smooth`` (the front end's windowed field measurements, IMU,
 depth, the ArUco or manual handshake). Writes OUT/estimates.mcap (/emfusion/filter/pose,
-dock heave, velocity), OUT/filter.tum and OUT/summary.json (counts, CPU time, and RMSE
+dock heave, velocity), OUT/filter.tum and OUT/summary.json (counts, including
+re-acquisitions, rejected windows and the median window variance factor, CPU time, and RMSE
 when --truth is given).
 """
 
@@ -21,6 +22,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--gate", type=float, default=0.9999, metavar="P",
                    help="reject a window whose NIS exceeds the chi-square quantile P (default 0.9999)")
     p.add_argument("--no-speed-limit", action="store_true", help="no |v| <= v_max pseudo-measurement")
+    p.add_argument("--iterations", type=int, default=3, metavar="N",
+                   help="iterated-EKF iterations per field window (1: plain EKF; default 3)")
+    p.add_argument("--model-floor", type=float, default=0.01, metavar="REL",
+                   help="relative field model-error floor: cov += (REL |b|)^2 per coil (default 0.01)")
     add_init_arguments(p)
 
 
@@ -40,7 +45,8 @@ def run(args: argparse.Namespace) -> int:
     from emfusion.io.tum import write_tum
 
     cfg = load_config(args.config)
-    params = FilterParams(gate_prob=args.gate, speed_limit=not args.no_speed_limit)
+    params = FilterParams(gate_prob=args.gate, speed_limit=not args.no_speed_limit,
+                          iterations=args.iterations, field_rel_floor=args.model_floor)
     dive = read_dive(args.dive, cfg.topics, progress=True)
     hs = handshake_from_args(args, dive, cfg)
     wall = time.perf_counter()

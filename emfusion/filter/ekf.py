@@ -17,16 +17,11 @@ the smoother's preintegration), gravity (0, 0, -9.81); continuous noise densitie
 (:func:`emfusion.factors.heave.oscillator_transition`) from
 :class:`emfusion.factors.heave.HeaveParams`. Field update: the smoother's measurement
 b_M,i = R_BM^T R_WB^T R_WD B_i(r), r = R_WD^T (p_WB - p_WD), B_i and dB_i/dr from
-:mod:`emfusion.physics.beacon`, all valid coils of a window stacked; R of each coil is the front end's covariance plus a
-relative model-error floor (``field_rel_floor`` |b_i|)^2 I, as in the smoother; innovation
-gating on the chi-square of the NIS (reject), a Huber down-weighting (R inflated) per coil,
-and an iterated update (IEKF: Gauss-Newton relinearisation of the field model at the
-updated state, ``iterations`` times; the dipole field changes by ~3 dr/r over a step dr).
-Re-acquisition (:mod:`emfusion.filter.reacquire`): after ``max_rejections`` windows in a
-row or once the position std exceeds ``reacquire_std_m``, the position is reset to the
-window-only solution. Over IMU gaps longer than ``imu_gap_s`` the state coasts
-(:meth:`ErrorStateEKF.coast`: constant velocity and attitude, grown covariance) instead of
-holding the last sample.
+:mod:`emfusion.physics.beacon`, all valid coils of a window stacked, with a relative
+model-error floor, a window variance factor, gating, Huber weights, re-acquisition and an
+iterated (IEKF) update: :mod:`emfusion.filter.field` and :mod:`emfusion.filter.reacquire`.
+Over IMU gaps longer than ``imu_gap_s`` the state coasts (:meth:`ErrorStateEKF.coast`:
+constant velocity and attitude, grown covariance) instead of holding the last sample.
 """
 
 from __future__ import annotations
@@ -367,97 +362,12 @@ class ErrorStateEKF:
             H[i, :, DY] = R_MD @ (np.cross(EZ, B[i]) + J[i] @ np.cross(r, EZ))
         return pred, H
 
-    def _field_stack(self, x: Nominal, idx: list[int]) -> tuple[np.ndarray, np.ndarray]:
-        pred, Hall = self.field_model(x)
-        return np.concatenate([pred[i] for i in idx]), np.concatenate([Hall[i] for i in idx])
-
-    def field_cov(self, b: np.ndarray, cov: np.ndarray) -> np.ndarray:
-        """(n, 3, 3) [T^2]: the front end's covariance plus the model-error floor."""
-        f2 = self.p.field_rel_floor**2 * np.einsum("ni,ni->n", b, b)
-        return np.asarray(cov, float) + f2[:, None, None] * np.eye(3)
-
     def update_field(self, b: np.ndarray, cov: np.ndarray, valid: np.ndarray) -> bool:
         """One window: b (n, 3) [T] in M, cov (n, 3, 3) [T^2], valid (n,). True if used
-        (applied as an update or as a re-acquisition)."""
-        from emfusion.filter.reacquire import try_reacquire, window_fix
+        (applied as an update or as a re-acquisition); see :mod:`emfusion.filter.field`."""
+        from emfusion.filter.field import field_update
 
-        idx = [i for i in range(len(valid)) if valid[i] and np.all(np.isfinite(b[i]))]
-        if not idx:
-            return False
-        self.flush()
-        cov = self.field_cov(np.where(np.isfinite(b), b, 0.0), cov)
-        fix = window_fix(self, b, cov, valid)  # None with fewer than 2 coils
-        if fix is not None and not fix[2] <= self.p.reacquire_max_rms:
-            self._rejected += 1  # no position fits the window: a gross error
-            self.counts["field_inconsistent"] += 1
-            return False
-        if fix is not None and self.p.variance_factor_windows > 0:
-            # model error is a property of the hardware, not of one window: R is scaled by
-            # the median a-posteriori variance factor of the last consistent windows (a
-            # single faded or disturbed window does not widen its own gate)
-            self.variance_factors.append(fix[3])
-            k = self.p.variance_factor_windows
-            self.scale = float(np.median(self.variance_factors[-k:]))
-        cov = cov * self.scale
-        forced = self._rejected >= self.p.max_rejections
-        pos_std = math.sqrt(max(float(np.max(np.linalg.eigvalsh(self.ekf.P[P_, P_]))), 0.0))
-        # the gate has shut the field out, or the IMU-only state is too uncertain for a
-        # linearisation at its prediction: try the window alone
-        if (forced or pos_std > self.p.reacquire_std_m) and try_reacquire(self, fix, forced):
-            self._rejected = 0
-            self.last_nis = float("nan")
-            return True
-        P = self.ekf.P
-        m = 3 * len(idx)
-        z = np.concatenate([b[i] for i in idx])
-        h, H = self._field_stack(self.x, idx)
-        Rm = np.zeros((m, m))
-        for j, i in enumerate(idx):
-            Rm[3 * j:3 * j + 3, 3 * j:3 * j + 3] = cov[i]
-        y = z - h
-        S = H @ P @ H.T + Rm
-        try:
-            nis = float(y @ np.linalg.solve(S, y))
-        except np.linalg.LinAlgError:
-            raise EstimationError("field update: singular innovation covariance") from None
-        self.last_nis = nis
-        if not nis <= _chi2_gate(self.p.gate_prob, m):
-            self._rejected += 1
-            self.counts["field_rejected"] += 1
-            return False
-        self._rejected = 0
-        self.pending_fix = None
-        for j in range(len(idx)):  # Huber: inflate R of coils with a large innovation
-            s = slice(3 * j, 3 * j + 3)
-            d = math.sqrt(max(float(y[s] @ np.linalg.solve(S[s, s], y[s])), 0.0))
-            if d > self.p.huber_k:
-                Rm[s, s] *= d / self.p.huber_k
-                self.counts["coils_downweighted"] += 1
-        # IEKF: Gauss-Newton on the prior + this window, relinearised at each iterate dx
-        dx = np.zeros(DIM)
-        for it in range(self.p.iterations - 1):
-            K = np.linalg.solve(H @ P @ H.T + Rm, H @ P).T
-            dx_new = K @ (z - h + H @ dx)
-            self.counts["iekf_iterations"] += 1
-            step = float(np.linalg.norm(dx_new[P_] - dx[P_]))
-            dx = dx_new
-            h, H = self._field_stack(self.boxplus(self.x, dx), idx)
-            if step < 1e-5:  # 10 um: converged
-                break
-        if self.p.iterations > 1:
-            # the gate again on the iterated solution's cost (prior + window; equal to the
-            # NIS for a linear model): the linearisation at an uncertain prediction can
-            # understate how far the window pulls the state
-            yj = z - h
-            cost = float(dx @ np.linalg.solve(P, dx) + yj @ np.linalg.solve(Rm, yj))
-            if not cost <= _chi2_gate(self.p.gate_prob, m):
-                self._rejected += 1
-                self.counts["field_rejected_iterated"] += 1
-                return False
-        # final (Joseph-form) update at the last linearisation: x = K (z - (h - H dx))
-        self._update(z, h - H @ dx, H, Rm)
-        self.counts["field_updates"] += 1
-        return True
+        return field_update(self, b, cov, valid)
 
     def update_depth(self, depth_m: float) -> bool:
         """Depth below the surface [m] at B's origin: depth = O - p_z."""
