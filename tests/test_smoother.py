@@ -176,12 +176,71 @@ def test_bounded_memory_and_flat_update_time():
 
     sm._emit = emit
     replay(sm, dive, fm)
-    # lag 3 s + 1 s marginalisation block + 0.1 s, 10 keyframes/s, 5 variables each, + O
-    bound = int((3.0 + 1.0 + 0.2) * 10) * 5 + 1
+    # lag 3 s + marginalisation block + 0.1 s, 10 keyframes/s, 5 variables each, + O, M
+    bound = int((3.0 + sm.p.marginalise_every_s + 0.2) * 10) * 5 + 2
     assert max(seen) <= bound and len(seen) > 10
     lat = np.array(sm.latency_s)
     q = len(lat) // 3
     assert np.median(lat[-q:]) < 1.5 * np.median(lat[q:2 * q]) + 2e-4  # no growth
+
+
+class _Flaky:
+    """Fixed-lag smoother stand-in whose n-th update raises (as GTSAM's
+    IndeterminantLinearSystemException reaches Python: a RuntimeError)."""
+
+    def __init__(self, inner, n):
+        self.inner, self.n, self.calls = inner, n, 0
+
+    def update(self, *args):
+        self.calls += 1
+        if self.calls == self.n:
+            raise RuntimeError("injected: indeterminant linear system")
+        return self.inner.update(*args)
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+
+def _late_rmse(truth, est, after_s):
+    e = est.position - truth.interp_r(est.t_ns)
+    m = (est.t_ns - truth.t_ns[0]) * 1e-9 > after_s
+    return float(np.sqrt(np.mean(np.sum(e[m] ** 2, axis=1))))
+
+
+@pytest.mark.parametrize("fault", ["exception", "nan_once", "nan_persistent"])
+def test_reset_path_recovers(dyn, fault):
+    """A failed update (exception) or a diverged one (non-finite state; once, or also in
+    the re-read after the reset, so the next prediction would be NaN) at keyframe ~100
+    (10 s, moving) resets the smoother; the dive goes on with finite estimates and, once
+    the field windows have re-anchored the broad reset priors (5 cm), the usual accuracy."""
+    dive, truth, fm, hs = dyn
+    sm = OnlineSmoother(CFG, hs, measurement_grid=(int(fm.t_ns[0]), WIN))
+    if fault == "exception":
+        sm.smoother = _Flaky(sm.smoother, 100)
+    else:
+        orig = sm._fetch
+        hits = []
+
+        def fetch(k):
+            st = orig(k)
+            if k == 100 and (fault == "nan_persistent" or not hits):
+                hits.append(k)
+                import gtsam
+
+                st["x"] = gtsam.Pose3(gtsam.Rot3(), np.full(3, np.nan))
+            return st
+
+        sm._fetch = fetch
+    replay(sm, dive, fm)
+    assert sm.counts["reset"] == 1
+    # a state still non-finite after the reset is neither emitted nor predicted from
+    assert sm.counts["nonfinite_estimate"] == (1 if fault == "nan_persistent" else 0)
+    est = sm.estimates()
+    assert len(est.t_ns) == len(sm.times) and np.all(np.isfinite(est.position))
+    assert np.all(np.isfinite(est.cov)) and np.all(np.linalg.eigvalsh(est.cov) > 0)
+    # normal online RMSE after 5 s is ~6 mm (test above); 5 s after the reset, < 1.5 cm
+    assert _late_rmse(truth, est, 15.0) < 0.015
+    assert sm.num_variables() > 0
 
 
 def test_saturated_window_gives_no_factor(dyn):

@@ -6,7 +6,8 @@ in stamp order. :func:`smooth` runs that replay with ``record=True`` (the fixed-
 gives every keyframe a good linearisation point), then polishes the full graph with a
 Gauss-Newton loop on Python-owned Values (GTSAM_NOTES pitfall 2: LM's internal Values
 would be copied into every CustomFactor callback) with step halving, and returns the
-smoothed estimate and joint (X, D) marginal of every keyframe.
+smoothed estimate and joint (X, D) marginal of every keyframe (with
+``batch_cov_every`` n > 1, of every n-th one, reused for the next n - 1).
 """
 
 from __future__ import annotations
@@ -147,6 +148,7 @@ def smooth(dive, cfg: Config, handshake, measurements: FieldMeasurements | None 
         measurement_grid = (int(measurements.t_ns[0]), win)
     sm = OnlineSmoother(cfg, handshake, p, frontend=frontend, measurement_grid=measurement_grid,
                         record=True, keep_history=False)
+    sm.covariances = False  # only the recorded graph and values are used
     replay(sm, dive, measurements, use_images=use_images, progress=progress)
     graph, vals = sm.recorded()
     tt["online_pass"] = time.perf_counter() - t
@@ -159,9 +161,11 @@ def smooth(dive, cfg: Config, handshake, measurements: FieldMeasurements | None 
     except RuntimeError as exc:
         raise EstimationError(f"batch smoothing: marginals failed: {exc}") from exc
     rows = []
+    joint = None
     for k, tk in enumerate(sm.times):
         x, d = vals.atPose3(X(k)), vals.atPose3(D(k))
-        joint = joint_xd(marg, X(k), D(k))
+        if k % p.batch_cov_every == 0 or joint is None:
+            joint = joint_xd(marg, X(k), D(k))
         rows.append(make_estimate(tk, x, d, vals.atVector(V(k)), float(vals.atVector(H(k))[0]),
                                   joint, p.valid_max_std_m))
     tt["marginals"] = time.perf_counter() - t

@@ -106,7 +106,7 @@ class SmootherParams:
     valid_max_std_m: float = 0.1
     relinearize_threshold: float = 0.05
     relinearize_skip: int = 1
-    marginalise_every_s: float = 1.0
+    marginalise_every_s: float = 2.0  # 1.0: a 33 ms marginalisation every second; 2.0: 10 ms
     wildfire_threshold: float = 1e-6
     field_rel_floor: float = 0.01  # model-error floor: cov += (rel |b_i|)^2 I per coil
     residual_windows: bool = True  # use windows flagged only for a high fit residual
@@ -119,11 +119,14 @@ class SmootherParams:
     hover_s: float = 1.0  # keyframes this close to the handshake get a hover velocity prior
     hover_sigma: float = 0.01  # m/s, std of that prior (levels roll/pitch via gravity)
     cov_every: int = 5  # online: joint (X, D) marginal every n keyframes (and after fields)
+    batch_cov_every: int = 1  # batch: joint marginal every n keyframes (reused in between)
     heave: HeaveParams = field(default_factory=HeaveParams)
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.cov_every, int) and self.cov_every >= 1):
-            raise EstimationError(f"SmootherParams.cov_every must be an int >= 1, got {self.cov_every}")
+        for name in ("cov_every", "batch_cov_every"):
+            n = getattr(self, name)
+            if not (isinstance(n, int) and n >= 1):
+                raise EstimationError(f"SmootherParams.{name} must be an int >= 1, got {n}")
         for name in ("keyframe_dt_s", "lag_s", "speed_sigma", "origin_depth_sigma",
                      "attach_tol_s", "field_timeout_s", "valid_max_std_m", "marginalise_every_s"):
             if not getattr(self, name) > 0:

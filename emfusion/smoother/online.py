@@ -102,7 +102,8 @@ class OnlineSmoother:
         self.record = record
         self.recorder = Recorder() if record else None
         self.log = EstimateLog(keep_history)
-        self.latency_s: list[float] = []
+        self.latency_s: list[float] = []  # wall time per update + emit [s]
+        self.cpu_s: list[float] = []  # process CPU time per update + emit [s]
         self.counts = collections.Counter()
         self._imu_t: list[int] = []
         self._imu_g: list[np.ndarray] = []
@@ -121,6 +122,7 @@ class OnlineSmoother:
         self._latest = None  # (k, estimates of keyframe k) fetched after its update
         self._joint = None
         self._joint_k = -1
+        self.covariances = True  # False: emitted covariances stay the first one (batch pass)
         self._fields_new = False  # field factors added since the last joint marginal
         self._camera_info = camera_info
         self._aruco_dt_ns = round(aruco_min_interval_s * 1e9)
@@ -130,6 +132,7 @@ class OnlineSmoother:
         g, v = self.builder.first(handshake)
         self.cur = {"x": v.atPose3(X(0)), "v": np.zeros(3), "b": gtsam.imuBias.ConstantBias(),
                     "d": gtsam.Pose3(), "h": 0.0}
+        self._good = self.cur  # last finite keyframe estimates (reset fallback)
         self._update(g, v, {k: 0.0 for k in keyframe_keys(0)})
         self._emit(0)
 
@@ -418,7 +421,7 @@ class OnlineSmoother:
         return float((int(t_ns) - self.t0) // q * q) * 1e-9
 
     def _update(self, g, v, stamps: dict, new_k: int | None = None, depth=None) -> None:
-        start = time.perf_counter()
+        start, cpu = time.perf_counter(), time.process_time()
         g.push_back(self._pending)
         self._pending = gtsam.NonlinearFactorGraph()
         if new_k is not None and depth is not None:
@@ -462,6 +465,7 @@ class OnlineSmoother:
                 st = self._fetch(new_k)
             self._latest = (new_k, st)
         self.latency_s.append(time.perf_counter() - start)
+        self.cpu_s.append(time.process_time() - cpu)
 
     def _depth_factors(self, g, k: int, depth: float, z: float) -> None:
         """Depth factor of keyframe k (and, first, the origin prior; z = z_WB estimate) into g."""
@@ -474,16 +478,20 @@ class OnlineSmoother:
         self.counts["depth_factors"] += 1
 
     def _emit(self, k: int) -> None:
-        start = time.perf_counter()
+        start, cpu = time.perf_counter(), time.process_time()
         st = self._latest[1] if self._latest is not None and self._latest[0] == k else self._fetch(k)
         self._latest = None
-        self.cur = st
+        if recovery.finite_state(st):
+            self.cur = self._good = st
+        else:  # never predict (or emit) from a non-finite state: keep the last good one
+            self.counts["nonfinite_estimate"] += 1
+            st = self.cur = self._good
         x, d, vel, h = st["x"], st["d"], st["v"], st["h"]
         # the joint (X, D) marginal costs about a third of an update: every cov_every-th
         # keyframe and at every keyframe carrying field factors; in between the last one
         # is reused (it misses at most cov_every - 1 keyframes of IMU-only growth)
-        if (self._joint is None or k - self._joint_k >= self.p.cov_every
-                or self._fields_new):
+        if self._joint is None or (self.covariances and (k - self._joint_k >= self.p.cov_every
+                                                         or self._fields_new)):
             self._joint = joint_xd(self._isam, X(k), D(k))
             self._joint_k = k
             self._fields_new = False
@@ -497,6 +505,7 @@ class OnlineSmoother:
         self.log.append(est)
         if self.latency_s:
             self.latency_s[-1] += time.perf_counter() - start
+            self.cpu_s[-1] += time.process_time() - cpu
         if self.record:
             self.recorder.snapshot_old(self)
 

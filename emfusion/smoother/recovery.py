@@ -3,7 +3,8 @@
 A failed iSAM2 update (IndeterminantLinearSystemException and friends) or a diverged one
 (non-finite state, or a speed far above the configured limit) must not end the dive:
 :func:`reset` restarts the fixed-lag smoother at the new keyframe from its IMU prediction
-with broad priors (2 deg / 5 cm on the vehicle, 1-2 deg / 5-10 cm on the dock, 5 cm/s),
+with broad priors (2 deg / 5 cm on the vehicle, 1-2 deg / 5-10 cm on the dock, 5 cm/s; from the last
+finite estimates if the prediction is not finite),
 keeping the global variables (origin depth O, dock mean depth M) at their last finite
 estimates under 5 cm priors.
 """
@@ -23,11 +24,16 @@ from emfusion.smoother.graph import M_KEY, O_KEY, B, D, H, V, X, keyframe_keys
 log = logging.getLogger(__name__)
 
 
+def finite_state(st: dict) -> bool:
+    """True if keyframe estimates ``st`` (x, d Pose3; v (3,); h; b bias) are all finite."""
+    return bool(np.all(np.isfinite(st["x"].matrix())) and np.all(np.isfinite(st["d"].matrix()))
+                and np.all(np.isfinite(st["v"])) and math.isfinite(st["h"])
+                and np.all(np.isfinite(st["b"].vector())))
+
+
 def diverged(st: dict, max_speed: float) -> bool:
-    """True if keyframe estimates ``st`` (x Pose3, v (3,) m/s) are not finite or |v| >= max_speed."""
-    vel = st["v"]
-    return not (np.all(np.isfinite(st["x"].matrix())) and np.all(np.isfinite(vel))
-                and float(np.linalg.norm(vel)) < max_speed)
+    """True if keyframe estimates ``st`` are not finite or |v| >= max_speed [m/s]."""
+    return not (finite_state(st) and float(np.linalg.norm(st["v"])) < max_speed)
 
 
 def _global(isam, key, fallback):
@@ -49,10 +55,16 @@ def reset(sm, k: int, v: gtsam.Values, why: str) -> None:
     sm._pending = gtsam.NonlinearFactorGraph()
     sm._await_depth = []
     g = gtsam.NonlinearFactorGraph()
+    pred = {"x": v.atPose3(X(k)), "d": v.atPose3(D(k)), "v": v.atVector(V(k)),
+            "h": float(v.atVector(H(k))[0]), "b": v.atConstantBias(B(k))}
+    if not finite_state(pred):  # a non-finite prediction: restart from the last good state
+        pred = sm._good
     vals = gtsam.Values()
-    for key in keyframe_keys(k):
-        vals.insert(key, v.atPose3(key) if key in (X(k), D(k)) else
-                    (v.atConstantBias(key) if key == B(k) else v.atVector(key)))
+    vals.insert(X(k), pred["x"])
+    vals.insert(D(k), pred["d"])
+    vals.insert(V(k), np.asarray(pred["v"], dtype=float))
+    vals.insert(H(k), np.array([pred["h"]]))
+    vals.insert(B(k), pred["b"])
     Dg = gtsam.noiseModel.Diagonal.Sigmas
     r2, r1 = math.radians(2.0), math.radians(1.0)
     g.add(gtsam.PriorFactorPose3(X(k), vals.atPose3(X(k)), Dg(np.r_[r2, r2, r2, 0.05, 0.05, 0.05])))
