@@ -77,19 +77,19 @@ def _chi2_gate(prob: float, dof: int) -> float:
 class FilterParams:
     """Filter tuning (SI). Defaults mirror :class:`emfusion.smoother.graph.SmootherParams`.
 
-    gate_prob: a window whose NIS exceeds the chi-square quantile at this probability
-    (dof = 3 x valid coils) is rejected; after ``max_rejections`` rejected windows in a row
-    the next one is tried for re-acquisition (window-only position fix, accepted if its
-    whitened RMS residual is <= ``reacquire_max_rms``; the fix's covariance is scaled by
-    max(1, rms^2)); ``reacquire_std_m``: a window arriving while the position std is larger
-    is tried for re-acquisition first (used if the fix is at least twice as precise); a
-    reset needs two consecutive agreeing fixes (``reacquire_confirm_m`` beyond 3 sigma);
+    gate_prob: a window whose NIS (and, with ``iterations`` > 1, whose iterated cost)
+    exceeds the chi-square quantile at this probability (dof = 3 x valid coils) is
+    rejected; a window no position fits alone (whitened RMS > ``reacquire_max_rms``) too.
+    Re-acquisition (:mod:`emfusion.filter.reacquire`): after ``max_rejections`` rejected
+    windows in a row, or while the position std exceeds ``reacquire_std_m`` (then only if
+    the fix is at least twice as precise), the position is reset to the window-only fix
+    once two consecutive fixes agree within 3 sigma + ``reacquire_confirm_m``.
     field_rel_floor: relative model-error floor, cov_i += (floor |b_i|)^2 I (the smoother's
     ``field_rel_floor``); variance_factor_windows: R is scaled by the median a-posteriori
-    variance factor of the window-only fits (:mod:`emfusion.filter.reacquire`) of the last
-    this many consistent windows (0: off); iterations: IEKF iterations per field window (1 = plain EKF);
-    imu_gap_s: an IMU sample older than this is not held: the state coasts with the
-    vehicle's acceleration std ``gap_accel_sigma`` (m/s^2) and rate std ``gap_gyro_sigma``
+    variance factor of the window-only fits of the last this many consistent windows
+    (0: off); iterations: IEKF iterations per field window (1 = plain EKF); imu_gap_s: an
+    IMU sample older than this is not held: the state coasts with the vehicle's
+    acceleration std ``gap_accel_sigma`` (m/s^2) and turn-rate std ``gap_gyro_sigma``
     (rad/s) as white noise; huber_k: per-coil innovation norm (whitened by
     its innovation covariance) above which that coil's R is inflated by (d / k); 3.37 is
     the 99 % point of a 3-dof chi; speed_limit: soft |v| <= v_max pseudo-measurement
