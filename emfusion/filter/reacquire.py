@@ -10,8 +10,9 @@ whitened RMS residual (front-end covariance plus the model-error floor) is at mo
 ``reacquire_max_rms``; its covariance is the Gauss-Newton one, (J^T W J)^-1, scaled by
 the window's a-posteriori variance factor s = max(1, SSR / (m - 3)) so that a model error
 shows up in the reported std instead of being hidden. The same fit gives every window of
-two or more coils its variance factor (the filter inflates the window's R by s, and
-rejects a window that no position fits, rms > ``reacquire_max_rms``: a gross error).
+two or more coils its variance factor (:mod:`emfusion.filter.field` scales R by the median
+s of the last windows, and rejects a window that no position fits, rms >
+``reacquire_max_rms``: a gross error).
 The reset forgets the position and velocity (their IMU-only values are wrong together) and
 applies the (confirmed, see :func:`try_reacquire`) fix as a measurement of r_D = R_DW (p_WB - p_WD): correlations with the dock
 state and the dock yaw are kept.
