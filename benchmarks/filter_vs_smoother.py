@@ -13,7 +13,7 @@ signal fades to its 3 m level) and one with a 1 s IMU outage (``faults.dropout``
 imu). 2 seeds each. An estimator that raises is reported as failed.
 CPU time (process time) excludes the front end, which all three share.
 
-Run: ``python benchmarks/filter_vs_smoother.py`` -> benchmarks/filter.md (~6 min). The
+Run: ``python benchmarks/filter_vs_smoother.py`` -> benchmarks/filter.md (~2.5 min). The
 hand-written findings after the tables are kept (everything from "## Findings" on).
 """
 
