@@ -161,6 +161,12 @@ def test_calibrated_toml_round_trips(tmp_path):
 
 
 def test_calibrate_short_static_dive_recovers_relative_scales():
+    """30 s of the static scenario (beacon rigidly mounted: no waves), 10 % moment errors.
+
+    The common scale k is pinned only by the handshake's absolute position (2 mm per axis
+    at |r0|): sigma_k >= 3 * 0.002 / |r0| (field ~ k / r^3), the IMU's two 10 cm hops add
+    little; the estimator must reach that bound, be consistent with the truth, and its
+    position RMSE must lie within 3 sigma of its own reported position uncertainty."""
     from emfusion.calibration.calibrate import calibrate
     from emfusion.evaluation import error_stats, position_errors
     from emfusion.frontend.handshake import manual_handshake
@@ -173,13 +179,20 @@ def test_calibrate_short_static_dive_recovers_relative_scales():
     k = int(np.searchsorted(truth.t_ns, truth.t_ns[0] + 6 * 10**9))
     hs = manual_handshake(truth.r_D[k], int(truth.t_ns[k]), R_DB=quat_to_matrix(truth.q_DB[k]),
                           position_std_m=0.002)
-    res = calibrate(dive, CFG, hs)
+    res = calibrate(dive, CFG, hs, fixed_dock=True)
     s = np.asarray(truth.meta["moment_scale"])
     rel, rel_std = res.relative_scales()
     want = s / np.exp(np.mean(np.log(s)))
     assert np.all(np.abs(rel / want - 1) < 0.01)  # issue target: relative scales within 1 %
     assert np.all(np.abs(rel - want) < 4 * rel_std + 1e-3)
     g, gs = res.common_scale()
+    bound = 3 * 0.002 / np.linalg.norm(truth.r_D[k])  # 1.24 % at the first grid point
+    assert 0.8 * bound < gs < 1.05 * bound
     assert abs(g - np.exp(np.mean(np.log(s)))) < 3 * gs
-    assert error_stats(position_errors(res.estimates(), truth)).rmse_m < 0.006
+    est = res.estimates()
+    rms_std = math.sqrt(np.mean(np.trace(est.cov[est.valid][:, :3, :3], axis1=1, axis2=2)))
+    rmse = error_stats(position_errors(est, truth)).rmse_m
+    assert rmse < 3 * rms_std  # the scale error is common to all keyframes: one draw
+    assert rmse < 0.003  # issue target (given the initial position), this seed
+    assert res.rest.sum() > 0.3 * len(res.rest)  # two 8 s dwells detected
     assert np.all(np.abs(res.frequencies_hz - CFG.beacon.frequencies_hz) < 1e-3)

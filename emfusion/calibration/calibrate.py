@@ -33,6 +33,7 @@ import numpy as np
 
 from emfusion.config import Config
 from emfusion.errors import EstimationError
+from emfusion.factors.heave import HeaveParams
 from emfusion.frontend.measurements import FieldMeasurements
 from emfusion.geometry import matrix_to_rpy, rpy_to_matrix
 from emfusion.smoother.graph import D, GraphBuilder, H, SmootherParams, V, X, joint_xd
@@ -58,6 +59,47 @@ class CalibrationPriors:
     estimate_misalignment: bool = True
 
 
+@dataclass(frozen=True)
+class RestParams:
+    """Zero-velocity (dwell) detection and prior.
+
+    A keyframe is at rest when the first (nominal) pass's velocity stays below
+    ``speed_m_s`` for at least ``min_s`` around it; ``trim_s`` is dropped at both ends of
+    each interval (the start/end of a move is slow but not zero). Rest keyframes get
+    V_k = 0 with std ``sigma_m_s`` (m/s, world frame): the IMU drift between dwells then
+    only acts over the moves, so the handshake's absolute position is carried through the
+    first dwell and the IMU displacement of each hop fixes the range scale."""
+
+    speed_m_s: float = 0.01
+    min_s: float = 2.0
+    trim_s: float = 0.5
+    sigma_m_s: float = 0.002
+
+
+# A rigidly mounted beacon (tank / bench calibration): the dock does not move in W
+FIXED_DOCK = HeaveParams(amplitude_m=1e-4, xy_sigma_m=1e-4, roll_pitch_sigma=1e-4,
+                         roll_pitch_random_walk=1e-5, yaw_random_walk=1e-5)
+
+
+def rest_keyframes(t_ns: np.ndarray, v: np.ndarray, rp: RestParams) -> np.ndarray:
+    """(K,) bool: keyframes (stamps t_ns [ns], velocities v (K, 3) [m/s]) inside a dwell."""
+    t = (np.asarray(t_ns, np.int64) - int(t_ns[0])) * 1e-9
+    slow = np.linalg.norm(v, axis=1) < rp.speed_m_s
+    out = np.zeros(len(t), bool)
+    k = 0
+    while k < len(t):
+        if not slow[k]:
+            k += 1
+            continue
+        j = k
+        while j + 1 < len(t) and slow[j + 1]:
+            j += 1
+        if t[j] - t[k] >= rp.min_s:
+            out[k:j + 1] = (t[k:j + 1] >= t[k] + rp.trim_s) & (t[k:j + 1] <= t[j] - rp.trim_s)
+        k = j + 1
+    return out
+
+
 @dataclass
 class CalibrationResult:
     """Estimated hardware parameters with marginal uncertainties (1 sigma)."""
@@ -75,6 +117,8 @@ class CalibrationResult:
     error_final: float = float("nan")
     n_field_factors: int = 0
     nominal_rows: list[Estimate] = field(default_factory=list)
+    rest: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))  # (K,) ZUPT keyframes
+    t_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # (K,) keyframe stamps
 
     @property
     def scale_std(self) -> np.ndarray:
@@ -195,12 +239,22 @@ def tracked_measurements(dive, cfg: Config, hs, pre_s: float = 6.0):
 def calibrate(dive, cfg: Config, handshake, measurements: FieldMeasurements | None = None,
               params: SmootherParams | None = None, priors: CalibrationPriors | None = None,
               max_iter: int = 15, use_images: bool = False, progress: bool = False,
-              rows: bool = True) -> CalibrationResult:
-    """Jointly estimate trajectory and hardware parameters over a whole dive (see module)."""
+              rows: bool = True, rest: RestParams | None = RestParams(),
+              fixed_dock: bool = False) -> CalibrationResult:
+    """Jointly estimate trajectory and hardware parameters over a whole dive (see module).
+
+    ``fixed_dock``: the beacon is rigidly mounted (tank calibration), so the dock model is
+    replaced by :data:`FIXED_DOCK`; then the IMU's displacements are displacements in D
+    and the handshake's absolute position holds through the dive (the dock's modelled
+    sway, 1 cm x/y and 5 cm heave, otherwise absorbs the range scale after the handshake).
+    ``rest``: zero-velocity priors at detected dwells (:class:`RestParams`; None = off).
+    """
     from emfusion.smoother.batch import gauss_newton, replay
     from emfusion.smoother.online import OnlineSmoother
 
     p = params or SmootherParams()
+    if fixed_dock:
+        p = dataclasses.replace(p, heave=FIXED_DOCK)
     pr = priors or CalibrationPriors()
     n = len(cfg.beacon.coils)
     lo = None
@@ -249,6 +303,15 @@ def calibrate(dive, cfg: Config, handshake, measurements: FieldMeasurements | No
             graph.add(make_calibration_factor(X(k), D(k), S(i), Q_KEY, i, b[i], cov[i], beacon,
                                               model=model, robust=p.robust, k=p.robust_k))
             added += 1
+    t_kf = np.asarray(sm.times, np.int64)
+    is_rest = np.zeros(len(t_kf), bool)
+    if rest is not None:
+        v0 = np.array([vals.atVector(V(k)) for k in range(len(t_kf))])
+        is_rest = rest_keyframes(t_kf, v0, rest)
+        zn = gtsam.noiseModel.Isotropic.Sigma(3, rest.sigma_m_s)
+        for k in np.flatnonzero(is_rest):
+            graph.add(gtsam.PriorFactorVector(V(int(k)), np.zeros(3), zn))
+        log.info("calibration: zero-velocity prior on %d of %d keyframes", is_rest.sum(), len(t_kf))
     if added != dropped:
         log.warning("calibration: replaced %d nominal field factors by %d calibration factors", dropped, added)
     vals, it, e0, e1 = gauss_newton(graph, vals, max_iter)
@@ -274,7 +337,7 @@ def calibrate(dive, cfg: Config, handshake, measurements: FieldMeasurements | No
     log.info("calibration: GN %d iterations, error %.4g -> %.4g", it, e0, e1)
     return CalibrationResult(np.array([vals.atVector(S(i))[0] for i in range(n)]), scale_cov, R,
                              np.degrees(matrix_to_rpy(R)), q_cov, freq, fstd, out_rows, it, e0, e1,
-                             added)
+                             added, rest=is_rest, t_ns=t_kf)
 
 
 def calibrated_config(cfg: Config, res: CalibrationResult, frequencies: bool = True) -> Config:
