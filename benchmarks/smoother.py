@@ -133,7 +133,7 @@ def main() -> None:
                      f"{r['p99_cpu_ms']:.1f} | {r['batch_s']:.1f} |")
     lines += ["", ("RMSE masks: dynamic = while moving (> 0.05 m/s); static = after 3 s; docking = "
               "within 1.5 m of the beacon. Heave = dock z_WD RMSE (depth sensor on)."), "",
-              (f"Long dive ({long_s:.0f} s docking, synthetic windows): batch phases {lres.time_s}, "
+              (f"Long dive ({long_s:.0f} s docking, synthetic windows): batch phases (s) {({k: round(v, 1) for k, v in lres.time_s.items()})}, "
               f"GN iterations {lres.iterations}."), "",
               (f"NEES (position, dynamic 25 s, synthetic windows, {n_seeds} seeds; expected 3): "
                + "; ".join(f"{k}: time-mean of the seed-averaged NEES {v[0]:.2f} (median {v[1]:.2f}), "

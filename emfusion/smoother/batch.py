@@ -142,7 +142,7 @@ def smooth(dive, cfg: Config, handshake, measurements: FieldMeasurements | None 
     """Smooth a whole dive from the handshake on; estimates at every keyframe."""
     p = params or SmootherParams()
     tt = {}
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     if measurement_grid is None and measurements is not None and len(measurements) > 1:
         win = int(np.median(np.diff(measurements.t_ns)))
         measurement_grid = (int(measurements.t_ns[0]), win)
@@ -151,11 +151,11 @@ def smooth(dive, cfg: Config, handshake, measurements: FieldMeasurements | None 
     sm.covariances = False  # only the recorded graph and values are used
     replay(sm, dive, measurements, use_images=use_images, progress=progress)
     graph, vals = sm.recorded()
-    tt["online_pass"] = time.perf_counter() - t
-    t = time.perf_counter()
+    tt["online_pass"], tt["online_pass_cpu"] = time.perf_counter() - t, time.process_time() - c
+    t, c = time.perf_counter(), time.process_time()
     vals, it, e0, e1 = gauss_newton(graph, vals, max_iter)
-    tt["gauss_newton"] = time.perf_counter() - t
-    t = time.perf_counter()
+    tt["gauss_newton"], tt["gauss_newton_cpu"] = time.perf_counter() - t, time.process_time() - c
+    t, c = time.perf_counter(), time.process_time()
     try:
         marg = gtsam.Marginals(graph, vals)
     except RuntimeError as exc:
@@ -168,6 +168,6 @@ def smooth(dive, cfg: Config, handshake, measurements: FieldMeasurements | None 
             joint = joint_xd(marg, X(k), D(k))
         rows.append(make_estimate(tk, x, d, vals.atVector(V(k)), float(vals.atVector(H(k))[0]),
                                   joint, p.valid_max_std_m))
-    tt["marginals"] = time.perf_counter() - t
+    tt["marginals"], tt["marginals_cpu"] = time.perf_counter() - t, time.process_time() - c
     log.info("batch: %d keyframes, GN %d iterations, error %.4g -> %.4g", len(rows), it, e0, e1)
     return BatchResult(rows, it, e0, e1, tt, sm)

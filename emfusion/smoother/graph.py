@@ -106,7 +106,7 @@ class SmootherParams:
     valid_max_std_m: float = 0.1
     relinearize_threshold: float = 0.05
     relinearize_skip: int = 1
-    marginalise_every_s: float = 2.0  # 1.0: a 33 ms marginalisation every second; 2.0: 10 ms
+    marginalise_every_s: float = 5.0  # block: 1 s cost 33 ms each second, 2 s 10 ms, 5 s p99 8 ms
     wildfire_threshold: float = 1e-6
     field_rel_floor: float = 0.01  # model-error floor: cov += (rel |b_i|)^2 I per coil
     residual_windows: bool = True  # use windows flagged only for a high fit residual
@@ -119,7 +119,8 @@ class SmootherParams:
     hover_s: float = 1.0  # keyframes this close to the handshake get a hover velocity prior
     hover_sigma: float = 0.01  # m/s, std of that prior (levels roll/pitch via gravity)
     cov_every: int = 5  # online: joint (X, D) marginal every n keyframes (and after fields)
-    batch_cov_every: int = 1  # batch: joint marginal every n keyframes (reused in between)
+    batch_cov_every: int = 5  # batch: joint marginal every n keyframes (reused in between;
+    # 10-min dive: marginals 23.5 -> 11.9 s, dynamic batch NEES 0.61 -> 0.57)
     heave: HeaveParams = field(default_factory=HeaveParams)
 
     def __post_init__(self) -> None:
