@@ -29,18 +29,23 @@ from emfusion.smoother.graph import SmootherParams
 HANDSHAKE_S = 4.0  # inside the first hold; the front end's 6 s pre-buffer has settled by then
 PARAMS = SmootherParams(velocity_prior_sigma=0.02)  # the vehicle hovers at the handshake
 
-CASES = (  # name, scenario, moment error, misalignment deg, paper RMSE m
-    ("static, 10 % moments", "static", 0.10, None, 0.0252),
-    ("static, 5 deg misalignment", "static", None, 5.0, 0.052),
-    ("dynamic, 10 % moments", "dynamic", 0.10, None, 0.148),
-    ("dynamic, 5 deg misalignment", "dynamic", None, 5.0, 0.144),
-    ("static, both", "static", 0.10, 5.0, float("nan")),
+CASES = (  # name, scenario, moment error, misalignment deg, paper RMSE m, fixed dock
+    ("static, 10 % moments", "static", 0.10, None, 0.0252, True),
+    ("static, 10 % moments, dock model", "static", 0.10, None, 0.0252, False),
+    ("static, 5 deg misalignment", "static", None, 5.0, 0.052, True),
+    ("dynamic, 10 % moments", "dynamic", 0.10, None, 0.148, False),
+    ("dynamic, 5 deg misalignment", "dynamic", None, 5.0, 0.144, False),
+    ("static, both", "static", 0.10, 5.0, float("nan"), True),
+)
+MC_CASES = (  # name, scenario, moment error, misalignment, duration s, fixed dock
+    ("static 40 s, 10 % moments", "static", 0.10, None, 40.0, True),
+    ("dynamic, 10 % moments", "dynamic", 0.10, None, None, False),
 )
 
 
-def run_case(scenario, me, mis, seed, cfg):
+def run_case(scenario, me, mis, seed, cfg, duration=None, fixed_dock=False):
     imp = Impairments(moment_error=me, misalignment_deg=mis, seed=seed)
-    dive, truth = simulate(scenario, cfg, seed, imp, SimOptions(camera=False))
+    dive, truth = simulate(scenario, cfg, seed, imp, SimOptions(camera=False, duration_s=duration))
     k = int(np.searchsorted(truth.t_ns, truth.t_ns[0] + round(HANDSHAKE_S * 1e9)))
     hs = manual_handshake(truth.r_D[k], int(truth.t_ns[k]), R_DB=quat_to_matrix(truth.q_DB[k]),
                           position_std_m=0.002)
@@ -49,7 +54,7 @@ def run_case(scenario, me, mis, seed, cfg):
     nom = smooth(dive, cfg, hs, fm, PARAMS)
     t_nom = time.perf_counter() - t
     t = time.perf_counter()
-    cal = calibrate(dive, cfg, hs, fm, PARAMS)
+    cal = calibrate(dive, cfg, hs, fm, PARAMS, fixed_dock=fixed_dock)
     t_cal = time.perf_counter() - t
     e_nom = error_stats(position_errors(nom.estimates(), truth))
     e_cal = error_stats(position_errors(cal.estimates(), truth))
@@ -71,12 +76,20 @@ def run_case(scenario, me, mis, seed, cfg):
     return {"rmse_nom": e_nom.rmse_m, "rmse_cal": e_cal.rmse_m, "rel_err": np.abs(rel / (s_true / g_true) - 1),
                 "rel_std": rel_std, "g": g, "g_true": g_true, "gs": gs, "mis_err": mis_err,
                 "mis_std": cal.misalignment_std_deg, "nees_cal": nees(cal), "nees_nom": nees(nom),
-                "t_nom": t_nom, "t_cal": t_cal, "iters": cal.iterations}
+                "t_nom": t_nom, "t_cal": t_cal, "iters": cal.iterations,
+                "hs_bound": 3 * 0.002 / float(np.linalg.norm(truth.r_D[k]))}
+
+
+def _chi2_band(n: int, dof: int = 1) -> tuple[float, float]:
+    from scipy.stats import chi2
+
+    return chi2.ppf(0.025, n * dof) / n, chi2.ppf(0.975, n * dof) / n
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seeds", type=int, default=1)
+    ap.add_argument("--mc", type=int, default=5, help="Monte Carlo seeds of the short dives (NEES)")
     ap.add_argument("--out", default=str(Path(__file__).with_suffix(".md")))
     a = ap.parse_args()
     cfg = load_config()
@@ -88,9 +101,9 @@ def main() -> None:
              "(reported std %) | common scale est / true (std) | misalignment err deg (std) | "
              "NEES nominal / calibrated | time s |"),
              "|---|---|---|---|---|---|---|---|---|---|"]
-    for name, sc, me, mis, paper in CASES:
+    for name, sc, me, mis, paper, fixed in CASES:
         for seed in range(a.seeds):
-            r = run_case(sc, me, mis, seed + 1, cfg)
+            r = run_case(sc, me, mis, seed + 1, cfg, fixed_dock=fixed)
             lines.append(
                 f"| {name} | {seed + 1} | {paper * 1e3:.0f} | {r['rmse_nom'] * 1e3:.1f} | "
                 f"{r['rmse_cal'] * 1e3:.1f} | {r['rel_err'].max() * 100:.2f} ({r['rel_std'].max() * 100:.2f}) | "
@@ -99,6 +112,28 @@ def main() -> None:
                 + ", ".join(f"{s:.2f}" for s in r["mis_std"]) + f") | {r['nees_nom']:.1f} / "
                 f"{r['nees_cal']:.1f} | {r['t_nom']:.0f} + {r['t_cal']:.0f} |")
             print(lines[-1], flush=True)
+    lines += ["", f"## Monte Carlo over {a.mc} seeds (short dives)", "",
+              ("Per seed: position NEES (3-dof mean over valid keyframes) of the nominal smoother and "
+               "of the calibration; common-scale NEES (g - g_true)^2 / std^2 (1 dof). Expected: 3 and 1; "
+               f"the {a.mc}-seed mean of a 1-dof NEES has a 95 % band of about "
+               f"[{_chi2_band(a.mc)[0]:.2f}, {_chi2_band(a.mc)[1]:.2f}]."), "",
+              ("| case | seeds | nominal RMSE mm (mean) | calibrated RMSE mm (mean, max) | position NEES "
+               "nominal (mean) | position NEES calibrated (mean, per seed) | common-scale NEES (mean) | "
+               "scale std / handshake bound | max rel. scale err % |"),
+              "|---|---|---|---|---|---|---|---|---|"]
+    for name, sc, me, mis, dur, fixed in MC_CASES:
+        rs = [run_case(sc, me, mis, seed + 1, cfg, duration=dur, fixed_dock=fixed) for seed in range(a.mc)]
+        rn = np.array([r["rmse_nom"] for r in rs]) * 1e3
+        rc = np.array([r["rmse_cal"] for r in rs]) * 1e3
+        nn = np.array([r["nees_nom"] for r in rs])
+        nc = np.array([r["nees_cal"] for r in rs])
+        ng = np.array([((r["g"] - r["g_true"]) / r["gs"]) ** 2 for r in rs])
+        ratio = np.mean([r["gs"] / r["hs_bound"] for r in rs])
+        rel = max(r["rel_err"].max() for r in rs) * 100
+        lines.append(f"| {name} | {a.mc} | {rn.mean():.1f} | {rc.mean():.1f}, {rc.max():.1f} | {nn.mean():.1f} | "
+                     f"{nc.mean():.2f} (" + ", ".join(f"{x:.1f}" for x in nc) + f") | {ng.mean():.2f} | "
+                     f"{ratio:.2f} | {rel:.2f} |")
+        print(lines[-1], flush=True)
     lines += ["", ("NEES: mean over keyframes of e^T C^-1 e for the 3-D position (expected 3; the "
               "95 % band of one mean over ~N correlated keyframes is wide, see the report).")]
     Path(a.out).write_text("\n".join(lines) + "\n", encoding="utf-8")

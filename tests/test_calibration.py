@@ -196,3 +196,47 @@ def test_calibrate_short_static_dive_recovers_relative_scales():
     assert rmse < 0.003  # issue target (given the initial position), this seed
     assert res.rest.sum() > 0.3 * len(res.rest)  # two 8 s dwells detected
     assert np.all(np.abs(res.frequencies_hz - CFG.beacon.frequencies_hz) < 1e-3)
+
+
+def test_calibrate_cli_writes_a_config_that_flies_better(tmp_path):
+    """`emfusion calibrate` on a simulated MCAP: the TOML loads, carries the relative moments
+    within 1 % and the common scale within 3 reported sigma, and the batch smoother flown
+    with it has a smaller position RMSE than with the nominal config."""
+    import json
+
+    from emfusion.calibration.calibrate import CalibrationPriors, calibrate
+    from emfusion.cli import main
+    from emfusion.evaluation import error_stats, position_errors
+    from emfusion.frontend.handshake import manual_handshake
+    from emfusion.geometry import matrix_to_rpy, quat_to_matrix
+    from emfusion.io.dive_mcap import read_dive
+    from emfusion.simulation.impairments import Impairments
+    from emfusion.simulation.simulate import SimOptions, simulate, write_simulation
+
+    dive, truth = simulate("static", CFG, 2, Impairments(moment_error=0.1, seed=2),
+                           SimOptions(camera=False, duration_s=25.0))
+    write_simulation(tmp_path, dive, truth, CFG)
+    k = int(np.searchsorted(truth.t_ns, truth.t_ns[0] + 4 * 10**9))
+    r0 = truth.r_D[k]
+    yaw = math.degrees(matrix_to_rpy(quat_to_matrix(truth.q_DB[k]))[2])
+    init = ["--init-position", ",".join(f"{x:.4f}" for x in r0), "--init-yaw", f"{yaw:.2f}",
+            "--init-time", "4"]
+    out, js = tmp_path / "cal.toml", tmp_path / "cal.json"
+    assert main(["calibrate", str(tmp_path / "dive.mcap"), *init, "--init-std", "0.002",
+                 "--fixed-dock", "-o", str(out), "--json", str(js)]) == 0
+    cal = load_config(out)
+    summ = json.loads(js.read_text())
+    m = np.array([c.moment for c in cal.beacon.coils])
+    s_true = np.asarray(truth.meta["moment_scale"])
+    got = m / np.array([c.moment for c in CFG.beacon.coils])
+    g_true = np.exp(np.mean(np.log(s_true)))
+    g = np.exp(np.mean(np.log(got)))
+    assert np.all(np.abs((got / g) / (s_true / g_true) - 1) < 0.01)
+    assert abs(g - g_true) < 3 * summ["common_scale_std"]
+    # fly both configs: the same graph with the hardware held fixed (= batch smoothing)
+    d2 = read_dive(tmp_path / "dive.mcap", CFG.topics)
+    hs = manual_handshake(np.round(r0, 4), dive.t0_ns + 4 * 10**9, yaw=math.radians(round(yaw, 2)))
+    fixed = CalibrationPriors(estimate_scales=False, estimate_misalignment=False)
+    e = [error_stats(position_errors(calibrate(d2, c, hs, priors=fixed).estimates(), truth)).rmse_m
+         for c in (CFG, cal)]
+    assert e[1] < 0.5 * e[0]

@@ -22,6 +22,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--misalignment-sigma", type=float, default=5.0, metavar="DEG",
                    help="prior std of each misalignment angle, deg (default 5)")
     p.add_argument("--no-frequencies", action="store_true", help="keep the configured frequencies")
+    p.add_argument("--fixed-dock", action="store_true",
+                   help="the beacon is rigidly mounted (tank calibration): no dock sway/heave, so "
+                        "the handshake position and IMU displacements pin the common moment scale")
+    p.add_argument("--init-std", type=float, metavar="M",
+                   help="with --init-position: its std per axis, m (default 0.01). The common "
+                        "moment scale is pinned to about 3 * std / range by it")
+    p.add_argument("--no-zupt", action="store_true", help="no zero-velocity priors at detected dwells")
     p.add_argument("--iterations", type=int, default=15, help="maximum Gauss-Newton iterations")
     p.add_argument("--json", metavar="FILE", help="also write the estimates as JSON")
     add_init_arguments(p)
@@ -42,8 +49,20 @@ def run(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
     dive = read_dive(args.dive, cfg.topics, progress=True)
     hs = handshake_from_args(args, dive, cfg)
+    if args.init_std is not None:
+        import math
+
+        from emfusion.frontend.handshake import manual_handshake
+
+        if args.init_position is None or not args.init_std > 0:
+            raise ConfigError("--init-std needs --init-position and a value > 0 (m)")
+        yaw = None if args.init_yaw is None else math.radians(args.init_yaw)
+        hs = manual_handshake(hs.r_D, hs.t_ns, yaw=yaw, position_std_m=args.init_std)
     pri = CalibrationPriors(scale_sigma=args.scale_sigma, misalignment_sigma_deg=args.misalignment_sigma)
-    res = calibrate(dive, cfg, hs, priors=pri, max_iter=args.iterations, progress=True, rows=False)
+    from emfusion.calibration.calibrate import RestParams
+
+    res = calibrate(dive, cfg, hs, priors=pri, max_iter=args.iterations, progress=True, rows=False,
+                    rest=None if args.no_zupt else RestParams(), fixed_dock=args.fixed_dock)
     text = calibrated_toml(cfg, res, str(args.dive), frequencies=not args.no_frequencies)
     out = Path(args.output)
     out.parent.mkdir(parents=True, exist_ok=True)
