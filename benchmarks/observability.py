@@ -75,6 +75,25 @@ def main() -> None:
                         + "/".join(f"{s[k] / DEG:.3g}" for k in ("q_roll", "q_pitch", "q_yaw"))
                         + f" | {s['dock_yaw'] / DEG:.3g} | {r0} |")
                     print(lines[-1], flush=True)
+    lines += ["", "## The common moment scale from the absolute references alone",
+              "", ("The free rows above give the common scale only its 10 % prior: without a position "
+                   "tie it is unobservable (k -> c^3 k, r -> c r leaves every field unchanged). A reference "
+                   "that holds while the fields are recorded (the handshake during the first dwell, with "
+                   "the IMU at rest and the beacon fixed) bounds it: std(ln k) = 3 sigma_p / r0 "
+                   "(:func:`emfusion.calibration.crlb.common_scale_bound`); the IMU's displacements over "
+                   "10 cm hops (1.4 mg/sqrt(Hz), ~3 s) add a few % per hop only. The range error it "
+                   "leaves at range r is sigma_p r / r0, common to every keyframe."), "",
+              "| reference | r0 m | sigma_p mm | common scale std % | range error std at 0.64 m mm |",
+              "|---|---|---|---|---|"]
+    from emfusion.calibration.crlb import common_scale_bound
+
+    for name, r0, sp in (("static: manual, first grid point", 0.485, 0.002),
+                         ("static: manual 1 mm", 0.485, 0.001),
+                         ("static: ArUco handshake 1 cm", 0.485, 0.01),
+                         ("dynamic: manual at the line start", 0.865, 0.002),
+                         ("docking: ArUco handshake", 1.4, 0.01)):
+        sk, sr = common_scale_bound(r0, sp, 0.64)
+        lines.append(f"| {name} | {r0:.3f} | {sp * 1e3:.0f} | {100 * sk:.2f} | {1e3 * sr:.1f} |")
     Path(__file__).with_suffix(".md").write_text("\n".join(lines) + "\n", encoding="utf-8")
 
 

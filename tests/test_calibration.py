@@ -240,3 +240,17 @@ def test_calibrate_cli_writes_a_config_that_flies_better(tmp_path):
     e = [error_stats(position_errors(calibrate(d2, c, hs, priors=fixed).estimates(), truth)).rmse_m
          for c in (CFG, cal)]
     assert e[1] < 0.5 * e[0]
+
+
+def test_common_scale_bound_is_the_dipole_homogeneity():
+    """(k, r) -> (c^3 k, c r) leaves the fields unchanged, so a position prior of std
+    sigma_p at r0 bounds ln k by 3 sigma_p / r0: check the invariance and the formula."""
+    from emfusion.calibration.crlb import common_scale_bound
+
+    r = np.array([0.3, 0.15, 0.35])
+    c = 1.01
+    np.testing.assert_allclose(coil_fields(c * r[None], CFG.beacon)[0] * c**3,
+                               coil_fields(r[None], CFG.beacon)[0], rtol=1e-12)
+    sk, sr = common_scale_bound(float(np.linalg.norm(r)), 0.002, 0.64)
+    assert abs(sk - 3 * 0.002 / np.linalg.norm(r)) < 1e-15
+    assert abs(sr - 0.002 * 0.64 / np.linalg.norm(r)) < 1e-15

@@ -102,6 +102,21 @@ class EpochNoise:
                    1.0 / cfg.frontend.window_s)
 
 
+def common_scale_bound(r0_m: float, position_std_m: float, range_m: float | None = None
+                       ) -> tuple[float, float]:
+    """Bound of the common moment scale k from one absolute position reference.
+
+    The dipole field is homogeneous of degree -3 in r, so (k, r) -> (c^3 k, c r) leaves
+    every field unchanged: with noiseless fields held at r0 (a dwell) the only information
+    on k is the position prior (std ``position_std_m`` per axis, radial part) at range
+    ``r0_m``: std(ln k) = 3 sigma_p / r0. Returns (that std, the radial position std it
+    implies at ``range_m`` (default r0): sigma_p range / r0) [-, m]."""
+    if not (r0_m > 0 and position_std_m > 0):
+        raise ValueError("r0_m and position_std_m must be > 0")
+    r = r0_m if range_m is None else range_m
+    return 3.0 * position_std_m / r0_m, position_std_m * r / r0_m
+
+
 def default_directions(cfg: Config, handshake_azimuth_deg: float = 25.0) -> dict[str, np.ndarray]:
     """Unit bearings in D: on coil 1's axis, off-axis (1, 1, 1)/sqrt 3, the docking handshake
     bearing (azimuth 25 deg, level) and straight below (the final approach)."""
