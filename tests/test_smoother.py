@@ -243,6 +243,27 @@ def test_reset_path_recovers(dyn, fault):
     assert sm.num_variables() > 0
 
 
+def test_reset_from_nonfinite_prediction_uses_last_good_state(dyn):
+    import gtsam
+
+    from emfusion.smoother.graph import B, D, H, V, X
+
+    _dive, truth, _fm, _hs = dyn
+    sm = _online(dyn, t_end=int(truth.t_ns[0]) + 10_000_000_000)
+    k = len(sm.times) - 1
+    v = gtsam.Values()
+    v.insert(X(k), gtsam.Pose3(gtsam.Rot3(), np.full(3, np.nan)))
+    v.insert(D(k), gtsam.Pose3())
+    v.insert(V(k), np.full(3, np.nan))
+    v.insert(H(k), np.zeros(1))
+    v.insert(B(k), gtsam.imuBias.ConstantBias())
+    good = sm._good["x"].translation()
+    sm._reset(k, v, "test")
+    assert sm.counts["reset"] == 1
+    x = sm._isam.calculateEstimatePose3(X(k)).translation()
+    np.testing.assert_allclose(x, good, atol=1e-6)  # restarted at the last finite estimate
+
+
 def test_saturated_window_gives_no_factor(dyn):
     dive, _truth, fm, hs = dyn
     sm = OnlineSmoother(CFG, hs, measurement_grid=(int(fm.t_ns[0]), WIN))
