@@ -240,7 +240,7 @@ def calibrate(dive, cfg: Config, handshake, measurements: FieldMeasurements | No
               params: SmootherParams | None = None, priors: CalibrationPriors | None = None,
               max_iter: int = 15, use_images: bool = False, progress: bool = False,
               rows: bool = True, rest: RestParams | None = RestParams(),
-              fixed_dock: bool = False) -> CalibrationResult:
+              fixed_dock: bool = False, rel_tol: float = 1e-4) -> CalibrationResult:
     """Jointly estimate trajectory and hardware parameters over a whole dive (see module).
 
     ``fixed_dock``: the beacon is rigidly mounted (tank calibration), so the dock model is
@@ -314,7 +314,7 @@ def calibrate(dive, cfg: Config, handshake, measurements: FieldMeasurements | No
         log.info("calibration: zero-velocity prior on %d of %d keyframes", is_rest.sum(), len(t_kf))
     if added != dropped:
         log.warning("calibration: replaced %d nominal field factors by %d calibration factors", dropped, added)
-    vals, it, e0, e1 = gauss_newton(graph, vals, max_iter)
+    vals, it, e0, e1 = gauss_newton(graph, vals, max_iter, rel_tol)
     try:
         marg = gtsam.Marginals(graph, vals)
         keys = gtsam.KeyVector([S(i) for i in range(n)])
