@@ -13,7 +13,8 @@ anchored to the identity.
 Factors: keyframe 0 gets the dock anchor, a heave-rate prior, the ArUco handshake prior
 (BetweenFactorPose3 D_0 -> X_0), a velocity prior (hovering, std = the speed limit) and the
 turn-on bias prior. Each new keyframe gets a CombinedImuFactor from the previous one, the
-dock random walk + heave oscillator + level prior, and the world speed limit. Field
+dock model (attitude random walk + level prior, x/y Gauss-Markov about the handshake
+position or a random walk, heave oscillator about M), and the world speed limit. Field
 windows are attached to the keyframe at the stamp they represent (the window centre):
 the keyframe schedule contains the measurement grid, so nothing inherits a delay. Depth is
 the pressure interpolated to the keyframe stamp. Later marker sightings give ArUco priors.
