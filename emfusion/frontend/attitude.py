@@ -63,7 +63,9 @@ def usable_imu(t_ns: np.ndarray, *arrays: np.ndarray) -> np.ndarray:
     t = np.asarray(t_ns, dtype=np.int64)
     ok = np.ones(len(t), bool)
     for a in arrays:
-        ok &= np.isfinite(np.asarray(a, dtype=float)).reshape(len(t), -1).all(axis=1)
+        a = np.asarray(a, dtype=float)
+        if len(t) and a.size:  # (reshape(0, -1) is ambiguous: no samples, nothing to mask)
+            ok &= np.isfinite(a).reshape(len(t), -1).all(axis=1)
     if len(t) > 1:
         ok[1:] &= t[1:] > np.maximum.accumulate(t)[:-1]
     return ok

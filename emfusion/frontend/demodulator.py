@@ -94,8 +94,9 @@ class WindowedDemodulator:
     min_fill : fraction of the expected samples a window needs to be valid.
     residual_factor : residual std above this times the expected noise flags the window.
     outlier_sigma, max_outliers : samples whose residual exceeds ``outlier_sigma`` times
-        the expected noise are dropped and the window refitted, if they are at most
-        ``max_outliers`` of it (isolated spikes); more flag the window (RESIDUAL).
+        max(expected noise, the residuals' robust MAD scale) are dropped and the window
+        refitted (a few passes, largest first), if they are at most ``max_outliers`` of it
+        (isolated spikes); more leave the window as is (RESIDUAL-flagged if it misfits).
     stuck_factor : residual std below this times the expected noise on every axis flags
         the window STUCK (a frozen driver repeats one value; its zero residual would
         claim infinite precision).
@@ -155,7 +156,7 @@ class WindowedDemodulator:
         outs = []
         for a, b in itertools.pairwise(bounds):
             w = int(wid[a])
-            if self._cur is not None and w != self._cur:
+            if self._cur is not None and w != self._cur and self._buf:  # (empty after flush)
                 outs.append(self._solve())
             self._cur = w
             self._buf.append((t[a:b], x[a:b], psi[a:b], acc[a:b]))
@@ -210,14 +211,11 @@ class WindowedDemodulator:
         q, r = np.linalg.qr(A)
         coef = np.linalg.solve(r, q.T @ xx)  # (k, 3)
         res = xx - A @ coef
-        out = np.any(np.abs(res) > self.outlier_sigma * self.sigma_expected, axis=1)
-        n_out = int(out.sum())
-        if 0 < n_out <= self.max_outliers * n and n - n_out > k + 1:
+        keep = self._spikes(A, xx, res, k)
+        if keep is not None:
             # isolated spikes: one LS fit spreads a spike over the window; drop and refit
-            # (outliers of that fit are judged by the expected noise, not the inflated residual)
             flags |= FLAG_OUTLIERS
-            keep = ~out
-            A, xx, n = A[keep], xx[keep], n - n_out
+            A, xx, n = A[keep], xx[keep], int(keep.sum())
             if n < self.min_fill * self.expected:
                 flags |= FLAG_FEW
             q, r = np.linalg.qr(A)
@@ -236,6 +234,29 @@ class WindowedDemodulator:
             flags |= FLAG_STUCK
         return WindowedDemod(np.array([tc]), z[None], cov[None], sigma[None], np.array([n]),
                              np.array([flags], np.uint16))
+
+
+    def _spikes(self, A: np.ndarray, xx: np.ndarray, res: np.ndarray, k: int,
+                max_iter: int = 4) -> np.ndarray | None:
+        """Mask of samples to keep after removing isolated spikes, or None (none found, or
+        too many: the window is then judged as is). A spike spreads over the whole first
+        fit, so the samples are dropped a few at a time, largest first: a sample is an
+        outlier when its residual exceeds ``outlier_sigma`` x max(expected noise, robust
+        (MAD) residual scale of the kept samples) on some axis."""
+        n = len(xx)
+        keep = np.ones(n, bool)
+        for _ in range(max_iter):
+            a = np.abs(res)
+            scale = np.maximum(1.4826 * np.median(a[keep], axis=0), self.sigma_expected)
+            out = keep & np.any(a > self.outlier_sigma * scale, axis=1)
+            if not out.any():
+                break
+            if (~keep | out).sum() > self.max_outliers * n or (keep & ~out).sum() <= k + 1:
+                return None
+            keep &= ~out
+            q, r = np.linalg.qr(A[keep])
+            res = xx - A @ np.linalg.solve(r, q.T @ xx[keep])
+        return None if keep.all() else keep
 
 
 def demodulate_windows(cfg: Config, t_ns: np.ndarray, field: np.ndarray,

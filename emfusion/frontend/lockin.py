@@ -67,6 +67,22 @@ def flag_names(flags: int) -> list[str]:
     return [k for k, v in FLAGS.items() if int(flags) & v]
 
 
+def as_chunk(t_ns, values, topic: str) -> tuple[np.ndarray, np.ndarray]:
+    """Stamps (n,) int64 and values (n, 3) float of one pushed chunk; DiveError naming the
+    topic on non-finite stamps or mismatched shapes (never a NumPy error later on)."""
+    t = np.asarray(t_ns).reshape(-1)
+    if t.dtype.kind not in "iu":
+        if t.dtype.kind not in "f" or not np.all(np.abs(t) < 9.2e18):  # finite, in int64
+            raise DiveError(f"{topic}: stamps must be finite integers (ns), got {t.dtype} "
+                            f"values {t[:3]}")
+        t = np.round(t)
+    v = np.asarray(values, dtype=float)
+    if v.size != 3 * len(t) or (v.ndim > 1 and v.shape[-1] != 3):
+        raise DiveError(f"{topic}: {len(t)} stamps but values of shape {v.shape} "
+                        f"(expected ({len(t)}, 3))")
+    return t.astype(np.int64), v.reshape(len(t), 3)
+
+
 @dataclass
 class LockInOutput:
     """Lock-in outputs for N samples (full rate unless decimated).
@@ -194,10 +210,9 @@ class LockIn:
 
         Returns the outputs of exactly these n samples (full rate).
         """
-        t = np.asarray(t_ns, dtype=np.int64).reshape(-1)
-        x = np.asarray(field, dtype=float).reshape(-1, 3)
+        t, x = as_chunk(t_ns, field, "lock-in")
         n = len(t)
-        if len(x) != n or (R_HM is not None and np.shape(R_HM) != (n, 3, 3)):
+        if R_HM is not None and np.shape(R_HM) != (n, 3, 3):
             raise DiveError(f"lock-in: {n} stamps but field {x.shape}"
                             f"{'' if R_HM is None else f' and R_HM {np.shape(R_HM)}'}")
         idx = self._n + np.arange(n)

@@ -39,7 +39,7 @@ from emfusion.frontend.attitude import (
 )
 from emfusion.frontend.demodulator import WindowedDemod, WindowedDemodulator
 from emfusion.frontend.handshake import Handshake
-from emfusion.frontend.lockin import LockIn, lockin_batch
+from emfusion.frontend.lockin import LockIn, as_chunk, lockin_batch
 from emfusion.frontend.measurements import FieldMeasurements
 from emfusion.frontend.signs import (
     CarrierSignConfig,
@@ -100,9 +100,9 @@ class FieldFrontend:
 
     # ------------------------------------------------------------------ input
     def push_imu(self, t_ns: np.ndarray, gyro: np.ndarray) -> None:
-        """Gyro samples (n,) int64 [ns], (n, 3) [rad/s] in B, in stamp order."""
-        t = np.asarray(t_ns, dtype=np.int64).reshape(-1)
-        g = np.asarray(gyro, dtype=float).reshape(-1, 3)
+        """Gyro samples (n,) int64 [ns], (n, 3) [rad/s] in B, in stamp order (repeated,
+        out-of-order and non-finite samples are skipped; mismatched shapes: DiveError)."""
+        t, g = as_chunk(t_ns, gyro, self.cfg.topics.imu)
         if self.hs is None:
             if len(t) == 0:
                 return
@@ -114,8 +114,7 @@ class FieldFrontend:
 
     def push_mag(self, t_ns: np.ndarray, field: np.ndarray) -> FieldMeasurements:
         """Magnetometer samples (n,) [ns], (n, 3) [T] in M; returns the windows they complete."""
-        t = np.asarray(t_ns, dtype=np.int64).reshape(-1)
-        b = np.asarray(field, dtype=float).reshape(-1, 3)
+        t, b = as_chunk(t_ns, field, self.cfg.topics.mag)
         if self.hs is None:
             if len(t) == 0:
                 return _empty(self.n, "M")
