@@ -68,12 +68,16 @@ class RestParams:
     each interval (the start/end of a move is slow but not zero). Rest keyframes get
     V_k = 0 with std ``sigma_m_s`` (m/s, world frame): the IMU drift between dwells then
     only acts over the moves, so the handshake's absolute position is carried through the
-    first dwell and the IMU displacement of each hop fixes the range scale."""
+    first dwell and the IMU displacement of each hop fixes the range scale. With the
+    common scale free the fields leave the radial position free (k -> c^3 k, r -> c r),
+    so whatever the ZUPT lets the IMU drift during a dwell becomes a scale error: noise-
+    free static dive (seed 5, fixed dock), common-scale error -3.8 / -1.7 / -1.0 sigma with
+    2 / 0.5 / 0.1 mm/s. 0.5 mm/s: a vehicle held in a calibration rig / station-keeping."""
 
     speed_m_s: float = 0.01
     min_s: float = 2.0
     trim_s: float = 0.5
-    sigma_m_s: float = 0.002
+    sigma_m_s: float = 0.0005
 
 
 # A rigidly mounted beacon (tank / bench calibration): the dock does not move in W
