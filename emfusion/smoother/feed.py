@@ -8,10 +8,13 @@ magnetometer stream passes the handshake stamp, and returns the field windows it
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 
 from emfusion.frontend.demodulator import FLAG_FEW, FLAG_RESIDUAL, FLAG_SATURATED
 
+log = logging.getLogger(__name__)
 _HARD = FLAG_FEW | FLAG_SATURATED  # window flags that no covariance inflation can repair
 
 
@@ -71,3 +74,16 @@ class FrontendFeed:
             if fm is not None and len(fm):
                 out.append(fm)
         return out
+
+
+def sight_markers(frame, cfg, camera_info):
+    """Body pose in the dock from one camera frame (:func:`emfusion.frontend.aruco.body_in_dock`),
+    or None (no markers, or a frame that cannot be decoded: logged, never raised)."""
+    from emfusion.frontend.aruco import body_in_dock, observe_frame
+
+    try:
+        obs = observe_frame(frame, cfg, camera_info)
+    except Exception as exc:  # noqa: BLE001 a bad frame must not stop the smoother
+        log.warning("camera frame at %d ns skipped: %s", int(frame.t_ns), exc)
+        return None
+    return None if obs is None else body_in_dock(obs, cfg)

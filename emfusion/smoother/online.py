@@ -29,17 +29,14 @@ from emfusion.factors.motion import pressure_to_depth
 from emfusion.frontend.measurements import FieldMeasurements
 from emfusion.smoother import recovery
 from emfusion.smoother.depth import DepthBuffer
-from emfusion.smoother.feed import FrontendFeed, window_valid
+from emfusion.smoother.feed import FrontendFeed, sight_markers, window_valid
 from emfusion.smoother.graph import (
     M_KEY,
     O_KEY,
-    B,
     D,
     GraphBuilder,
-    H,
     Schedule,
     SmootherParams,
-    V,
     X,
     joint_xd,
     keyframe_keys,
@@ -154,12 +151,7 @@ class OnlineSmoother:
         recovery.reset(self, k, v, why)
 
     def _fetch(self, k: int) -> dict:
-        """Current estimates of keyframe k's variables (one iSAM2 back-substitution each)."""
-        isam = self._isam
-        return {"x": isam.calculateEstimatePose3(X(k)), "d": isam.calculateEstimatePose3(D(k)),
-                "v": np.asarray(isam.calculateEstimateVector(V(k))),
-                "h": float(isam.calculateEstimateVector(H(k))[0]),
-                "b": isam.calculateEstimateConstantBias(B(k))}
+        return recovery.fetch_state(self._isam, k)
 
     # ------------------------------------------------------------------ input
     def push(self, kind: str, record) -> None:
@@ -258,17 +250,10 @@ class OnlineSmoother:
             self._camera_info = camera_info
         if t <= self._last_aruco_t + self._aruco_dt_ns:
             return
-        from emfusion.frontend.aruco import body_in_dock, observe_frame
-
-        try:
-            obs = observe_frame(frame, self.cfg, self._camera_info)
-        except Exception as exc:  # noqa: BLE001 a bad frame must not stop the smoother
-            log.warning("camera frame at %d ns skipped: %s", t, exc)
-            return
+        bid = sight_markers(frame, self.cfg, self._camera_info)
         self._last_aruco_t = t
-        if obs is None:
+        if bid is None:
             return
-        bid = body_in_dock(obs, self.cfg)
         self.counts["aruco"] += 1
         if t > self.times[-1]:
             self._future_aruco.append(bid)
@@ -371,9 +356,9 @@ class OnlineSmoother:
             self._reacquire = True  # IMU-only drift: the new window may be far off
         self._last_field_t = t if last is None else max(last, t)
 
-    def _attach_aruco(self, bid) -> None:
+    def _attach_aruco(self, bid, k_new: int | None = None) -> None:
         k, off = self._nearest(int(bid.t_ns))
-        if not self._alive(k):
+        if k != k_new and not self._alive(k):
             return
         self._pending.add(self.builder.aruco_factor(k, bid.r_D, bid.R_DB, bid.cov, off * 1e-9))
 
@@ -404,8 +389,7 @@ class OnlineSmoother:
         fa, self._future_aruco = self._future_aruco, []
         for bid in fa:
             if bid.t_ns <= tk:
-                kk, off = self._nearest(int(bid.t_ns))
-                self._pending.add(self.builder.aruco_factor(kk, bid.r_D, bid.R_DB, bid.cov, off * 1e-9))
+                self._attach_aruco(bid, k)
             else:
                 self._future_aruco.append(bid)
         r = self._depth.at(tk)
@@ -487,9 +471,8 @@ class OnlineSmoother:
             self.counts["nonfinite_estimate"] += 1
             st = self.cur = self._good
         x, d, vel, h = st["x"], st["d"], st["v"], st["h"]
-        # the joint (X, D) marginal costs about a third of an update: every cov_every-th
-        # keyframe and at every keyframe carrying field factors; in between the last one
-        # is reused (it misses at most cov_every - 1 keyframes of IMU-only growth)
+        # joint (X, D) marginal (~1/3 of an update) every cov_every keyframes and after fields;
+        # in between the last one is reused (missing <= cov_every - 1 keyframes of IMU growth)
         if self._joint is None or (self.covariances and (k - self._joint_k >= self.p.cov_every
                                                          or self._fields_new)):
             self._joint = joint_xd(self._isam, X(k), D(k))

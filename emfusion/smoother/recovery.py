@@ -1,4 +1,4 @@
-"""Recovery of the online smoother: divergence check and restart after a failed update.
+"""Recovery of the online smoother: state read-back, divergence check, restart after a failed update.
 
 A failed iSAM2 update (IndeterminantLinearSystemException and friends) or a diverged one
 (non-finite state, or a speed far above the configured limit) must not end the dive:
@@ -22,6 +22,15 @@ from emfusion.factors.imu import bias_prior
 from emfusion.smoother.graph import M_KEY, O_KEY, B, D, H, V, X, keyframe_keys
 
 log = logging.getLogger(__name__)
+
+
+def fetch_state(isam, k: int) -> dict:
+    """Current estimates of keyframe k's variables from iSAM2 (x, d Pose3; v (3,) m/s; h
+    heave rate m/s; b bias), one back-substitution each (~0.2 ms per Pose3)."""
+    return {"x": isam.calculateEstimatePose3(X(k)), "d": isam.calculateEstimatePose3(D(k)),
+            "v": np.asarray(isam.calculateEstimateVector(V(k))),
+            "h": float(isam.calculateEstimateVector(H(k))[0]),
+            "b": isam.calculateEstimateConstantBias(B(k))}
 
 
 def finite_state(st: dict) -> bool:
