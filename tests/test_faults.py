@@ -9,6 +9,7 @@ seed 3, manual handshake from the truth at t = 0. Faults start at t = 8 s (on th
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 
 import numpy as np
@@ -17,7 +18,7 @@ import pytest
 from emfusion.baseline.dive import run_baseline_dive
 from emfusion.config import load_config
 from emfusion.dive import Dive, MagSamples
-from emfusion.errors import DiveError
+from emfusion.errors import DiveError, EstimationError
 from emfusion.filter.dive import filter_dive
 from emfusion.frontend.handshake import manual_handshake
 from emfusion.frontend.pipeline import smoother_measurements
@@ -109,6 +110,27 @@ def test_out_of_order_stamps_are_reported(clean, caplog):
         run_baseline_dive(_crop(d, 10.0), CFG, hs)
     msg = " ".join(r.getMessage() for r in caplog.records)
     assert "/imu/mag" in msg and "stamp" in msg and "skipped" in msg and "sorted" in msg
+
+
+def test_spikes_are_removed_not_flagged(clean):
+    """100 uT single-sample spikes at 2/s (about one per 0.5 s window): each is dropped and
+    its window refitted, so as many windows stay valid as without spikes, the signs stay
+    right, and the filter's error stays within 2x the clean run's (before the iterative
+    removal, 70 % of these windows were flagged RESIDUAL and the EKF diverged to > 1 m)."""
+    from emfusion.frontend.demodulator import FLAG_OUTLIERS
+
+    dive, truth, hs, fm0 = clean
+    d, _ = FAULTS["spikes"](dive, truth)
+    fm = smoother_measurements(d, CFG, hs)
+    assert np.mean((fm.flags & FLAG_OUTLIERS) > 0) > 0.5
+    assert fm.valid.all(axis=1).mean() >= fm0.valid.all(axis=1).mean() - 0.03
+    assert _signs_right(fm, truth, hs.t_ns) > 0.99
+
+    def rmse(dv, f):
+        est = filter_dive(dv, CFG, hs, f).estimates
+        return float(np.sqrt(np.mean(np.sum((est.position - truth.interp_r(est.t_ns)) ** 2, axis=1))))
+
+    assert rmse(d, fm) < 2.0 * rmse(dive, fm0)
 
 
 # ------------------------------------------------------------------- recovery (filter)
@@ -205,3 +227,73 @@ def test_truncated_and_corrupt_files_give_dive_errors_or_skips(clean, tmp_path):
         else:
             assert d.skipped, "damage must be reported"
             assert _finite(d.mag.field[np.isfinite(d.mag.field).all(axis=1)])
+
+
+# ----------------------------------------------------------------------- camera faults
+# A 3 s docking dive with its handshake frames (10 Hz JPEG, hovering at 1.4 m): the
+# handshake averages 5 frames; the simulator renders with the config's intrinsics, so the
+# fallback without CameraInfo must give the same position (the ArUco pose noise is ~1 mm).
+
+@pytest.fixture(scope="module")
+def docking_cam():
+    return simulate("docking", CFG, seed=1, options=SimOptions(duration_s=3.0))
+
+
+def test_handshake_without_camera_info_uses_config_intrinsics(docking_cam):
+    from emfusion.frontend.aruco import decode_image, intrinsics
+    from emfusion.frontend.handshake import find_handshake
+
+    dive, truth = docking_cam
+    assert dive.camera_info is not None and dive.images
+    hs0 = find_handshake(dive, CFG)
+    d, fault = F.drop_camera_info(dive, truth)
+    assert fault.stream == "camera_info" and d.camera_info is None
+    h, w = decode_image(dive.images[0]).shape[:2]  # JPEG frames carry no size
+    K, _ = intrinsics(CFG, None, (w, h))
+    np.testing.assert_array_equal(K, CFG.camera.K)
+    hs = find_handshake(d, CFG)
+    assert np.linalg.norm(hs.r_D - truth.interp_r(np.array([hs.t_ns]))[0]) < 0.02
+    assert np.linalg.norm(hs.r_D - hs0.r_D) < 0.005
+    # config intrinsics for another image size: a clear error naming the missing topic
+    cfg = dataclasses.replace(CFG, camera=dataclasses.replace(CFG.camera, width=640, height=480))
+    with pytest.raises(EstimationError, match=CFG.topics.camera_info):
+        find_handshake(d, cfg)
+
+
+def test_handshake_with_dropped_frames(docking_cam):
+    from emfusion.frontend.handshake import find_handshake
+
+    dive, truth = docking_cam
+    d, fault = F.drop_camera(dive, truth, 0.0, 1.0)  # the first second of frames lost
+    assert fault.description.startswith("camera: 10 frames")
+    hs = find_handshake(d, CFG)
+    assert hs.t_ns >= d.t0_ns + 1_000_000_000
+    assert np.linalg.norm(hs.r_D - truth.interp_r(np.array([hs.t_ns]))[0]) < 0.02
+    # every frame dropped, or no frame decodable: EstimationError naming the image topic
+    none, _ = F.drop_camera(dive, truth)
+    with pytest.raises(EstimationError, match=CFG.topics.image):
+        find_handshake(none, CFG)
+    junk = F._copy(dive, "junk")
+    junk.images = [dataclasses.replace(f, data=b"\xff\xd8 not a jpeg") for f in dive.images]
+    with pytest.raises(EstimationError, match=CFG.topics.image):
+        find_handshake(junk, CFG)
+
+
+def test_cli_without_camera_needs_and_accepts_init_position(docking_cam, tmp_path, capsys):
+    import json
+
+    from emfusion.cli import main
+    from emfusion.io.dive_mcap import write_dive
+
+    dive, truth = docking_cam
+    d, _ = F.drop_camera(dive, truth)
+    d, _ = F.drop_camera_info(d, truth)
+    path = tmp_path / "nocam.mcap"
+    write_dive(path, d, CFG.topics)
+    assert main(["handshake", str(path)]) == 1
+    err = capsys.readouterr().err
+    assert CFG.topics.image in err and "--init-position" in err and "Traceback" not in err
+    assert main(["handshake", str(path), "--init-position", "1.2,0.6,0", "--init-yaw", "10"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert np.allclose(out["position_m"], [1.2, 0.6, 0.0])
+    assert main(["filter", str(path), "-o", str(tmp_path / "f"), "--init-position", "1.27,0.59,0"]) == 0
