@@ -12,6 +12,7 @@ smoothed estimate and joint (X, D) marginal of every keyframe (with
 
 from __future__ import annotations
 
+import dataclasses
 import heapq
 import logging
 import time
@@ -146,7 +147,10 @@ def smooth(dive, cfg: Config, handshake, measurements: FieldMeasurements | None 
     if measurement_grid is None and measurements is not None and len(measurements) > 1:
         win = int(np.median(np.diff(measurements.t_ns)))
         measurement_grid = (int(measurements.t_ns[0]), win)
-    sm = OnlineSmoother(cfg, handshake, p, frontend=frontend, measurement_grid=measurement_grid,
+    # the fixed-lag pass only initialises Gauss-Newton: a 2 s lag is 20 % cheaper than 5 s
+    # (120 s docking: same iterations and result), an infinite one 3x dearer
+    pi = dataclasses.replace(p, lag_s=min(p.lag_s, p.batch_lag_s))
+    sm = OnlineSmoother(cfg, handshake, pi, frontend=frontend, measurement_grid=measurement_grid,
                         record=True, keep_history=False)
     sm.covariances = False  # only the recorded graph and values are used
     replay(sm, dive, measurements, use_images=use_images, progress=progress)

@@ -92,6 +92,7 @@ class SmootherParams:
     threshold; attach_tol_s: a measurement further than this from every keyframe is
     attached to the nearest one with a warning; field_timeout_s: no field factor for this
     long -> health flag IMU_ONLY; valid_max_std_m: position std above this -> not valid.
+    The batch smoother's initialisation pass uses min(lag_s, batch_lag_s).
     """
 
     keyframe_dt_s: float = 0.1
@@ -120,6 +121,7 @@ class SmootherParams:
     hover_s: float = 1.0  # keyframes this close to the handshake get a hover velocity prior
     hover_sigma: float = 0.01  # m/s, std of that prior (levels roll/pitch via gravity)
     cov_every: int = 5  # online: joint (X, D) marginal every n keyframes (and after fields)
+    batch_lag_s: float = 2.0  # lag of the batch smoother's fixed-lag initialisation pass
     batch_cov_every: int = 5  # batch: joint marginal every n keyframes (reused in between;
     # 10-min dive: marginals 23.5 -> 11.9 s, dynamic batch NEES 0.61 -> 0.57)
     heave: HeaveParams = field(default_factory=HeaveParams)
@@ -130,7 +132,8 @@ class SmootherParams:
             if not (isinstance(n, int) and n >= 1):
                 raise EstimationError(f"SmootherParams.{name} must be an int >= 1, got {n}")
         for name in ("keyframe_dt_s", "lag_s", "speed_sigma", "origin_depth_sigma",
-                     "attach_tol_s", "field_timeout_s", "valid_max_std_m", "marginalise_every_s"):
+                     "attach_tol_s", "field_timeout_s", "valid_max_std_m", "marginalise_every_s",
+                     "batch_lag_s"):
             if not getattr(self, name) > 0:
                 raise EstimationError(f"SmootherParams.{name} must be > 0, got {getattr(self, name)}")
 
