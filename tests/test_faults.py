@@ -133,6 +133,31 @@ def test_spikes_are_removed_not_flagged(clean):
     assert rmse(d, fm) < 2.0 * rmse(dive, fm0)
 
 
+def test_arrival_jitter_with_regularised_stamps(clean):
+    """0.5 ms rms *arrival* jitter (faults.jitter: the samples are on the sensor's clock,
+    the stamps are not): taken as exact sample times, it is 4.5 deg of phase noise at 25 Hz
+    and about half the windows fail the residual test; with ``regularise_stamps`` the
+    windows are as valid as without jitter and the filter's error stays within 1.5x of the
+    clean run's. (The default stays off: a sensor that jitters itself has exact stamps.)"""
+    dive, truth, hs, fm0 = clean
+    d, _ = FAULTS["jitter_0.5ms"](dive, truth)
+    raw = smoother_measurements(d, CFG, hs)
+    fm = smoother_measurements(d, CFG, hs, regularise_stamps=True)
+    v0 = fm0.valid.all(axis=1).mean()
+    assert raw.valid.all(axis=1).mean() < v0 - 0.2  # the problem is real
+    assert fm.valid.all(axis=1).mean() >= v0 - 0.03
+    assert _signs_right(fm, truth, hs.t_ns) > 0.99
+    # uniform stamps are left exactly as they are
+    again = smoother_measurements(dive, CFG, hs, regularise_stamps=True)
+    np.testing.assert_allclose(again.b, fm0.b, rtol=0, atol=1e-9 * np.abs(fm0.b).max())
+
+    def rmse(dv, f):
+        est = filter_dive(dv, CFG, hs, f).estimates
+        return float(np.sqrt(np.mean(np.sum((est.position - truth.interp_r(est.t_ns)) ** 2, axis=1))))
+
+    assert rmse(d, fm) < 1.5 * rmse(dive, fm0)
+
+
 # ------------------------------------------------------------------- recovery (filter)
 
 def _recovery_s(t_ns, err, t_back_ns, pre_level, horizon_s: float = 3.5) -> float:

@@ -100,14 +100,24 @@ class WindowedDemodulator:
     stuck_factor : residual std below this times the expected noise on every axis flags
         the window STUCK (a frozen driver repeats one value; its zero residual would
         claim infinite precision).
+    regularise_stamps : per window, replace the stamps by a line through stamp vs. sample
+        index (the count when no sample is missing, else round(offset / nominal period),
+        so lost samples keep their slot) when their scatter about it is below half
+        (a quarter, with lost samples) a period: a driver that stamps at
+        arrival adds latency jitter (0.5 ms rms is 4.5 deg at 25 Hz) that the sensor's
+        own clock does not have. Off by default: stamps are then taken as the exact sample
+        times (right when the sensor, not the driver, jitters). Uniform stamps are left
+        unchanged either way; larger scatter is used as is.
     """
 
     def __init__(self, cfg: Config, t0_ns: int | None = None,
                  frequencies_hz: np.ndarray | None = None, noise_std: float | None = None,
                  min_fill: float = 0.8, residual_factor: float = 2.0,
                  outlier_sigma: float = 8.0, max_outliers: float = 0.05,
-                 stuck_factor: float = 0.05) -> None:
+                 stuck_factor: float = 0.05, regularise_stamps: bool = False) -> None:
         fe, mag = cfg.frontend, cfg.magnetometer
+        self.regularise = regularise_stamps
+        self.T_ns = 1e9 / mag.rate_hz
         self.f = np.asarray(cfg.beacon.frequencies_hz if frequencies_hz is None
                             else frequencies_hz, dtype=float)
         self.nc = len(self.f)
@@ -200,6 +210,8 @@ class WindowedDemodulator:
                                      np.array([n]), np.array([flags], np.uint16))
         tt, xx, pp = t[use], x[use], psi[use]
         trel = (tt - self.t0_ns).astype(float) * 1e-9
+        if self.regularise:
+            trel = self._regular(tt, trel)
         theta = 2.0 * np.pi * trel[:, None] * self.f[None, :] + pp
         u = (tt - tc).astype(float) / (0.5 * self.win_ns)
         A = np.empty((n, k))
@@ -235,6 +247,26 @@ class WindowedDemodulator:
         return WindowedDemod(np.array([tc]), z[None], cov[None], sigma[None], np.array([n]),
                              np.array([flags], np.uint16))
 
+
+    def _regular(self, tt: np.ndarray, trel: np.ndarray) -> np.ndarray:
+        """Dive-relative times [s] of one window's samples: the line through stamp vs.
+        sample index when the stamps scatter little about it (``regularise_stamps``)."""
+        d = (tt - tt[0]).astype(float)
+        n = len(d)
+        if n < 3:
+            return trel
+        if round(d[-1] / self.T_ns) == n - 1:  # no sample lost: the index is the count
+            k, tol = np.arange(n, dtype=float), 0.5
+        else:
+            k, tol = np.round(d / self.T_ns), 0.25
+            if np.any(np.diff(k) < 1):
+                return trel
+        A = np.stack([np.ones_like(k), k], axis=1)
+        coef, *_ = np.linalg.lstsq(A, d, rcond=None)
+        res = d - A @ coef
+        if np.sqrt(np.mean(res**2)) >= tol * self.T_ns or abs(coef[1] / self.T_ns - 1) > 0.01:
+            return trel
+        return trel - res * 1e-9
 
     def _spikes(self, A: np.ndarray, xx: np.ndarray, res: np.ndarray, k: int,
                 max_iter: int = 4) -> np.ndarray | None:

@@ -74,10 +74,14 @@ class FieldFrontend:
     cfg : configuration.
     handshake : the handshake (may be given later with :meth:`set_handshake`).
     pre_s : seconds of samples kept before the handshake and processed when it arrives.
+    regularise_stamps : magnetometer stamps are arrival times with latency jitter (see
+        :class:`WindowedDemodulator`); default: stamps are exact sample times.
     """
 
-    def __init__(self, cfg: Config, handshake: Handshake | None = None, pre_s: float = 6.0):
+    def __init__(self, cfg: Config, handshake: Handshake | None = None, pre_s: float = 6.0,
+                 regularise_stamps: bool = False):
         self.cfg = cfg
+        self.regularise_stamps = regularise_stamps
         self.n = len(cfg.beacon.coils)
         self.R_BM = config_R_BM(cfg)
         self.pre_ns = int(pre_s * 1e9)
@@ -137,8 +141,8 @@ class FieldFrontend:
         keep_i, keep_m = imu_t >= t0, mag_t >= t0
         imu_t, imu_g, mag_t, mag_b = imu_t[keep_i], imu_g[keep_i], mag_t[keep_m], mag_b[keep_m]
         self.lockin = LockIn(cfg, t0_ns=t0, track=True)
-        self.demod_H = WindowedDemodulator(cfg, t0_ns=t0)
-        self.demod_M = WindowedDemodulator(cfg, t0_ns=t0)
+        self.demod_H = WindowedDemodulator(cfg, t0_ns=t0, regularise_stamps=self.regularise_stamps)
+        self.demod_M = WindowedDemodulator(cfg, t0_ns=t0, regularise_stamps=self.regularise_stamps)
         sig = _window_sigma(cfg)
         self.tracker = CarrierSignTracker(cfg.beacon.moments, sig, WINDOW_TRACKER)
         self.tracker.handshake(hs.r_D, hs.t_ns)
@@ -253,10 +257,11 @@ def _window_sigma(cfg: Config) -> float:
     return s * math.sqrt(2.0 / max(cfg.frontend.window_s * mag.rate_hz, 1.0))
 
 
-def smoother_measurements(dive: Dive, cfg: Config, hs: Handshake, pre_s: float = 6.0) -> FieldMeasurements:
+def smoother_measurements(dive: Dive, cfg: Config, hs: Handshake, pre_s: float = 6.0,
+                          regularise_stamps: bool = False) -> FieldMeasurements:
     """Whole-dive windowed measurements in M for the smoother (the streaming front end, fed
     all gyro samples first, then all magnetometer samples: interpolated attitude)."""
-    fe = FieldFrontend(cfg, pre_s=pre_s)
+    fe = FieldFrontend(cfg, pre_s=pre_s, regularise_stamps=regularise_stamps)
     t_start = FieldFrontend.start_ns(cfg, hs, int(pre_s * 1e9))
     mi = dive.mag.t_ns >= t_start
     ii = dive.imu.t_ns >= t_start
