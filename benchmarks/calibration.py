@@ -96,7 +96,11 @@ def main() -> None:
     lines = ["# Self-calibration on simulated dives (benchmarks/calibration.py)", "",
              ("Paper hardware, 2 mG noise; impairments per coil/axis with random signs. Handshake "
              "at the true position (2 mm std) and attitude (2 deg std), 4 s into the first hold, velocity prior 0.02 m/s (hovering). RMSE over all valid "
-             "keyframes of the batch smoother (nominal config) and of the calibration graph."), "",
+             "keyframes of the batch smoother (nominal config) and of the calibration graph. Zero-velocity priors "
+             "at detected dwells. Static cases: the beacon is rigidly mounted (the scenario has no waves), "
+             "calibrated with ``fixed_dock=True`` unless marked 'dock model' (the smoother's hanging-dock "
+             "model: 1 cm x/y, 5 cm heave). Handshake bound of the common scale: 3 sigma_p / |r0| = 1.24 % "
+             "static, 0.69 % dynamic."), "",
              ("| case | seed | paper RMSE mm | nominal RMSE mm | calibrated RMSE mm | max rel. scale err % "
              "(reported std %) | common scale est / true (std) | misalignment err deg (std) | "
              "NEES nominal / calibrated | time s |"),
