@@ -17,8 +17,10 @@ Procedure (:func:`calibrate`):
 
 Unobservable combinations stay at their priors: the common moment scale k trades with a
 range scale k^(1/3) and is pinned only by absolute distances (the handshake position
-prior, later ArUco sightings); misalignment yaw trades with dock yaw unless the attitude
-changes (see :mod:`emfusion.calibration.observability`).
+prior, later ArUco sightings) and only as long as something carries them: zero-velocity
+priors at dwells (:class:`RestParams`) and, for a rigidly mounted beacon, ``fixed_dock``
+(bound: :func:`emfusion.calibration.crlb.common_scale_bound`); misalignment yaw trades with
+dock yaw unless the attitude changes (see :mod:`emfusion.calibration.observability`).
 """
 
 from __future__ import annotations
