@@ -16,6 +16,10 @@ windows); lock-in = :func:`baseline_measurements` (the paper's chain, LPF 0.4 Hz
 1 % in ~2.7 s after a restart). *valid %* / *signs %* are over the whole run after the
 handshake (signs: of the strong valid components).
 
+"jitter 0.5 ms, regularised" runs the windowed front end with ``regularise_stamps=True``
+(stamps taken as arrival times, see :class:`WindowedDemodulator`); everything else uses the
+defaults.
+
 Estimators (EKF :func:`filter_dive`, online iSAM2 :class:`OnlineSmoother` via
 :func:`replay`, batch :func:`smooth`): error = |r_D estimate - truth|; *pre* = median error
 in the 3 s before the fault; *max* = max error from the fault's start to 3 s after its end;
@@ -71,6 +75,7 @@ def fault_list(T: float) -> dict:
         "coil 2 failure 3 s": lambda d, t: F.coil_failure(d, t, 1, T, CFG, dur_s=3.0),
         "IMU dropout 1 s": lambda d, t: F.dropout(d, t, T, 1.0, stream="imu"),
         "jitter 0.5 ms": lambda d, t: F.jitter(d, t, 5e-4),
+        "jitter 0.5 ms, regularised": lambda d, t: F.jitter(d, t, 5e-4),
         "jitter 2 ms": lambda d, t: F.jitter(d, t, 2e-3),
         "duplicates 2 %": lambda d, t: F.duplicate_stamps(d, t),
         "out-of-order 2 %": lambda d, t: F.out_of_order(d, t),
@@ -197,7 +202,8 @@ def run_dive(job):
             t_back = fault.t_end_ns
         row = {"scen": scen, "seed": seed, "fault": name}
         fm_win = None
-        for fe, fn in (("win", lambda d=dive: smoother_measurements(d, CFG, hs)),
+        reg = name.endswith("regularised")  # the windowed front end's regularise_stamps
+        for fe, fn in (("win", lambda d=dive, r=reg: smoother_measurements(d, CFG, hs, regularise_stamps=r)),
                        ("lockin", lambda d=dive: baseline_measurements(d, CFG, hs))):
             try:
                 fm = fn()
