@@ -350,3 +350,79 @@ def test_gauss_newton_step_halving_path():
     d = gtsam.VectorValues()
     d.insert(1, np.ones(6))
     np.testing.assert_array_equal(_scaled(d, 0.25).at(1), np.full(6, 0.25))
+
+
+# ------------------------------------------------------------- faults the EKF peer handles
+def _fault_run(kind):
+    """20 s dynamic dive (seed 3) with a fault, real front end, handshake from the truth;
+    returns (t s, error m, reported position std m, counts)."""
+    from emfusion.frontend.pipeline import smoother_measurements
+    from emfusion.simulation import faults
+
+    dive, truth = simulate("dynamic", CFG, seed=3, options=SimOptions(camera=False, duration_s=20.0))
+    if kind == "leave_range":
+        dive, _ = faults.leave_range(dive, truth, 3.0, 4.0, cfg=CFG)
+    else:
+        dive, _ = faults.dropout(dive, truth, 8.0, 1.0, stream="imu")
+    hs = manual_handshake(truth.r_D[0], int(truth.t_ns[0]), R_DB=quat_to_matrix(truth.q_DB[0]))
+    fm = smoother_measurements(dive, CFG, hs)
+    sm = OnlineSmoother(CFG, hs, SmootherParams(),
+                        measurement_grid=(int(fm.t_ns[0]), int(np.median(np.diff(fm.t_ns)))))
+    replay(sm, dive, fm)
+    est = sm.estimates("online")
+    e = np.linalg.norm(est.position - truth.interp_r(est.t_ns), axis=1)
+    std = np.sqrt(np.trace(est.cov[:, :3, :3], axis1=1, axis2=2))
+    return (est.t_ns - truth.t_ns[0]) * 1e-9, e, std, sm.counts
+
+
+def test_leave_range_reacquires_without_handshake():
+    """Signal faded to its 3 m level over [3, 7) s (1 s ramps): the faded windows (which fit
+    a position further out perfectly) are gated out, the state coasts on the IMU with a
+    growing std, and a confirmed window-only fix re-acquires it after the return: the error
+    is back below max(3x the pre-fault level, 2 cm) within 3 s of the return (EKF peer: 2.3
+    cm over those 3 s; before the gate the smoother was at 55 cm)."""
+    t, e, std, counts = _fault_run("leave_range")
+    pre = float(np.sqrt(np.mean(e[(t >= 1.0) & (t < 3.0)] ** 2)))
+    assert pre < 0.04
+    assert counts["window_gated"] >= 2
+    # the reported std grows while the signal is gone (IMU only), and covers the drift
+    loss = (t >= 4.5) & (t < 7.0)
+    assert std[loss].max() > 2.0 * std[(t >= 2.0) & (t < 3.0)].max()
+    assert np.all(e[loss] < 3.0 * std[loss] + 0.01)
+    late = (t >= 9.0) & (t < 10.0)  # 2-3 s after the return
+    assert np.all(e[late] < max(3.0 * pre, 0.02))
+    assert np.all(np.isfinite(e)) and np.sqrt(np.mean(e[t >= 9.0] ** 2)) < max(3.0 * pre, 0.02)
+
+
+def test_imu_outage_coasts():
+    """1 s IMU outage at 8 s: the keyframes inside coast (constant velocity, vehicle
+    acceleration as 0.1 m/s^2/sqrt(Hz) white noise, so the position std grows by ~0.1
+    sqrt(T^3/3) = 5.8 cm over T = 1 s without fields) instead of holding the last sample
+    (6-21 cm before; EKF peer 1.3 cm). The field windows go on (every 0.5 s), so the std
+    grows far less than that: error bounded by that growth, std grown, no exception."""
+    t, e, std, counts = _fault_run("imu")
+    assert counts["coast_keyframes"] >= 9  # 1 s of 0.1 s keyframes (plus window centres)
+    win = (t >= 8.0) & (t < 12.0)
+    pre = float(std[(t >= 7.0) & (t < 8.0)].max())
+    assert std[(t >= 8.0) & (t < 9.2)].max() > 1.3 * pre
+    assert e[win].max() < 0.058
+    assert np.sqrt(np.mean(e[(t >= 10.0) & (t < 12.0)] ** 2)) < 0.02
+
+
+def test_integrate_imu_coasts_over_gap():
+    """A sample holds for at most gap_ns; beyond it the coast measurement is integrated."""
+    import gtsam
+
+    from emfusion.factors.imu import imu_gap, imu_params, integrate_imu, make_preintegrated
+
+    t = np.array([0, 10_000_000], dtype=np.int64)  # two samples, then nothing for 1 s
+    acc = np.array([[1.0, 0.0, 9.81], [1.0, 0.0, 9.81]])
+    gyr = np.zeros((2, 3))
+    gap = 50_000_000
+    assert imu_gap(t, 0, 1_000_000_000, gap) and not imu_gap(t, 0, 50_000_000, gap)
+    pim = make_preintegrated(imu_params(CFG.imu))
+    integrate_imu(pim, t, gyr, acc, 0, 1_000_000_000, gap, (np.array([0.0, 0.0, 9.81]), np.zeros(3)))
+    nav = pim.predict(gtsam.NavState(gtsam.Pose3(), np.zeros(3)), gtsam.imuBias.ConstantBias())
+    # 1 m/s^2 along x for 0.06 s (the last sample's stamp + the 50 ms hold), then coasting
+    np.testing.assert_allclose(nav.velocity(), [0.06, 0.0, 0.0], atol=1e-9)
+    np.testing.assert_allclose(nav.pose().translation()[0], 0.5 * 0.06**2 + 0.06 * 0.94, atol=1e-9)

@@ -48,13 +48,27 @@ def bias_prior(key_bias: int, imu: Imu, bias: gtsam.imuBias.ConstantBias | None 
         gtsam.noiseModel.Diagonal.Sigmas(sig))
 
 
+def imu_gap(t_ns: np.ndarray, t0_ns: int, t1_ns: int, gap_ns: int) -> bool:
+    """True if some instant of [t0_ns, t1_ns] is more than gap_ns after the sample in force."""
+    t = np.asarray(t_ns, dtype=np.int64)
+    inside = t[(t > t0_ns) & (t < t1_ns)]
+    i = int(np.searchsorted(t, t0_ns, side="right")) - 1
+    start = t[i] if i >= 0 else t0_ns
+    ends = np.concatenate((inside, [t1_ns]))
+    starts = np.concatenate(([start], inside))
+    return bool(np.any(ends - starts > gap_ns))
+
+
 def integrate_imu(pim, t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
-                  t0_ns: int, t1_ns: int) -> int:
+                  t0_ns: int, t1_ns: int, gap_ns: int | None = None, coast=None) -> int:
     """Integrate samples into ``pim`` over exactly [t0_ns, t1_ns] (zero-order hold).
 
     Each sample (gyro rad/s, accel m/s^2, both (N, 3) in B) holds from its stamp until the
     next; the piece of [t0, t1] before the first sample uses the first sample. Pieces are
-    cut at t0 and t1, so consecutive keyframe intervals add up exactly. Returns the number
+    cut at t0 and t1, so consecutive keyframe intervals add up exactly. With ``gap_ns`` and
+    ``coast`` = (accel (3,), gyro (3,)): a sample holds for at most gap_ns; beyond (an IMU
+    outage) the coast measurement is integrated instead (the caller's choice: the
+    bias-corrected reading of constant velocity and attitude). Returns the number
     of integration steps. Raises EstimationError if t1 <= t0 or there are no samples.
     """
     t_ns = np.asarray(t_ns, dtype=np.int64)
@@ -64,12 +78,21 @@ def integrate_imu(pim, t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
     if len(t_ns) == 0:
         raise EstimationError(f"no IMU samples for interval [{t0_ns}, {t1_ns}] ns")
     inside = t_ns[(t_ns > t0_ns) & (t_ns < t1_ns)]
-    edges = np.concatenate(([t0_ns], inside, [t1_ns]))
+    cuts = [inside]
+    if gap_ns is not None and coast is not None:  # a piece ends where its sample expires
+        hold = t_ns + int(gap_ns)
+        cuts.append(hold[(hold > t0_ns) & (hold < t1_ns)])
+    edges = np.unique(np.concatenate([[t0_ns], *cuts, [t1_ns]]))
     # sample in force on each piece: the last stamp <= piece start (or the first sample)
-    idx = np.clip(np.searchsorted(t_ns, edges[:-1], side="right") - 1, 0, len(t_ns) - 1)
+    raw = np.searchsorted(t_ns, edges[:-1], side="right") - 1
+    idx = np.clip(raw, 0, len(t_ns) - 1)
     dts = np.diff(edges) * 1e-9
     g = np.asarray(gyro, dtype=float)[idx]
     a = np.asarray(accel, dtype=float)[idx]
+    if gap_ns is not None and coast is not None:
+        stale = (raw >= 0) & (edges[:-1] >= t_ns[idx] + int(gap_ns))
+        a[stale] = np.asarray(coast[0], dtype=float)
+        g[stale] = np.asarray(coast[1], dtype=float)
     for k in range(len(dts)):
         pim.integrateMeasurement(a[k], g[k], dts[k])
     return len(dts)

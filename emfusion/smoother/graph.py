@@ -22,6 +22,7 @@ the pressure interpolated to the keyframe stamp. Later marker sightings give ArU
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from dataclasses import dataclass, field
@@ -117,6 +118,12 @@ class SmootherParams:
     reacquire_sigma_m: float = 0.01  # std of the re-acquisition position prior
     reacquire_min_rms: float = 10.0  # ... only if the prediction is this far off (whitened RMS)
     reacquire_max_rms: float = 30.0  # whitened RMS for accepting a window-only re-fix
+    gate_prob: float = 1 - 1e-6  # online: chi-square gate on each window's NIS at the prediction
+    max_rejections: int = 3  # ... after this many in a row, confirmed window-only re-fixes
+    reacquire_confirm_m: float = 0.1  # two consecutive fixes agree within 3 sigma + this
+    imu_gap_s: float = 0.05  # an IMU sample is held at most this long; beyond: coasting
+    gap_accel_sigma: float = 0.1  # coasting: vehicle acceleration as white noise [m/s^2/sqrt(Hz)]
+    gap_gyro_sigma: float = 0.1  # coasting: turn rate as white noise [rad/s/sqrt(Hz)]
     diverge_speed_factor: float = 5.0  # online: |V| above this x the speed limit -> reset
     hover_s: float = 1.0  # keyframes this close to the handshake get a hover velocity prior
     hover_sigma: float = 0.01  # m/s, std of that prior (levels roll/pitch via gravity)
@@ -127,7 +134,7 @@ class SmootherParams:
     heave: HeaveParams = field(default_factory=HeaveParams)
 
     def __post_init__(self) -> None:
-        for name in ("cov_every", "batch_cov_every"):
+        for name in ("cov_every", "batch_cov_every", "max_rejections"):
             n = getattr(self, name)
             if not (isinstance(n, int) and n >= 1):
                 raise EstimationError(f"SmootherParams.{name} must be an int >= 1, got {n}")
@@ -184,6 +191,10 @@ class GraphBuilder:
         self.cfg = cfg
         self.p = params
         self.pim_params = imu_params(cfg.imu)
+        # over an IMU outage: the vehicle's acceleration and turn rate as white noise
+        self.coast_params = imu_params(dataclasses.replace(
+            cfg.imu, accel_noise_density=math.hypot(cfg.imu.accel_noise_density, params.gap_accel_sigma),
+            gyro_noise_density=math.hypot(cfg.imu.gyro_noise_density, params.gap_gyro_sigma)))
         R_BM = rpy_to_matrix(*np.deg2rad(cfg.magnetometer.misalignment_rpy_deg))
         self.R_BM = None if np.allclose(R_BM, np.eye(3)) else gtsam.Rot3(R_BM)
         self.depth_sigma = depth_sigma(cfg.depth)

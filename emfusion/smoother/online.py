@@ -24,10 +24,10 @@ import numpy as np
 
 from emfusion.config import Config
 from emfusion.errors import EstimationError
-from emfusion.factors.imu import integrate_imu, make_preintegrated
+from emfusion.factors.imu import GRAVITY, imu_gap, integrate_imu, make_preintegrated
 from emfusion.factors.motion import pressure_to_depth
 from emfusion.frontend.measurements import FieldMeasurements
-from emfusion.smoother import recovery
+from emfusion.smoother import reacquire, recovery
 from emfusion.smoother.depth import DepthBuffer
 from emfusion.smoother.feed import FrontendFeed, sight_markers, window_valid
 from emfusion.smoother.graph import (
@@ -42,7 +42,6 @@ from emfusion.smoother.graph import (
     keyframe_keys,
 )
 from emfusion.smoother.output import Estimate, EstimateLog, make_estimate
-from emfusion.smoother.reacquire import window_fix
 from emfusion.smoother.record import Recorder
 
 log = logging.getLogger(__name__)
@@ -116,6 +115,7 @@ class OnlineSmoother:
         self._t_next = self.schedule.after(self.t0)
         self._last_field_t: int | None = None
         self._reacquire = False
+        self.gate = reacquire.WindowGate(self.p, cfg.beacon)
         self._latest = None  # (k, estimates of keyframe k) fetched after its update
         self._joint = None
         self._joint_k = -1
@@ -320,33 +320,15 @@ class OnlineSmoother:
         else:
             x, d = self._isam.calculateEstimatePose3(X(k)), self._isam.calculateEstimatePose3(D(k))
         r = np.asarray(d.transformTo(x.translation()))
-        last = self._last_field_t
-        if frame == "M" and last is not None and (t - last) * 1e-9 > self.p.reacquire_gap_s:
-            r = self._refix(k, x, d, b, cov, valid, r, v if pred else None)
+        if frame == "M":
+            r = reacquire.screen(self, k, x, d, b, cov, valid, r, v if pred else None)
+            if r is None:
+                return
         fs = self.builder.field_factors(k, b, cov, valid, r, frame)
         for f in fs:
             self._pending.add(f)
         if fs:
             self._note_field(t, len(fs))
-
-    def _refix(self, k: int, x, d, b, cov, valid, r_pred: np.ndarray, v=None) -> np.ndarray:
-        """After a field gap, the window-only position (if the prediction is far off): a new
-        keyframe (``v`` given) starts there; one already in iSAM2 gets a soft prior
-        D_k -> X_k at it (``reacquire_sigma_m``, attitude free) that steers the next steps
-        into the right basin (it re-counts one window at a far coarser std than its own)."""
-        r = window_fix(x, d, b, cov, valid, r_pred, self.cfg.beacon, self.builder.R_BM, self.p)
-        if r is None:
-            return r_pred
-        if v is not None:
-            self.counts["reinit"] += 1
-            log.info("re-acquired at keyframe %d: moved %.1f mm", k, 1e3 * float(np.linalg.norm(r - r_pred)))
-            v.update(X(k), gtsam.Pose3(x.rotation(), d.transformFrom(r)))
-            return r
-        self.counts["reacquire_prior"] += 1
-        T = gtsam.Pose3(d.between(x).rotation(), r)
-        sig = np.r_[np.full(3, 1.0), np.full(3, self.p.reacquire_sigma_m)]
-        self._pending.add(gtsam.BetweenFactorPose3(D(k), X(k), T, gtsam.noiseModel.Diagonal.Sigmas(sig)))
-        return r_pred
 
     def _note_field(self, t: int, n: int) -> None:
         self.counts["field_factors"] += n
@@ -365,9 +347,17 @@ class OnlineSmoother:
     def _keyframe(self, t1: int) -> None:
         k = len(self.times)
         t0 = self.times[-1]
-        pim = make_preintegrated(self.builder.pim_params, self.cur["b"])
         ts = np.array(self._imu_t, dtype=np.int64)
-        integrate_imu(pim, ts, np.array(self._imu_g), np.array(self._imu_a), t0, t1)
+        gap = round(self.p.imu_gap_s * 1e9)
+        coasting = imu_gap(ts, t0, t1, gap)  # an IMU outage: coast (constant velocity)
+        self.counts["coast_keyframes"] += coasting
+        self._fields_new |= coasting  # the covariance grows fast: a fresh joint marginal
+        pim = make_preintegrated(self.builder.coast_params if coasting else self.builder.pim_params,
+                                 self.cur["b"])
+        b = self.cur["b"]
+        coast = (self.cur["x"].rotation().unrotate(np.array([0.0, 0.0, GRAVITY])) + b.accelerometer(),
+                 b.gyroscope())
+        integrate_imu(pim, ts, np.array(self._imu_g), np.array(self._imu_a), t0, t1, gap, coast)
         g, v = self.builder.next(k, (t1 - t0) * 1e-9, pim, self.cur, (t1 - self.t0) * 1e-9)
         self.times.append(t1)
         # keep the sample in force at t1 and later ones

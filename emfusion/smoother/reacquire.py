@@ -10,11 +10,17 @@ tiny); the online smoother uses it as the new keyframe's initial value.
 
 from __future__ import annotations
 
+import logging
+
+import gtsam
 import numpy as np
 from scipy.optimize import least_squares
 
 from emfusion.config import Beacon
 from emfusion.physics.beacon import coil_field_jacobians, coil_fields
+from emfusion.smoother.graph import D, X
+
+log = logging.getLogger(__name__)
 
 
 def window_position(b: np.ndarray, cov: np.ndarray, valid: np.ndarray, R_AD: np.ndarray,
@@ -51,4 +57,161 @@ def window_fix(x, d, b, cov, valid, r_pred: np.ndarray, beacon: Beacon, R_BM, pa
     r, rms, rms0 = window_position(b, cov, valid, R_AD, r_pred, beacon)
     if not (np.all(np.isfinite(r)) and rms < params.reacquire_max_rms and rms0 > params.reacquire_min_rms):
         return None
+    return r
+
+
+def window_nis(b: np.ndarray, cov: np.ndarray, valid: np.ndarray, R_AD: np.ndarray,
+               r: np.ndarray, P_r: np.ndarray, beacon: Beacon) -> tuple[float, int]:
+    """(NIS, dof) of a window (b (n, 3) [T] in A, cov (n, 3, 3) [T^2] incl. the model floor)
+    at the predicted r (3,) [m, D] with position covariance P_r (3, 3) [m^2, D]."""
+    idx = np.flatnonzero(np.asarray(valid) & np.all(np.isfinite(b), axis=1))
+    h = coil_fields(r[None], beacon, "dipole")[0][idx] @ R_AD.T
+    J = np.einsum("ij,njk->nik", R_AD, coil_field_jacobians(r[None], beacon, "dipole")[0][idx])
+    Jm = J.reshape(-1, 3)
+    y = (np.asarray(b, float)[idx] - h).ravel()
+    S = Jm @ P_r @ Jm.T
+    for n, i in enumerate(idx):
+        S[3 * n:3 * n + 3, 3 * n:3 * n + 3] += cov[i]
+    try:
+        return float(y @ np.linalg.solve(S, y)), len(y)
+    except np.linalg.LinAlgError:
+        return float("inf"), len(y)
+
+
+def fix_cov(b, cov, valid, R_AD, r, rms, beacon: Beacon) -> np.ndarray | None:
+    """Gauss-Newton covariance (3, 3) [m^2, D] of a window-only fix at r, scaled by the
+    window's variance factor max(1, SSR / (m - 3)); None with fewer than two coils."""
+    idx = np.flatnonzero(np.asarray(valid) & np.all(np.isfinite(b), axis=1))
+    if len(idx) < 2:  # one coil vector: a 1-D family of positions
+        return None
+    J = coil_field_jacobians(r[None], beacon, "dipole")[0][idx]
+    L = np.array([np.linalg.inv(np.linalg.cholesky(cov[i])) for i in idx])
+    Jw = np.einsum("nij,jk,nkl->nil", L, R_AD, J).reshape(-1, 3)
+    try:
+        c = np.linalg.inv(Jw.T @ Jw)
+    except np.linalg.LinAlgError:
+        return None
+    m = 3 * len(idx)
+    return 0.5 * (c + c.T) * max(1.0, rms**2 * m / (m - 3))
+
+
+class WindowGate:
+    """Chi-square gate on each field window at the prediction, and confirmed re-acquisition.
+
+    A window whose NIS at the predicted position (covariance: the last emitted one) exceeds
+    the ``gate_prob`` quantile gives no factor: a fading signal (leaving the range) fits a
+    position further out perfectly and would otherwise drag the state there. After
+    ``max_rejections`` rejections in a row the prediction is not trusted: a window-only fix
+    (two or more coils, whitened RMS < ``reacquire_max_rms``) is taken once the fix of the
+    previous rejected window, moved by the IMU's displacement since, agrees with it within
+    3 sigma + ``reacquire_confirm_m`` (the EKF peer's rule, emfusion.filter.reacquire).
+    """
+
+    def __init__(self, params, beacon: Beacon) -> None:
+        from scipy.stats import chi2
+
+        self.p = params
+        self.beacon = beacon
+        self._q = {m: float(chi2.ppf(params.gate_prob, m)) for m in (3, 6, 9, 12)}
+        self.rejected = 0
+        self.rms0 = 0.0  # whitened RMS of the last window at the prediction
+        self.pending = None  # (fix in W, vehicle position in W, fix cov in W)
+
+    def screen(self, x, d, b, cov, valid, r_pred, P_r, R_BM, counts, after_gap: bool = False):
+        """("accept" | "reject" | "reacquire", window-only fix r (3,) [m, D] or None, its
+        covariance (3, 3) or None) for a window at a keyframe with poses x = T_WB, d = T_WD;
+        cov must include the model-error floor. Accepted: the fix's Mahalanobis distance to
+        the prediction passes the chi-square gate (a faded window fits a position tens of
+        cm further out); without a fix (one coil), the NIS at the prediction. ``after_gap``
+        (no field for ``reacquire_gap_s``): both, since a partly faded window on the
+        returning ramp can pass the fix test alone. (The NIS ignores the attitude
+        uncertainty, so it is too strict early in a dive: 2 deg is 3.5 % of the field.)"""
+        R_AD = x.rotation().matrix().T @ d.rotation().matrix()
+        if R_BM is not None:
+            R_AD = R_BM.matrix().T @ R_AD
+        nis, m = window_nis(b, cov, valid, R_AD, r_pred, P_r, self.beacon)
+        r, rms, self.rms0 = window_position(b, cov, valid, R_AD, r_pred, self.beacon)
+        c = fix_cov(b, cov, valid, R_AD, r, rms, self.beacon) if np.all(np.isfinite(r)) else None
+        if c is not None and not rms < self.p.reacquire_max_rms:
+            c = None
+        d2 = 0.0
+        if c is not None:
+            e = r - r_pred
+            try:
+                d2 = float(e @ np.linalg.solve(P_r + c, e))
+            except np.linalg.LinAlgError:
+                d2 = float("inf")
+        log.debug("window NIS %.1f (%d), fix %.1f cm off (d2 %.1f), std %.1f cm", nis, m,
+                  100 * float(np.linalg.norm(r - r_pred)), d2, 100 * np.sqrt(np.trace(P_r)))
+        nis_ok = nis <= self._q.get(m, self._q[3] * m / 3)
+        if (d2 <= self._q[3] and (nis_ok or not after_gap)) if c is not None else nis_ok:
+            self.rejected = 0
+            return "accept", (r if c is not None else None), c
+        counts["window_gated"] += 1
+        self.rejected += 1
+        if c is None:
+            self.pending = None
+            return "reject", None, None
+        if self.confirm(x, d, r, c, counts) and self.rejected >= self.p.max_rejections:
+            self.rejected = 0
+            return "reacquire", r, c
+        return "reject", None, None
+
+    def confirm(self, x, d, r: np.ndarray, c: np.ndarray, counts) -> bool:
+        """True if the previous fix (remembered by the last call), moved by the IMU's
+        displacement since, agrees with this one (r, c in D at poses x, d)."""
+        R_WD = d.rotation().matrix()
+        now = (np.asarray(d.transformFrom(r)), np.asarray(x.translation()), R_WD @ c @ R_WD.T)
+        pend, self.pending = self.pending, now
+        if pend is None:
+            return False
+        dist = float(np.linalg.norm(now[0] - (pend[0] + now[1] - pend[1])))
+        tol = 3.0 * float(np.sqrt(np.trace(now[2] + pend[2]))) + self.p.reacquire_confirm_m
+        if dist > tol:
+            counts["reacquire_unconfirmed"] += 1
+            return False
+        return True
+
+
+def _prior(sm, k: int, x, d, r: np.ndarray, c: np.ndarray):
+    """Soft prior D_k -> X_k at r (attitude free): translation covariance c (3, 3) [m^2, D]
+    expressed in T_DB's tangent (body axes), floored at ``reacquire_sigma_m``."""
+    T = gtsam.Pose3(d.between(x).rotation(), r)
+    R = T.rotation().matrix()
+    cov = np.zeros((6, 6))
+    cov[:3, :3] = np.eye(3)
+    cov[3:, 3:] = R.T @ c @ R + np.eye(3) * sm.p.reacquire_sigma_m**2
+    sm._pending.add(gtsam.BetweenFactorPose3(D(k), X(k), T, gtsam.noiseModel.Gaussian.Covariance(cov)))
+
+
+def screen(sm, k: int, x, d, b, cov, valid, r_pred: np.ndarray, v=None):
+    """Screen one window (frame M) at keyframe k of the online smoother ``sm``: r (3,) [m, D]
+    to attach its factors at, or None (gated out). ``v``: the new keyframe's values (not in
+    iSAM2 yet; a re-fix moves X_k there). Gate, then (after a field gap) :func:`window_fix`."""
+    ci = np.array([cov[i] + (sm.p.field_rel_floor**2 * float(b[i] @ b[i])) * np.eye(3)
+                   if np.all(np.isfinite(b[i])) else cov[i] for i in range(len(b))])
+    last = sm.log.last
+    P_r = last.cov[:3, :3] if last is not None else np.eye(3) * 1e-4
+    dt = (sm.times[k] - last.t_ns) * 1e-9 if last is not None else 0.0
+    P_r = P_r + np.eye(3) * (sm.p.gap_accel_sigma**2 * max(dt, 0.0) ** 3 / 3.0)
+    lt = sm._last_field_t
+    gap = lt is not None and (sm.times[k] - lt) * 1e-9 > sm.p.reacquire_gap_s
+    verdict, r, c = sm.gate.screen(x, d, b, ci, valid, r_pred, P_r, sm.builder.R_BM, sm.counts, gap)
+    if verdict == "reject":
+        return None
+    if verdict == "accept":
+        if (r is None or not gap or sm.gate.rms0 <= sm.p.reacquire_min_rms):  # prediction consistent: no re-fix
+            sm.gate.pending = None
+            return r_pred
+        if not sm.gate.confirm(x, d, r, c, sm.counts):  # a window on the returning ramp
+            return r_pred  # may be partly faded: its fix must agree with the next one's
+        sm.counts["refix"] += 1
+    else:
+        sm.counts["reacquired"] += 1
+        sm._reacquire = True
+    log.info("%s at keyframe %d: %.1f mm from the prediction", verdict, k, 1e3 * float(np.linalg.norm(r - r_pred)))
+    if v is not None:
+        sm.counts["reinit"] += 1
+        v.update(X(k), gtsam.Pose3(x.rotation(), d.transformFrom(r)))
+    _prior(sm, k, x, d, r, c)
     return r
