@@ -119,7 +119,7 @@ class SmootherParams:
     reacquire_min_rms: float = 10.0  # ... only if the prediction is this far off (whitened RMS)
     reacquire_max_rms: float = 30.0  # whitened RMS for accepting a window-only re-fix
     gate_prob: float = 1 - 1e-6  # online: chi-square gate on each window's NIS at the prediction
-    max_rejections: int = 3  # ... after this many in a row, confirmed window-only re-fixes
+    max_rejections: int = 2  # ... after this many in a row, confirmed window-only re-fixes
     reacquire_confirm_m: float = 0.1  # two consecutive fixes agree within 3 sigma + this
     imu_gap_s: float = 0.05  # an IMU sample is held at most this long; beyond: coasting
     gap_accel_sigma: float = 0.1  # coasting: vehicle acceleration as white noise [m/s^2/sqrt(Hz)]

@@ -1,12 +1,15 @@
-"""Re-acquisition after an IMU-only stretch: the relative position from one field window.
+"""Field-window screening and re-acquisition of the online smoother.
 
-Next to the beacon the fields are ~1000x the noise, so after seconds without fields (the
-front end flags saturated windows) the drifted state is hundreds of sigma off, and one
-Gauss-Newton step of iSAM2 from there can land in another basin of the dipole field
-(measured: 1 m jumps at 0.2 m range). :func:`window_position` solves the window alone for
-r (m, dock frame) with the attitude held at its prediction (gyro drift over seconds is
-tiny); the online smoother uses it as the new keyframe's initial value.
-"""
+Next to the beacon the fields are ~1000x the noise, so after seconds without fields the
+drifted IMU-only state is hundreds of sigma off, and one Gauss-Newton step of iSAM2 from
+there can land in another basin of the dipole field (measured: 1 m jumps at 0.2 m range).
+:func:`window_position` solves one window alone for r (m, dock frame) with the attitude
+held at its prediction (gyro drift over seconds is tiny). :class:`WindowGate` gates every
+window on its fix's distance to the prediction (a signal fading out of range fits a
+position further out perfectly and would drag the state there; the EKF peer gates too),
+and after ``max_rejections`` in a row re-acquires from two consecutive fixes that agree
+(emfusion.filter.reacquire's rule). :func:`screen` applies it in the online smoother: a
+re-fix becomes the new keyframe's initial value and a soft prior D_k -> X_k."""
 
 from __future__ import annotations
 
