@@ -91,19 +91,12 @@ def simulate_run(spec: RunSpec, cfg: Config):
 
 
 def truth_handshake(truth, seed: int | None, t_s: float = HANDSHAKE_S):
-    """Manual handshake from the truth at ``t_s`` after its start, plus (unless ``seed`` is
-    None) a seeded draw from the handshake's own covariance (1 cm, 2 deg)."""
-    from emfusion.frontend.handshake import manual_handshake
-    from emfusion.geometry import quat_to_matrix, so3_exp
+    """Handshake from the truth at ``t_s``, with (unless ``seed`` is None) a seeded draw from
+    its covariance (see :func:`emfusion.frontend.handshake.truth_handshake`)."""
+    from emfusion.frontend.handshake import truth_handshake as from_truth
 
-    k = int(np.searchsorted(truth.t_ns, truth.t_ns[0] + round(t_s * 1e9)))
-    k = min(k, len(truth.t_ns) - 1)
-    hs = manual_handshake(truth.r_D[k], int(truth.t_ns[k]), R_DB=quat_to_matrix(truth.q_DB[k]))
-    if seed is not None:
-        d = np.random.default_rng([seed, 100]).multivariate_normal(np.zeros(6), hs.cov)
-        hs.r_D = hs.r_D + d[:3]
-        hs.R_DB = so3_exp(d[3:]) @ hs.R_DB
-    return hs
+    rng = None if seed is None else np.random.default_rng([seed, 100])
+    return from_truth(truth, t_s, rng)
 
 
 def run_one(spec: RunSpec, cfg: Config) -> dict:

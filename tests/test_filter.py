@@ -20,7 +20,7 @@ import emfusion.filter.ekf as E
 from emfusion.config import load_config
 from emfusion.filter.dive import filter_dive, run_filter
 from emfusion.filter.ekf import ErrorStateEKF, FilterParams
-from emfusion.frontend.handshake import manual_handshake
+from emfusion.frontend.handshake import manual_handshake, truth_handshake
 from emfusion.frontend.measurements import FieldMeasurements
 from emfusion.geometry import quat_to_matrix, rpy_to_matrix, so3_exp
 from emfusion.io.estimates import PoseEstimates
@@ -33,12 +33,7 @@ CFG = load_config()
 
 def _handshake(truth, seed=0):
     """Handshake at t0 from truth plus a draw from its own covariance (1 cm, 2 deg)."""
-    rng = np.random.default_rng(seed)
-    hs = manual_handshake(truth.r_D[0], int(truth.t_ns[0]), R_DB=quat_to_matrix(truth.q_DB[0]))
-    d = rng.multivariate_normal(np.zeros(6), hs.cov)
-    hs.r_D = hs.r_D + d[:3]
-    hs.R_DB = so3_exp(d[3:]) @ hs.R_DB
-    return hs
+    return truth_handshake(truth, 0.0, np.random.default_rng(seed))
 
 
 @pytest.fixture(scope="module")

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from emfusion.config import load_config
-from emfusion.frontend.handshake import manual_handshake
+from emfusion.frontend.handshake import manual_handshake, truth_handshake
 from emfusion.frontend.measurements import FieldMeasurements
 from emfusion.geometry import quat_to_matrix
 from emfusion.physics.beacon import coil_field_jacobians
@@ -30,15 +30,8 @@ WIN = 500_000_000
 
 
 def _handshake(truth, seed=0):
-    """Handshake at t0 from truth plus noise drawn from its own covariance (1 cm, 2 deg)."""
-    rng = np.random.default_rng(seed)
-    hs = manual_handshake(truth.r_D[0], int(truth.t_ns[0]), R_DB=quat_to_matrix(truth.q_DB[0]))
-    from emfusion.geometry import so3_exp
-
-    d = rng.multivariate_normal(np.zeros(6), hs.cov)
-    hs.r_D = hs.r_D + d[:3]
-    hs.R_DB = so3_exp(d[3:]) @ hs.R_DB
-    return hs
+    """Handshake at t0 from truth plus a draw from its own covariance (1 cm, 2 deg)."""
+    return truth_handshake(truth, 0.0, np.random.default_rng(seed))
 
 
 @pytest.fixture(scope="module")

@@ -116,6 +116,22 @@ def manual_handshake(position, t_ns: int, yaw: float | None = None,
                      cov=cov, source="manual")
 
 
+def truth_handshake(truth, t_s: float = 0.0, rng: np.random.Generator | None = None) -> Handshake:
+    """Manual handshake from simulated truth ``t_s`` after its start (magnetometer position
+    and attitude), plus, when ``rng`` is given, one draw from the handshake's own covariance
+    (1 cm, 2 deg): what a vision handshake would deliver, without rendering frames."""
+    from emfusion.geometry import quat_to_matrix, so3_exp
+
+    k = int(np.searchsorted(truth.t_ns, truth.t_ns[0] + round(t_s * 1e9)))
+    k = min(k, len(truth.t_ns) - 1)
+    hs = manual_handshake(truth.r_D[k], int(truth.t_ns[k]), R_DB=quat_to_matrix(truth.q_DB[k]))
+    if rng is not None:
+        d = rng.multivariate_normal(np.zeros(6), hs.cov)
+        hs.r_D = hs.r_D + d[:3]
+        hs.R_DB = so3_exp(d[3:]) @ hs.R_DB
+    return hs
+
+
 # ----------------------------------------------------------------------------- vision
 
 def _average(views: list) -> Handshake:
