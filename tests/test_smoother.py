@@ -435,3 +435,19 @@ def test_batch_recovers_from_an_indeterminate_system():
     est = smooth(dive, CFG, hs).estimates()
     assert len(est.t_ns) > 150 and est.valid.any()
     assert np.all(np.isfinite(est.position)) and np.all(np.isfinite(est.cov))
+
+
+def test_online_recovers_from_a_failed_update_without_a_new_keyframe():
+    """2 ms rms magnetometer stamp jitter (seed 2) made an iSAM2 update that only added field
+    factors fail (indeterminate system); the smoother restarts from its last good state and
+    runs on instead of raising."""
+    from emfusion.simulation import faults
+
+    dive, truth = simulate("dynamic", CFG, seed=2, options=SimOptions(duration_s=20.0, camera=False))
+    jittered, _ = faults.jitter(dive, truth, 0.002, stream="mag", seed=2)
+    sm = OnlineSmoother(CFG, truth_handshake(truth, 0.0, np.random.default_rng(2)), frontend="auto")
+    replay(sm, jittered)
+    est = sm.estimates()
+    assert sm.counts["reset"] >= 1
+    assert np.all(np.isfinite(est.position)) and np.all(np.isfinite(est.cov))
+    assert len(est.t_ns) > 150

@@ -419,9 +419,10 @@ class OnlineSmoother:
             self.smoother.update(g, v, ts)
         except RuntimeError as exc:  # IndeterminantLinearSystemException and friends
             self.counts["indeterminant"] += 1
-            if new_k is None or new_k == 0:
+            if new_k == 0:
                 raise EstimationError(f"smoother update failed at keyframe {len(self.times) - 1}: {exc}") from exc
-            self._reset(new_k, v, f"update failed: {exc}")
+            k = len(self.times) - 1 if new_k is None else new_k
+            self._reset(k, v if new_k is not None else None, f"update failed: {exc}")
         if self._lp is None:
             self._lp = self.smoother.getLinearizationPoint()  # keep alive: no Values copy per callback
         if self._reacquire:

@@ -55,7 +55,8 @@ def _global(isam, key, fallback):
 
 def reset(sm, k: int, v: gtsam.Values, why: str) -> None:
     """Restart ``sm`` (an OnlineSmoother) at keyframe k from the values ``v`` of keyframe
-    k's variables (the prediction from the last good state)."""
+    k's variables (the prediction from the last good state), or from the last good state
+    itself when ``v`` is None or lacks them."""
     sm.counts["reset"] += 1
     log.warning("online smoother reset at keyframe %d (%s)", k, why)
     o = _global(sm._isam, O_KEY, sm._origin_values.atVector(O_KEY)) if sm._has_origin else None
@@ -64,9 +65,12 @@ def reset(sm, k: int, v: gtsam.Values, why: str) -> None:
     sm._pending = gtsam.NonlinearFactorGraph()
     sm._await_depth = []
     g = gtsam.NonlinearFactorGraph()
-    pred = {"x": v.atPose3(X(k)), "d": v.atPose3(D(k)), "v": v.atVector(V(k)),
-            "h": float(v.atVector(H(k))[0]), "b": v.atConstantBias(B(k))}
-    if not finite_state(pred):  # a non-finite prediction: restart from the last good state
+    if v is not None and v.exists(X(k)):
+        pred = {"x": v.atPose3(X(k)), "d": v.atPose3(D(k)), "v": v.atVector(V(k)),
+                "h": float(v.atVector(H(k))[0]), "b": v.atConstantBias(B(k))}
+    else:  # an update that added factors to existing keyframes failed: no prediction
+        pred = None
+    if pred is None or not finite_state(pred):  # restart from the last good state
         pred = sm._good
     vals = gtsam.Values()
     vals.insert(X(k), pred["x"])
