@@ -36,7 +36,10 @@ def _module(name: str):
 
 
 def build_parser(argv: list[str]) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="emfusion", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="emfusion",
+        description="Terminal-phase AUV docking navigation from an electromagnetic beacon: "
+                    "simulate, process, estimate and compare dives (see README.md).")
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     # Import only the module of the command being run (plus none for --help).
