@@ -421,22 +421,6 @@ def test_integrate_imu_coasts_over_gap():
     np.testing.assert_allclose(nav.pose().translation()[0], 0.5 * 0.06**2 + 0.06 * 0.94, atol=1e-9)
 
 
-def test_batch_recovers_from_an_indeterminate_system():
-    """A static dive with a 10 % moment error and a manual handshake met an indeterminate
-    linear system in Gauss-Newton and in the marginals (near the last keyframes); the batch
-    smoother now retries with Levenberg damping and returns finite estimates instead of
-    failing (issue "Reliability": GTSAM exceptions are recovered from)."""
-    from emfusion.simulation.impairments import Impairments
-
-    dive, truth = simulate("static", CFG, 2, Impairments(moment_error=0.1, seed=2),
-                           SimOptions(camera=False, duration_s=25.0))
-    k = int(np.searchsorted(truth.t_ns, truth.t_ns[0] + 4 * 10**9))
-    hs = manual_handshake(truth.r_D[k], dive.t0_ns + 4 * 10**9, R_DB=quat_to_matrix(truth.q_DB[k]))
-    est = smooth(dive, CFG, hs).estimates()
-    assert len(est.t_ns) > 150 and est.valid.any()
-    assert np.all(np.isfinite(est.position)) and np.all(np.isfinite(est.cov))
-
-
 def test_online_recovers_from_a_failed_update_without_a_new_keyframe():
     """2 ms rms magnetometer stamp jitter (seed 2) made an iSAM2 update that only added field
     factors fail (indeterminate system); the smoother restarts from its last good state and

@@ -112,7 +112,10 @@ def gauss_newton(graph: gtsam.NonlinearFactorGraph, vals: gtsam.Values, max_iter
     e0 = e = graph.error(vals)
     it = 0
     for it in range(1, max_iter + 1):
-        delta = _solve(graph.linearize(vals), vals)
+        try:
+            delta = graph.linearize(vals).optimize()
+        except RuntimeError as exc:
+            raise EstimationError(f"batch smoothing: linear system failed: {exc}") from exc
         step = 1.0
         while True:
             new = vals.retract(delta if step == 1.0 else _scaled(delta, step))
@@ -127,54 +130,6 @@ def gauss_newton(graph: gtsam.NonlinearFactorGraph, vals: gtsam.Values, max_iter
         if done:
             break
     return vals, it, e0, e
-
-
-def _damped(lin: gtsam.GaussianFactorGraph, vals: gtsam.Values, lam: float) -> gtsam.GaussianFactorGraph:
-    """``lin`` plus Levenberg damping lambda I on every variable (whitened units)."""
-    zero = vals.zeroVectors()
-    damped = lin.clone()
-    for key in vals.keys():  # noqa: SIM118 (gtsam.Values is not a dict)
-        n = zero.at(key).shape[0]
-        damped.add(gtsam.JacobianFactor(key, np.sqrt(lam) * np.eye(n), np.zeros(n),
-                                        gtsam.noiseModel.Unit.Create(n)))
-    return damped
-
-
-def _solve(lin: gtsam.GaussianFactorGraph, vals: gtsam.Values) -> gtsam.VectorValues:
-    """Gauss-Newton step; on an indeterminate system (an under-constrained or nearly singular
-    variable) retry with Levenberg damping lambda I, growing lambda, so the batch run
-    recovers instead of failing (GTSAM_NOTES pitfall 6)."""
-    try:
-        return lin.optimize()
-    except RuntimeError as first:
-        for lam in (1e-6, 1e-3, 1.0):
-            try:
-                delta = _damped(lin, vals, lam).optimize()
-            except RuntimeError:
-                continue
-            log.warning("batch smoothing: indeterminate linear system, damped step (lambda %g)", lam)
-            return delta
-        raise EstimationError(f"batch smoothing: linear system failed: {first}") from first
-
-
-def _marginals(graph: gtsam.NonlinearFactorGraph, vals: gtsam.Values) -> gtsam.Marginals:
-    """Marginals; if the system is indeterminate (or too poorly conditioned for Cholesky), of
-    the graph with a damping lambda I in whitened units, lambda from 1e-6 up to 1 (a unit
-    prior: negligible beside the field and IMU information of any observed variable; a
-    direction nothing constrains gets a large std and is flagged by ``valid_max_std_m``),
-    instead of the run failing."""
-    try:
-        return gtsam.Marginals(graph, vals)
-    except RuntimeError as first:
-        lin = graph.linearize(vals)
-        for lam in (1e-6, 1e-3, 1.0):
-            try:
-                marg = gtsam.Marginals(_damped(lin, vals, lam), vals)
-            except RuntimeError:
-                continue
-            log.warning("batch smoothing: indeterminate system, damped marginals (lambda %g)", lam)
-            return marg
-        raise EstimationError(f"batch smoothing: marginals failed: {first}") from first
 
 
 def _scaled(delta: gtsam.VectorValues, s: float) -> gtsam.VectorValues:
@@ -205,7 +160,10 @@ def smooth(dive, cfg: Config, handshake, measurements: FieldMeasurements | None 
     vals, it, e0, e1 = gauss_newton(graph, vals, max_iter)
     tt["gauss_newton"], tt["gauss_newton_cpu"] = time.perf_counter() - t, time.process_time() - c
     t, c = time.perf_counter(), time.process_time()
-    marg = _marginals(graph, vals)
+    try:
+        marg = gtsam.Marginals(graph, vals)
+    except RuntimeError as exc:
+        raise EstimationError(f"batch smoothing: marginals failed: {exc}") from exc
     rows = []
     joint = None
     for k, tk in enumerate(sm.times):
