@@ -24,8 +24,6 @@ import logging
 
 import numpy as np
 
-from emfusion.physics.beacon import coil_field_jacobians
-
 log = logging.getLogger(__name__)
 
 
@@ -39,7 +37,7 @@ def window_fix(ekf, b: np.ndarray, cov: np.ndarray, valid: np.ndarray):
     b (n, 3) [T] in M, cov (n, 3, 3) [T^2] (already including the model-error floor).
     None if the solution is not finite or the window has fewer than two valid coils.
     """
-    from emfusion.smoother.reacquire import window_position
+    from emfusion.smoother.reacquire import fix_cov, window_position
 
     idx = np.flatnonzero(np.asarray(valid) & np.all(np.isfinite(b), axis=1))
     if len(idx) < 2:  # 3 unknowns need two coil vectors (one coil: a 1-D family of r)
@@ -49,16 +47,11 @@ def window_fix(ekf, b: np.ndarray, cov: np.ndarray, valid: np.ndarray):
     r, rms, _rms0 = window_position(b, cov, valid, R_MD, x.r_D, ekf.beacon)
     if not (np.all(np.isfinite(r)) and np.isfinite(rms)):
         return None
-    J = coil_field_jacobians(r[None], ekf.beacon, "dipole")[0][idx]  # (k, 3, 3) in D
-    L = np.array([np.linalg.inv(np.linalg.cholesky(cov[i])) for i in idx])
-    Jw = np.einsum("nij,jk,nkl->nil", L, R_MD, J).reshape(-1, 3)
-    try:
-        cov_r = np.linalg.inv(Jw.T @ Jw)
-    except np.linalg.LinAlgError:
+    cov_r = fix_cov(b, cov, valid, R_MD, r, rms, ekf.beacon)
+    if cov_r is None:
         return None
     m = 3 * len(idx)
-    s = max(1.0, rms**2 * m / (m - 3))
-    return r, 0.5 * (cov_r + cov_r.T) * s, rms, s
+    return r, cov_r, rms, max(1.0, rms**2 * m / (m - 3))
 
 
 def reset_position(ekf, r: np.ndarray, cov_r: np.ndarray) -> None:
