@@ -126,8 +126,8 @@ class RosMcapWriter:
         self._channels: dict[str, int] = {}
         self.count = 0
 
-    def write(self, topic: str, msgtype: str, msg: dict[str, Any], t_ns: int) -> None:
-        """Write ``msg`` (a dict of the ROS 2 type ``msgtype``) on ``topic`` at ``t_ns``."""
+    def _schema(self, topic: str, msgtype: str) -> Any:
+        """Schema id of ``msgtype`` (registered on first use); one type per topic."""
         known = self._topic_types.setdefault(topic, msgtype)
         if known != msgtype:
             raise DiveError(
@@ -137,6 +137,11 @@ class RosMcapWriter:
         if schema is None:
             schema = self._writer.register_msgdef(msgtype, msgdef(msgtype))
             self._schemas[msgtype] = schema
+        return schema
+
+    def write(self, topic: str, msgtype: str, msg: dict[str, Any], t_ns: int) -> None:
+        """Write ``msg`` (a dict of the ROS 2 type ``msgtype``) on ``topic`` at ``t_ns``."""
+        schema = self._schema(topic, msgtype)
         t_ns = int(t_ns)
         try:
             self._writer.write_message(topic, schema, msg, log_time=t_ns, publish_time=t_ns)
@@ -148,15 +153,7 @@ class RosMcapWriter:
 
     def write_cdr(self, topic: str, msgtype: str, data: bytes, t_ns: int) -> None:
         """Write an already CDR-encoded message (see :func:`header_f64_messages`)."""
-        known = self._topic_types.setdefault(topic, msgtype)
-        if known != msgtype:
-            raise DiveError(
-                f"{self.path}: topic {topic} already carries {known}, cannot write {msgtype}"
-            )
-        schema = self._schemas.get(msgtype)
-        if schema is None:
-            schema = self._writer.register_msgdef(msgtype, msgdef(msgtype))
-            self._schemas[msgtype] = schema
+        schema = self._schema(topic, msgtype)
         mcap = self._writer._writer  # mcap_ros2 keeps the plain mcap writer here
         chan = self._channels.get(topic)
         if chan is None:
