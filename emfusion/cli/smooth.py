@@ -57,7 +57,7 @@ def smooth_one(dive_path: str, out_dir: str, args: argparse.Namespace,
              "handshake": hs.to_dict(), "wall_s": wall, "frontend_s": t_fe,
              "times_s": res.time_s, "iterations": res.iterations,
              "error_initial": res.error_initial, "error_final": res.error_final,
-             "counts": dict(res.online.counts)}
+             "counts": dict(res.online.counts), "fallback": res.fallback}
     summary = summarise(est, args.truth, extra)
     write_outputs(out_dir, est, summary)
     return summary

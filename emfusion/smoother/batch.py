@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import heapq
 import logging
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -101,6 +102,7 @@ class BatchResult:
     error_final: float
     time_s: dict = field(default_factory=dict)
     online: OnlineSmoother | None = None
+    fallback: str | None = None  # why Gauss-Newton failed (rows are then the online estimates)
 
     def estimates(self, label: str = "batch"):
         return to_pose_estimates(self.rows, label)
@@ -140,10 +142,21 @@ def smooth(dive, cfg: Config, handshake, measurements: FieldMeasurements | None 
            params: SmootherParams | None = None, frontend=None, max_iter: int = 10,
            use_images: bool = False, progress: bool = False,
            measurement_grid: tuple[int, int] | None = None) -> BatchResult:
-    """Smooth a whole dive from the handshake on; estimates at every keyframe."""
+    """Smooth a whole dive from the handshake on; estimates at every keyframe.
+
+    Field windows come from ``measurements``, else from a streaming ``frontend`` fed
+    during the replay, else from the whole-dive front end
+    (:func:`~emfusion.frontend.pipeline.smoother_measurements`) run here.
+    """
     p = params or SmootherParams()
     tt = {}
     t, c = time.perf_counter(), time.process_time()
+    if measurements is None and frontend is None:
+        from emfusion.frontend.pipeline import smoother_measurements
+
+        measurements = smoother_measurements(dive, cfg, handshake)
+        tt["frontend"], tt["frontend_cpu"] = time.perf_counter() - t, time.process_time() - c
+        t, c = time.perf_counter(), time.process_time()
     if measurement_grid is None and measurements is not None and len(measurements) > 1:
         win = int(np.median(np.diff(measurements.t_ns)))
         measurement_grid = (int(measurements.t_ns[0]), win)
@@ -157,6 +170,25 @@ def smooth(dive, cfg: Config, handshake, measurements: FieldMeasurements | None 
     graph, vals = sm.recorded()
     tt["online_pass"], tt["online_pass_cpu"] = time.perf_counter() - t, time.process_time() - c
     t, c = time.perf_counter(), time.process_time()
+    try:
+        rows, it, e0, e1 = _polish(graph, vals, sm.times, p, max_iter, tt)
+    except EstimationError as exc:
+        # never lose the dive to an ill-posed batch system (e.g. hardly any field windows):
+        # the online smoother's fixed-lag estimates, with their covariances, are the answer
+        log.warning("%s; falling back to the online (fixed-lag) smoother's estimates",
+                    str(exc).strip().splitlines()[0])
+        on = OnlineSmoother(cfg, handshake, p, measurement_grid=measurement_grid,
+                            frontend=None if measurements is not None else "auto")
+        replay(on, dive, measurements, use_images=use_images)
+        tt["fallback"], tt["fallback_cpu"] = time.perf_counter() - t, time.process_time() - c
+        return BatchResult(on.log.rows, 0, math.nan, math.nan, tt, on, fallback=str(exc))
+    log.info("batch: %d keyframes, GN %d iterations, error %.4g -> %.4g", len(rows), it, e0, e1)
+    return BatchResult(rows, it, e0, e1, tt, sm)
+
+
+def _polish(graph, vals, times: list[int], p: SmootherParams, max_iter: int, tt: dict):
+    """Gauss-Newton on the recorded graph, then (X, D) marginals; (rows, iterations, e0, e1)."""
+    t, c = time.perf_counter(), time.process_time()
     vals, it, e0, e1 = gauss_newton(graph, vals, max_iter)
     tt["gauss_newton"], tt["gauss_newton_cpu"] = time.perf_counter() - t, time.process_time() - c
     t, c = time.perf_counter(), time.process_time()
@@ -166,12 +198,11 @@ def smooth(dive, cfg: Config, handshake, measurements: FieldMeasurements | None 
         raise EstimationError(f"batch smoothing: marginals failed: {exc}") from exc
     rows = []
     joint = None
-    for k, tk in enumerate(sm.times):
+    for k, tk in enumerate(times):
         x, d = vals.atPose3(X(k)), vals.atPose3(D(k))
         if k % p.batch_cov_every == 0 or joint is None:
             joint = joint_xd(marg, X(k), D(k))
         rows.append(make_estimate(tk, x, d, vals.atVector(V(k)), float(vals.atVector(H(k))[0]),
                                   joint, p.valid_max_std_m))
     tt["marginals"], tt["marginals_cpu"] = time.perf_counter() - t, time.process_time() - c
-    log.info("batch: %d keyframes, GN %d iterations, error %.4g -> %.4g", len(rows), it, e0, e1)
-    return BatchResult(rows, it, e0, e1, tt, sm)
+    return rows, it, e0, e1

@@ -390,8 +390,10 @@ class OnlineSmoother:
     def _stamp(self, t_ns: int) -> float:
         """Smoother timestamp [s]: quantised to ``marginalise_every_s`` blocks, so the
         fixed-lag smoother marginalises a block of keyframes at once (cheaper than one
-        re-ordering per keyframe); the lag then varies within [lag, lag + block)."""
-        q = round(self.p.marginalise_every_s * 1e9)
+        re-ordering per keyframe); the lag then varies within [lag, lag + block). The block
+        is at most the lag: a longer one would marginalise keyframes younger than the lag
+        (a keyframe just before a block boundary would leave at once, with its fields)."""
+        q = round(min(self.p.marginalise_every_s, self.p.lag_s) * 1e9)
         return float((int(t_ns) - self.t0) // q * q) * 1e-9
 
     def _update(self, g, v, stamps: dict, new_k: int | None = None, depth=None) -> None:

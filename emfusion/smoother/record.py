@@ -10,6 +10,7 @@ import bisect
 import math
 
 import gtsam
+import numpy as np
 
 from emfusion.smoother.graph import M_KEY, O_KEY, B, D, H, V, X
 
@@ -37,12 +38,25 @@ class Recorder:
                 self.store(sm, k)
         self.stored = max(self.stored, k_hi)
 
-    def store(self, sm, k: int) -> None:
+    def store_live(self, sm) -> None:
+        """Before a reset discards the smoother: store every live keyframe's finite estimates
+        (otherwise their initial predictions would start the batch Gauss-Newton)."""
+        for k in range(self.stored, len(sm.times)):
+            try:
+                if sm._isam.valueExists(X(k)):
+                    self.store(sm, k, finite_only=True)
+            except RuntimeError:  # the failed iSAM2 cannot back-substitute: keep what we have
+                continue
+
+    def store(self, sm, k: int, finite_only: bool = False) -> None:
         isam = sm._isam
         for key, get in ((X(k), isam.calculateEstimatePose3), (D(k), isam.calculateEstimatePose3),
                          (V(k), isam.calculateEstimateVector), (H(k), isam.calculateEstimateVector),
                          (B(k), isam.calculateEstimateConstantBias)):
-            self.values.update(key, get(key))
+            val = get(key)
+            if finite_only and not np.all(np.isfinite(_array(val))):
+                continue
+            self.values.update(key, val)
 
     def finish(self, sm) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
         """(all factors, best values): live keyframes and the global variables updated."""
@@ -53,3 +67,12 @@ class Recorder:
             if sm._isam.valueExists(key) and self.values.exists(key):
                 self.values.update(key, sm._isam.calculateEstimateVector(key))
         return self.graph, self.values
+
+
+def _array(val) -> np.ndarray:
+    """A Pose3, bias or vector value as a flat array (for the finiteness check)."""
+    if isinstance(val, gtsam.Pose3):
+        return val.matrix().ravel()
+    if isinstance(val, gtsam.imuBias.ConstantBias):
+        return val.vector()
+    return np.asarray(val, dtype=float).ravel()

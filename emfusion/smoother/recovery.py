@@ -61,6 +61,8 @@ def reset(sm, k: int, v: gtsam.Values, why: str) -> None:
     log.warning("online smoother reset at keyframe %d (%s)", k, why)
     o = _global(sm._isam, O_KEY, sm._origin_values.atVector(O_KEY)) if sm._has_origin else None
     m = _global(sm._isam, M_KEY, np.zeros(1)) if sm.builder.has_mean else None
+    if sm.record:
+        sm.recorder.store_live(sm)
     sm._new_smoother()
     sm._pending = gtsam.NonlinearFactorGraph()
     sm._await_depth = []
