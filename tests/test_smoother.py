@@ -95,6 +95,41 @@ def test_delayed_stamps_would_trail(dyn, batch):
     assert -0.13 < along < -0.07  # ~ -0.1 m: the test above can see a delay
 
 
+def test_batch_without_windows_runs_the_front_end(dyn):
+    """smooth(dive, cfg, hs) with no windows and no streaming front end runs the whole-dive
+    front end itself (it used to smooth the IMU alone: metres off, or an indeterminate
+    system). Same accuracy target as with windows: 1 cm on the 0.1 m/s path."""
+    dive, truth, _fm, hs = dyn
+    res = smooth(dive, CFG, hs)
+    assert "frontend" in res.time_s and res.fallback is None
+    assert res.online.counts["field_factors"] > 100  # 2 windows/s x 3 coils over 20 s
+    est = res.estimates()
+    e = est.position - truth.interp_r(est.t_ns)
+    assert np.sqrt(np.mean(np.sum(e**2, axis=1))) < 0.01
+
+
+def test_batch_falls_back_to_online_when_gauss_newton_fails(dyn, monkeypatch):
+    """A Gauss-Newton failure (GTSAM's indeterminate-system exception, raised here by a
+    patched solver) does not lose the dive: the online smoother's estimates, with their
+    covariances, come back and the result says why."""
+    import emfusion.smoother.batch as batch_mod
+    from emfusion.errors import EstimationError
+
+    dive, _truth, fm, hs = dyn
+
+    def fail(*_a, **_k):
+        raise EstimationError("batch smoothing: linear system failed: Indeterminate linear system")
+
+    monkeypatch.setattr(batch_mod, "gauss_newton", fail)
+    res = smooth(dive, CFG, hs, fm)
+    assert res.fallback is not None and "Indeterminate" in res.fallback
+    online = _online(dyn).estimates()
+    est = res.estimates()
+    np.testing.assert_array_equal(est.t_ns, online.t_ns)
+    np.testing.assert_allclose(est.position, online.position, atol=1e-9)
+    assert np.all(np.isfinite(est.cov)) and np.all(np.linalg.eigvalsh(est.cov) > 0)
+
+
 def test_static_better_than_single_window(dyn, batch):
     _dive, truth, _fm, _hs = dyn
     est = batch.estimates()
