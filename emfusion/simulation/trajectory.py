@@ -26,6 +26,9 @@ Scenarios (positions in W, metres; choices not fixed by the paper are ours):
   buoyancy to 0.2 m below the beacon (contact with the housing), following the dock's
   heave once in contact. A ``duration`` longer than the manoeuvre adds seeded loiter
   waypoints at 0.5 m below the dock (0.4-1.3 m off the axis) before the final approach.
+- ``wander``: a path nobody drew, for tests on unseen motion: seeded random waypoints
+  0.35-1.2 m from the beacon (any bearing, z in [-0.6, 0.3] m), joined by minimum-jerk
+  moves at <= ``speed`` with 0-3 s holds, from a 3 s hold at the first; 60 s by default.
 """
 
 from __future__ import annotations
@@ -37,7 +40,9 @@ import numpy as np
 from emfusion.geometry import rpy_to_matrix_batch
 from emfusion.simulation.truth import PHASES
 
-SCENARIOS = ("static", "dynamic", "range", "docking")
+SCENARIOS = ("static", "dynamic", "range", "docking", "wander")
+WANDER_RANGE_M = (0.35, 1.2)
+WANDER_Z_M = (-0.6, 0.3)
 _PH = {name: k for k, name in enumerate(PHASES)}
 HOLD, MINJERK, RAMP_UP, CRUISE, RAMP_DOWN = range(5)
 STATIC_CENTRE = (0.45, 0.30, 0.35)
@@ -295,6 +300,23 @@ def build_trajectory(scenario: str, opts: ScenarioOptions, rng: np.random.Genera
                 break
         meta["line_W"] = [a_pt.tolist(), b_pt.tolist()]
         yaw0 = _facing(0.5 * (a_pt + b_pt))
+    elif scenario == "wander":
+        b = _Builder(_wander_point(rng), v)
+        b.hold(3.0, "transit")
+        first = b.p.copy()
+        T = 60.0 if duration_s is None else duration_s
+        while True:
+            wp = _wander_point(rng)
+            if _chord_distance(b.p, wp) < WANDER_RANGE_M[0] - 0.05:
+                continue  # the straight move would pass next to the beacon
+            t_move = _move_s(float(np.linalg.norm(wp - b.p)), v)
+            if b.t + t_move > T:
+                break
+            b.move(wp, "transit")
+            b.hold(min(float(rng.uniform(0.0, 3.0)), T - b.t), "transit")
+        b.hold(T - b.t, "transit")
+        meta["start_W"] = first.tolist()
+        yaw0 = _facing(first)
     else:
         az = np.deg2rad(opts.azimuth_deg)
         u = np.array([np.cos(az), np.sin(az), 0.0])
@@ -324,6 +346,21 @@ def build_trajectory(scenario: str, opts: ScenarioOptions, rng: np.random.Genera
         meta.update(handshake_W=hs.tolist(), contact_W=contact.tolist(), azimuth_deg=opts.azimuth_deg)
         yaw0 = float(az + np.pi)
     return Trajectory(b, yaw0, opts, waves, rng, meta)
+
+
+def _wander_point(rng: np.random.Generator) -> np.ndarray:
+    """A random point in W with |p| in WANDER_RANGE_M and z in WANDER_Z_M [m]."""
+    while True:
+        p = rng.uniform([-1.2, -1.2, WANDER_Z_M[0]], [1.2, 1.2, WANDER_Z_M[1]])
+        if WANDER_RANGE_M[0] <= np.linalg.norm(p) <= WANDER_RANGE_M[1]:
+            return p
+
+
+def _chord_distance(a: np.ndarray, b: np.ndarray) -> float:
+    """Closest distance [m] of the segment a -> b to the beacon (the origin)."""
+    d = b - a
+    u = float(np.clip(-(a @ d) / max(float(d @ d), 1e-12), 0.0, 1.0))
+    return float(np.linalg.norm(a + u * d))
 
 
 def _move_s(L: float, vmax: float) -> float:
