@@ -165,6 +165,23 @@ class Frontend:
 
 
 @dataclass(frozen=True)
+class Dock:
+    """How the dock moves (the site and sea state): the estimators' dock model.
+
+    ``mount``: "hanging" (on a wire from a surface platform: heave as a damped oscillator
+    at the wave period with this stationary std, horizontal sway as a Gauss-Markov process,
+    slow yaw) or "fixed" (rigidly mounted, e.g. a tank: the dock does not move)."""
+
+    mount: str = "hanging"
+    wave_period_s: float = 6.0
+    heave_std_m: float = 0.05  # stationary std of the heave about its mean
+    heave_damping: float = 0.15  # damping ratio of the heave oscillator
+    sway_std_m: float = 0.01  # stationary std of the horizontal position
+    sway_time_s: float = 30.0  # correlation time of the horizontal position
+    yaw_walk_deg_rt_s: float = 0.1  # yaw random walk, deg/sqrt(s)
+
+
+@dataclass(frozen=True)
 class Config:
     beacon: Beacon
     markers: Markers
@@ -175,6 +192,7 @@ class Config:
     limits: Limits = field(default_factory=Limits)
     topics: Topics = field(default_factory=Topics)
     frontend: Frontend = field(default_factory=Frontend)
+    dock: Dock = field(default_factory=Dock)
     source: str = "<defaults>"
 
     def replace(self, **changes: Any) -> Config:
@@ -189,6 +207,7 @@ _POSITIVE = {
     "water_density", "gravity", "max_speed_m_s", "detection_range_m", "lowpass_hz",
     "bandpass_low_hz", "bandpass_high_hz", "bandpass_order", "lowpass_order", "phase_window",
     "window_s", "activation_threshold_tesla", "output_rate_hz", "tracker_time_s",
+    "wave_period_s", "heave_std_m", "heave_damping", "sway_std_m", "sway_time_s", "yaw_walk_deg_rt_s",
 }
 _NON_NEGATIVE = {
     "noise_std_tesla", "noise_density_tesla_rthz", "gyro_noise_density", "accel_noise_density",
@@ -339,10 +358,12 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> Config:
     sections = {}
     for name, cls in (("magnetometer", Magnetometer), ("imu", Imu), ("camera", Camera),
                       ("depth", Depth), ("limits", Limits), ("topics", Topics),
-                      ("frontend", Frontend)):
+                      ("frontend", Frontend), ("dock", Dock)):
         if name in data:
             sections[name] = _build(cls, data[name], source, name)
     cfg = Config(beacon=beacon, markers=markers, source=source, **sections)
+    if cfg.dock.mount not in ("hanging", "fixed"):
+        raise _err(source, "dock.mount", f"must be 'hanging' or 'fixed', got {cfg.dock.mount!r}")
     fe = cfg.frontend
     if fe.bandpass_low_hz >= fe.bandpass_high_hz:
         raise _err(source, "frontend.bandpass_low_hz", "must be below frontend.bandpass_high_hz")
@@ -397,6 +418,6 @@ def config_to_toml(cfg: Config) -> str:
             f"size_m = {val(cfg.markers.size_m)}", ""]
     for mk in cfg.markers.markers:
         out += ["[[markers.marker]]", *table(mk), ""]
-    for name in ("magnetometer", "imu", "camera", "depth", "limits", "topics", "frontend"):
+    for name in ("magnetometer", "imu", "camera", "depth", "limits", "topics", "frontend", "dock"):
         out += [f"[{name}]", *table(getattr(cfg, name)), ""]
     return "\n".join(out)

@@ -134,6 +134,8 @@ BAD = [
      "markers.dictionary", "ArUco"),
     ("duplicate marker id", "id = 1", "id = 0", "markers.marker", "unique"),
     ("infinite value", "gravity = 9.81", "gravity = inf", "depth.gravity", "finite"),
+    ("unknown dock mount", 'mount = "hanging"', 'mount = "floating"', "dock.mount", "fixed"),
+    ("zero wave period", "wave_period_s = 6.0", "wave_period_s = 0.0", "dock.wave_period_s", "> 0"),
 ]
 
 
@@ -267,3 +269,27 @@ def test_fuzz_mutated_paper_config_only_raises_config_error(mutations):
         except (KeyError, IndexError, TypeError):
             continue  # an earlier mutation removed or replaced this path
     _check(d)
+
+
+def test_dock_section_sets_the_estimators_dock_model(tmp_path):
+    """[dock] is the site's dock model: its values reach the smoother and the EKF unless the
+    caller passes its own; mount = "fixed" holds the dock at the handshake pose."""
+    from emfusion.config import Dock
+    from emfusion.factors.heave import FIXED_DOCK, heave_from_config
+    from emfusion.filter.ekf import FilterParams
+    from emfusion.smoother.graph import SmootherParams, resolve
+
+    p = write_variant(tmp_path, "wave_period_s = 6.0", "wave_period_s = 9.5")
+    cfg = load_config(p)
+    assert resolve(None, cfg).heave.wave_period_s == 9.5
+    assert resolve(SmootherParams(heave=FIXED_DOCK), cfg).heave is FIXED_DOCK  # caller wins
+    h = heave_from_config(Dock(heave_std_m=0.02, sway_std_m=0.003, yaw_walk_deg_rt_s=0.05))
+    assert (h.amplitude_m, h.xy_sigma_m) == (0.02, 0.003)
+    assert h.yaw_random_walk == pytest.approx(math.radians(0.05))
+    fixed = cfg.replace(dock=Dock(mount="fixed"))
+    assert heave_from_config(fixed.dock) is FIXED_DOCK
+    from emfusion.filter.ekf import ErrorStateEKF
+    from emfusion.frontend.handshake import manual_handshake
+
+    assert FilterParams().heave is None
+    assert ErrorStateEKF(fixed, manual_handshake([1.0, 0.0, 0.0], 0)).p.heave is FIXED_DOCK

@@ -35,10 +35,10 @@ import numpy as np
 
 from emfusion.config import Config
 from emfusion.errors import EstimationError
-from emfusion.factors.heave import HeaveParams
+from emfusion.factors.heave import FIXED_DOCK
 from emfusion.frontend.measurements import FieldMeasurements
 from emfusion.geometry import matrix_to_rpy, rpy_to_matrix
-from emfusion.smoother.graph import D, GraphBuilder, H, SmootherParams, V, X, joint_xd
+from emfusion.smoother.graph import D, GraphBuilder, H, SmootherParams, V, X, joint_xd, resolve
 from emfusion.smoother.output import Estimate, make_estimate, to_pose_estimates
 
 log = logging.getLogger(__name__)
@@ -83,10 +83,6 @@ class RestParams:
 
 
 # A rigidly mounted beacon (tank / bench calibration): the dock does not move in W
-FIXED_DOCK = HeaveParams(amplitude_m=1e-4, xy_sigma_m=1e-4, roll_pitch_sigma=1e-4,
-                         roll_pitch_random_walk=1e-5, yaw_random_walk=1e-5)
-
-
 def rest_keyframes(t_ns: np.ndarray, v: np.ndarray, rp: RestParams) -> np.ndarray:
     """(K,) bool: keyframes (stamps t_ns [ns], velocities v (K, 3) [m/s]) inside a dwell."""
     t = (np.asarray(t_ns, np.int64) - int(t_ns[0])) * 1e-9
@@ -258,7 +254,7 @@ def calibrate(dive, cfg: Config, handshake, measurements: FieldMeasurements | No
     from emfusion.smoother.batch import gauss_newton, replay
     from emfusion.smoother.online import OnlineSmoother
 
-    p = params or SmootherParams()
+    p = resolve(params, cfg)
     if fixed_dock:
         p = dataclasses.replace(p, heave=FIXED_DOCK)
     pr = priors or CalibrationPriors()

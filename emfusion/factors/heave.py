@@ -77,6 +77,20 @@ class HeaveParams:
         return 2.0 * math.pi / self.wave_period_s
 
 
+FIXED_DOCK = HeaveParams(amplitude_m=1e-4, xy_sigma_m=1e-4, roll_pitch_sigma=1e-4,
+                         roll_pitch_random_walk=1e-5, yaw_random_walk=1e-5)
+"""A rigidly mounted dock ([dock] mount = "fixed"): it stays at the handshake pose."""
+
+
+def heave_from_config(dock) -> HeaveParams:
+    """The dock model of a config's ``[dock]`` section (:class:`emfusion.config.Dock`)."""
+    if dock.mount == "fixed":
+        return FIXED_DOCK
+    return HeaveParams(wave_period_s=dock.wave_period_s, damping=dock.heave_damping,
+                       amplitude_m=dock.heave_std_m, xy_sigma_m=dock.sway_std_m,
+                       xy_tau_s=dock.sway_time_s, yaw_random_walk=math.radians(dock.yaw_walk_deg_rt_s))
+
+
 @lru_cache(maxsize=256)
 def oscillator_transition(omega: float, zeta: float, amplitude: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """Exact discretisation (Phi (2, 2), Q (2, 2)) of the driven damped oscillator over dt [s]."""

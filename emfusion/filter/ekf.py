@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, replace
 from functools import lru_cache
 
 import numpy as np
@@ -37,7 +37,7 @@ from scipy.stats import chi2
 
 from emfusion.config import Config
 from emfusion.errors import EstimationError
-from emfusion.factors.heave import HeaveParams, oscillator_transition
+from emfusion.factors.heave import HeaveParams, heave_from_config, oscillator_transition
 from emfusion.factors.imu import GRAVITY
 from emfusion.factors.motion import depth_sigma
 from emfusion.geometry import matrix_to_quat, rot_z, skew, so3_exp
@@ -121,7 +121,7 @@ class FilterParams:
     depth_gate_prob: float = 0.9999
     valid_max_std_m: float = 0.1
     cov_step_s: float = 0.05
-    heave: HeaveParams = field(default_factory=HeaveParams)
+    heave: HeaveParams | None = None  # dock model; None: from the config's [dock] section
 
     def __post_init__(self) -> None:
         for name in ("keyframe_dt_s", "huber_k", "speed_sigma", "origin_depth_sigma",
@@ -173,6 +173,8 @@ class ErrorStateEKF:
                  R_BM: np.ndarray | None = None) -> None:
         self.cfg = cfg
         self.p = params or FilterParams()
+        if self.p.heave is None:
+            self.p = replace(self.p, heave=heave_from_config(cfg.dock))
         self.R_MB = np.eye(3) if R_BM is None else np.asarray(R_BM, float).T
         self.beacon = cfg.beacon
         self.vmax = cfg.limits.max_speed_m_s

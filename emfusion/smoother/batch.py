@@ -25,7 +25,7 @@ import numpy as np
 from emfusion.config import Config
 from emfusion.errors import EstimationError
 from emfusion.frontend.measurements import FieldMeasurements
-from emfusion.smoother.graph import D, H, SmootherParams, V, X, joint_xd
+from emfusion.smoother.graph import D, H, SmootherParams, V, X, joint_xd, resolve
 from emfusion.smoother.online import OnlineSmoother
 from emfusion.smoother.output import Estimate, make_estimate, to_pose_estimates
 
@@ -148,7 +148,7 @@ def smooth(dive, cfg: Config, handshake, measurements: FieldMeasurements | None 
     during the replay, else from the whole-dive front end
     (:func:`~emfusion.frontend.pipeline.smoother_measurements`) run here.
     """
-    p = params or SmootherParams()
+    p = resolve(params, cfg)
     tt = {}
     t, c = time.perf_counter(), time.process_time()
     if measurements is None and frontend is None:

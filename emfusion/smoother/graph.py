@@ -25,7 +25,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import gtsam
 import numpy as np
@@ -35,6 +35,7 @@ from emfusion.errors import EstimationError
 from emfusion.factors.dipole import choose_model, make_dipole_factor
 from emfusion.factors.heave import (
     HeaveParams,
+    heave_from_config,
     make_dock_anchor,
     make_dock_between,
     make_dock_level_prior,
@@ -94,6 +95,7 @@ class SmootherParams:
     attached to the nearest one with a warning; field_timeout_s: no field factor for this
     long -> health flag IMU_ONLY; valid_max_std_m: position std above this -> not valid.
     The batch smoother's initialisation pass uses min(lag_s, batch_lag_s).
+    ``heave`` (the dock model) None: :func:`resolve` takes it from the config's ``[dock]``.
     """
 
     keyframe_dt_s: float = 0.1
@@ -131,7 +133,7 @@ class SmootherParams:
     batch_lag_s: float = 2.0  # lag of the batch smoother's fixed-lag initialisation pass
     batch_cov_every: int = 5  # batch: joint marginal every n keyframes (reused in between;
     # 10-min dive: marginals 23.5 -> 11.9 s, dynamic batch NEES 0.61 -> 0.57)
-    heave: HeaveParams = field(default_factory=HeaveParams)
+    heave: HeaveParams | None = None  # dock model; None: from the config's [dock] section
 
     def __post_init__(self) -> None:
         for name in ("cov_every", "batch_cov_every", "max_rejections"):
@@ -143,6 +145,12 @@ class SmootherParams:
                      "batch_lag_s"):
             if not getattr(self, name) > 0:
                 raise EstimationError(f"SmootherParams.{name} must be > 0, got {getattr(self, name)}")
+
+
+def resolve(params: SmootherParams | None, cfg: Config) -> SmootherParams:
+    """``params`` (default: SmootherParams()) with the dock model from ``cfg.dock`` if unset."""
+    p = params or SmootherParams()
+    return p if p.heave is not None else dataclasses.replace(p, heave=heave_from_config(cfg.dock))
 
 
 class Schedule:
@@ -189,7 +197,7 @@ class GraphBuilder:
 
     def __init__(self, cfg: Config, params: SmootherParams) -> None:
         self.cfg = cfg
-        self.p = params
+        self.p = params = resolve(params, cfg)
         self.pim_params = imu_params(cfg.imu)
         # over an IMU outage: the vehicle's acceleration and turn rate as white noise
         self.coast_params = imu_params(dataclasses.replace(

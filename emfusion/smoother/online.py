@@ -40,6 +40,7 @@ from emfusion.smoother.graph import (
     X,
     joint_xd,
     keyframe_keys,
+    resolve,
 )
 from emfusion.smoother.output import Estimate, EstimateLog, make_estimate
 from emfusion.smoother.record import Recorder
@@ -71,7 +72,7 @@ class OnlineSmoother:
                  record: bool = False, keep_history: bool = True, camera_info=None,
                  aruco_min_interval_s: float = 1.0) -> None:
         self.cfg = cfg
-        self.p = params or SmootherParams()
+        self.p = resolve(params, cfg)
         self.hs = handshake
         self.builder = GraphBuilder(cfg, self.p)
         self.t0 = int(handshake.t_ns)
