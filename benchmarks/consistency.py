@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from findings import write_keeping_findings
 from scipy.stats import chi2
 
 from emfusion.config import Dock, load_config
@@ -75,12 +76,7 @@ def main() -> int:
                          f"[{lo:.2f}, {hi:.2f}] | {inside:.2f} | "
                          + ", ".join(f"{x.mean():.2f}" for x in xs) + " |")
     lines += ["", f"Total wall time {time.perf_counter() - t0:.0f} s (2 workers, shared 2-core machine).", ""]
-    out = Path(__file__).with_suffix(".md")
-    keep = ""
-    if out.exists() and "## Findings" in out.read_text():
-        keep = out.read_text()[out.read_text().index("## Findings"):]
-    out.write_text("\n".join(lines) + ("\n" + keep if keep else ""))
-    print(f"wrote {out}")
+    write_keeping_findings(Path(__file__).with_suffix(".md"), lines)
     return 0
 
 

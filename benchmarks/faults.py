@@ -41,6 +41,7 @@ import traceback
 from pathlib import Path
 
 import numpy as np
+from findings import write_keeping_findings
 
 from emfusion.baseline.dive import lockin_delay_s
 from emfusion.config import load_config
@@ -276,11 +277,7 @@ def write(rows, wall):
                      f"{fmt(v['rmse'], 100, 2)} | {note or 'none'} |")
         L.append("")
     L += [f"Total wall time {wall:.0f} s on this machine (2 cores, shared).", ""]
-    out = Path(__file__).with_name("faults.md")
-    old = out.read_text(encoding="utf-8") if out.exists() else ""
-    keep = old[old.index("## Findings"):] if "## Findings" in old else ""
-    out.write_text("\n".join(L) + keep, encoding="utf-8")
-    print(f"wrote {out}", file=sys.stderr)
+    write_keeping_findings(Path(__file__).with_name("faults.md"), L)
 
 
 if __name__ == "__main__":

@@ -25,6 +25,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from findings import write_keeping_findings
 
 from emfusion.config import load_config
 from emfusion.filter.dive import filter_dive
@@ -181,11 +182,7 @@ def main() -> int:
                      f"{mean('online', 'window'):.2f} | {mean('batch', 'window'):.2f} | "
                      f"{cpu('filter'):.2f} | {cpu('online'):.2f} | {cpu('batch'):.2f} |")
     lines += ["", f"Total wall time {wall:.0f} s on this machine (2 cores, shared).", ""]
-    out = Path(__file__).with_name("filter.md")
-    old = out.read_text(encoding="utf-8") if out.exists() else ""
-    keep = old[old.index("## Findings"):] if "## Findings" in old else ""
-    out.write_text("\n".join(lines) + keep, encoding="utf-8")
-    print(f"wrote {out}", file=sys.stderr)
+    write_keeping_findings(Path(__file__).with_name("filter.md"), lines)
     return 0
 
 

@@ -29,6 +29,7 @@ import tomllib
 from pathlib import Path
 
 import numpy as np
+from findings import write_keeping_findings
 
 from emfusion.compare import run_estimators
 from emfusion.config import config_from_dict, config_to_toml, load_config
@@ -107,12 +108,7 @@ def main() -> int:
     lines += ["", "RMSE in mm over each 60 s dive after 3 s, over the estimates flagged valid (in",
               "brackets: the fraction flagged valid).", "",
               f"Total wall time {wall:.0f} s on this machine (2 cores, shared).", ""]
-    out = Path(__file__).with_suffix(".md")
-    keep = ""
-    if out.exists() and "## Findings" in out.read_text():
-        keep = out.read_text()[out.read_text().index("## Findings"):]
-    out.write_text("\n".join(lines) + ("\n" + keep if keep else ""))
-    print(f"wrote {out}")
+    write_keeping_findings(Path(__file__).with_suffix(".md"), lines)
     return 0
 
 
