@@ -42,19 +42,16 @@ from pathlib import Path
 
 import numpy as np
 from findings import write_keeping_findings
+from runners import estimator_runs
 
 from emfusion.baseline.dive import lockin_delay_s
 from emfusion.config import load_config
-from emfusion.filter.dive import filter_dive
 from emfusion.frontend.handshake import manual_handshake
 from emfusion.frontend.pipeline import baseline_measurements, config_R_BM, smoother_measurements
 from emfusion.geometry import quat_to_matrix, so3_exp
 from emfusion.physics.beacon import coil_fields
 from emfusion.simulation import faults as F
 from emfusion.simulation.simulate import SimOptions, simulate
-from emfusion.smoother.batch import replay, smooth
-from emfusion.smoother.graph import SmootherParams
-from emfusion.smoother.online import OnlineSmoother
 
 CFG = load_config()
 SEEDS = (1, 2)
@@ -130,14 +127,8 @@ def frontend_stats(fm, truth, t_avail, frame, t_back, t_hs):
 
 
 def run_estimators(dive, hs, fm):
-    def online():
-        sm = OnlineSmoother(CFG, hs, SmootherParams(),
-                            measurement_grid=(int(fm.t_ns[0]), int(np.median(np.diff(fm.t_ns)))))
-        replay(sm, dive, fm)
-        return sm.estimates("online")
-
-    runs = {"EKF": lambda: filter_dive(dive, CFG, hs, fm).estimates, "online": online,
-            "batch": lambda: smooth(dive, CFG, hs, fm).estimates("batch")}
+    runs = estimator_runs(dive, CFG, hs, fm)
+    runs = {"EKF": runs["filter"], "online": runs["online"], "batch": runs["batch"]}
     out = {}
     for name, fn in runs.items():
         try:

@@ -26,18 +26,15 @@ from pathlib import Path
 
 import numpy as np
 from findings import write_keeping_findings
+from runners import estimator_runs
 
 from emfusion.config import load_config
-from emfusion.filter.dive import filter_dive
 from emfusion.frontend.handshake import manual_handshake
 from emfusion.frontend.pipeline import smoother_measurements
 from emfusion.geometry import quat_to_matrix, so3_exp
 from emfusion.simulation import faults
 from emfusion.simulation.impairments import Impairments
 from emfusion.simulation.simulate import SimOptions, simulate
-from emfusion.smoother.batch import replay, smooth
-from emfusion.smoother.graph import SmootherParams
-from emfusion.smoother.online import OnlineSmoother
 
 CFG = load_config()
 SEEDS = (1, 2)
@@ -111,14 +108,7 @@ def run_all(dive, truth, seed):
     fm = smoother_measurements(dive, CFG, hs)
     res = {}
 
-    def online():
-        sm = OnlineSmoother(CFG, hs, SmootherParams(),
-                            measurement_grid=(int(fm.t_ns[0]), int(np.median(np.diff(fm.t_ns)))))
-        replay(sm, dive, fm)
-        return sm.estimates("online")
-
-    runs = {"filter": lambda: filter_dive(dive, CFG, hs, fm).estimates, "online": online,
-            "batch": lambda: smooth(dive, CFG, hs, fm).estimates("batch")}
+    runs = estimator_runs(dive, CFG, hs, fm)
     for name, fn in runs.items():
         c = time.process_time()
         try:
