@@ -61,6 +61,7 @@ class Dive:
     pressure: PressureSamples | None = None
     source: str = "<memory>"
     skipped: list[str] = field(default_factory=list)
+    stamps: dict = field(default_factory=dict)  # kind -> emfusion.io.stamps.StampReport (file order)
 
     @property
     def t0_ns(self) -> int:

@@ -112,6 +112,38 @@ def test_out_of_order_stamps_are_reported(clean, caplog):
     assert "/imu/mag" in msg and "stamp" in msg and "skipped" in msg and "sorted" in msg
 
 
+@pytest.mark.parametrize("fault, kind", [("clock_jump_back", "back_steps"), ("clock_jump_fwd", "gaps"),
+                                         ("jitter", "jitter")])
+def test_reader_says_what_happened_to_the_clock(clean, tmp_path, caplog, fault, kind):
+    """A recording whose magnetometer clock steps back or forward by 0.5 s, or whose
+    stamps jitter by 2 ms rms (40 % of the period), read back from MCAP (messages logged in
+    arrival order): the reader names the file, the topic and the stamp, and keeps the
+    numbers in Dive.stamps (for summaries); the IMU stream is reported clean."""
+    from emfusion.io.dive_mcap import read_dive, write_dive
+
+    dive, truth, _hs, _ = clean
+    d, f = (F.jitter(dive, truth, 2e-3) if fault == "jitter"
+            else F.clock_jump(dive, truth, T_FAULT, -0.5 if fault == "clock_jump_back" else 0.5))
+    path = tmp_path / "dive.mcap"
+    write_dive(path, d, arrival_order=True)
+    with caplog.at_level(logging.WARNING):
+        back = read_dive(path)
+    rep, imu = back.stamps["mag"], back.stamps["imu"]
+    msg = " ".join(r.getMessage() for r in caplog.records)
+    assert str(path) in msg and CFG.topics.mag in msg and CFG.topics.imu not in msg
+    assert not (imu.gaps or imu.back_steps) and imu.jitter_fraction < 0.01
+    if kind == "jitter":
+        assert 0.3 < rep.jitter_fraction < 0.5 and "jitter" in msg  # 2 ms of the 5 ms period
+        return
+    steps = rep.back_steps if kind == "back_steps" else rep.gaps
+    # the first stamp after the step back (0.5 s before the fault's instant), or the last
+    # before the gap: within one sample period (5 ms) of it
+    expect = f.t_start_ns - (500_000_000 if kind == "back_steps" else 0)
+    assert len(steps) == 1 and abs(steps[0][0] - expect) <= 5_000_000
+    assert abs(abs(steps[0][1]) - 0.5) < 0.006  # the step, give or take one sample period
+    assert f"stamp {steps[0][0]} ns" in msg
+
+
 def test_spikes_are_removed_not_flagged(clean):
     """100 uT single-sample spikes at 2/s (about one per 0.5 s window): each is dropped and
     its window refitted, so as many windows stay valid as without spikes, the signs stay

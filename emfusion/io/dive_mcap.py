@@ -50,6 +50,7 @@ from emfusion.io.records import (
     same_record,
     to_record,
 )
+from emfusion.io.stamps import check_stamps
 
 __all__ = ["DiveIterator", "ImuMsg", "MagMsg", "PressureMsg", "Record", "iter_dive",
            "read_dive", "write_dive"]
@@ -139,6 +140,13 @@ def read_dive(path: str | Path, topics: Topics | None = None, progress: bool = F
     recs: dict[str, list[Any]] = {k: [] for k in KINDS}
     for kind, rec in conv:
         recs[kind].append(rec)
+    stamps = {}
+    for kind in ("mag", "imu", "pressure"):  # before sorting: the clock as it arrived
+        if recs[kind]:
+            topic = getattr(conv.topics, kind)
+            stamps[kind] = rep = check_stamps([r.t_ns for r in recs[kind]], topic)
+            for msg in rep.messages(str(conv.path)):
+                logger.warning("%s", msg)
     for kind in KINDS:
         recs[kind].sort(key=lambda r: r.t_ns)  # stable: first in file order wins a tie
         out: list[Any] = []
@@ -176,7 +184,8 @@ def read_dive(path: str | Path, topics: Topics | None = None, progress: bool = F
         logger.warning("%s: camera intrinsics change during the dive; using the first",
                        conv.path)
     return Dive(mag=mag, imu=imu, images=recs["image"], camera_info=infos[0] if infos else None,
-                pressure=pressure, source=str(conv.path), skipped=conv.reader.issues)
+                pressure=pressure, source=str(conv.path), skipped=conv.reader.issues,
+                stamps=stamps)
 
 
 class DiveIterator:
@@ -328,8 +337,12 @@ def write_dive(path: str | Path, dive: Dive, topics: Topics | None = None, *,
                mag_noise_std: float | None = None, gyro_noise_std: float | None = None,
                accel_noise_std: float | None = None, pressure_noise_std: float | None = None,
                chunk_size: int = 1024 * 1024, compression: str = "zstd",
-               enable_crcs: bool = True, progress: bool = False) -> None:
+               enable_crcs: bool = True, progress: bool = False, arrival_order: bool = False) -> None:
     """Write ``dive`` to an MCAP file of ROS 2 messages, all streams in stamp order.
+
+    ``arrival_order``: instead, each stream's messages in their array order, logged at the
+    running maximum of their stamps (as a recorder receives a stream whose clock steps
+    back: header stamps go back, log times do not).
 
     Noise standard deviations (T, rad/s, m/s^2, Pa) fill the diagonal covariances; left
     None the covariance is all zero ("unknown"). IMU rows whose orientation is missing
@@ -367,7 +380,10 @@ def write_dive(path: str | Path, dive: Dive, topics: Topics | None = None, *,
     t_all = np.concatenate([s for _, s in streams])
     kind_all = np.concatenate([np.full(len(s), WRITE_RANK[k]) for k, s in streams])
     idx_all = np.concatenate([np.arange(len(s)) for _, s in streams])
-    order = np.lexsort((idx_all, kind_all, t_all))
+    log_all = t_all
+    if arrival_order:
+        log_all = np.concatenate([np.maximum.accumulate(st) if len(st) else st for _, st in streams])
+    order = np.lexsort((idx_all, kind_all, log_all))
     by_rank = {WRITE_RANK[k]: k for k, _ in streams}
 
     cdr = _float_streams(dive, orient, mag_noise_std, gyro_noise_std, accel_noise_std,
@@ -382,15 +398,16 @@ def write_dive(path: str | Path, dive: Dive, topics: Topics | None = None, *,
         with RosMcapWriter(tmp, chunk_size, compression, enable_crcs) as w:
             for j in order:
                 kind, i, t = by_rank[int(kind_all[j])], int(idx_all[j]), int(t_all[j])
+                lt = int(log_all[j])
                 if kind in cdr:
                     msgtype, data = cdr[kind]
-                    w.write_cdr(getattr(topics, kind), msgtype, data[i], t)
+                    w.write_cdr(getattr(topics, kind), msgtype, data[i], lt)
                 elif kind == "image":
                     msgtype, msg = _image_msg(images[i])
-                    w.write(kinds["image"], msgtype, msg, t)
+                    w.write(kinds["image"], msgtype, msg, lt)
                 else:
                     w.write(kinds["camera_info"], "sensor_msgs/msg/CameraInfo",
-                            _camera_info_msg(t, dive.camera_info), t)
+                            _camera_info_msg(t, dive.camera_info), lt)
                 if bar is not None:
                     bar.update()
         os.replace(tmp, path)
