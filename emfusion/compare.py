@@ -69,6 +69,8 @@ class CompareResult:
     lockin: LockInTrace | None = None
     truth: object | None = None
     files: list[Path] = field(default_factory=list)
+    input_notes: list[str] = field(default_factory=list)  # what the reader found (stamps, skips)
+    input_stamps: dict = field(default_factory=dict)  # kind -> StampReport.as_dict()
 
 
 def _online(dive, cfg, hs, fm, params, use_images: bool) -> PoseEstimates:
@@ -231,7 +233,17 @@ def compare_dive(dive: Dive, cfg: Config, hs, truth=None, estimators=ESTIMATORS,
         heave_rmse_m={k: heave_rmse(e, truth) for k, e in est.items() if e.dock_z is not None},
         timings_s=cpu, dive_s=span, source=str(dive.source), handshake=hs.to_dict(dive.t0_ns),
         lockin=lockin_trace(bm, dive.t0_ns) if bm is not None and len(bm) else None,
-        truth=truth)
+        truth=truth, input_notes=input_notes(dive),
+        input_stamps={k: r.as_dict() for k, r in dive.stamps.items()})
+
+
+def input_notes(dive: Dive) -> list[str]:
+    """The reader's findings on ``dive``: stamp anomalies and skipped messages (first 10)."""
+    notes = [m for r in dive.stamps.values() for m in r.messages(str(dive.source))]
+    if dive.skipped:
+        notes.append(f"{len(dive.skipped)} message(s) skipped: " + "; ".join(dive.skipped[:10])
+                     + (" ..." if len(dive.skipped) > 10 else ""))
+    return notes
 
 
 def truth_estimates(truth) -> PoseEstimates:

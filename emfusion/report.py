@@ -95,6 +95,8 @@ def write_markdown(res, path: str | Path) -> Path:
              "frame) at each estimator's valid stamps"
              + (" against the interpolated truth." if res.truth is not None else
                 "; no truth: estimators against the reference and their reported σ."), ""]
+    if res.input_notes:
+        parts += ["## Input", "", *[f"- {n}" for n in res.input_notes], ""]
     for title, head, rows in tables(res):
         parts += [f"## {title}", "", _md_table(head, rows), ""]
     evo = _evo_lines(res)
@@ -111,6 +113,8 @@ def write_html(res, path: str | Path) -> Path:
     path = Path(path)
     e = html.escape
     body = [f"<h1>Comparison: {e(res.source)}</h1>"]
+    if res.input_notes:
+        body.append("<h2>Input</h2><ul>" + "".join(f"<li>{e(n)}</li>" for n in res.input_notes) + "</ul>")
     for title, head, rows in tables(res):
         body.append(f"<h2>{e(title)}</h2><table><tr>" + "".join(f"<th>{e(h)}</th>" for h in head)
                     + "</tr>" + "".join("<tr>" + "".join(f"<td>{e(c)}</td>" for c in r) + "</tr>"
@@ -141,4 +145,5 @@ def summary_dict(res) -> dict:
         "cpu_s": res.timings_s,
         "sign_flips": res.lockin.flip_counts() if res.lockin is not None else None,
         "phases": list(PHASES),
+        "input": {"notes": res.input_notes, "stamps": res.input_stamps},
     }

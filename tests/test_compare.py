@@ -103,3 +103,22 @@ def test_without_truth(run, tmp_path):
     md = (tmp_path / "report.md").read_text()
     assert "Difference to the online smoother" in md and f"{100 * ref.rmse_m:.2f}" in md
     assert not (tmp_path / "truth.tum").exists()
+
+
+def test_report_says_what_the_reader_found(run, tmp_path):
+    """Stamp anomalies and skipped messages reach report.md / report.html / summary.json."""
+    from emfusion.io.stamps import check_stamps
+    from emfusion.simulation import faults as F
+
+    dive, truth, _res, _ = run
+    d, _ = F.clock_jump(dive, truth, 6.0, 0.5)
+    d.stamps = {"mag": check_stamps(d.mag.t_ns, CFG.topics.mag)}
+    d.skipped = ["topic /imu/mag, stamp 1 ns: NaN field"]
+    res = compare_dive(d, CFG, truth_handshake(truth, seed=3), truth, estimators=("filter",))
+    write_outputs(res, tmp_path, d.t0_ns)
+    md = (tmp_path / "report.md").read_text()
+    assert "## Input" in md and "gap(s) in the stamps" in md and "1 message(s) skipped" in md
+    assert "gap(s) in the stamps" in (tmp_path / "report.html").read_text()
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["input"]["stamps"]["mag"]["gaps"] == 1
+    assert abs(s["input"]["stamps"]["mag"]["longest_gap_s"] - 0.505) < 0.006
