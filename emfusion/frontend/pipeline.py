@@ -85,6 +85,7 @@ class FieldFrontend:
         self.n = len(cfg.beacon.coils)
         self.R_BM = config_R_BM(cfg)
         self.pre_ns = int(pre_s * 1e9)
+        self.window_ns = round(cfg.frontend.window_s * 1e9)  # windows: multiples of it (start_ns)
         self._imu_t: list[np.ndarray] = []
         self._imu_g: list[np.ndarray] = []
         self._mag_t: list[np.ndarray] = []

@@ -36,19 +36,35 @@ def window_valid(fm, w: int, residual_windows: bool) -> tuple[np.ndarray, bool]:
 
 
 class FrontendFeed:
-    """Chunked gyro (rad/s, B) and magnetometer (T, M) samples into ``frontend``."""
+    """Chunked gyro (rad/s, B) and magnetometer (T, M) samples into ``frontend``.
 
-    def __init__(self, frontend, handshake, t0_ns: int) -> None:
+    A front end with a ``window_ns`` attribute (windows on the absolute grid of multiples of
+    it, completed by the first later sample, as :class:`~emfusion.frontend.pipeline.FieldFrontend`)
+    gets the samples only once they reach into a new window (or ``max_buffer`` samples
+    are buffered): the same windows at the same calls, with a fifth of the per-push cost.
+    """
+
+    def __init__(self, frontend, handshake, t0_ns: int, max_buffer: int = 400) -> None:
         self.fe = frontend
         self.hs = handshake
         self.t0 = int(t0_ns)
         self.imu: list = []
         self.mag: list = []
+        self.win = getattr(frontend, "window_ns", None)
+        self.max_buffer = max_buffer
+        self._wid: int | None = None  # window of the last magnetometer sample passed on
 
-    def feed(self) -> list:
-        """Pass the buffered samples on; returns the field windows produced (possibly [])."""
+    def _due(self) -> bool:
+        """True if the buffered samples may complete a window (or the buffer is full)."""
+        if not self.win or getattr(self.fe, "hs", True) is None or len(self.mag) >= self.max_buffer:
+            return True
+        return self._wid is None or self.mag[-1][0] // self.win != self._wid
+
+    def feed(self, force: bool = False) -> list:
+        """Pass the buffered samples on when due (or ``force``); returns the field windows
+        produced (possibly [])."""
         fe, out = self.fe, []
-        if not (self.mag or self.imu):
+        if not (self.mag or self.imu) or not (force or (self.mag and self._due())):
             return out
         if self.imu:
             fe.push_imu(np.array([x[0] for x in self.imu], np.int64), np.array([x[1] for x in self.imu]))
@@ -63,12 +79,14 @@ class FrontendFeed:
             t = np.array([m[0] for m in self.mag], np.int64)
             b = np.array([m[1] for m in self.mag])
             self.mag = []
+            if self.win:
+                self._wid = int(t[-1]) // self.win
             out.append(fe.push_mag(t, b))
         return [fm for fm in out if fm is not None and len(fm)]
 
     def flush(self) -> list:
         """Everything buffered, then the front end's last window."""
-        out = self.feed()
+        out = self.feed(force=True)
         if getattr(self.fe, "hs", True) is not None:
             fm = self.fe.flush()
             if fm is not None and len(fm):
