@@ -300,12 +300,13 @@ class LockIn:
         if not self.track:
             return z, np.broadcast_to(self.f_ref, (na, nc)).copy(), np.zeros((na, nc)), \
                 np.zeros((na, nc), bool)
-        psi, dw, lk = self._track(trel, ia, z, ok)
-        f_hat = self.f_ref[None, :] + dw / (2.0 * np.pi)
+        psi, dw, lk, seg = self._track(trel, ia, z, ok)
+        # the gains change only at tracker updates: evaluate them per tracker state
+        f_hat = self.f_ref[None, :] + dw / (2.0 * np.pi)  # (states, nc)
         ratio = self.h_ref[None, :] / sos_response(self.bp_sos, f_hat, self.fs)
         droop = np.abs(sos_response(self.lp_sos, f_hat - self.f_ref[None, :], self.fs))
-        z = z * (ratio / droop)[:, :, None]
-        return z, f_hat, psi + np.angle(ratio), lk
+        z = z * (ratio / droop)[seg][:, :, None]
+        return z, f_hat[seg], psi + np.angle(ratio)[seg], lk[seg]
 
     def _grid_time(self, ts: np.ndarray) -> np.ndarray:
         """Dive-relative reference time [s] of samples ts (one gap-free run).
@@ -322,27 +323,29 @@ class LockIn:
         return ((self._grid0 - self.t0_ns) + k * self.T_ns).astype(float) * 1e-9 + us
 
     def _track(self, trel, ia, z, ok):
-        na = len(trel)
-        psi, dw, lk = np.empty((na, self.nc)), np.empty((na, self.nc)), np.empty((na, self.nc), bool)
+        """Tracker updates at the decimated samples; (psi (na, nc), and per tracker state
+        dw (S, nc), locked (S, nc), and seg (na,) the state in force at each sample: the
+        one before the push, then the one after each update at or before the sample)."""
         tr = self.tracker
+        upd = np.nonzero(ia % self.decim == 0)[0]
+        S = len(upd) + 1
+        t_last, w, base = np.empty((S, self.nc)), np.empty((S, self.nc)), np.empty((S, self.nc))
+        lk = np.empty((S, self.nc), bool)
 
-        def fill(a: int, b: int) -> None:
-            if b <= a:
-                return
-            t_last = np.array(tr.t_last)
-            w = np.array(tr.dw)
-            base = np.where(np.isnan(t_last), 0.0, np.array(tr.psi))
-            psi[a:b] = base + w * (trel[a:b, None] - np.nan_to_num(t_last))
-            dw[a:b] = w
-            lk[a:b] = tr.locked()
+        def state(j: int) -> None:
+            t_last[j] = tr.t_last
+            w[j] = tr.dw
+            base[j] = tr.psi
+            lk[j] = tr.locked()
 
-        start = 0
-        for u in np.nonzero(ia % self.decim == 0)[0]:
-            fill(start, u)
+        state(0)
+        for j, u in enumerate(upd, 1):
             tr.update(float(trel[u]), z[u], bool(ok[u]))
-            start = u
-        fill(start, na)
-        return psi, dw, lk
+            state(j)
+        base = np.where(np.isnan(t_last), 0.0, base)
+        seg = np.searchsorted(upd, np.arange(len(trel)), side="right")
+        psi = base[seg] + w[seg] * (trel[:, None] - np.nan_to_num(t_last)[seg])
+        return psi, w, lk, seg
 
     def _assemble(self, t, idx, flags, ai, res) -> LockInOutput:
         n = len(t)
