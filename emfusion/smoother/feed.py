@@ -18,6 +18,16 @@ log = logging.getLogger(__name__)
 _HARD = FLAG_FEW | FLAG_SATURATED  # window flags that no covariance inflation can repair
 
 
+def floats(v, n: int | None = None) -> tuple:
+    """One sample's values as a tuple of Python floats (fast path for a 1-D float array);
+    ``n``: reshaped to n values first (ValueError otherwise, as ``np.reshape``)."""
+    if isinstance(v, np.ndarray) and v.dtype == np.float64 and v.ndim == 1 and (n is None or len(v) == n):
+        return tuple(v.tolist())
+    if n is not None:
+        return tuple(np.asarray(v, dtype=float).reshape(n).tolist())
+    return tuple(map(float, v))
+
+
 def window_valid(fm, w: int, residual_windows: bool) -> tuple[np.ndarray, bool]:
     """(valid coils (n,) bool, True if only usable as a residual-flagged window) of window w.
 

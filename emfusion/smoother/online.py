@@ -29,7 +29,7 @@ from emfusion.factors.motion import pressure_to_depth
 from emfusion.frontend.measurements import FieldMeasurements
 from emfusion.smoother import reacquire, recovery
 from emfusion.smoother.depth import DepthBuffer
-from emfusion.smoother.feed import FrontendFeed, sight_markers, window_valid
+from emfusion.smoother.feed import FrontendFeed, floats, sight_markers, window_valid
 from emfusion.smoother.graph import (
     M_KEY,
     O_KEY,
@@ -172,8 +172,7 @@ class OnlineSmoother:
     def push_imu(self, t_ns: int, gyro, accel) -> None:
         """One IMU sample (rad/s, m/s^2 specific force, frame B); may create keyframes."""
         t = int(t_ns)
-        g = tuple(map(float, gyro))
-        a = tuple(map(float, accel))
+        g, a = floats(gyro), floats(accel)
         if len(g) != 3 or len(a) != 3 or not all(map(math.isfinite, g + a)):
             self.counts["imu_bad"] += 1
             return
@@ -196,8 +195,8 @@ class OnlineSmoother:
 
     def push_mag(self, t_ns: int, field) -> None:
         """One magnetometer sample (T, frame M): saturation check, then the front end."""
-        f = np.asarray(field, dtype=float).reshape(3)
-        if np.any(np.abs(f) >= self._sat_level):
+        f = floats(field, 3)
+        if abs(f[0]) >= self._sat_level or abs(f[1]) >= self._sat_level or abs(f[2]) >= self._sat_level:
             self._sat.append(int(t_ns))
             self.counts["mag_saturated"] += 1
         if self.feed is not None:
