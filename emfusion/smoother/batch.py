@@ -6,8 +6,9 @@ in stamp order. :func:`smooth` runs that replay with ``record=True`` (the fixed-
 gives every keyframe a good linearisation point), then polishes the full graph with a
 Gauss-Newton loop on Python-owned Values (GTSAM_NOTES pitfall 2: LM's internal Values
 would be copied into every CustomFactor callback) with step halving, and returns the
-smoothed estimate and joint (X, D) marginal of every keyframe (with
-``batch_cov_every`` n > 1, of every n-th one, reused for the next n - 1).
+smoothed estimate and joint (X, D) marginal of every keyframe
+(:mod:`emfusion.smoother.marginals`, block-tridiagonal; if the graph is not a keyframe
+chain, ``gtsam.Marginals`` for every ``batch_cov_every``-th keyframe, reused in between).
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from emfusion.config import Config
 from emfusion.errors import EstimationError
 from emfusion.frontend.measurements import FieldMeasurements
 from emfusion.smoother.graph import D, H, SmootherParams, V, X, joint_xd
+from emfusion.smoother.marginals import XD_INDEX, keyframe_marginals
 from emfusion.smoother.online import OnlineSmoother
 from emfusion.smoother.output import Estimate, make_estimate, to_pose_estimates
 
@@ -192,15 +194,20 @@ def _polish(graph, vals, times: list[int], p: SmootherParams, max_iter: int, tt:
     vals, it, e0, e1 = gauss_newton(graph, vals, max_iter)
     tt["gauss_newton"], tt["gauss_newton_cpu"] = time.perf_counter() - t, time.process_time() - c
     t, c = time.perf_counter(), time.process_time()
-    try:
-        marg = gtsam.Marginals(graph, vals)
-    except RuntimeError as exc:
-        raise EstimationError(f"batch smoothing: marginals failed: {exc}") from exc
+    sig = keyframe_marginals(graph, vals, len(times))  # every keyframe, O(n)
+    marg = None
+    if sig is None:
+        try:
+            marg = gtsam.Marginals(graph, vals)
+        except RuntimeError as exc:
+            raise EstimationError(f"batch smoothing: marginals failed: {exc}") from exc
     rows = []
     joint = None
     for k, tk in enumerate(times):
         x, d = vals.atPose3(X(k)), vals.atPose3(D(k))
-        if k % p.batch_cov_every == 0 or joint is None:
+        if sig is not None:
+            joint = sig[k][XD_INDEX][:, XD_INDEX]
+        elif k % p.batch_cov_every == 0 or joint is None:
             joint = joint_xd(marg, X(k), D(k))
         rows.append(make_estimate(tk, x, d, vals.atVector(V(k)), float(vals.atVector(H(k))[0]),
                                   joint, p.valid_max_std_m))

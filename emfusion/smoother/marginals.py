@@ -1,0 +1,139 @@
+"""Per-keyframe marginal covariances of the batch graph by block-tridiagonal selected inversion.
+
+The smoother's graph is a chain: every factor touches the variables of one keyframe k
+(X, V, B, D, H: 22 tangent dimensions), of two consecutive keyframes, and/or the global
+variables (origin depth O, dock mean depth M). Its information matrix Lambda = A^T A (A the
+whitened Jacobian at the solution, robust weights included, as ``gtsam.Marginals`` uses)
+is then block-tridiagonal plus a thin border for the globals:
+
+    Lambda = [[T, U], [U^T, G]],  T block-tridiagonal (n blocks of 22), G (g, g).
+
+The diagonal blocks of Lambda^-1 follow from the recursive Green's function algorithm on
+T (left-connected inverses g_k = (T_kk - T_k,k-1 g_k-1 T_k-1,k)^-1, then
+Sigma_kk = g_k + g_k T_k,k+1 Sigma_k+1 T_k+1,k g_k) and the Schur complement of the
+globals (Sigma_TT = T^-1 + W S^-1 W^T, W = T^-1 U, S = G - U^T W): O(n) small dense
+operations instead of one Bayes-tree joint query per keyframe (10-minute dive: ~0.5 s
+for every keyframe instead of ~8 s for every fifth). :func:`keyframe_marginals` returns None
+when the graph is not of that form (the caller then uses ``gtsam.Marginals``).
+"""
+
+from __future__ import annotations
+
+import logging
+
+import gtsam
+import numpy as np
+from scipy import sparse
+
+log = logging.getLogger(__name__)
+
+# tangent layout of one keyframe block: X (Pose3), V (3), B (bias 6), D (Pose3), H (1)
+_LAYOUT = (("x", 6), ("v", 3), ("b", 6), ("d", 6), ("h", 1))
+_OFF = {}
+_o = 0
+for _c, _n in _LAYOUT:
+    _OFF[_c] = _o
+    _o += _n
+NB = _o  # 22
+_GLOBAL_DIM = {"o": 1, "m": 1}
+XD_INDEX = np.r_[_OFF["x"]:_OFF["x"] + 6, _OFF["d"]:_OFF["d"] + 6]
+
+
+def _column_map(keys: list[int], n: int) -> tuple[np.ndarray, int] | None:
+    """(new column of every old column, number of global dims) for the natural (sorted-key)
+    column order of ``sparseJacobian_``, or None for an unknown variable."""
+    dims = {**dict(_LAYOUT), **_GLOBAL_DIM}
+    new = []
+    g = 0
+    for key in sorted(keys):
+        s = gtsam.Symbol(key)
+        c, k = chr(s.chr()), int(s.index())
+        if c in _OFF and 0 <= k < n:
+            new.append(k * NB + _OFF[c] + np.arange(dims[c]))
+        elif c in _GLOBAL_DIM:
+            new.append(n * NB + g + np.arange(dims[c]))
+            g += dims[c]
+        else:
+            return None
+    return np.concatenate(new), g
+
+
+def _information(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n: int):
+    """Lambda permuted to keyframe-block order (scipy COO), and the global dimension."""
+    gfg = graph.linearize(values)
+    cmap = _column_map(list(gfg.keys()), n)
+    if cmap is None:
+        return None
+    perm, g = cmap
+    S = gfg.sparseJacobian_()
+    i, j, s = S[0].astype(np.int64) - 1, S[1].astype(np.int64) - 1, S[2]
+    keep = j < len(perm)  # the last column is the right-hand side
+    N = n * NB + g
+    A = sparse.csr_matrix((s[keep], (i[keep], perm[j[keep]])), shape=(int(i.max()) + 1, N))
+    return (A.T @ A).tocoo(), g
+
+
+def keyframe_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n: int
+                       ) -> np.ndarray | None:
+    """(n, 22, 22) marginal covariance of each keyframe's (X, V, B, D, H) tangent (GTSAM
+    order, as ``gtsam.Marginals``) at ``values``; None if the graph is not a keyframe chain
+    (a factor spanning non-consecutive keyframes, unknown variables) or a block is singular."""
+    info = _information(graph, values, n)
+    if info is None:
+        return None
+    L, g = info
+    r, c, v = L.row, L.col, L.data
+    nT = n * NB
+    kr, kc = r // NB, c // NB
+    inT = (r < nT) & (c < nT)
+    if np.any(inT & (np.abs(kr - kc) > 1)):
+        log.info("batch marginals: factors span non-consecutive keyframes; using gtsam.Marginals")
+        return None
+    D = np.zeros((n, NB, NB))
+    Up = np.zeros((max(n - 1, 0), NB, NB))  # T_k,k+1
+    U = np.zeros((n, NB, g))
+    G = np.zeros((g, g))
+    m = inT & (kr == kc)
+    D[kr[m], r[m] % NB, c[m] % NB] = v[m]
+    m = inT & (kc == kr + 1)
+    Up[kr[m], r[m] % NB, c[m] % NB] = v[m]
+    m = (r < nT) & (c >= nT)
+    U[kr[m], r[m] % NB, c[m] - nT] = v[m]
+    m = (r >= nT) & (c >= nT)
+    G[r[m] - nT, c[m] - nT] = v[m]
+    try:
+        gl = np.empty((n, NB, NB))  # left-connected inverses
+        gl[0] = np.linalg.inv(D[0])
+        for k in range(1, n):
+            gl[k] = np.linalg.inv(D[k] - Up[k - 1].T @ gl[k - 1] @ Up[k - 1])
+        sig = np.empty((n, NB, NB))
+        sig[-1] = gl[-1]
+        for k in range(n - 2, -1, -1):
+            a = gl[k] @ Up[k]
+            sig[k] = gl[k] + a @ sig[k + 1] @ a.T
+        if g:
+            # W = T^-1 U by block Thomas (forward with the g_k, then back-substitution)
+            rp = np.empty((n, NB, g))
+            rp[0] = U[0]
+            for k in range(1, n):
+                rp[k] = U[k] - Up[k - 1].T @ (gl[k - 1] @ rp[k - 1])
+            W = np.empty((n, NB, g))
+            W[-1] = gl[-1] @ rp[-1]
+            for k in range(n - 2, -1, -1):
+                W[k] = gl[k] @ (rp[k] - Up[k] @ W[k + 1])
+            Sg = G - np.einsum("kia,kib->ab", U, W)
+            sig += np.einsum("kia,ab,kjb->kij", W, np.linalg.inv(Sg), W)
+    except np.linalg.LinAlgError as exc:
+        log.info("batch marginals: singular block (%s); using gtsam.Marginals", exc)
+        return None
+    sig = 0.5 * (sig + np.transpose(sig, (0, 2, 1)))
+    d = np.einsum("kii->ki", sig)
+    if not (np.all(np.isfinite(sig)) and np.all(d > 0)):
+        log.info("batch marginals: non-positive variances; using gtsam.Marginals")
+        return None
+    return sig
+
+
+def joint_xd_blocks(sig: np.ndarray) -> np.ndarray:
+    """(n, 12, 12) joint (X, D) covariances (that order) from :func:`keyframe_marginals`."""
+    return sig[:, XD_INDEX][:, :, XD_INDEX]
