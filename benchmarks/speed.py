@@ -24,6 +24,7 @@ from emfusion.frontend.handshake import truth_handshake
 from emfusion.frontend.pipeline import FieldFrontend
 from emfusion.simulation.simulate import SimOptions, simulate
 from emfusion.smoother.batch import replay, smooth
+from emfusion.smoother.graph import SmootherParams
 from emfusion.smoother.online import OnlineSmoother
 
 CFG = load_config()
@@ -43,8 +44,9 @@ def _rmse_mm(scenario, truth, est) -> float:
     return 1e3 * float(np.sqrt(np.mean(np.sum(e**2, axis=1))))
 
 
-def frontend_only(dive, hs, chunk: int = 20) -> float:
-    """CPU [s] of the streaming front end alone, fed ``chunk``-sample pushes (10 Hz)."""
+def frontend_only(dive, hs, chunk: int = 100) -> float:
+    """CPU [s] of the streaming front end alone, fed ``chunk``-sample pushes (one 0.5 s
+    window of 200 Hz samples, as the online smoother's feed does)."""
     fe = FieldFrontend(CFG)
     t0 = FieldFrontend.start_ns(CFG, hs, fe.pre_ns)
     mi = np.flatnonzero(dive.mag.t_ns >= t0 - fe.pre_ns)
@@ -66,11 +68,11 @@ def frontend_only(dive, hs, chunk: int = 20) -> float:
     return time.process_time() - c
 
 
-def online(scenario, dur, seed) -> dict:
+def online(scenario, dur, seed, params: SmootherParams | None = None) -> dict:
     dive, truth = simulate(scenario, CFG, seed=seed, options=SimOptions(duration_s=dur, camera=False))
     hs = truth_handshake(truth, 0.0, np.random.default_rng(seed))
     t, c = time.perf_counter(), time.process_time()
-    sm = OnlineSmoother(CFG, hs, frontend="auto")
+    sm = OnlineSmoother(CFG, hs, params, frontend="auto")
     replay(sm, dive)
     wall, cpu = time.perf_counter() - t, time.process_time() - c
     span = (dive.imu.t_ns[-1] - hs.t_ns) * 1e-9
@@ -83,11 +85,11 @@ def online(scenario, dur, seed) -> dict:
             "rmse_mm": _rmse_mm(scenario, truth, sm.estimates())}
 
 
-def batch(scenario, dur, seed) -> dict:
+def batch(scenario, dur, seed, params: SmootherParams | None = None) -> dict:
     dive, truth = simulate(scenario, CFG, seed=seed, options=SimOptions(duration_s=dur, camera=False))
     hs = truth_handshake(truth, 0.0, np.random.default_rng(seed))
     t, c = time.perf_counter(), time.process_time()
-    res = smooth(dive, CFG, hs)
+    res = smooth(dive, CFG, hs, params=params)
     wall, cpu = time.perf_counter() - t, time.process_time() - c
     out = {"case": f"{scenario} {dur:.0f} s seed {seed}", "cpu_s": cpu, "wall_s": wall,
            "iterations": res.iterations, "fallback": res.fallback,
@@ -100,19 +102,23 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--long", type=float, default=600.0, help="long docking dive [s] (0: skip)")
     ap.add_argument("--only", choices=("online", "batch", "long"))
+    ap.add_argument("--keyframe-dt", type=float, default=0.1, help="keyframe spacing [s]")
     ap.add_argument("--json", help="write the results here")
     args = ap.parse_args()
-    res: dict = {}
+    p = SmootherParams(keyframe_dt_s=args.keyframe_dt)
+    res: dict = {"keyframe_dt_s": args.keyframe_dt}
     if args.only in (None, "online"):
-        res["online"] = [online(*c) for c in CASES]
-        for r in res["online"]:
-            print(json.dumps(r), flush=True)
+        res["online"] = []
+        for c in CASES:
+            res["online"].append(online(*c, params=p))
+            print(json.dumps(res["online"][-1]), flush=True)
     if args.only in (None, "batch"):
-        res["batch"] = [batch(*c) for c in CASES]
-        for r in res["batch"]:
-            print(json.dumps(r), flush=True)
+        res["batch"] = []
+        for c in CASES:
+            res["batch"].append(batch(*c, params=p))
+            print(json.dumps(res["batch"][-1]), flush=True)
     if args.only in (None, "long") and args.long > 0:
-        res["long"] = batch("docking", args.long, 5)
+        res["long"] = batch("docking", args.long, 5, params=p)
         print(json.dumps(res["long"]), flush=True)
     if args.json:
         with open(args.json, "w", encoding="utf-8") as f:

@@ -50,6 +50,37 @@ def _events(dive, fm: FieldMeasurements | None, window_s: float, t_start: int):
     return heapq.merge(*streams)
 
 
+_KINDS = ("field", "mag", "imu", "pressure", "image")  # tie order: (order, kind) of _events
+
+
+def _merged(dive, fm: FieldMeasurements | None, window_s: float, t_start: int, with_mag: bool):
+    """The event order of :func:`_events` (plus magnetometer samples) as (stamps, kinds,
+    indices) lists by one lexsort, or None if some stream's stamps are not sorted (then
+    heapq.merge's order, which keeps each stream's own order, is used as is)."""
+    half = round(window_s * 1e9) // 2
+    streams = [(np.asarray(dive.imu.t_ns, np.int64), 2, 1)]
+    if dive.pressure is not None:
+        streams.append((np.asarray(dive.pressure.t_ns, np.int64), 3, 2))
+    if fm is not None:
+        streams.append((np.asarray(fm.t_ns, np.int64) + half, 0, 0))
+    if with_mag:
+        streams.append((np.asarray(dive.mag.t_ns, np.int64), 1, 0))
+    if dive.images:
+        ti = np.array([int(f.t_ns) for f in dive.images], np.int64)
+        streams.append((ti, 4, 3))
+    if any(np.any(np.diff(t) < 0) for t, _, _ in streams):
+        return None
+    t = np.concatenate([x[0] for x in streams])
+    kind = np.concatenate([np.full(len(x[0]), x[1]) for x in streams])
+    order = np.concatenate([np.full(len(x[0]), x[2]) for x in streams])
+    idx = np.concatenate([np.arange(len(x[0])) for x in streams])
+    if dive.images:  # frames at or before the start are not replayed
+        keep = (kind != 4) | (t > t_start)
+        t, kind, order, idx = t[keep], kind[keep], order[keep], idx[keep]
+    o = np.lexsort((idx, kind, order, t))
+    return zip(t[o].tolist(), [_KINDS[k] for k in kind[o].tolist()], idx[o].tolist(), strict=True)
+
+
 def replay(sm: OnlineSmoother, dive, fm: FieldMeasurements | None = None,
            use_images: bool = False, progress: bool = False, t_end_ns: int | None = None) -> OnlineSmoother:
     """Push ``dive`` (and windows ``fm``) into ``sm`` in arrival order; returns ``sm``.
@@ -58,11 +89,16 @@ def replay(sm: OnlineSmoother, dive, fm: FieldMeasurements | None = None,
     check). ``t_end_ns`` stops the replay after that stamp (for no-future-data tests).
     """
     mag = dive.mag
-    if fm is None:
-        streams = _events(dive, None, sm.cfg.frontend.window_s, sm.t0)
+    win = sm.cfg.frontend.window_s
+    events = _merged(dive, fm, win, sm.t0, fm is None)
+    if events is None and fm is None:
+        streams = _events(dive, None, win, sm.t0)
         streams = heapq.merge(streams, ((int(t), 0, "mag", i) for i, t in enumerate(mag.t_ns)))
-    else:
-        streams = _events(dive, fm, sm.cfg.frontend.window_s, sm.t0)
+    elif events is None:
+        streams = _events(dive, fm, win, sm.t0)
+    if events is None:
+        events = ((t, kind, i) for t, _, kind, i in streams)
+    if fm is not None:
         sat = np.flatnonzero(np.any(np.abs(mag.field) >= sm._sat_level, axis=1))
         for i in sat:  # saturation check on the raw samples still applies
             sm._sat.append(int(mag.t_ns[i]))
@@ -73,7 +109,7 @@ def replay(sm: OnlineSmoother, dive, fm: FieldMeasurements | None = None,
         bar = tqdm(total=int(dive.imu.t_ns[-1] - sm.t0) // 10**9, unit="s", desc="replay")
     last_s = 0
     imu, pr = dive.imu, dive.pressure
-    for t, _, kind, i in streams:
+    for t, kind, i in events:
         if t_end_ns is not None and t > t_end_ns:
             break
         if kind == "imu":
