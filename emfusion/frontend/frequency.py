@@ -62,12 +62,12 @@ class CarrierTracker:
         """One measurement: lock-in output z (ncoils, 3) complex [T] at time t [s]."""
         if not ok:
             return
-        s = np.sum(z * z, axis=1)
-        amp2 = np.sum(np.abs(z) ** 2, axis=1)
-        for i in range(self.ncoils):
-            if amp2[i] < self.min_amplitude**2:
+        for i, row in enumerate(np.asarray(z).tolist()):  # Python complex: no small-array overhead
+            s = sum(c * c for c in row)
+            amp2 = sum(abs(c) ** 2 for c in row)
+            if amp2 < self.min_amplitude**2:
                 continue
-            m = 0.5 * math.atan2(s[i].imag, s[i].real)
+            m = 0.5 * math.atan2(s.imag, s.real)
             if self.n[i] < 0:
                 self.psi[i], self.dw[i], self.t_last[i], self.n[i] = m, 0.0, t_s, 0
                 continue
