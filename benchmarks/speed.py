@@ -101,29 +101,39 @@ def batch(scenario, dur, seed, params: SmootherParams | None = None) -> dict:
 
 
 NOTES = """\
-Baseline (commit e0a185e, same script, same dives, 0.1 s keyframes): online docking 16.2 /
-16.8x, dynamic 18.1x real time by CPU (front end 1.1 s per 60 s in 20-sample pushes),
-update p99 6.7-7.5 ms CPU; batch 10-minute docking 39.0 s CPU (front end 2.6 + fixed-lag
-pass 20.2 + Gauss-Newton 8.3 + marginals 7.7; the pass marginalises every 2 s since
-e0a185e, 16.9 s before). Accuracy: online 46.7 / 42.9 / 8.4 mm, batch 19.7 / 17.8 / 2.5 mm
-(docking 1 / docking 3 within 1.5 m / dynamic while moving), 10-minute batch 11.1 mm.
+Before (commit e0a185e, same script and dives, 0.1 s keyframes; CPU times shift +-15 %
+with the other jobs' load, so the A/B pairs below ran back to back): online docking 1 /
+docking 3 / dynamic 14.5 / 14.1 / 15.5x real time by CPU -> now 17.4 / 19.4 / 20.3x
+(a quieter run of the baseline: 16.2 / 16.8 / 18.1x); update p99 CPU 7.3 / 8.2 / 3.7 ms ->
+9.0 / 7.3 / 4.5 ms (noise; nothing in the update changed). Batch 10-minute docking, A/B:
+44.1 -> 37.5 s CPU (front end 3.2 -> 2.6,
+fixed-lag pass 22.5 -> 21.7, Gauss-Newton 9.0 -> 9.3, marginals 9.3 -> 3.9; heavily loaded
+machine, a quieter baseline run: 39.0 s, marginals 7.7; the pass marginalises every 2 s
+since e0a185e: 16.9 s before that commit). Accuracy unchanged: online 46.7 / 42.9 / 8.4 mm, batch 19.7 / 17.8 / 2.5 mm, 10-minute
+batch 11.1 mm; front-end windows equal to 1e-14 (relative), online estimates to 1e-10 m.
 
 What changed: the online front end is fed once per 0.5 s window instead of at every
-keyframe (same windows at the same calls; its per-push cost is Python overhead); lock-in
-tracking vectorised; per-sample values as Python floats; replay ordered by one lexsort;
-batch marginals by block-tridiagonal selected inversion (every keyframe, equal to
-gtsam.Marginals to 1e-8; was every 5th keyframe via Bayes-tree joint queries).
-Front-end windows are unchanged (1e-14 relative), estimates unchanged (1e-10 m).
+keyframe (same windows at the same calls; its cost per push is mostly Python overhead:
+within the online run 1.31 -> 0.59 s per minute); lock-in tracking vectorised; per-sample
+values as Python floats; replay ordered by one lexsort; batch marginals by block-tridiagonal
+selected inversion (smoother/marginals.py: every keyframe, equal to gtsam.Marginals to
+1e-8; before: every 5th keyframe by Bayes-tree joint queries, reused in between).
 
-At 0.1 s keyframes the floor is iSAM2 itself: ~1 ms update + ~0.5 ms back-substitution
-per keyframe, i.e. 0.9 s CPU per minute of dive before any Python; 50x real time (1.2 s
-per minute) is reachable only with fewer keyframes. 0.25 s keyframes (window centres and
-midpoints; estimates at 4 Hz instead of 10 Hz) leave the accuracy on the common 0.5 s grid
-unchanged (smoother alone: 46.1 / 43.0 / 8.3 vs 46.5 / 42.8 / 8.3 mm). Remaining Python
-costs outside this work: the window gate's scipy least-squares fix (reacquire.window_position,
-~0.34 s CPU per minute of docking dive, 3 ms per window), make_estimate (0.25 ms per
-keyframe), IMU preintegration loop (0.2 ms per keyframe), CustomFactor callbacks of the
-dock model in Gauss-Newton.
+Not met: 50x online (at 0.1 s keyframes the floor is iSAM2 itself, ~1 ms update + ~0.5 ms
+back-substitution per keyframe = 0.9 s CPU per minute before any Python, against a budget of
+1.2 s); even 0.25 s keyframes (window centres and midpoints, estimates at 4 Hz instead of
+10 Hz, accuracy on the common 0.5 s grid unchanged: smoother alone 46.1 / 43.0 / 8.3 vs
+46.5 / 42.8 / 8.3 mm) give ~30x. The 10-minute batch <= 30 s is met with 0.25 s keyframes
+(front end + smoother, MCAP reading excluded), not with 0.1 s. Largest remaining Python costs
+(docking, 0.1 s keyframes, per minute): front end 0.5 s (two windowed LS fits and the
+lock-in per window), the window gate's scipy least-squares fix (reacquire.window_position)
+0.34 s, make_estimate 0.15 s, IMU preintegration loop 0.13 s, GraphBuilder.next 0.2 s
+(0.06 s of it Values.insert of the bias: pybind overload resolution, 58 us per call).
+
+The update p99 is the iSAM2 update plus the emit. The whole IMU push that makes a keyframe
+(front end on completing a window, window screening, factor creation, update, emit) has a
+CPU p99 of ~21 ms both before and after (p50 5.7 -> 3.5 ms; docking 60 s, heavily loaded
+machine): the front end now runs once per window (~4 ms) instead of ~1 ms per keyframe.
 """
 
 
@@ -175,9 +185,15 @@ def main() -> None:
     ap.add_argument("--keyframe-dt", type=float, nargs="+", default=[0.1], help="keyframe spacings [s]")
     ap.add_argument("--json", help="write the results here")
     ap.add_argument("--write", action="store_true", help="replace the Speed section of smoother.md")
+    ap.add_argument("--from-json", metavar="FILE", help="with --write: results of an earlier --json run")
     args = ap.parse_args()
     results = []
-    for kf in args.keyframe_dt:
+    if args.from_json:
+        with open(args.from_json, encoding="utf-8") as f:
+            results = json.load(f)
+        results = results if isinstance(results, list) else [results]
+        args.keyframe_dt = [r["keyframe_dt_s"] for r in results]
+    for kf in [] if args.from_json else args.keyframe_dt:
         p = SmootherParams(keyframe_dt_s=kf)
         res: dict = {"keyframe_dt_s": kf}
         if args.only in (None, "online"):
