@@ -95,6 +95,25 @@ def test_delayed_stamps_would_trail(dyn, batch):
     assert -0.13 < along < -0.07  # ~ -0.1 m: the test above can see a delay
 
 
+def test_sparse_batch_keyframes_keep_the_output_schedule(dyn, batch):
+    """The batch graph at 0.25 s keyframes (the default) outputs at the online schedule
+    (0.1 s + window centres) by IMU prediction between keyframes: same stamps as a 0.1 s
+    graph, positions within a fraction of their reported std, covariances close."""
+    dive, truth, fm, hs = dyn
+    dense = smooth(dive, CFG, hs, fm, SmootherParams(batch_keyframe_dt_s=0.1)).estimates()
+    sparse = batch.estimates()
+    assert len(batch.online.times) < 0.5 * len(sparse.t_ns)  # fewer keyframes than outputs
+    np.testing.assert_array_equal(sparse.t_ns, dense.t_ns)
+    std = np.sqrt(np.trace(dense.cov[:, :3, :3], axis1=1, axis2=2))
+    d = np.linalg.norm(sparse.position - dense.position, axis=1)
+    assert np.all(d < 0.5 * std), (d / std).max()
+    e_s = np.linalg.norm(sparse.position - truth.interp_r(sparse.t_ns), axis=1)
+    e_d = np.linalg.norm(dense.position - truth.interp_r(dense.t_ns), axis=1)
+    assert np.sqrt(np.mean(e_s**2)) < 1.1 * np.sqrt(np.mean(e_d**2))
+    ratio = np.trace(sparse.cov[:, :3, :3], axis1=1, axis2=2) / std**2
+    assert np.all((ratio > 0.5) & (ratio < 2.0))
+
+
 def test_batch_without_windows_runs_the_front_end(dyn):
     """smooth(dive, cfg, hs) with no windows and no streaming front end runs the whole-dive
     front end itself (it used to smooth the IMU alone: metres off, or an indeterminate

@@ -26,7 +26,8 @@ import numpy as np
 from emfusion.config import Config
 from emfusion.errors import EstimationError
 from emfusion.frontend.measurements import FieldMeasurements
-from emfusion.smoother.graph import D, H, SmootherParams, V, X, joint_xd, resolve
+from emfusion.smoother.graph import D, H, Schedule, SmootherParams, V, X, joint_xd, resolve
+from emfusion.smoother.interpolate import output_rows
 from emfusion.smoother.marginals import XD_INDEX, keyframe_marginals
 from emfusion.smoother.online import OnlineSmoother
 from emfusion.smoother.output import Estimate, make_estimate, to_pose_estimates
@@ -200,7 +201,7 @@ def smooth(dive, cfg: Config, handshake, measurements: FieldMeasurements | None 
         measurement_grid = (int(measurements.t_ns[0]), win)
     # the fixed-lag pass only initialises Gauss-Newton: a 2 s lag is 20 % cheaper than 5 s
     # (120 s docking: same iterations and result), an infinite one 3x dearer
-    pi = dataclasses.replace(p, lag_s=min(p.lag_s, p.batch_lag_s))
+    pi = dataclasses.replace(p, lag_s=min(p.lag_s, p.batch_lag_s), keyframe_dt_s=p.batch_keyframe_dt_s)
     sm = OnlineSmoother(cfg, handshake, pi, frontend=frontend, measurement_grid=measurement_grid,
                         record=True, keep_history=False)
     sm.covariances = False  # only the recorded graph and values are used
@@ -209,7 +210,13 @@ def smooth(dive, cfg: Config, handshake, measurements: FieldMeasurements | None 
     tt["online_pass"], tt["online_pass_cpu"] = time.perf_counter() - t, time.process_time() - c
     t, c = time.perf_counter(), time.process_time()
     try:
-        rows, it, e0, e1 = _polish(graph, vals, sm.times, p, max_iter, tt)
+        rows, it, e0, e1, vals, joints = _polish(graph, vals, sm.times, p, max_iter, tt)
+        if p.batch_keyframe_dt_s != p.keyframe_dt_s:  # the output schedule of the online smoother
+            t, c = time.perf_counter(), time.process_time()
+            out = Schedule.keyframes(sm.t0, round(p.keyframe_dt_s * 1e9), sm.measurement_grid)
+            rows = output_rows(sm.times, vals, joints, dive.imu, sm.builder.pim_params, out,
+                               round(p.imu_gap_s * 1e9), p.valid_max_std_m)
+            tt["interpolate"], tt["interpolate_cpu"] = time.perf_counter() - t, time.process_time() - c
     except EstimationError as exc:
         # never lose the dive to an ill-posed batch system (e.g. hardly any field windows):
         # the online smoother's fixed-lag estimates, with their covariances, are the answer
@@ -225,7 +232,8 @@ def smooth(dive, cfg: Config, handshake, measurements: FieldMeasurements | None 
 
 
 def _polish(graph, vals, times: list[int], p: SmootherParams, max_iter: int, tt: dict):
-    """Gauss-Newton on the recorded graph, then (X, D) marginals; (rows, iterations, e0, e1)."""
+    """Gauss-Newton on the recorded graph, then (X, D) marginals; (rows, iterations, e0, e1,
+    values, (12, 12) joint per keyframe)."""
     t, c = time.perf_counter(), time.process_time()
     vals, it, e0, e1 = gauss_newton(graph, vals, max_iter)
     tt["gauss_newton"], tt["gauss_newton_cpu"] = time.perf_counter() - t, time.process_time() - c
@@ -237,7 +245,7 @@ def _polish(graph, vals, times: list[int], p: SmootherParams, max_iter: int, tt:
             marg = gtsam.Marginals(graph, vals)
         except RuntimeError as exc:
             raise EstimationError(f"batch smoothing: marginals failed: {exc}") from exc
-    rows = []
+    rows, joints = [], []
     joint = None
     for k, tk in enumerate(times):
         x, d = vals.atPose3(X(k)), vals.atPose3(D(k))
@@ -245,7 +253,8 @@ def _polish(graph, vals, times: list[int], p: SmootherParams, max_iter: int, tt:
             joint = sig[k][XD_INDEX][:, XD_INDEX]
         elif k % p.batch_cov_every == 0 or joint is None:
             joint = joint_xd(marg, X(k), D(k))
+        joints.append(joint)
         rows.append(make_estimate(tk, x, d, vals.atVector(V(k)), float(vals.atVector(H(k))[0]),
                                   joint, p.valid_max_std_m))
     tt["marginals"], tt["marginals_cpu"] = time.perf_counter() - t, time.process_time() - c
-    return rows, it, e0, e1
+    return rows, it, e0, e1, vals, joints

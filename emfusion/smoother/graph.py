@@ -131,6 +131,9 @@ class SmootherParams:
     hover_sigma: float = 0.01  # m/s, std of that prior (levels roll/pitch via gravity)
     cov_every: int = 5  # online: joint (X, D) marginal every n keyframes (and after fields)
     batch_lag_s: float = 2.0  # lag of the batch smoother's fixed-lag initialisation pass
+    # keyframe spacing of the batch graph; its output keeps keyframe_dt_s by IMU prediction
+    # (smoother.interpolate): 10-minute docking 37.9 -> 20.8 s CPU, RMSE equal (11.1 mm)
+    batch_keyframe_dt_s: float = 0.25
     batch_cov_every: int = 5  # batch: joint marginal every n keyframes (reused in between;
     # 10-min dive: marginals 23.5 -> 11.9 s, dynamic batch NEES 0.61 -> 0.57)
     heave: HeaveParams | None = None  # dock model; None: from the config's [dock] section
@@ -142,7 +145,7 @@ class SmootherParams:
                 raise EstimationError(f"SmootherParams.{name} must be an int >= 1, got {n}")
         for name in ("keyframe_dt_s", "lag_s", "speed_sigma", "origin_depth_sigma",
                      "attach_tol_s", "field_timeout_s", "valid_max_std_m", "marginalise_every_s",
-                     "batch_lag_s"):
+                     "batch_lag_s", "batch_keyframe_dt_s"):
             if not getattr(self, name) > 0:
                 raise EstimationError(f"SmootherParams.{name} must be > 0, got {getattr(self, name)}")
 
@@ -165,6 +168,16 @@ class Schedule:
         self.grids = [(int(o), int(p)) for o, p in grids if p > 0]
         if not self.grids:
             raise EstimationError("keyframe schedule needs at least one grid with period > 0")
+
+    @classmethod
+    def keyframes(cls, t0_ns: int, dt_ns: int, measurement_grid: tuple[int, int] | None) -> Schedule:
+        """Keyframes every dt_ns from t0 plus the window centres (origin_ns, period_ns)
+        (one grid when the centres lie on the regular one)."""
+        if measurement_grid is None:
+            return cls(t0_ns, [(t0_ns, dt_ns)])
+        if int(measurement_grid[1]) % dt_ns == 0:  # window centres lie on the regular grid
+            return cls(t0_ns, [(int(measurement_grid[0]), dt_ns)])
+        return cls(t0_ns, [(t0_ns, dt_ns), (int(measurement_grid[0]), int(measurement_grid[1]))])
 
     def after(self, t_ns: int) -> int:
         best = None

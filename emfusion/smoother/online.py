@@ -87,13 +87,8 @@ class OnlineSmoother:
             win = round(cfg.frontend.window_s * 1e9)
             start = frontend.start_ns(cfg, handshake, getattr(frontend, "pre_ns", 0))
             measurement_grid = (int(start) + win // 2, win)
-        if measurement_grid is None:
-            grids = [(self.t0, dt_ns)]
-        elif int(measurement_grid[1]) % dt_ns == 0:  # window centres lie on the regular grid
-            grids = [(int(measurement_grid[0]), dt_ns)]
-        else:
-            grids = [(self.t0, dt_ns), (int(measurement_grid[0]), int(measurement_grid[1]))]
-        self.schedule = Schedule(self.t0, grids)
+        self.measurement_grid = measurement_grid  # (origin_ns, period_ns) of window centres or None
+        self.schedule = Schedule.keyframes(self.t0, dt_ns, measurement_grid)
         self.times: list[int] = [self.t0]
         self._new_smoother()
         self.record = record
