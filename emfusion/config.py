@@ -35,6 +35,7 @@ class Coil:
     current_a: float = 1.0
     core_diameter_m: float = 0.12
     moment_am2: float | None = None  # overrides turns * current * area when given
+    moment_sigma: float = 0.1  # relative std of the moment (online calibration prior; 0 = fixed)
 
     @property
     def moment(self) -> float:
@@ -86,6 +87,8 @@ class Magnetometer:
     resolution_tesla: float = 1.5e-7
     range_tesla: float = 2.5e-4
     misalignment_rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)  # R_BM
+    # std per axis of R_BM's tangent (online calibration prior; 0 = held fixed)
+    misalignment_sigma_deg: tuple[float, float, float] = (5.0, 5.0, 5.0)
     earth_field_tesla: tuple[float, float, float] = (2e-5, 1.3e-5, -3.5e-5)  # in W
 
 
@@ -194,7 +197,7 @@ _NON_NEGATIVE = {
     "noise_std_tesla", "noise_density_tesla_rthz", "gyro_noise_density", "accel_noise_density",
     "gyro_bias_random_walk", "accel_bias_random_walk", "gyro_bias_init", "accel_bias_init",
     "noise_std_pa", "atmospheric_pressure_pa", "pixel_noise", "blur_px", "activation_snr",
-    "cx", "cy", "id", "ls_poly_order",
+    "cx", "cy", "id", "ls_poly_order", "moment_sigma",
 }
 
 
@@ -343,6 +346,8 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> Config:
         if name in data:
             sections[name] = _build(cls, data[name], source, name)
     cfg = Config(beacon=beacon, markers=markers, source=source, **sections)
+    if min(cfg.magnetometer.misalignment_sigma_deg) < 0:
+        raise _err(source, "magnetometer.misalignment_sigma_deg", "values must be >= 0")
     fe = cfg.frontend
     if fe.bandpass_low_hz >= fe.bandpass_high_hz:
         raise _err(source, "frontend.bandpass_low_hz", "must be below frontend.bandpass_high_hz")

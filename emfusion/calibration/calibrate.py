@@ -38,17 +38,11 @@ from emfusion.errors import EstimationError
 from emfusion.factors.heave import HeaveParams
 from emfusion.frontend.measurements import FieldMeasurements
 from emfusion.geometry import matrix_to_rpy, rpy_to_matrix
+from emfusion.smoother.calibration import Q_KEY, S
 from emfusion.smoother.graph import D, GraphBuilder, H, SmootherParams, V, X, joint_xd
 from emfusion.smoother.output import Estimate, make_estimate, to_pose_estimates
 
 log = logging.getLogger(__name__)
-
-Q_KEY = gtsam.symbol("q", 0)
-
-
-def S(i: int) -> int:
-    """Key of coil i's moment scale."""
-    return gtsam.symbol("s", i)
 
 
 @dataclass(frozen=True)
@@ -258,7 +252,7 @@ def calibrate(dive, cfg: Config, handshake, measurements: FieldMeasurements | No
     from emfusion.smoother.batch import gauss_newton, replay
     from emfusion.smoother.online import OnlineSmoother
 
-    p = params or SmootherParams()
+    p = dataclasses.replace(params or SmootherParams(), calibrate=False)  # nominal first pass
     if fixed_dock:
         p = dataclasses.replace(p, heave=FIXED_DOCK)
     pr = priors or CalibrationPriors()
@@ -347,16 +341,21 @@ def calibrate(dive, cfg: Config, handshake, measurements: FieldMeasurements | No
 
 
 def calibrated_config(cfg: Config, res: CalibrationResult, frequencies: bool = True) -> Config:
-    """``cfg`` with the estimated moments, misalignment (and frequencies) in it."""
+    """``cfg`` with the estimated moments, misalignment (and frequencies) in it, and their
+    marginal std as the online calibration's priors (``moment_sigma`` relative to the new
+    moment, ``misalignment_sigma_deg``; the coils' correlation, i.e. that their common
+    scale is the uncertain part, is not kept: independent priors are looser on the ratios)."""
     coils = []
+    sd = np.nan_to_num(res.scale_std / res.scales, nan=cfg.beacon.coils[0].moment_sigma)
     for i, c in enumerate(cfg.beacon.coils):
-        ch = {"moment_am2": float(c.moment * res.scales[i])}
+        ch = {"moment_am2": float(c.moment * res.scales[i]), "moment_sigma": float(sd[i])}
         if frequencies and np.isfinite(res.frequency_std_hz[i]):
             ch["frequency_hz"] = float(res.frequencies_hz[i])
         coils.append(dataclasses.replace(c, **ch))
     beacon = dataclasses.replace(cfg.beacon, coils=tuple(coils))
     mag = dataclasses.replace(cfg.magnetometer,
-                              misalignment_rpy_deg=tuple(float(a) for a in res.misalignment_rpy_deg))
+                              misalignment_rpy_deg=tuple(float(a) for a in res.misalignment_rpy_deg),
+                              misalignment_sigma_deg=tuple(float(a) for a in res.misalignment_std_deg))
     return cfg.replace(beacon=beacon, magnetometer=mag)
 
 

@@ -26,7 +26,7 @@ _ZERO3 = np.zeros(3)
 
 
 def _error(field, z, kx, kd, ks, kq, this, values, jacobians):
-    """prediction - z (3,) in M; Jacobians w.r.t. (X, D, s, Q)."""
+    """prediction - z (3,) in M; Jacobians w.r.t. (X, D[, s], Q)."""
     Q = values.atRot3(kq).matrix()
     if jacobians is None:
         b_B = _body_error(field, _ZERO3, None, "M", kx, kd, ks, this, values, None)
@@ -37,15 +37,18 @@ def _error(field, z, kx, kd, ks, kq, this, values, jacobians):
     b_M = QT @ b_B
     jacobians[0] = QT @ hb[0]
     jacobians[1] = QT @ hb[1]
-    jacobians[2] = QT @ hb[2]
-    jacobians[3] = _skew(b_M)
+    if ks is None:
+        jacobians[2] = _skew(b_M)
+    else:
+        jacobians[2] = QT @ hb[2]
+        jacobians[3] = _skew(b_M)
     return b_M - z
 
 
 def make_calibration_factor(
     key_pose: int,
     key_dock: int,
-    key_scale: int,
+    key_scale: int | None,
     key_misalignment: int,
     coil_index: int,
     z: np.ndarray,
@@ -55,7 +58,8 @@ def make_calibration_factor(
     robust: str | None = "huber",
     k: float | None = None,
 ) -> gtsam.CustomFactor:
-    """Field factor of coil ``coil_index`` on (X = T_WB, D = T_WD, s, Q = R_BM).
+    """Field factor of coil ``coil_index`` on (X = T_WB, D = T_WD, s, Q = R_BM); with
+    ``key_scale`` None on (X, D, Q) with the configured moment (s = 1).
 
     z : (3,) signed peak field [T] in the magnetometer frame M; cov : (3, 3) [T^2].
     model, robust, k : as :func:`emfusion.factors.dipole.make_dipole_factor`.
@@ -65,6 +69,6 @@ def make_calibration_factor(
         raise EstimationError(f"coil {coil_index}: field measurement must be 3 finite numbers, got {z!r}")
     noise = robustify(gaussian_noise(cov, f"coil {coil_index} field"), robust, k)
     field = coil_model(beacon, coil_index, model)
-    keys = [key_pose, key_dock, key_scale, key_misalignment]
+    keys = [key_pose, key_dock] + ([] if key_scale is None else [key_scale]) + [key_misalignment]
     return gtsam.CustomFactor(noise, keys, partial(_error, field, zz, key_pose, key_dock,
                                                    key_scale, key_misalignment))

@@ -22,6 +22,10 @@ def add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--keyframe-dt", type=float, default=0.1, metavar="S",
                    help="keyframe spacing, s (default 0.1)")
     p.add_argument("--no-camera", action="store_true", help="ignore marker sightings after the handshake")
+    p.add_argument("--calibrate", action="store_true",
+                   help="estimate the coil moment scales and the magnetometer misalignment in the "
+                        "graph (priors: beacon.coils[].moment_sigma, magnetometer.misalignment_sigma_deg; "
+                        "the estimates with their std go into summary.json)")
     add_init_arguments(p)
 
 
@@ -35,7 +39,8 @@ def params_from_args(args):
 
     if not args.lag > 0 or not args.keyframe_dt > 0:
         raise EstimationError(f"--lag and --keyframe-dt must be > 0, got {args.lag}, {args.keyframe_dt}")
-    return SmootherParams(lag_s=args.lag, keyframe_dt_s=args.keyframe_dt)
+    return SmootherParams(lag_s=args.lag, keyframe_dt_s=args.keyframe_dt,
+                          calibrate=bool(getattr(args, "calibrate", False)))
 
 
 def summarise(est, truth_path, extra: dict) -> dict:
@@ -109,6 +114,10 @@ def run(args: argparse.Namespace) -> int:
              "update_ms_p50": float(np.percentile(lat, 50) * 1e3),
              "update_ms_p99": float(np.percentile(lat, 99) * 1e3),
              "counts": dict(sm.counts), "lag_s": params.lag_s}
+    if params.calibrate:
+        from emfusion.smoother.calibration import online_estimate
+
+        extra["calibration"] = online_estimate(sm).summary(cfg)
     summary = summarise(est, args.truth, extra)
     write_outputs(args.output, est, summary)
     print(json.dumps({k: v for k, v in summary.items() if k not in ("handshake", "counts")}, indent=2))

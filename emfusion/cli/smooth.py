@@ -58,6 +58,11 @@ def smooth_one(dive_path: str, out_dir: str, args: argparse.Namespace,
              "times_s": res.time_s, "iterations": res.iterations,
              "error_initial": res.error_initial, "error_final": res.error_final,
              "counts": dict(res.online.counts), "fallback": res.fallback}
+    if params.calibrate:
+        from emfusion.smoother.calibration import batch_estimate
+
+        cal = batch_estimate(res, args.iterations)  # None when the batch fell back
+        extra["calibration"] = cal.summary(cfg) if cal is not None else None
     summary = summarise(est, args.truth, extra)
     write_outputs(out_dir, est, summary)
     return summary

@@ -52,6 +52,7 @@ from emfusion.factors.motion import (
 )
 from emfusion.geometry import rpy_to_matrix
 from emfusion.io.estimates import ros_cov_to_gtsam
+from emfusion.smoother.calibration import OnlineCalibration
 
 log = logging.getLogger(__name__)
 
@@ -132,6 +133,7 @@ class SmootherParams:
     batch_cov_every: int = 5  # batch: joint marginal every n keyframes (reused in between;
     # 10-min dive: marginals 23.5 -> 11.9 s, dynamic batch NEES 0.61 -> 0.57)
     heave: HeaveParams = field(default_factory=HeaveParams)
+    calibrate: bool = False  # moment scales + R_BM as global variables (smoother.calibration)
 
     def __post_init__(self) -> None:
         for name in ("cov_every", "batch_cov_every", "max_rejections"):
@@ -201,6 +203,7 @@ class GraphBuilder:
         self.vmax = cfg.limits.max_speed_m_s
         self.models_used: dict[str, int] = {"dipole": 0, "loop": 0}
         self.has_mean = params.heave.model == "oscillator" and params.heave.mean_depth
+        self.calib = OnlineCalibration(cfg) if params.calibrate else None
 
     # ---------------------------------------------------------------- keyframes
     def first(self, handshake) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
@@ -219,6 +222,8 @@ class GraphBuilder:
         g.add(gtsam.PriorFactorVector(V(0), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, sv)))
         g.add(bias_prior(B(0), self.cfg.imu))
         g.add(make_speed_limit_factor(V(0), self.vmax, self.p.speed_sigma))
+        if self.calib is not None:
+            self.calib.add_priors(g, v)
         v.insert(X(0), T_DB)
         v.insert(V(0), np.zeros(3))
         v.insert(B(0), gtsam.imuBias.ConstantBias())
@@ -281,6 +286,10 @@ class GraphBuilder:
             model = ("dipole" if beacon.model == "dipole"
                      else choose_model(r_hint, beacon, ci, self.p.loop_ratio))
             self.models_used[model] += 1
+            if self.calib is not None:
+                out.append(self.calib.factor(X(k), D(k), i, b[i], ci, model, self.p.robust,
+                                             self.p.robust_k, "W" if frame in ("W", "H") else "M"))
+                continue
             out.append(make_dipole_factor(X(k), D(k), i, b[i], ci, beacon, model=model,
                                           robust=self.p.robust, k=self.p.robust_k,
                                           R_BM=self.R_BM, frame="W" if frame in ("W", "H") else "M"))

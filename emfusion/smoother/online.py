@@ -47,7 +47,6 @@ from emfusion.smoother.record import Recorder
 log = logging.getLogger(__name__)
 
 
-
 class OnlineSmoother:
     """Incremental fixed-lag smoother of one dive, started at the handshake.
 
@@ -412,6 +411,8 @@ class OnlineSmoother:
             stamps[O_KEY] = latest
         if self.builder.has_mean:
             stamps[M_KEY] = latest  # global: never marginalised
+        cal = self.builder.calib  # calibration variables: global too
+        stamps.update({key: latest for key in (cal.keys if cal is not None else ())})
         ts = gtsam.FixedLagSmootherKeyTimestampMap()
         for key, s in stamps.items():
             ts.insert((key, s))
@@ -435,6 +436,8 @@ class OnlineSmoother:
             self.counts["reacquire"] += 1
             for _ in range(self.p.reacquire_iterations):
                 self.smoother.update()
+        if cal is not None:
+            cal.refresh(self)  # the window gate predicts with the current calibration
         if new_k is not None and new_k > 0:
             st = self._fetch(new_k)
             if recovery.diverged(st, self.p.diverge_speed_factor * self.vmax):
@@ -489,4 +492,7 @@ class OnlineSmoother:
         """(all factors, best values) for batch polishing; needs ``record=True``."""
         if not self.record:
             raise EstimationError("OnlineSmoother was created without record=True")
-        return self.recorder.finish(self)
+        g, v = self.recorder.finish(self)
+        if self.builder.calib is not None:
+            self.builder.calib.update_values(v, self._isam)
+        return g, v

@@ -6,7 +6,8 @@ A failed iSAM2 update (IndeterminantLinearSystemException and friends) or a dive
 with broad priors (2 deg / 5 cm on the vehicle, 1-2 deg / 5-10 cm on the dock, 5 cm/s; from the last
 finite estimates if the prediction is not finite),
 keeping the global variables (origin depth O, dock mean depth M) at their last finite
-estimates under 5 cm priors.
+estimates under 5 cm priors, and the calibration variables (if any) at their last
+estimates under their last marginal covariance.
 """
 
 from __future__ import annotations
@@ -61,6 +62,8 @@ def reset(sm, k: int, v: gtsam.Values, why: str) -> None:
     log.warning("online smoother reset at keyframe %d (%s)", k, why)
     o = _global(sm._isam, O_KEY, sm._origin_values.atVector(O_KEY)) if sm._has_origin else None
     m = _global(sm._isam, M_KEY, np.zeros(1)) if sm.builder.has_mean else None
+    cal = sm.builder.calib
+    cg, cv = cal.reset_priors(sm._isam) if cal is not None else (None, None)
     if sm.record:
         sm.recorder.store_live(sm)
     sm._new_smoother()
@@ -97,6 +100,10 @@ def reset(sm, k: int, v: gtsam.Values, why: str) -> None:
         vals.insert(M_KEY, m)
         g.add(make_mean_depth_prior(M_KEY, sm.p.heave, float(m[0]), sigma=0.05))
         stamps[M_KEY] = stamp
+    if cal is not None:  # calibration: last estimate under its last marginal (or the prior)
+        g.push_back(cg)
+        vals.insert(cv)
+        stamps.update({key: stamp for key in cal.keys})
     ts = gtsam.FixedLagSmootherKeyTimestampMap()
     for key, st in stamps.items():
         ts.insert((key, st))

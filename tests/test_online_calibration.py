@@ -1,0 +1,210 @@
+"""Online self-calibration (emfusion.smoother.calibration): coil moment scales and the
+magnetometer misalignment as global variables of the online and batch smoothers.
+
+One 25 s dynamic dive (seed 1) with the paper's impairments (10 % moment error per coil,
+5 deg misalignment per axis) and synthetic field windows (the smoother alone, as in
+tests/test_smoother.py). Tolerances: the issue's targets (relative scales 1 %, dynamic
+RMSE 15 mm) and the estimators' own reported std (4 sigma); NEES bound: a single 3-dof
+draw is below chi2_3(0.975) = 9.35, and the keyframe mean of correlated draws is too."""
+
+from __future__ import annotations
+
+import math
+
+import gtsam
+import numpy as np
+import pytest
+from gtsam.utils.numerical_derivative import (
+    numericalDerivative31,
+    numericalDerivative32,
+    numericalDerivative33,
+)
+from test_smoother import _handshake
+
+from emfusion.calibration.factors import make_calibration_factor
+from emfusion.config import config_from_dict, config_to_toml, load_config
+from emfusion.errors import ConfigError, EstimationError
+from emfusion.geometry import matrix_to_rpy
+from emfusion.simulation.impairments import Impairments
+from emfusion.simulation.simulate import SimOptions, simulate
+from emfusion.smoother.batch import replay, smooth
+from emfusion.smoother.calibration import Q_KEY, S, batch_estimate, online_estimate
+from emfusion.smoother.graph import SmootherParams
+from emfusion.smoother.online import OnlineSmoother
+from emfusion.smoother.synthetic import synthetic_measurements
+
+CFG = load_config()
+WIN = 500_000_000
+CHI2_3_975 = 9.348  # scipy.stats.chi2.ppf(0.975, 3)
+
+
+@pytest.fixture(scope="module")
+def dive():
+    d, truth = simulate("dynamic", CFG, 1, Impairments(moment_error=0.1, misalignment_deg=5.0, seed=1),
+                        SimOptions(duration_s=25.0, camera=False))
+    return d, truth, synthetic_measurements(truth, CFG, seed=2), _handshake(truth, 1)
+
+
+def _run(dive, calibrate, hook=None):
+    d, _truth, fm, hs = dive
+    sm = OnlineSmoother(CFG, hs, SmootherParams(calibrate=calibrate), measurement_grid=(int(fm.t_ns[0]), WIN))
+    if hook is not None:
+        hook(sm)
+    return replay(sm, d, fm)
+
+
+def _errors(est, truth):
+    e = est.position - truth.interp_r(est.t_ns)
+    nees = np.einsum("ni,nij,nj->n", e, np.linalg.inv(est.cov[:, :3, :3]), e)
+    return math.sqrt(np.mean(np.sum(e**2, axis=1))), float(nees.mean())
+
+
+def _check_estimate(est, truth, rel_tol=0.01):
+    """Relative scales within the issue's 1 % and 4 reported sigma; common scale and
+    misalignment within 4 sigma of the truth."""
+    res = est.result(CFG)
+    s = np.asarray(truth.meta["moment_scale"])
+    g_true = float(np.exp(np.mean(np.log(s))))
+    rel, rel_std = res.relative_scales()
+    want = s / g_true
+    assert np.all(np.abs(rel / want - 1) < rel_tol)
+    assert np.all(np.abs(rel - want) < 4 * rel_std)
+    g, gs = res.common_scale()
+    assert abs(g - g_true) < 4 * gs
+    assert gs < 0.1  # the handshake and the IMU pin it well below the 10 % prior
+    err = np.degrees(matrix_to_rpy(res.R_BM.T @ np.asarray(truth.meta["R_BM"])))
+    assert np.all(np.abs(err) < 4 * res.misalignment_std_deg)
+    assert np.all(res.misalignment_std_deg[:2] < 1.0)  # roll/pitch from the fields (5 deg prior)
+    return res
+
+
+def test_calibration_factor_without_scale_key_jacobians():
+    rng = np.random.default_rng(3)
+    cov = np.diag([1.0, 2.0, 1.5]) * 1e-14
+    for coil in range(3):
+        D = gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3) * 0.3), rng.normal(size=3) * 0.3)
+        u = rng.normal(size=3)
+        X = gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3)), D.transformFrom(u / np.linalg.norm(u) * 0.5))
+        Q = gtsam.Rot3.Expmap(rng.normal(size=3) * 0.1)
+        f = make_calibration_factor(1, 2, None, 4, coil, np.full(3, 1e-6), cov, CFG.beacon, robust=None)
+        keys = list(f.keys())
+        assert keys == [1, 2, 4]
+
+        def h(*xs, f=f, keys=keys):
+            v = gtsam.Values()
+            for k, x in zip(keys, xs):
+                v.insert(k, x)
+            return f.whitenedError(v)
+
+        v = gtsam.Values()
+        for k, x in zip(keys, (X, D, Q)):
+            v.insert(k, x)
+        A, _ = f.linearize(v).jacobian()
+        Hn = np.hstack([nd(h, X, D, Q) for nd in (numericalDerivative31, numericalDerivative32,
+                                                   numericalDerivative33)])
+        assert A.shape == (3, 15)
+        assert np.abs(A - Hn).max() <= 1e-6 * np.abs(Hn).max()
+
+
+def test_config_priors_and_switches():
+    assert CFG.beacon.coils[0].moment_sigma == 0.1
+    assert CFG.magnetometer.misalignment_sigma_deg == (5.0, 5.0, 5.0)
+    import tomllib
+
+    data = tomllib.loads(config_to_toml(CFG))
+    assert config_from_dict(data) == CFG.replace(source="<dict>")
+    bad = tomllib.loads(config_to_toml(CFG))
+    bad["magnetometer"]["misalignment_sigma_deg"] = [1.0, -1.0, 1.0]
+    with pytest.raises(ConfigError, match="misalignment_sigma_deg"):
+        config_from_dict(bad)
+    bad = tomllib.loads(config_to_toml(CFG))
+    bad["beacon"]["coils"][1]["moment_sigma"] = -0.1
+    with pytest.raises(ConfigError, match="moment_sigma"):
+        config_from_dict(bad)
+    # off by default: no calibration variables
+    assert SmootherParams().calibrate is False
+    hs = _handshake(simulate("dynamic", CFG, 1, options=SimOptions(duration_s=2.0, camera=False))[1])
+    assert OnlineSmoother(CFG, hs).builder.calib is None
+    # per-parameter: a coil with sigma 0 keeps its moment, misalignment sigmas 0 -> no Q
+    import dataclasses
+
+    coils = tuple(dataclasses.replace(c, moment_sigma=0.0 if i == 1 else c.moment_sigma)
+                  for i, c in enumerate(CFG.beacon.coils))
+    cfg = CFG.replace(beacon=dataclasses.replace(CFG.beacon, coils=coils),
+                      magnetometer=dataclasses.replace(CFG.magnetometer, misalignment_sigma_deg=(0.0, 0.0, 0.0)))
+    sm = OnlineSmoother(cfg, hs, SmootherParams(calibrate=True))
+    assert sm.builder.calib.keys == [S(0), S(2)]
+    assert sm._isam.valueExists(S(0)) and not sm._isam.valueExists(S(1))
+    assert not sm._isam.valueExists(Q_KEY)
+    none = dataclasses.replace(cfg, beacon=dataclasses.replace(
+        cfg.beacon, coils=tuple(dataclasses.replace(c, moment_sigma=0.0) for c in coils)))
+    with pytest.raises(EstimationError, match="nothing to estimate"):
+        OnlineSmoother(none, hs, SmootherParams(calibrate=True))
+
+
+def test_online_calibration_recovers_hardware_and_consistency(dive):
+    """Nominal config with the wrong hardware: ~30 mm and NEES ~40 (overconfident);
+    calibrating: within the issue's 15 mm dynamic target, consistent, estimates within
+    their std. Measured (seed 1): 29.9 -> 7.4 mm, NEES 42.9 -> 0.8."""
+    truth = dive[1]
+    nom = _run(dive, False)
+    cal = _run(dive, True)
+    r_nom, n_nom = _errors(nom.estimates(), truth)
+    r_cal, n_cal = _errors(cal.estimates(), truth)
+    assert r_cal < 0.015 and r_cal < 0.5 * r_nom
+    assert n_nom > CHI2_3_975  # the nominal config is inconsistent with this hardware
+    assert n_cal < CHI2_3_975
+    _check_estimate(online_estimate(cal), truth)
+    # the variables stay global: still in the fixed-lag smoother at the end of the dive
+    assert all(cal._isam.valueExists(k) for k in cal.builder.calib.keys)
+    # the window gate predicts with the estimates, not the configured hardware
+    s = online_estimate(cal).scales
+    np.testing.assert_allclose(cal.gate.beacon.moments, CFG.beacon.moments * s[:, None], rtol=1e-9)
+
+
+def test_online_calibration_survives_a_reset(dive):
+    """A forced reset mid-dive keeps the calibration at its estimate under its marginal
+    std; the dive ends as accurate as without it (within the 15 mm target)."""
+    seen = {}
+
+    def hook(sm):
+        orig = sm._update_new
+
+        def upd(k, g, v):
+            orig(k, g, v)
+            if k == 150:
+                seen["before"] = online_estimate(sm)
+                sm._reset(k, None, "test")
+                seen["after"] = online_estimate(sm)
+
+        sm._update_new = upd
+
+    sm = _run(dive, True, hook)
+    assert sm.counts["reset"] == 1
+    b, a = seen["before"], seen["after"]
+    np.testing.assert_allclose(a.scales, b.scales, rtol=1e-9)
+    np.testing.assert_allclose(a.R_BM, b.R_BM, atol=1e-9)
+    # the new prior is the old marginal: same std (the joint correlations are dropped)
+    np.testing.assert_allclose(np.diag(a.scale_cov), np.diag(b.scale_cov), rtol=1e-6)
+    np.testing.assert_allclose(a.misalignment_cov_rad, b.misalignment_cov_rad, rtol=1e-6, atol=1e-12)
+    rmse, _ = _errors(sm.estimates(), dive[1])
+    assert rmse < 0.015
+    _check_estimate(online_estimate(sm), dive[1])
+
+
+def test_batch_smoother_polishes_with_the_calibration(dive):
+    """The batch smoother's recorded graph carries the calibration priors and factors:
+    smaller error than online, estimates within their std (measured 3 mm here)."""
+    d, truth, fm, hs = dive
+    res = smooth(d, CFG, hs, fm, SmootherParams(calibrate=True))
+    assert res.fallback is None
+    graph, _ = res.online.recorded()
+    n_cal = sum(1 for i in range(graph.size()) if graph.at(i) is not None
+                and Q_KEY in list(graph.at(i).keys()))
+    assert n_cal > 100  # field factors (3 per window) + the prior
+    rmse, nees = _errors(res.estimates(), truth)
+    nominal, _ = _errors(smooth(d, CFG, hs, fm).estimates(), truth)
+    assert rmse < 0.015 and rmse < 0.5 * nominal
+    assert nees < CHI2_3_975
+    est = batch_estimate(res)
+    _check_estimate(est, truth)
