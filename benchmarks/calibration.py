@@ -3,6 +3,7 @@ coil, 5 deg magnetometer misalignment per axis): recovered parameters, position 
 and without calibration, against the paper's Table of simulation results.
 
 Writes benchmarks/calibration.md. Run: python benchmarks/calibration.py [--seeds N]
+(``--online-only``: only re-run the online-calibration section, in place).
 Handshake: manual at the true position (std 2 mm, "given the initial position") with the
 true attitude (std 2 deg), at the dive start. Errors over all valid keyframes.
 """
@@ -28,6 +29,7 @@ from emfusion.smoother.graph import SmootherParams
 
 HANDSHAKE_S = 4.0  # inside the first hold; the front end's 6 s pre-buffer has settled by then
 PARAMS = SmootherParams(velocity_prior_sigma=0.02)  # the vehicle hovers at the handshake
+CFG_ = load_config()
 
 CASES = (  # name, scenario, moment error, misalignment deg, paper RMSE m, fixed dock
     ("static, 10 % moments", "static", 0.10, None, 0.0252, True),
@@ -86,13 +88,151 @@ def _chi2_band(n: int, dof: int = 1) -> tuple[float, float]:
     return chi2.ppf(0.025, n * dof) / n, chi2.ppf(0.975, n * dof) / n
 
 
+# --------------------------------------------------------------- online calibration
+ONLINE_CASES = (  # scenario, duration s, seed (the smoother benchmark's dives), mask
+    ("dynamic", 40.0, 1, "moving"), ("docking", 60.0, 3, "within 1.5 m"))
+IMPAIRMENTS = (("clean", None, None), ("10 % moments", 0.10, None), ("5 deg misalignment", None, 5.0))
+
+
+def _mask(kind, truth, t_ns):
+    if kind == "all":
+        return np.ones(len(t_ns), bool)
+    if kind == "moving":
+        i = np.searchsorted(truth.t_ns, t_ns).clip(0, len(truth.t_ns) - 1)
+        return np.linalg.norm(truth.v_WB[i], axis=1) > 0.05
+    return np.linalg.norm(truth.interp_r(t_ns), axis=1) < 1.5
+
+
+def _per_keyframe_nees(est, truth, m):
+    e = est.position[m] - truth.interp_r(est.t_ns[m])
+    return np.einsum("ni,nij,nj->n", e, np.linalg.inv(est.cov[m][:, :3, :3]), e), e
+
+
+def _cal_cols(cal, truth):
+    """(common est / true (std), max rel err % (std %), misalignment err deg (std))."""
+    res = cal.result(CFG_)
+    s = np.asarray(truth.meta["moment_scale"])
+    g_true = float(np.exp(np.mean(np.log(s))))
+    g, gs = res.common_scale()
+    rel, rs = res.relative_scales()
+    from emfusion.geometry import matrix_to_rpy
+
+    me = np.degrees(matrix_to_rpy(res.R_BM.T @ np.asarray(truth.meta["R_BM"])))
+    return (f"{g:.4f} / {g_true:.4f} ({gs:.4f})",
+            f"{np.abs(rel / (s / g_true) - 1).max() * 100:.2f} ({rs.max() * 100:.2f})",
+            ", ".join(f"{e:+.2f}" for e in me) + " (" + ", ".join(f"{x:.2f}" for x in res.misalignment_std_deg) + ")",
+            (g - g_true) / gs)
+
+
+def run_online(scenario, dur, seed, mask, me, mis, synthetic=False):
+    """Online and batch smoother, nominal config and calibrating, on one impaired dive."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+    from test_smoother import _handshake
+
+    from emfusion.smoother.batch import replay
+    from emfusion.smoother.calibration import batch_estimate, online_estimate
+    from emfusion.smoother.online import OnlineSmoother
+    from emfusion.smoother.synthetic import synthetic_measurements
+
+    imp = Impairments(moment_error=me, misalignment_deg=mis, seed=seed)
+    dive, truth = simulate(scenario, CFG_, seed, imp, SimOptions(camera=False, duration_s=dur))
+    hs = _handshake(truth, seed)
+    fm = (synthetic_measurements(truth, CFG_, seed=seed + 100) if synthetic
+          else smoother_measurements(dive, CFG_, hs))
+    out = {}
+    for cal in (False, True):
+        p = SmootherParams(calibrate=cal)
+        t = time.process_time()
+        sm = replay(OnlineSmoother(CFG_, hs, p, measurement_grid=(int(fm.t_ns[0]), int(np.median(np.diff(fm.t_ns))))),
+                    dive, fm)
+        t_on = time.process_time() - t
+        t = time.process_time()
+        res = smooth(dive, CFG_, hs, fm, p)
+        t_b = time.process_time() - t
+        for name, est in (("online", sm.estimates()), ("batch", res.estimates())):
+            m = _mask(mask, truth, est.t_ns) & (est.valid | (mask == "all"))  # MC: aligned keyframes
+            nees, e = _per_keyframe_nees(est, truth, m)
+            out[(cal, name)] = {"rmse": float(np.sqrt(np.mean(np.sum(e**2, 1)))), "nees": float(nees.mean()),
+                                "nees_k": nees, "t_k": est.t_ns[m] - est.t_ns[0]}
+        out[(cal, "cpu")] = (t_on, t_b)
+        if cal:
+            out["cal_online"] = _cal_cols(online_estimate(sm), truth)
+            be = batch_estimate(res)
+            out["cal_batch"] = _cal_cols(be, truth) if be is not None else None
+    return out
+
+
+def online_lines(mc: int) -> list[str]:
+    from scipy.stats import chi2
+
+    lines = ["## Online self-calibration (`python benchmarks/calibration.py --online-only`)", "",
+             ("The online smoother (5 s lag) and the batch smoother with `SmootherParams(calibrate=True)` "
+              "(`emfusion run/smooth --calibrate`): per-coil moment scales and R_BM as global variables "
+              "(priors 10 % and 5 deg per axis from the config). The smoother benchmark's dives and "
+              "handshake (truth + a draw from its 1 cm / 2 deg covariance, at the dive start), the "
+              "streaming front end's windows, the benchmark's masks (dynamic: moving; docking: within "
+              "1.5 m). Clean-hardware references (benchmarks/smoother.md, same dives): dynamic 8.4 / "
+              "2.5 mm, docking 42.9 / 17.7 mm (online / batch). NEES: 3-dof position, mean over the "
+              "masked keyframes (expected 3)."), "",
+             ("| dive | hardware | nominal RMSE mm online / batch | calibrating RMSE mm online / batch | "
+              "NEES nominal online / batch | NEES calibrating online / batch | common scale est / true (std) "
+              "online; batch | max rel. scale err % (std) online; batch | misalignment err deg (std) online; "
+              "batch | CPU s online / batch (cal.) |"),
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for sc, dur, seed, mask in ONLINE_CASES:
+        for name, me, mis in IMPAIRMENTS:
+            r = run_online(sc, dur, seed, mask, me, mis)
+            co, cb = r["cal_online"], r["cal_batch"] or ("-",) * 4
+            lines.append(
+                f"| {sc} {dur:.0f} s seed {seed} | {name} | {r[(False, 'online')]['rmse'] * 1e3:.1f} / "
+                f"{r[(False, 'batch')]['rmse'] * 1e3:.1f} | {r[(True, 'online')]['rmse'] * 1e3:.1f} / "
+                f"{r[(True, 'batch')]['rmse'] * 1e3:.1f} | {r[(False, 'online')]['nees']:.2f} / "
+                f"{r[(False, 'batch')]['nees']:.2f} | {r[(True, 'online')]['nees']:.2f} / {r[(True, 'batch')]['nees']:.2f} | "
+                f"{co[0]}; {cb[0]} | {co[1]}; {cb[1]} | {co[2]}; {cb[2]} | "
+                f"{r[(True, 'cpu')][0]:.0f} / {r[(True, 'cpu')][1]:.0f} |")
+            print(lines[-1], flush=True)
+    # Monte Carlo: seed-averaged NEES per keyframe against the chi2 95 % band of N seeds
+    lo, hi = chi2.ppf(0.025, 3 * mc) / mc, chi2.ppf(0.975, 3 * mc) / mc
+    lines += ["", (f"Monte Carlo, dynamic 25 s, seeds 1-{mc}, synthetic windows (the smoother alone, as "
+                   "smoother.md's NEES), all keyframes: time-mean of the seed-averaged position NEES, "
+                   f"fraction of keyframes whose seed average lies in the {mc}-seed 95 % band "
+                   f"[{lo:.2f}, {hi:.2f}], and the common-scale NEES (1 dof, mean over seeds; band "
+                   f"[{chi2.ppf(0.025, mc) / mc:.2f}, {chi2.ppf(0.975, mc) / mc:.2f}])."), "",
+              ("| hardware | smoother | NEES nominal (inside) | NEES calibrating (inside) | RMSE mm nominal / "
+               "calibrating (mean) | common-scale NEES |"), "|---|---|---|---|---|---|"]
+    for name, me, mis in (("clean", None, None), ("10 % moments + 5 deg", 0.10, 5.0)):
+        runs = [run_online("dynamic", 25.0, s, "all", me, mis, synthetic=True) for s in range(1, mc + 1)]
+        for sm in ("online", "batch"):
+            cells = []
+            for cal in (False, True):
+                n = min(len(r[(cal, sm)]["nees_k"]) for r in runs)
+                avg = np.mean([r[(cal, sm)]["nees_k"][:n] for r in runs], axis=0)
+                cells.append(f"{avg.mean():.2f} ({np.mean((avg >= lo) & (avg <= hi)):.2f})")
+            rm = [np.mean([r[(cal, sm)]["rmse"] for r in runs]) * 1e3 for cal in (False, True)]
+            key = "cal_online" if sm == "online" else "cal_batch"
+            zs = [r[key][3] for r in runs if r[key] is not None]
+            lines.append(f"| {name} | {sm} | {cells[0]} | {cells[1]} | {rm[0]:.1f} / {rm[1]:.1f} | "
+                         f"{np.mean(np.square(zs)):.2f} (z: " + ", ".join(f"{z:+.1f}" for z in zs) + ") |")
+            print(lines[-1], flush=True)
+    return lines
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seeds", type=int, default=1)
     ap.add_argument("--mc", type=int, default=5, help="Monte Carlo seeds of the short dives (NEES)")
     ap.add_argument("--out", default=str(Path(__file__).with_suffix(".md")))
+    ap.add_argument("--online-only", action="store_true", help="only the online-calibration section")
     a = ap.parse_args()
     cfg = load_config()
+    out = Path(a.out)
+    if a.online_only:
+        head = out.read_text(encoding="utf-8") if out.exists() else ""
+        head = head.split("## Online self-calibration")[0].rstrip("\n")
+        out.write_text(head + "\n\n" + "\n".join(online_lines(a.mc)) + "\n", encoding="utf-8")
+        return
     lines = ["# Self-calibration on simulated dives (benchmarks/calibration.py)", "",
              ("Paper hardware, 2 mG noise; impairments per coil/axis with random signs. Handshake "
              "at the true position (2 mm std) and attitude (2 deg std), 4 s into the first hold, velocity prior 0.02 m/s (hovering). RMSE over all valid "
@@ -140,6 +280,7 @@ def main() -> None:
         print(lines[-1], flush=True)
     lines += ["", ("NEES: mean over keyframes of e^T C^-1 e for the 3-D position (expected 3; the "
               "95 % band of one mean over ~N correlated keyframes is wide, see the report).")]
+    lines += [""] + online_lines(a.mc)
     Path(a.out).write_text("\n".join(lines) + "\n", encoding="utf-8")
 
 

@@ -208,3 +208,59 @@ def test_batch_smoother_polishes_with_the_calibration(dive):
     assert nees < CHI2_3_975
     est = batch_estimate(res)
     _check_estimate(est, truth)
+
+
+def test_run_and_smooth_cli_report_the_calibration(tmp_path):
+    """`emfusion run/smooth --calibrate`: summary.json carries the estimates with std."""
+    import json
+
+    from emfusion.cli import main
+    from emfusion.geometry import quat_to_matrix
+    from emfusion.simulation.simulate import write_simulation
+
+    d, truth = simulate("dynamic", CFG, 2, Impairments(moment_error=0.1, seed=2),
+                        SimOptions(duration_s=15.0, camera=False))
+    write_simulation(tmp_path, d, truth, CFG)
+    yaw = math.degrees(matrix_to_rpy(quat_to_matrix(truth.q_DB[0]))[2])
+    init = ["--init-position", ",".join(f"{x:.4f}" for x in truth.r_D[0]), "--init-yaw", f"{yaw:.2f}",
+            "--init-time", "0", "--truth", str(tmp_path / "truth.npz"), "--calibrate"]
+    for cmd in ("run", "smooth"):
+        out = tmp_path / cmd
+        assert main([cmd, str(tmp_path / "dive.mcap"), "-o", str(out), *init]) == 0
+        cal = json.loads((out / "summary.json").read_text())["calibration"]
+        s = np.asarray(truth.meta["moment_scale"])
+        g = np.exp(np.mean(np.log(s)))
+        assert len(cal["moment_scale"]) == 3 and len(cal["misalignment_std_deg"]) == 3
+        assert abs(cal["common_scale"] - g) < 4 * cal["common_scale_std"]
+        rel = np.asarray(cal["relative_scale"])
+        assert np.all(np.abs(rel - s / g) < 4 * np.asarray(cal["relative_scale_std"]) + 2e-3)
+
+
+def test_frequency_errors_tracked_calibrated_and_flown():
+    """0.6 % coil frequency errors (the lab's 0.56-0.7 %) on a dive that starts at the
+    handshake: the carrier tracker recovers the true frequencies (straight-line fit of its
+    phase; std ~1e-4 Hz over 30 s), but the nominal references fail (every coil's sign
+    flipped within 6 s, before the tracker converged: metres); `calibrate` demodulates
+    again at the tracked frequencies, and its config flies (measured 40 s: 6.5 / 1.9 mm
+    online / batch against 913 / 883 mm with the nominal frequencies)."""
+    from emfusion.calibration.calibrate import calibrate, calibrated_config, with_frequencies
+    from emfusion.frontend.pipeline import smoother_measurements
+
+    d, truth = simulate("dynamic", CFG, 1, Impairments(frequency_error=0.006, seed=1),
+                        SimOptions(duration_s=30.0, camera=False))
+    hs = _handshake(truth, 1)
+    res = calibrate(d, CFG, hs, rows=False)
+    f_true = np.asarray(truth.meta["true_frequencies_hz"])
+    assert np.all(np.abs(res.frequencies_hz - f_true) < 4 * res.frequency_std_hz)
+    assert np.all(res.frequency_std_hz < 1e-3)
+    # the moments were fine: estimated as such from the re-demodulated windows
+    rel, rel_std = res.relative_scales()
+    assert np.all(np.abs(rel - 1) < 4 * rel_std + 2e-3)
+    new = calibrated_config(CFG, res)
+    np.testing.assert_allclose(new.beacon.frequencies_hz, res.frequencies_hz)
+    err = {}
+    for name, c in (("nominal", CFG), ("tracked frequencies", with_frequencies(CFG, res.frequencies_hz))):
+        fm = smoother_measurements(d, c, hs)
+        err[name], _ = _errors(smooth(d, c, hs, fm).estimates(), truth)
+    assert err["nominal"] > 0.1  # sign flips: the nominal references do not fly
+    assert err["tracked frequencies"] < 0.015  # the dynamic target

@@ -13,7 +13,8 @@ Procedure (:func:`calibrate`):
    ``misalignment_sigma_deg`` per axis);
 3. Gauss-Newton (:func:`emfusion.smoother.batch.gauss_newton`) over everything, marginals
    of S, Q and of every keyframe;
-4. each coil's frequency from a straight-line fit of the lock-in carrier tracker's phase.
+4. each coil's frequency from a straight-line fit of the lock-in carrier tracker's phase
+   (step 1's front end runs again at these frequencies when they are significantly off).
 
 Unobservable combinations stay at their priors: the common moment scale k trades with a
 range scale k^(1/3) and is pinned only by absolute distances (the handshake position
@@ -236,11 +237,31 @@ def tracked_measurements(dive, cfg: Config, hs, pre_s: float = 6.0):
     return _concat(parts), lo
 
 
+FREQUENCY_TOL_HZ = 1e-3  # below this a frequency error turns the carrier < 0.2 deg per 0.5 s window
+
+
+def _frequencies(lo, cfg: Config) -> tuple[np.ndarray, np.ndarray]:
+    """(frequencies, std) [Hz] from the tracker's (t_ns, phase, locked) ``lo`` (or None)."""
+    n = len(cfg.beacon.coils)
+    if lo is None:
+        return np.asarray(cfg.beacon.frequencies_hz, float), np.full(n, np.nan)
+    return carrier_frequencies(lo[0], cfg.beacon.frequencies_hz, lo[1], lo[2],
+                               cfg.frontend.tracker_time_s / 3.0)
+
+
+def with_frequencies(cfg: Config, freq: np.ndarray) -> Config:
+    """``cfg`` with the coils' frequencies [Hz] replaced by ``freq`` (finite entries)."""
+    coils = tuple(dataclasses.replace(c, frequency_hz=float(f)) if np.isfinite(f) else c
+                  for c, f in zip(cfg.beacon.coils, freq, strict=True))
+    return cfg.replace(beacon=dataclasses.replace(cfg.beacon, coils=coils))
+
+
 def calibrate(dive, cfg: Config, handshake, measurements: FieldMeasurements | None = None,
               params: SmootherParams | None = None, priors: CalibrationPriors | None = None,
               max_iter: int = 15, use_images: bool = False, progress: bool = False,
               rows: bool = True, rest: RestParams | None = RestParams(),
-              fixed_dock: bool = False, rel_tol: float = 1e-4) -> CalibrationResult:
+              fixed_dock: bool = False, rel_tol: float = 1e-4,
+              refine_frequencies: bool = True) -> CalibrationResult:
     """Jointly estimate trajectory and hardware parameters over a whole dive (see module).
 
     ``fixed_dock``: the beacon is rigidly mounted (tank calibration), so the dock model is
@@ -248,6 +269,9 @@ def calibrate(dive, cfg: Config, handshake, measurements: FieldMeasurements | No
     and the handshake's absolute position holds through the dive (the dock's modelled
     sway, 1 cm x/y and 5 cm heave, otherwise absorbs the range scale after the handshake).
     ``rest``: zero-velocity priors at detected dwells (:class:`RestParams`; None = off).
+    ``refine_frequencies``: when the tracked frequencies differ significantly (4 sigma and
+    :data:`FREQUENCY_TOL_HZ`) from the configured ones, run the front end again at them
+    (only when ``measurements`` is None; they are reported either way).
     """
     from emfusion.smoother.batch import gauss_newton, replay
     from emfusion.smoother.online import OnlineSmoother
@@ -257,9 +281,21 @@ def calibrate(dive, cfg: Config, handshake, measurements: FieldMeasurements | No
         p = dataclasses.replace(p, heave=FIXED_DOCK)
     pr = priors or CalibrationPriors()
     n = len(cfg.beacon.coils)
-    lo = None
+    freq, fstd = np.asarray(cfg.beacon.frequencies_hz, float), np.full(n, np.nan)
     if measurements is None:
         measurements, lo = tracked_measurements(dive, cfg, handshake)
+        freq, fstd = _frequencies(lo, cfg)
+        off = np.abs(freq - cfg.beacon.frequencies_hz)
+        if refine_frequencies and np.any(off > np.maximum(4 * np.nan_to_num(fstd, nan=np.inf),
+                                                          FREQUENCY_TOL_HZ)):
+            # the carrier tracker follows the offset, but until it has converged the sign
+            # logic can flip a coil (0.6 % at the dive start: every sign flipped by 6 s):
+            # demodulate again at the tracked frequencies
+            log.info("calibration: frequencies %s Hz off the configured ones; second front-end pass",
+                     np.round(freq - cfg.beacon.frequencies_hz, 5))
+            cfg_f = with_frequencies(cfg, freq)
+            measurements, lo = tracked_measurements(dive, cfg_f, handshake)
+            freq, fstd = _frequencies(lo, cfg_f)
     grid = None
     if len(measurements) > 1:
         grid = (int(measurements.t_ns[0]), int(np.median(np.diff(measurements.t_ns))))
@@ -330,10 +366,6 @@ def calibrate(dive, cfg: Config, handshake, measurements: FieldMeasurements | No
             out_rows.append(make_estimate(tk, x, d, vals.atVector(V(k)), float(vals.atVector(H(k))[0]),
                                           joint_xd(marg, X(k), D(k)), p.valid_max_std_m))
     R = vals.atRot3(Q_KEY).matrix()
-    freq, fstd = np.asarray(beacon.frequencies_hz, float), np.full(n, np.nan)
-    if lo is not None:
-        freq, fstd = carrier_frequencies(lo[0], beacon.frequencies_hz, lo[1], lo[2],
-                                         cfg.frontend.tracker_time_s / 3.0)
     log.info("calibration: GN %d iterations, error %.4g -> %.4g", it, e0, e1)
     return CalibrationResult(np.array([vals.atVector(S(i))[0] for i in range(n)]), scale_cov, R,
                              np.degrees(matrix_to_rpy(R)), q_cov, freq, fstd, out_rows, it, e0, e1,
