@@ -3,7 +3,7 @@ coil, 5 deg magnetometer misalignment per axis): recovered parameters, position 
 and without calibration, against the paper's Table of simulation results.
 
 Writes benchmarks/calibration.md. Run: python benchmarks/calibration.py [--seeds N]
-(``--online-only``: only re-run the online-calibration section, in place).
+(``--online-only`` / ``--frequency-only`` / ``--mc-only``: only re-run that section, in place).
 Handshake: manual at the true position (std 2 mm, "given the initial position") with the
 true attitude (std 2 deg), at the dive start. Errors over all valid keyframes.
 """
@@ -39,13 +39,14 @@ CASES = (  # name, scenario, moment error, misalignment deg, paper RMSE m, fixed
     ("dynamic, 5 deg misalignment", "dynamic", None, 5.0, 0.144, False),
     ("static, both", "static", 0.10, 5.0, float("nan"), True),
 )
-MC_CASES = (  # name, scenario, moment error, misalignment, duration s, fixed dock
-    ("static 40 s, 10 % moments", "static", 0.10, None, 40.0, True),
-    ("dynamic, 10 % moments", "dynamic", 0.10, None, None, False),
+MC_CASES = (  # name, scenario, moment error, misalignment, duration s, fixed dock, continuous phase
+    ("static 40 s, 10 % moments", "static", 0.10, None, 40.0, True, False),
+    ("dynamic, 10 % moments", "dynamic", 0.10, None, None, False, False),
+    ("dynamic, 10 % moments, continuous carrier phase", "dynamic", 0.10, None, None, False, True),
 )
 
 
-def run_case(scenario, me, mis, seed, cfg, duration=None, fixed_dock=False):
+def run_case(scenario, me, mis, seed, cfg, duration=None, fixed_dock=False, continuous=False):
     imp = Impairments(moment_error=me, misalignment_deg=mis, seed=seed)
     dive, truth = simulate(scenario, cfg, seed, imp, SimOptions(camera=False, duration_s=duration))
     k = int(np.searchsorted(truth.t_ns, truth.t_ns[0] + round(HANDSHAKE_S * 1e9)))
@@ -56,7 +57,12 @@ def run_case(scenario, me, mis, seed, cfg, duration=None, fixed_dock=False):
     nom = smooth(dive, cfg, hs, fm, PARAMS)
     t_nom = time.perf_counter() - t
     t = time.perf_counter()
-    cal = calibrate(dive, cfg, hs, fm, PARAMS, fixed_dock=fixed_dock)
+    fm_cal = fm
+    if continuous:  # the front end of `emfusion calibrate`: carrier phase without its step
+        from emfusion.calibration.calibrate import tracked_measurements
+
+        fm_cal = tracked_measurements(dive, cfg, hs)[0]
+    cal = calibrate(dive, cfg, hs, fm_cal, PARAMS, fixed_dock=fixed_dock)
     t_cal = time.perf_counter() - t
     e_nom = error_stats(position_errors(nom.estimates(), truth))
     e_cal = error_stats(position_errors(cal.estimates(), truth))
@@ -108,10 +114,12 @@ def _per_keyframe_nees(est, truth, m):
     return np.einsum("ni,nij,nj->n", e, np.linalg.inv(est.cov[m][:, :3, :3]), e), e
 
 
-def _cal_cols(cal, truth):
-    """(common est / true (std), max rel err % (std %), misalignment err deg (std))."""
-    res = cal.result(CFG_)
-    s = np.asarray(truth.meta["moment_scale"])
+def _cal_cols(cal, truth, cfg):
+    """(common est / true (std), max rel err % (std %), misalignment err deg (std)); scales
+    relative to the moments of ``cfg`` (the true ones are relative to the nominal config)."""
+    res = cal.result(cfg)
+    s = np.asarray(truth.meta["moment_scale"]) * np.array(
+        [a.moment / b.moment for a, b in zip(CFG_.beacon.coils, cfg.beacon.coils, strict=True)])
     g_true = float(np.exp(np.mean(np.log(s))))
     g, gs = res.common_scale()
     rel, rs = res.relative_scales()
@@ -124,8 +132,9 @@ def _cal_cols(cal, truth):
             (g - g_true) / gs)
 
 
-def run_online(scenario, dur, seed, mask, me, mis, synthetic=False):
-    """Online and batch smoother, nominal config and calibrating, on one impaired dive."""
+def run_online(scenario, dur, seed, mask, me, mis, synthetic=False, cfg=None, hw_seed=None):
+    """Online and batch smoother, config ``cfg`` (default nominal) held and calibrating, on
+    one dive with impairments drawn with ``hw_seed`` (default: the dive's seed)."""
     import sys
 
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
@@ -136,20 +145,21 @@ def run_online(scenario, dur, seed, mask, me, mis, synthetic=False):
     from emfusion.smoother.online import OnlineSmoother
     from emfusion.smoother.synthetic import synthetic_measurements
 
-    imp = Impairments(moment_error=me, misalignment_deg=mis, seed=seed)
+    c = cfg or CFG_
+    imp = Impairments(moment_error=me, misalignment_deg=mis, seed=seed if hw_seed is None else hw_seed)
     dive, truth = simulate(scenario, CFG_, seed, imp, SimOptions(camera=False, duration_s=dur))
     hs = _handshake(truth, seed)
     fm = (synthetic_measurements(truth, CFG_, seed=seed + 100) if synthetic
-          else smoother_measurements(dive, CFG_, hs))
+          else smoother_measurements(dive, c, hs))
     out = {}
     for cal in (False, True):
         p = SmootherParams(calibrate=cal)
         t = time.process_time()
-        sm = replay(OnlineSmoother(CFG_, hs, p, measurement_grid=(int(fm.t_ns[0]), int(np.median(np.diff(fm.t_ns))))),
+        sm = replay(OnlineSmoother(c, hs, p, measurement_grid=(int(fm.t_ns[0]), int(np.median(np.diff(fm.t_ns))))),
                     dive, fm)
         t_on = time.process_time() - t
         t = time.process_time()
-        res = smooth(dive, CFG_, hs, fm, p)
+        res = smooth(dive, c, hs, fm, p)
         t_b = time.process_time() - t
         for name, est in (("online", sm.estimates()), ("batch", res.estimates())):
             m = _mask(mask, truth, est.t_ns) & (est.valid | (mask == "all"))  # MC: aligned keyframes
@@ -158,9 +168,9 @@ def run_online(scenario, dur, seed, mask, me, mis, synthetic=False):
                                 "nees_k": nees, "t_k": est.t_ns[m] - est.t_ns[0]}
         out[(cal, "cpu")] = (t_on, t_b)
         if cal:
-            out["cal_online"] = _cal_cols(online_estimate(sm), truth)
+            out["cal_online"] = _cal_cols(online_estimate(sm), truth, c)
             be = batch_estimate(res)
-            out["cal_batch"] = _cal_cols(be, truth) if be is not None else None
+            out["cal_batch"] = _cal_cols(be, truth, c) if be is not None else None
     return out
 
 
@@ -193,6 +203,26 @@ def online_lines(mc: int) -> list[str]:
                 f"{co[0]}; {cb[0]} | {co[1]}; {cb[1]} | {co[2]}; {cb[2]} | "
                 f"{r[(True, 'cpu')][0]:.0f} / {r[(True, 'cpu')][1]:.0f} |")
             print(lines[-1], flush=True)
+    # calibrate once (batch, on a calibration dive with the same hardware), then fly
+    from emfusion.calibration.calibrate import calibrated_config
+
+    d2, t2 = simulate("dynamic", CFG_, 2, Impairments(moment_error=0.10, seed=3), SimOptions(camera=False))
+    k = int(np.searchsorted(t2.t_ns, t2.t_ns[0] + round(HANDSHAKE_S * 1e9)))
+    hs2 = manual_handshake(t2.r_D[k], int(t2.t_ns[k]), R_DB=quat_to_matrix(t2.q_DB[k]), position_std_m=0.002)
+    cal_res = calibrate(d2, CFG_, hs2, params=PARAMS, rows=False)
+    cal_cfg = calibrated_config(CFG_, cal_res)
+    r = run_online("docking", 60.0, 3, "within 1.5 m", 0.10, None, cfg=cal_cfg, hw_seed=3)
+    co, cb = r["cal_online"], r["cal_batch"] or ("-",) * 4
+    lines.append(
+        f"| docking 60 s seed 3 | 10 % moments; config from `emfusion calibrate` of dynamic seed 2 (same "
+        f"hardware; moment_sigma {min(c.moment_sigma for c in cal_cfg.beacon.coils) * 100:.1f}-"
+        f"{max(c.moment_sigma for c in cal_cfg.beacon.coils) * 100:.1f} %) | "
+        f"{r[(False, 'online')]['rmse'] * 1e3:.1f} / {r[(False, 'batch')]['rmse'] * 1e3:.1f} | "
+        f"{r[(True, 'online')]['rmse'] * 1e3:.1f} / {r[(True, 'batch')]['rmse'] * 1e3:.1f} | "
+        f"{r[(False, 'online')]['nees']:.2f} / {r[(False, 'batch')]['nees']:.2f} | "
+        f"{r[(True, 'online')]['nees']:.2f} / {r[(True, 'batch')]['nees']:.2f} | {co[0]}; {cb[0]} | "
+        f"{co[1]}; {cb[1]} | {co[2]}; {cb[2]} | {r[(True, 'cpu')][0]:.0f} / {r[(True, 'cpu')][1]:.0f} |")
+    print(lines[-1], flush=True)
     # Monte Carlo: seed-averaged NEES per keyframe against the chi2 95 % band of N seeds
     lo, hi = chi2.ppf(0.025, 3 * mc) / mc, chi2.ppf(0.975, 3 * mc) / mc
     lines += ["", (f"Monte Carlo, dynamic 25 s, seeds 1-{mc}, synthetic windows (the smoother alone, as "
@@ -219,19 +249,120 @@ def online_lines(mc: int) -> list[str]:
     return lines
 
 
+# --------------------------------------------------------------- frequency errors
+FREQ_CASES = (  # scenario, duration s, seed, frequency error, handshake s after the start, mask
+    ("dynamic", 40.0, 1, 0.001, 0.0, "moving"), ("dynamic", 40.0, 1, 0.003, 0.0, "moving"),
+    ("dynamic", 40.0, 1, 0.006, 0.0, "moving"), ("static", 40.0, 1, 0.006, 0.0, "all"),
+    ("static", 40.0, 1, 0.006, 4.0, "all"))
+
+
+def run_frequency(scenario, dur, seed, fe, t_hs, mask):
+    """Tracked frequencies vs truth; online/batch RMSE flying the nominal references and
+    the tracked ones (what `emfusion calibrate` writes)."""
+    from emfusion.calibration.calibrate import _frequencies, tracked_measurements, with_frequencies
+    from emfusion.frontend.handshake import truth_handshake
+    from emfusion.smoother.batch import replay
+    from emfusion.smoother.online import OnlineSmoother
+
+    dive, truth = simulate(scenario, CFG_, seed, Impairments(frequency_error=fe, seed=seed),
+                           SimOptions(camera=False, duration_s=dur))
+    hs = truth_handshake(truth, t_hs, np.random.default_rng(seed))
+    f_true = np.asarray(truth.meta["true_frequencies_hz"])
+    _, lo = tracked_measurements(dive, CFG_, hs)
+    f, fs = _frequencies(lo, CFG_)
+    out = {"off": f_true - CFG_.beacon.frequencies_hz, "err": f - f_true, "std": fs}
+    for name, c in (("nominal", CFG_), ("tracked", with_frequencies(CFG_, f))):
+        fm = smoother_measurements(dive, c, hs)
+        sm = replay(OnlineSmoother(c, hs, measurement_grid=(int(fm.t_ns[0]), int(np.median(np.diff(fm.t_ns))))),
+                    dive, fm)
+        for kind, est in (("online", sm.estimates()), ("batch", smooth(dive, c, hs, fm).estimates())):
+            m = _mask(mask, truth, est.t_ns) & est.valid
+            e = est.position[m] - truth.interp_r(est.t_ns[m])
+            out[(name, kind)] = float(np.sqrt(np.mean(np.sum(e**2, 1))))
+    return out
+
+
+def frequency_lines() -> list[str]:
+    lines = ["## Coil frequency errors (`python benchmarks/calibration.py --frequency-only`)", "",
+             ("Coil i truly runs at f_i (1 + e_i) (signs random per coil; the lab measured 0.56-0.7 %). The "
+              "front end's carrier tracker (emfusion/frontend/frequency.py) runs in every pass; `emfusion "
+              "calibrate` reports f_ref + the slope of a line fitted to its phase (std from residuals "
+              "decorrelated every tracker_time / 3) and writes them into the calibrated TOML. RMSE with the "
+              "nominal references and with the tracked frequencies as references; handshake = truth + a "
+              "draw from its covariance (1 cm, 2 deg), at the given time after the dive start (before it, "
+              "the front end sees that much of the signal: its pre-buffer is 6 s). Masks: dynamic moving, static all."), "",
+             ("| dive | error % | handshake at s | true offsets Hz | tracked - true Hz (std) | nominal references RMSE "
+              "mm online / batch | tracked references RMSE mm online / batch |"), "|---|---|---|---|---|---|---|"]
+    for sc, dur, seed, fe, t_hs, mask in FREQ_CASES:
+        r = run_frequency(sc, dur, seed, fe, t_hs, mask)
+        lines.append(
+            f"| {sc} {dur:.0f} s seed {seed} | {fe * 100:.1f} | {t_hs:.0f} | " + ", ".join(f"{x:+.4f}" for x in r["off"])
+            + " | " + ", ".join(f"{e:+.1e} ({s:.0e})" for e, s in zip(r["err"], r["std"]))
+            + f" | {r[('nominal', 'online')] * 1e3:.1f} / {r[('nominal', 'batch')] * 1e3:.1f} | "
+            f"{r[('tracked', 'online')] * 1e3:.1f} / {r[('tracked', 'batch')] * 1e3:.1f} |")
+        print(lines[-1], flush=True)
+    return lines
+
+
+def _replace_section(text: str, header: str, lines: list[str]) -> str:
+    """``text`` with its section starting like ``header`` (up to the next '## ') replaced in
+    place, or appended."""
+    key = header.split(" (")[0]
+    parts = text.rstrip("\n").split("\n\n## ")
+    body = "\n".join(lines)
+    idx = [i for i, p in enumerate(parts) if ("## " + p if i else p).startswith(key)]
+    if idx:
+        parts[idx[0]] = body[3:] if idx[0] else body
+    else:
+        parts.append(body[3:])
+    return "\n\n## ".join(parts) + "\n"
+
+
+def mc_lines(mc: int, cfg) -> list[str]:
+    lines = [f"## Monte Carlo over {mc} seeds (short dives)", "",
+              ("Per seed: position NEES (3-dof mean over valid keyframes) of the nominal smoother and "
+               "of the calibration; common-scale NEES (g - g_true)^2 / std^2 (1 dof). Expected: 3 and 1; "
+               f"the {mc}-seed mean of a 1-dof NEES has a 95 % band of about "
+               f"[{_chi2_band(mc)[0]:.2f}, {_chi2_band(mc)[1]:.2f}]."), "",
+              ("| case | seeds | nominal RMSE mm (mean) | calibrated RMSE mm (mean, max) | position NEES "
+               "nominal (mean) | position NEES calibrated (mean, per seed) | common-scale NEES (mean) | "
+               "scale std / handshake bound | max rel. scale err % |"),
+              "|---|---|---|---|---|---|---|---|---|"]
+    for name, sc, me, mis, dur, fixed, cont in MC_CASES:
+        rs = [run_case(sc, me, mis, seed + 1, cfg, duration=dur, fixed_dock=fixed, continuous=cont)
+              for seed in range(mc)]
+        rn = np.array([r["rmse_nom"] for r in rs]) * 1e3
+        rc = np.array([r["rmse_cal"] for r in rs]) * 1e3
+        nn = np.array([r["nees_nom"] for r in rs])
+        nc = np.array([r["nees_cal"] for r in rs])
+        ng = np.array([((r["g"] - r["g_true"]) / r["gs"]) ** 2 for r in rs])
+        ratio = np.mean([r["gs"] / r["hs_bound"] for r in rs])
+        rel = max(r["rel_err"].max() for r in rs) * 100
+        lines.append(f"| {name} | {mc} | {rn.mean():.1f} | {rc.mean():.1f}, {rc.max():.1f} | {nn.mean():.1f} | "
+                     f"{nc.mean():.2f} (" + ", ".join(f"{x:.1f}" for x in nc) + f") | {ng.mean():.2f} | "
+                     f"{ratio:.2f} | {rel:.2f} |")
+        print(lines[-1], flush=True)
+    lines += ["", ("NEES: mean over keyframes of e^T C^-1 e for the 3-D position (expected 3; the "
+              "95 % band of one mean over ~N correlated keyframes is wide, see the report).")]
+    return lines
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seeds", type=int, default=1)
     ap.add_argument("--mc", type=int, default=5, help="Monte Carlo seeds of the short dives (NEES)")
     ap.add_argument("--out", default=str(Path(__file__).with_suffix(".md")))
     ap.add_argument("--online-only", action="store_true", help="only the online-calibration section")
+    ap.add_argument("--frequency-only", action="store_true", help="only the frequency-error section")
+    ap.add_argument("--mc-only", action="store_true", help="only the Monte Carlo section")
     a = ap.parse_args()
     cfg = load_config()
     out = Path(a.out)
-    if a.online_only:
-        head = out.read_text(encoding="utf-8") if out.exists() else ""
-        head = head.split("## Online self-calibration")[0].rstrip("\n")
-        out.write_text(head + "\n\n" + "\n".join(online_lines(a.mc)) + "\n", encoding="utf-8")
+    if a.online_only or a.frequency_only or a.mc_only:
+        text = out.read_text(encoding="utf-8") if out.exists() else ""
+        sec = (online_lines(a.mc) if a.online_only else frequency_lines() if a.frequency_only
+               else mc_lines(a.mc, cfg))
+        out.write_text(_replace_section(text, sec[0], sec), encoding="utf-8")
         return
     lines = ["# Self-calibration on simulated dives (benchmarks/calibration.py)", "",
              ("Paper hardware, 2 mG noise; impairments per coil/axis with random signs. Handshake "
@@ -256,31 +387,8 @@ def main() -> None:
                 + ", ".join(f"{s:.2f}" for s in r["mis_std"]) + f") | {r['nees_nom']:.1f} / "
                 f"{r['nees_cal']:.1f} | {r['t_nom']:.0f} + {r['t_cal']:.0f} |")
             print(lines[-1], flush=True)
-    lines += ["", f"## Monte Carlo over {a.mc} seeds (short dives)", "",
-              ("Per seed: position NEES (3-dof mean over valid keyframes) of the nominal smoother and "
-               "of the calibration; common-scale NEES (g - g_true)^2 / std^2 (1 dof). Expected: 3 and 1; "
-               f"the {a.mc}-seed mean of a 1-dof NEES has a 95 % band of about "
-               f"[{_chi2_band(a.mc)[0]:.2f}, {_chi2_band(a.mc)[1]:.2f}]."), "",
-              ("| case | seeds | nominal RMSE mm (mean) | calibrated RMSE mm (mean, max) | position NEES "
-               "nominal (mean) | position NEES calibrated (mean, per seed) | common-scale NEES (mean) | "
-               "scale std / handshake bound | max rel. scale err % |"),
-              "|---|---|---|---|---|---|---|---|---|"]
-    for name, sc, me, mis, dur, fixed in MC_CASES:
-        rs = [run_case(sc, me, mis, seed + 1, cfg, duration=dur, fixed_dock=fixed) for seed in range(a.mc)]
-        rn = np.array([r["rmse_nom"] for r in rs]) * 1e3
-        rc = np.array([r["rmse_cal"] for r in rs]) * 1e3
-        nn = np.array([r["nees_nom"] for r in rs])
-        nc = np.array([r["nees_cal"] for r in rs])
-        ng = np.array([((r["g"] - r["g_true"]) / r["gs"]) ** 2 for r in rs])
-        ratio = np.mean([r["gs"] / r["hs_bound"] for r in rs])
-        rel = max(r["rel_err"].max() for r in rs) * 100
-        lines.append(f"| {name} | {a.mc} | {rn.mean():.1f} | {rc.mean():.1f}, {rc.max():.1f} | {nn.mean():.1f} | "
-                     f"{nc.mean():.2f} (" + ", ".join(f"{x:.1f}" for x in nc) + f") | {ng.mean():.2f} | "
-                     f"{ratio:.2f} | {rel:.2f} |")
-        print(lines[-1], flush=True)
-    lines += ["", ("NEES: mean over keyframes of e^T C^-1 e for the 3-D position (expected 3; the "
-              "95 % band of one mean over ~N correlated keyframes is wide, see the report).")]
-    lines += [""] + online_lines(a.mc)
+    lines += [""] + mc_lines(a.mc, cfg)
+    lines += [""] + online_lines(a.mc) + [""] + frequency_lines()
     Path(a.out).write_text("\n".join(lines) + "\n", encoding="utf-8")
 
 

@@ -254,3 +254,37 @@ def test_common_scale_bound_is_the_dipole_homogeneity():
     sk, sr = common_scale_bound(float(np.linalg.norm(r)), 0.002, 0.64)
     assert abs(sk - 3 * 0.002 / np.linalg.norm(r)) < 1e-15
     assert abs(sr - 0.002 * 0.64 / np.linalg.norm(r)) < 1e-15
+
+
+def test_continuous_carrier_phase_removes_the_tracker_start_step():
+    """The lock-in tracker's phase is 0 until its first update and then jumps to the first
+    measured carrier phase; `calibrate`'s front end removes that step (per coil, latched
+    across chunks), so the windows right after it are not projected cos(step) short.
+    Dynamic seed 5 with noise, handshake 4 s in (the step at ~4.1 s): every valid window's
+    amplitude within 4.5 reported sigma of the truth (36 values; the front end as-is was
+    22 sigma / 44 % low there)."""
+    from emfusion.calibration.calibrate import continuous_phase, tracked_measurements
+    from emfusion.frontend.handshake import manual_handshake
+    from emfusion.geometry import quat_to_matrix
+    from emfusion.simulation.impairments import Impairments
+    from emfusion.simulation.simulate import SimOptions, simulate
+    from emfusion.smoother.synthetic import synthetic_measurements
+
+    psi = np.array([[0.0, 0.0], [0.0, 0.0], [1.2, 0.0], [1.3, -2.0]])
+    a, p0 = continuous_phase(psi[:3], None)
+    b, p1 = continuous_phase(psi[3:], p0)
+    np.testing.assert_allclose(np.vstack([a, b]), [[0, 0], [0, 0], [0, 0], [0.1, 0]], atol=1e-15)
+    np.testing.assert_allclose(p1, [1.2, -2.0])
+    dive, truth = simulate("dynamic", CFG, 5, Impairments(moment_error=0.1, seed=5),
+                           SimOptions(camera=False, duration_s=10.0))
+    k = int(np.searchsorted(truth.t_ns, truth.t_ns[0] + 4 * 10**9))
+    hs = manual_handshake(truth.r_D[k], int(truth.t_ns[k]), R_DB=quat_to_matrix(truth.q_DB[k]),
+                          position_std_m=0.002)
+    fm, _ = tracked_measurements(dive, CFG, hs)
+    syn = synthetic_measurements(truth, CFG, seed=0, sigma=1e-15, t0_ns=int(fm.t_ns[0]) - 250_000_000)
+    n = min(len(fm), len(syn))
+    ok = fm.valid[:n].all(axis=1)
+    assert ok.sum() >= 10
+    amp = np.linalg.norm(fm.b[:n], axis=2) - np.linalg.norm(syn.b[:n], axis=2)
+    z = amp / np.sqrt(np.trace(fm.cov[:n], axis1=2, axis2=3) / 3)
+    assert np.abs(z[ok]).max() < 4.5

@@ -226,8 +226,16 @@ def test_run_and_smooth_cli_report_the_calibration(tmp_path):
             "--init-time", "0", "--truth", str(tmp_path / "truth.npz"), "--calibrate"]
     for cmd in ("run", "smooth"):
         out = tmp_path / cmd
-        assert main([cmd, str(tmp_path / "dive.mcap"), "-o", str(out), *init]) == 0
+        toml = tmp_path / f"{cmd}.toml"
+        assert main([cmd, str(tmp_path / "dive.mcap"), "-o", str(out), *init,
+                     "--calibrated-config", str(toml)]) == 0
         cal = json.loads((out / "summary.json").read_text())["calibration"]
+        new = load_config(toml)  # the estimates, with their std as the next priors
+        np.testing.assert_allclose([c.moment for c in new.beacon.coils],
+                                   np.array([c.moment for c in CFG.beacon.coils]) * cal["moment_scale"])
+        np.testing.assert_allclose([c.moment_sigma for c in new.beacon.coils],
+                                   np.array(cal["moment_scale_std"]) / cal["moment_scale"])
+        assert f"emfusion {cmd} --calibrate" in toml.read_text().splitlines()[0]
         s = np.asarray(truth.meta["moment_scale"])
         g = np.exp(np.mean(np.log(s)))
         assert len(cal["moment_scale"]) == 3 and len(cal["misalignment_std_deg"]) == 3

@@ -26,6 +26,9 @@ def add_common(p: argparse.ArgumentParser) -> None:
                    help="estimate the coil moment scales and the magnetometer misalignment in the "
                         "graph (priors: beacon.coils[].moment_sigma, magnetometer.misalignment_sigma_deg; "
                         "the estimates with their std go into summary.json)")
+    p.add_argument("--calibrated-config", metavar="TOML",
+                   help="with --calibrate: write the config with the estimates (and their std as "
+                        "the next priors) to TOML")
     add_init_arguments(p)
 
 
@@ -37,6 +40,8 @@ def params_from_args(args):
     from emfusion.errors import EstimationError
     from emfusion.smoother.graph import SmootherParams
 
+    if getattr(args, "calibrated_config", None) and not getattr(args, "calibrate", False):
+        raise EstimationError("--calibrated-config needs --calibrate")
     if not args.lag > 0 or not args.keyframe_dt > 0:
         raise EstimationError(f"--lag and --keyframe-dt must be > 0, got {args.lag}, {args.keyframe_dt}")
     return SmootherParams(lag_s=args.lag, keyframe_dt_s=args.keyframe_dt,
@@ -62,6 +67,21 @@ def summarise(est, truth_path, extra: dict) -> dict:
         zt = np.interp((est.t_ns - truth.t_ns[0]).astype(float), t, dz)
         s["dock_z_rmse_m"] = float(np.sqrt(np.mean((est.dock_z[ok] - zt[ok]) ** 2))) if ok.any() else None
     return s
+
+
+def write_calibrated(args, cfg, cal) -> None:
+    """``--calibrated-config``: the config with the estimates ``cal`` (or nothing if None)."""
+    path = getattr(args, "calibrated_config", None)
+    if not path or cal is None:
+        return
+    from pathlib import Path
+
+    from emfusion.calibration.calibrate import calibrated_toml
+
+    dive = args.dive if isinstance(args.dive, str) else args.dive[0]
+    tool = f"emfusion {'smooth' if isinstance(args.dive, list) else 'run'} --calibrate"
+    Path(path).write_text(calibrated_toml(cfg, cal.result(cfg), str(dive), frequencies=False, tool=tool),
+                          encoding="utf-8")
 
 
 def write_outputs(out_dir, est, summary: dict) -> None:
@@ -117,7 +137,9 @@ def run(args: argparse.Namespace) -> int:
     if params.calibrate:
         from emfusion.smoother.calibration import online_estimate
 
-        extra["calibration"] = online_estimate(sm).summary(cfg)
+        cal = online_estimate(sm)
+        extra["calibration"] = cal.summary(cfg)
+        write_calibrated(args, cfg, cal)
     summary = summarise(est, args.truth, extra)
     write_outputs(args.output, est, summary)
     print(json.dumps({k: v for k, v in summary.items() if k not in ("handshake", "counts")}, indent=2))

@@ -35,7 +35,7 @@ def smooth_one(dive_path: str, out_dir: str, args: argparse.Namespace,
     """Smooth one dive file into ``out_dir``; returns its summary."""
     import time
 
-    from emfusion.cli.run import params_from_args, summarise, write_outputs
+    from emfusion.cli.run import params_from_args, summarise, write_calibrated, write_outputs
     from emfusion.config import load_config
     from emfusion.frontend.handshake import handshake_from_args
     from emfusion.frontend.pipeline import smoother_measurements
@@ -63,6 +63,7 @@ def smooth_one(dive_path: str, out_dir: str, args: argparse.Namespace,
 
         cal = batch_estimate(res, args.iterations)  # None when the batch fell back
         extra["calibration"] = cal.summary(cfg) if cal is not None else None
+        write_calibrated(args, cfg, cal)
     summary = summarise(est, args.truth, extra)
     write_outputs(out_dir, est, summary)
     return summary
@@ -102,10 +103,10 @@ def run(args: argparse.Namespace) -> int:
         return 0
     from emfusion.campaign import run_tasks
 
-    if args.truth and len(dives) > 1:
+    if (args.truth or args.calibrated_config) and len(dives) > 1:
         from emfusion.errors import ConfigError
 
-        raise ConfigError("--truth applies to one dive; give it with a single DIVE")
+        raise ConfigError("--truth and --calibrated-config apply to one dive; give them with a single DIVE")
     items = list(zip(dives, output_dirs(dives, args.output), strict=True))
     rows = run_tasks(_job, items, args, scheduler=args.scheduler, workers=args.workers,
                      desc="smooth")
