@@ -40,13 +40,14 @@ CASES = (  # name, scenario, moment error, misalignment deg, paper RMSE m, fixed
     ("static, both", "static", 0.10, 5.0, float("nan"), True),
 )
 MC_CASES = (  # name, scenario, moment error, misalignment, duration s, fixed dock, continuous phase
-    ("static 40 s, 10 % moments", "static", 0.10, None, 40.0, True, False),
-    ("dynamic, 10 % moments", "dynamic", 0.10, None, None, False, False),
-    ("dynamic, 10 % moments, continuous carrier phase", "dynamic", 0.10, None, None, False, True),
+    ("static 40 s, 10 % moments", "static", 0.10, None, 40.0, True, True),
+    ("dynamic, 10 % moments", "dynamic", 0.10, None, None, False, True),
+    ("dynamic, 10 % moments, the smoother's front end (phase step left in)", "dynamic", 0.10, None, None,
+     False, False),
 )
 
 
-def run_case(scenario, me, mis, seed, cfg, duration=None, fixed_dock=False, continuous=False):
+def run_case(scenario, me, mis, seed, cfg, duration=None, fixed_dock=False, continuous=True):
     imp = Impairments(moment_error=me, misalignment_deg=mis, seed=seed)
     dive, truth = simulate(scenario, cfg, seed, imp, SimOptions(camera=False, duration_s=duration))
     k = int(np.searchsorted(truth.t_ns, truth.t_ns[0] + round(HANDSHAKE_S * 1e9)))
@@ -58,7 +59,7 @@ def run_case(scenario, me, mis, seed, cfg, duration=None, fixed_dock=False, cont
     t_nom = time.perf_counter() - t
     t = time.perf_counter()
     fm_cal = fm
-    if continuous:  # the front end of `emfusion calibrate`: carrier phase without its step
+    if continuous:  # the front end of `emfusion calibrate` (carrier phase without its start step)
         from emfusion.calibration.calibrate import tracked_measurements
 
         fm_cal = tracked_measurements(dive, cfg, hs)[0]
@@ -367,7 +368,7 @@ def main() -> None:
     lines = ["# Self-calibration on simulated dives (benchmarks/calibration.py)", "",
              ("Paper hardware, 2 mG noise; impairments per coil/axis with random signs. Handshake "
              "at the true position (2 mm std) and attitude (2 deg std), 4 s into the first hold, velocity prior 0.02 m/s (hovering). RMSE over all valid "
-             "keyframes of the batch smoother (nominal config) and of the calibration graph. Zero-velocity priors "
+             "keyframes of the batch smoother (nominal config) and of the calibration graph (windows from `emfusion calibrate`'s front end: the carrier phase without the tracker's start step). Zero-velocity priors "
              "at detected dwells. Static cases: the beacon is rigidly mounted (the scenario has no waves), "
              "calibrated with ``fixed_dock=True`` unless marked 'dock model' (the smoother's hanging-dock "
              "model: 1 cm x/y, 5 cm heave). Handshake bound of the common scale: 3 sigma_p / |r0| = 1.24 % "

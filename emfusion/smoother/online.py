@@ -7,8 +7,9 @@ filtered estimate using only samples stamped <= its time. Field windows (from a 
 front end, or pushed directly as :class:`FieldMeasurements`) attach to the keyframe at
 their centre stamp, which already exists when the window completes. Memory is bounded by
 ``gtsam.IncrementalFixedLagSmoother`` (variables older than ``lag_s`` are marginalised;
-the origin-depth variable is kept alive). Magnetometer samples at the sensor's range mark
-saturation: windows touching them give no factor and the IMU carries the estimate.
+the global ones, origin depth and calibration (:mod:`emfusion.smoother.calibration`), are
+kept alive). Magnetometer samples at the sensor's range mark saturation: windows touching
+them give no factor and the IMU carries the estimate.
 """
 
 from __future__ import annotations
