@@ -13,7 +13,8 @@ Procedure (:func:`calibrate`):
    ``misalignment_sigma_deg`` per axis);
 3. Gauss-Newton (:func:`emfusion.smoother.batch.gauss_newton`) over everything, marginals
    of S, Q and of every keyframe;
-4. each coil's frequency from a straight-line fit of the lock-in carrier tracker's phase.
+4. each coil's frequency from a straight-line fit of the lock-in carrier tracker's phase
+   (step 1's front end runs again at these frequencies when they are significantly off).
 
 Unobservable combinations stay at their priors: the common moment scale k trades with a
 range scale k^(1/3) and is pinned only by absolute distances (the handshake position
@@ -38,17 +39,11 @@ from emfusion.errors import EstimationError
 from emfusion.factors.heave import FIXED_DOCK
 from emfusion.frontend.measurements import FieldMeasurements
 from emfusion.geometry import matrix_to_rpy, rpy_to_matrix
+from emfusion.smoother.calibration import Q_KEY, S
 from emfusion.smoother.graph import D, GraphBuilder, H, SmootherParams, V, X, joint_xd, resolve
 from emfusion.smoother.output import Estimate, make_estimate, to_pose_estimates
 
 log = logging.getLogger(__name__)
-
-Q_KEY = gtsam.symbol("q", 0)
-
-
-def S(i: int) -> int:
-    """Key of coil i's moment scale."""
-    return gtsam.symbol("s", i)
 
 
 @dataclass(frozen=True)
@@ -213,9 +208,31 @@ def carrier_frequencies(lo_t_ns: np.ndarray, nominal_hz: np.ndarray, phase: np.n
     return f, s
 
 
+def continuous_phase(psi: np.ndarray, psi0: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """(psi - psi0, psi0): the lock-in's tracked carrier phase psi (N, n) [rad] without its
+    initialisation step. psi is exactly 0 until the tracker's first update (when the lock-in
+    amplitude passes its gate, ~4 s after the front end starts) and then jumps to the first
+    measured carrier phase (any angle); the window-rate sign loop (0.05 Hz) takes ~2.5 s to
+    follow that jump, and meanwhile the windows are projected cos(jump) short (measured:
+    16-42 % low at 0.4 % reported std, seed 5) - right at the handshake when the dive starts
+    there, which biased the common scale low. psi0 (n,): the latched first value per coil
+    (NaN: not yet), carried between chunks."""
+    psi = np.array(psi, dtype=float)
+    p0 = np.full(psi.shape[1], np.nan) if psi0 is None else np.array(psi0, dtype=float)
+    for i in range(psi.shape[1]):
+        if np.isnan(p0[i]):
+            nz = np.flatnonzero(psi[:, i] != 0.0)
+            if len(nz):
+                p0[i] = psi[nz[0], i]
+        if np.isfinite(p0[i]):
+            psi[:, i] = np.where(psi[:, i] != 0.0, psi[:, i] - p0[i], 0.0)
+    return psi, p0
+
+
 def tracked_measurements(dive, cfg: Config, hs, pre_s: float = 6.0):
-    """:func:`emfusion.frontend.pipeline.smoother_measurements`, also returning the lock-in
-    carrier tracker's (t_ns, carrier_phase, locked) over the dive."""
+    """:func:`emfusion.frontend.pipeline.smoother_measurements` with the carrier phase made
+    continuous (:func:`continuous_phase`), also returning the lock-in carrier tracker's
+    (t_ns, carrier_phase, locked) over the dive (the raw phase)."""
     from emfusion.frontend.pipeline import FieldFrontend, _concat
 
     class _Capture(FieldFrontend):
@@ -223,11 +240,11 @@ def tracked_measurements(dive, cfg: Config, hs, pre_s: float = 6.0):
             R_HM = self._R_HM(t)
             lo = self.lockin.push(t, b, R_HM)
             self.captured.append((lo.t_ns, lo.carrier_phase, lo.locked))
-            psi = lo.carrier_phase
+            psi, self.psi0 = continuous_phase(lo.carrier_phase, self.psi0)
             return self._measure(self.demod_H.push(t, b, R_HM, psi), self.demod_M.push(t, b, None, psi))
 
     fe = _Capture(cfg, pre_s=pre_s)
-    fe.captured = []
+    fe.captured, fe.psi0 = [], None
     t_start = FieldFrontend.start_ns(cfg, hs, int(pre_s * 1e9))
     mi, ii = dive.mag.t_ns >= t_start, dive.imu.t_ns >= t_start
     fe.push_imu(dive.imu.t_ns[ii], dive.imu.gyro[ii])
@@ -238,11 +255,31 @@ def tracked_measurements(dive, cfg: Config, hs, pre_s: float = 6.0):
     return _concat(parts), lo
 
 
+FREQUENCY_TOL_HZ = 1e-3  # below this a frequency error turns the carrier < 0.2 deg per 0.5 s window
+
+
+def _frequencies(lo, cfg: Config) -> tuple[np.ndarray, np.ndarray]:
+    """(frequencies, std) [Hz] from the tracker's (t_ns, phase, locked) ``lo`` (or None)."""
+    n = len(cfg.beacon.coils)
+    if lo is None:
+        return np.asarray(cfg.beacon.frequencies_hz, float), np.full(n, np.nan)
+    return carrier_frequencies(lo[0], cfg.beacon.frequencies_hz, lo[1], lo[2],
+                               cfg.frontend.tracker_time_s / 3.0)
+
+
+def with_frequencies(cfg: Config, freq: np.ndarray) -> Config:
+    """``cfg`` with the coils' frequencies [Hz] replaced by ``freq`` (finite entries)."""
+    coils = tuple(dataclasses.replace(c, frequency_hz=float(f)) if np.isfinite(f) else c
+                  for c, f in zip(cfg.beacon.coils, freq, strict=True))
+    return cfg.replace(beacon=dataclasses.replace(cfg.beacon, coils=coils))
+
+
 def calibrate(dive, cfg: Config, handshake, measurements: FieldMeasurements | None = None,
               params: SmootherParams | None = None, priors: CalibrationPriors | None = None,
               max_iter: int = 15, use_images: bool = False, progress: bool = False,
               rows: bool = True, rest: RestParams | None = RestParams(),
-              fixed_dock: bool = False, rel_tol: float = 1e-4) -> CalibrationResult:
+              fixed_dock: bool = False, rel_tol: float = 1e-4,
+              refine_frequencies: bool = True) -> CalibrationResult:
     """Jointly estimate trajectory and hardware parameters over a whole dive (see module).
 
     ``fixed_dock``: the beacon is rigidly mounted (tank calibration), so the dock model is
@@ -250,18 +287,33 @@ def calibrate(dive, cfg: Config, handshake, measurements: FieldMeasurements | No
     and the handshake's absolute position holds through the dive (the dock's modelled
     sway, 1 cm x/y and 5 cm heave, otherwise absorbs the range scale after the handshake).
     ``rest``: zero-velocity priors at detected dwells (:class:`RestParams`; None = off).
+    ``refine_frequencies``: when the tracked frequencies differ significantly (4 sigma and
+    :data:`FREQUENCY_TOL_HZ`) from the configured ones, run the front end again at them
+    (only when ``measurements`` is None; they are reported either way).
     """
     from emfusion.smoother.batch import gauss_newton, replay
     from emfusion.smoother.online import OnlineSmoother
 
-    p = resolve(params, cfg)
+    p = dataclasses.replace(resolve(params, cfg), calibrate=False)  # nominal first pass
     if fixed_dock:
         p = dataclasses.replace(p, heave=FIXED_DOCK)
     pr = priors or CalibrationPriors()
     n = len(cfg.beacon.coils)
-    lo = None
+    freq, fstd = np.asarray(cfg.beacon.frequencies_hz, float), np.full(n, np.nan)
     if measurements is None:
         measurements, lo = tracked_measurements(dive, cfg, handshake)
+        freq, fstd = _frequencies(lo, cfg)
+        off = np.abs(freq - cfg.beacon.frequencies_hz)
+        if refine_frequencies and np.any(off > np.maximum(4 * np.nan_to_num(fstd, nan=np.inf),
+                                                          FREQUENCY_TOL_HZ)):
+            # the carrier tracker follows the offset, but until it has converged the sign
+            # logic can flip a coil (0.6 % at the dive start: every sign flipped by 6 s):
+            # demodulate again at the tracked frequencies
+            log.info("calibration: frequencies %s Hz off the configured ones; second front-end pass",
+                     np.round(freq - cfg.beacon.frequencies_hz, 5))
+            cfg_f = with_frequencies(cfg, freq)
+            measurements, lo = tracked_measurements(dive, cfg_f, handshake)
+            freq, fstd = _frequencies(lo, cfg_f)
     grid = None
     if len(measurements) > 1:
         grid = (int(measurements.t_ns[0]), int(np.median(np.diff(measurements.t_ns))))
@@ -332,10 +384,6 @@ def calibrate(dive, cfg: Config, handshake, measurements: FieldMeasurements | No
             out_rows.append(make_estimate(tk, x, d, vals.atVector(V(k)), float(vals.atVector(H(k))[0]),
                                           joint_xd(marg, X(k), D(k)), p.valid_max_std_m))
     R = vals.atRot3(Q_KEY).matrix()
-    freq, fstd = np.asarray(beacon.frequencies_hz, float), np.full(n, np.nan)
-    if lo is not None:
-        freq, fstd = carrier_frequencies(lo[0], beacon.frequencies_hz, lo[1], lo[2],
-                                         cfg.frontend.tracker_time_s / 3.0)
     log.info("calibration: GN %d iterations, error %.4g -> %.4g", it, e0, e1)
     return CalibrationResult(np.array([vals.atVector(S(i))[0] for i in range(n)]), scale_cov, R,
                              np.degrees(matrix_to_rpy(R)), q_cov, freq, fstd, out_rows, it, e0, e1,
@@ -343,27 +391,33 @@ def calibrate(dive, cfg: Config, handshake, measurements: FieldMeasurements | No
 
 
 def calibrated_config(cfg: Config, res: CalibrationResult, frequencies: bool = True) -> Config:
-    """``cfg`` with the estimated moments, misalignment (and frequencies) in it."""
+    """``cfg`` with the estimated moments, misalignment (and frequencies) in it, and their
+    marginal std as the online calibration's priors (``moment_sigma`` relative to the new
+    moment, ``misalignment_sigma_deg``; the coils' correlation, i.e. that their common
+    scale is the uncertain part, is not kept: independent priors are looser on the ratios)."""
     coils = []
+    sd = np.nan_to_num(res.scale_std / res.scales, nan=cfg.beacon.coils[0].moment_sigma)
     for i, c in enumerate(cfg.beacon.coils):
-        ch = {"moment_am2": float(c.moment * res.scales[i])}
+        ch = {"moment_am2": float(c.moment * res.scales[i]), "moment_sigma": float(sd[i])}
         if frequencies and np.isfinite(res.frequency_std_hz[i]):
             ch["frequency_hz"] = float(res.frequencies_hz[i])
         coils.append(dataclasses.replace(c, **ch))
     beacon = dataclasses.replace(cfg.beacon, coils=tuple(coils))
     mag = dataclasses.replace(cfg.magnetometer,
-                              misalignment_rpy_deg=tuple(float(a) for a in res.misalignment_rpy_deg))
+                              misalignment_rpy_deg=tuple(float(a) for a in res.misalignment_rpy_deg),
+                              misalignment_sigma_deg=tuple(float(a) for a in res.misalignment_std_deg))
     return cfg.replace(beacon=beacon, magnetometer=mag)
 
 
-def calibrated_toml(cfg: Config, res: CalibrationResult, source: str = "", frequencies: bool = True) -> str:
+def calibrated_toml(cfg: Config, res: CalibrationResult, source: str = "", frequencies: bool = True,
+                    tool: str = "emfusion calibrate") -> str:
     """TOML text of :func:`calibrated_config` with a comment header giving the uncertainties."""
     from emfusion.config import config_to_toml
 
     new = calibrated_config(cfg, res, frequencies)
     g, gs = res.common_scale()
     rel, rs = res.relative_scales()
-    head = [f"# Calibrated by `emfusion calibrate` from {source or 'a dive'} (base config {cfg.source}).",
+    head = [f"# Calibrated by `{tool}` from {source or 'a dive'} (base config {cfg.source}).",
             "# 1-sigma marginal uncertainties of the estimated hardware parameters:"]
     for i, c in enumerate(new.beacon.coils):
         fs = res.frequency_std_hz[i]
