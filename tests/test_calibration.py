@@ -263,8 +263,9 @@ def test_continuous_carrier_phase_removes_the_tracker_start_step():
     Dynamic seed 5 with noise, handshake 4 s in (the step at ~4.1 s): every valid window's
     amplitude within 4.5 reported sigma of the truth (36 values; the front end as-is was
     22 sigma / 44 % low there)."""
-    from emfusion.calibration.calibrate import continuous_phase, tracked_measurements
+    from emfusion.calibration.calibrate import tracked_measurements
     from emfusion.frontend.handshake import manual_handshake
+    from emfusion.frontend.pipeline import continuous_phase
     from emfusion.geometry import quat_to_matrix
     from emfusion.simulation.impairments import Impairments
     from emfusion.simulation.simulate import SimOptions, simulate

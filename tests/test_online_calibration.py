@@ -247,10 +247,10 @@ def test_run_and_smooth_cli_report_the_calibration(tmp_path):
 def test_frequency_errors_tracked_calibrated_and_flown():
     """0.6 % coil frequency errors (the lab's 0.56-0.7 %) on a dive that starts at the
     handshake: the carrier tracker recovers the true frequencies (straight-line fit of its
-    phase; std ~1e-4 Hz over 30 s), but the nominal references fail (every coil's sign
-    flipped within 6 s, before the tracker converged: metres); `calibrate` demodulates
-    again at the tracked frequencies, and its config flies (measured 40 s: 6.5 / 1.9 mm
-    online / batch against 913 / 883 mm with the nominal frequencies)."""
+    phase; std ~1e-4 Hz over 30 s); `calibrate` demodulates again at the tracked
+    frequencies, and its config meets the dynamic target (the nominal references fly at
+    ~17 mm since the front end's carrier phase is continuous at the tracker's start; before,
+    every coil's sign flipped within 6 s: 913 / 883 mm online / batch)."""
     from emfusion.calibration.calibrate import calibrate, calibrated_config, with_frequencies
     from emfusion.frontend.pipeline import smoother_measurements
 
@@ -270,5 +270,7 @@ def test_frequency_errors_tracked_calibrated_and_flown():
     for name, c in (("nominal", CFG), ("tracked frequencies", with_frequencies(CFG, res.frequencies_hz))):
         fm = smoother_measurements(d, c, hs)
         err[name], _ = _errors(smooth(d, c, hs, fm).estimates(), truth)
-    assert err["nominal"] > 0.1  # sign flips: the nominal references do not fly
-    assert err["tracked frequencies"] < 0.015  # the dynamic target
+    # the smoother's front end removes the lock-in tracker's start step (continuous_phase),
+    # so the nominal references now fly too (before that fix: every sign flipped, ~0.9 m)
+    assert err["nominal"] < 0.05, err
+    assert err["tracked frequencies"] < 0.015, err  # the dynamic target

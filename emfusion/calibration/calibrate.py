@@ -208,43 +208,13 @@ def carrier_frequencies(lo_t_ns: np.ndarray, nominal_hz: np.ndarray, phase: np.n
     return f, s
 
 
-def continuous_phase(psi: np.ndarray, psi0: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-    """(psi - psi0, psi0): the lock-in's tracked carrier phase psi (N, n) [rad] without its
-    initialisation step. psi is exactly 0 until the tracker's first update (when the lock-in
-    amplitude passes its gate, ~4 s after the front end starts) and then jumps to the first
-    measured carrier phase (any angle); the window-rate sign loop (0.05 Hz) takes ~2.5 s to
-    follow that jump, and meanwhile the windows are projected cos(jump) short (measured:
-    16-42 % low at 0.4 % reported std, seed 5) - right at the handshake when the dive starts
-    there, which biased the common scale low. psi0 (n,): the latched first value per coil
-    (NaN: not yet), carried between chunks."""
-    psi = np.array(psi, dtype=float)
-    p0 = np.full(psi.shape[1], np.nan) if psi0 is None else np.array(psi0, dtype=float)
-    for i in range(psi.shape[1]):
-        if np.isnan(p0[i]):
-            nz = np.flatnonzero(psi[:, i] != 0.0)
-            if len(nz):
-                p0[i] = psi[nz[0], i]
-        if np.isfinite(p0[i]):
-            psi[:, i] = np.where(psi[:, i] != 0.0, psi[:, i] - p0[i], 0.0)
-    return psi, p0
-
-
 def tracked_measurements(dive, cfg: Config, hs, pre_s: float = 6.0):
-    """:func:`emfusion.frontend.pipeline.smoother_measurements` with the carrier phase made
-    continuous (:func:`continuous_phase`), also returning the lock-in carrier tracker's
-    (t_ns, carrier_phase, locked) over the dive (the raw phase)."""
+    """:func:`emfusion.frontend.pipeline.smoother_measurements`, also returning the lock-in
+    carrier tracker's (t_ns, carrier_phase, locked) over the dive (the raw phase)."""
     from emfusion.frontend.pipeline import FieldFrontend, _concat
 
-    class _Capture(FieldFrontend):
-        def _process(self, t, b):
-            R_HM = self._R_HM(t)
-            lo = self.lockin.push(t, b, R_HM)
-            self.captured.append((lo.t_ns, lo.carrier_phase, lo.locked))
-            psi, self.psi0 = continuous_phase(lo.carrier_phase, self.psi0)
-            return self._measure(self.demod_H.push(t, b, R_HM, psi), self.demod_M.push(t, b, None, psi))
-
-    fe = _Capture(cfg, pre_s=pre_s)
-    fe.captured, fe.psi0 = [], None
+    fe = FieldFrontend(cfg, pre_s=pre_s)
+    fe.captured = []
     t_start = FieldFrontend.start_ns(cfg, hs, int(pre_s * 1e9))
     mi, ii = dive.mag.t_ns >= t_start, dive.imu.t_ns >= t_start
     fe.push_imu(dive.imu.t_ns[ii], dive.imu.gyro[ii])

@@ -86,6 +86,8 @@ class FieldFrontend:
         self.R_BM = config_R_BM(cfg)
         self.pre_ns = int(pre_s * 1e9)
         self.window_ns = round(cfg.frontend.window_s * 1e9)  # windows: multiples of it (start_ns)
+        self._psi0 = None  # first tracked carrier phase per coil (continuous_phase)
+        self.captured: list | None = None  # a list: collects the lock-in's (t_ns, phase, locked)
         self._imu_t: list[np.ndarray] = []
         self._imu_g: list[np.ndarray] = []
         self._mag_t: list[np.ndarray] = []
@@ -214,7 +216,9 @@ class FieldFrontend:
     def _process(self, t: np.ndarray, b: np.ndarray) -> FieldMeasurements:
         R_HM = self._R_HM(t)
         lo = self.lockin.push(t, b, R_HM)
-        psi = lo.carrier_phase
+        if self.captured is not None:
+            self.captured.append((lo.t_ns, lo.carrier_phase, lo.locked))
+        psi, self._psi0 = continuous_phase(lo.carrier_phase, self._psi0)
         wH = self.demod_H.push(t, b, R_HM, psi)
         wM = self.demod_M.push(t, b, None, psi)
         return self._measure(wH, wM)
@@ -256,6 +260,27 @@ def _window_sigma(cfg: Config) -> float:
     mag = cfg.magnetometer
     s = math.hypot(mag.noise_std_tesla, mag.resolution_tesla / math.sqrt(12.0))
     return s * math.sqrt(2.0 / max(cfg.frontend.window_s * mag.rate_hz, 1.0))
+
+
+def continuous_phase(psi: np.ndarray, psi0: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """(psi - psi0, psi0): the lock-in's tracked carrier phase psi (N, n) [rad] without its
+    initialisation step. psi is exactly 0 until the tracker's first update (when the lock-in
+    amplitude passes its gate, ~4 s after the front end starts) and then jumps to the first
+    measured carrier phase (any angle); the window-rate sign loop (0.05 Hz) takes ~2.5 s to
+    follow that jump, and meanwhile the windows are projected cos(jump) short (measured:
+    16-42 % low at 0.4 % reported std, seed 5) - right at the handshake when the dive starts
+    there, which biased the common scale low. psi0 (n,): the latched first value per coil
+    (NaN: not yet), carried between chunks."""
+    psi = np.array(psi, dtype=float)
+    p0 = np.full(psi.shape[1], np.nan) if psi0 is None else np.array(psi0, dtype=float)
+    for i in range(psi.shape[1]):
+        if np.isnan(p0[i]):
+            nz = np.flatnonzero(psi[:, i] != 0.0)
+            if len(nz):
+                p0[i] = psi[nz[0], i]
+        if np.isfinite(p0[i]):
+            psi[:, i] = np.where(psi[:, i] != 0.0, psi[:, i] - p0[i], 0.0)
+    return psi, p0
 
 
 def smoother_measurements(dive: Dive, cfg: Config, hs: Handshake, pre_s: float = 6.0,
