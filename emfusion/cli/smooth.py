@@ -61,7 +61,7 @@ def smooth_one(dive_path: str, out_dir: str, args: argparse.Namespace,
     if params.calibrate:
         from emfusion.smoother.calibration import batch_estimate
 
-        cal = batch_estimate(res, args.iterations)  # None when the batch fell back
+        cal = batch_estimate(res)  # None when the batch fell back
         extra["calibration"] = cal.summary(cfg) if cal is not None else None
         write_calibrated(args, cfg, cal)
     summary = summarise(est, args.truth, extra)

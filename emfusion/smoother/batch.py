@@ -142,6 +142,8 @@ class BatchResult:
     time_s: dict = field(default_factory=dict)
     online: OnlineSmoother | None = None
     fallback: str | None = None  # why Gauss-Newton failed (rows are then the online estimates)
+    graph: gtsam.NonlinearFactorGraph | None = None  # the polished graph and its solution
+    values: gtsam.Values | None = None
 
     def estimates(self, label: str = "batch"):
         return to_pose_estimates(self.rows, label)
@@ -228,7 +230,7 @@ def smooth(dive, cfg: Config, handshake, measurements: FieldMeasurements | None 
         tt["fallback"], tt["fallback_cpu"] = time.perf_counter() - t, time.process_time() - c
         return BatchResult(on.log.rows, 0, math.nan, math.nan, tt, on, fallback=str(exc))
     log.info("batch: %d keyframes, GN %d iterations, error %.4g -> %.4g", len(rows), it, e0, e1)
-    return BatchResult(rows, it, e0, e1, tt, sm)
+    return BatchResult(rows, it, e0, e1, tt, sm, graph=graph, values=vals)
 
 
 def _polish(graph, vals, times: list[int], p: SmootherParams, max_iter: int, tt: dict):

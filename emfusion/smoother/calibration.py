@@ -223,20 +223,15 @@ def online_estimate(sm) -> OnlineCalibrationEstimate | None:
         raise EstimationError(f"calibration: marginals failed: {exc}") from exc
 
 
-def batch_estimate(res, max_iter: int = 10) -> OnlineCalibrationEstimate | None:
-    """Calibration estimate of a batch result (:func:`emfusion.smoother.batch.smooth`):
-    Gauss-Newton on the recorded graph from the same values as the polish (same iterations,
-    so the same solution), then the marginals of the calibration variables."""
-    from emfusion.smoother.batch import gauss_newton
-
+def batch_estimate(res) -> OnlineCalibrationEstimate | None:
+    """Calibration estimate of a batch result (:func:`emfusion.smoother.batch.smooth`): its
+    solution and the marginals of the calibration variables in its graph."""
     sm = res.online
     cal = sm.builder.calib if sm is not None else None
-    if cal is None or res.fallback is not None:
+    if cal is None or res.fallback is not None or res.values is None:
         return None
-    graph, vals = sm.recorded()
-    vals, *_ = gauss_newton(graph, vals, max_iter)
     try:
-        return cal.estimate_from(vals, gtsam.Marginals(graph, vals))
+        return cal.estimate_from(res.values, gtsam.Marginals(res.graph, res.values))
     except RuntimeError as exc:
         raise EstimationError(f"calibration: batch marginals failed: {exc}") from exc
 
