@@ -237,6 +237,11 @@ def compare_dive(dive: Dive, cfg: Config, hs, truth=None, estimators=ESTIMATORS,
         input_stamps={k: r.as_dict() for k, r in dive.stamps.items()})
 
 
+def input_summary(dive: Dive) -> dict:
+    """JSON-able reader findings: {"notes": input_notes, "stamps": kind -> StampReport dict}."""
+    return {"notes": input_notes(dive), "stamps": {k: r.as_dict() for k, r in dive.stamps.items()}}
+
+
 def input_notes(dive: Dive) -> list[str]:
     """The reader's findings on ``dive``: stamp anomalies and skipped messages (first 10)."""
     notes = [m for r in dive.stamps.values() for m in r.messages(str(dive.source))]

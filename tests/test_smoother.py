@@ -368,6 +368,7 @@ def test_cli_end_to_end(tmp_path, command):
     t, _p, _q = read_tum(out / "estimates.tum")
     assert len(est.t_ns) == len(t) == s["valid"] > 100
     assert est.dock_z is not None and est.velocity is not None
+    assert s["input"]["notes"] == [] and s["input"]["stamps"]["mag"]["gaps"] == 0
     # the real front end (sign tracking, demodulation) in the loop: looser than synthetic
     assert s["rmse_m"] < (0.04 if command == "run" else 0.02), s["rmse_m"]
 

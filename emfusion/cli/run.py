@@ -115,6 +115,9 @@ def run(args: argparse.Namespace) -> int:
     dive = read_dive(args.dive, cfg.topics)  # the handshake needs the camera frames
     hs = handshake_from_args(args, dive, cfg)
     sm = OnlineSmoother(cfg, hs, params, frontend="auto", camera_info=dive.camera_info)
+    from emfusion.compare import input_summary
+
+    found = input_summary(dive)
     del dive
     wall = time.perf_counter()
     n = 0
@@ -140,6 +143,7 @@ def run(args: argparse.Namespace) -> int:
         cal = online_estimate(sm)
         extra["calibration"] = cal.summary(cfg)
         write_calibrated(args, cfg, cal)
+    extra["input"] = found
     summary = summarise(est, args.truth, extra)
     write_outputs(args.output, est, summary)
     print(json.dumps({k: v for k, v in summary.items() if k not in ("handshake", "counts")}, indent=2))

@@ -64,6 +64,9 @@ def smooth_one(dive_path: str, out_dir: str, args: argparse.Namespace,
         cal = batch_estimate(res)  # None when the batch fell back
         extra["calibration"] = cal.summary(cfg) if cal is not None else None
         write_calibrated(args, cfg, cal)
+    from emfusion.compare import input_summary
+
+    extra["input"] = input_summary(dive)
     summary = summarise(est, args.truth, extra)
     write_outputs(out_dir, est, summary)
     return summary
