@@ -126,7 +126,8 @@ class SmootherParams:
     reacquire_confirm_m: float = 0.1  # two consecutive fixes agree within 3 sigma + this
     imu_gap_s: float = 0.05  # an IMU sample is held at most this long; beyond: coasting
     gap_accel_sigma: float = 0.1  # coasting: vehicle acceleration as white noise [m/s^2/sqrt(Hz)]
-    gap_gyro_sigma: float = 0.1  # coasting: turn rate as white noise [rad/s/sqrt(Hz)]
+    gap_gyro_sigma: float = 0.1  # coasting: roll/pitch rate as white noise [rad/s/sqrt(Hz)]
+    gap_yaw_sigma: float = 0.01  # coasting: yaw rate (body z) as white noise [rad/s/sqrt(Hz)]
     diverge_speed_factor: float = 5.0  # online: |V| above this x the speed limit -> reset
     hover_s: float = 1.0  # keyframes this close to the handshake get a hover velocity prior
     hover_sigma: float = 0.01  # m/s, std of that prior (levels roll/pitch via gravity)
@@ -214,10 +215,15 @@ class GraphBuilder:
         self.cfg = cfg
         self.p = params = resolve(params, cfg)
         self.pim_params = imu_params(cfg.imu)
-        # over an IMU outage: the vehicle's acceleration and turn rate as white noise
+        # over an IMU outage: the vehicle's acceleration and turn rate as white noise; roll and
+        # pitch (gravity makes them observable again) freer than the heading, which a hovering
+        # vehicle holds and which the fields at 1.4 m barely see (with the heading as free as
+        # roll, a 1 s outage let the batch optimum slip 10 deg in yaw there: 3.5 -> 9.8 cm)
         self.coast_params = imu_params(dataclasses.replace(
-            cfg.imu, accel_noise_density=math.hypot(cfg.imu.accel_noise_density, params.gap_accel_sigma),
-            gyro_noise_density=math.hypot(cfg.imu.gyro_noise_density, params.gap_gyro_sigma)))
+            cfg.imu, accel_noise_density=math.hypot(cfg.imu.accel_noise_density, params.gap_accel_sigma)))
+        g2 = cfg.imu.gyro_noise_density**2
+        self.coast_params.setGyroscopeCovariance(np.diag(
+            [g2 + params.gap_gyro_sigma**2, g2 + params.gap_gyro_sigma**2, g2 + params.gap_yaw_sigma**2]))
         R_BM = rpy_to_matrix(*np.deg2rad(cfg.magnetometer.misalignment_rpy_deg))
         self.R_BM = None if np.allclose(R_BM, np.eye(3)) else gtsam.Rot3(R_BM)
         self.depth_sigma = depth_sigma(cfg.depth)
