@@ -400,6 +400,54 @@ def test_gauss_newton_step_halving_path():
     np.testing.assert_array_equal(_scaled(d, 0.25).at(1), np.full(6, 0.25))
 
 
+def test_gauss_newton_never_accepts_a_nan_step():
+    """Every halving of the step lands where the error is NaN: the step is rejected, the
+    values and the reported error stay finite (it used to accept NaN: NaN < e is False);
+    a NaN start is an EstimationError."""
+    import gtsam
+
+    from emfusion.errors import EstimationError
+    from emfusion.smoother.batch import gauss_newton
+
+    def err(_f, v, H):
+        x = float(v.atVector(1)[0])
+        if H is not None:
+            H[0] = np.array([[1.0]])
+        return np.array([np.nan if x >= 1e-4 else x - 5.0])  # minimum at 5, NaN beyond 1e-4
+
+    g = gtsam.NonlinearFactorGraph()
+    g.add(gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(1), [1], err))
+    v = gtsam.Values()
+    v.insert(1, np.array([0.0]))
+    out, _it, e0, e1 = gauss_newton(g, v, 5)
+    assert np.isfinite(e1) and e1 <= e0 and float(out.atVector(1)[0]) < 1e-4
+    bad = gtsam.Values()
+    bad.insert(1, np.array([2.0]))
+    with pytest.raises(EstimationError, match="initial error"):
+        gauss_newton(g, bad, 5)
+
+
+def test_batch_output_ignores_imu_samples_the_smoother_drops(dyn, batch):
+    """A NaN and a repeated IMU stamp between two batch keyframes: the online pass drops
+    them, and so does the IMU prediction that fills the output between keyframes."""
+    from emfusion.dive import ImuSamples
+    from emfusion.simulation import faults
+
+    dive, _truth, fm, hs = dyn
+    d = faults._copy(dive, "bad imu")
+    i = int(np.searchsorted(d.imu.t_ns, int(hs.t_ns) + 10_100_000_000))  # inside (10.05, 10.15) s
+    acc = d.imu.accel.copy()
+    acc[i] = np.nan
+    t = d.imu.t_ns.copy()
+    t[i + 3] = t[i + 2]
+    d.imu = ImuSamples(t, d.imu.gyro, acc, d.imu.orientation)
+    est = smooth(d, CFG, hs, fm).estimates()
+    ref = batch.estimates()
+    np.testing.assert_array_equal(est.t_ns, ref.t_ns)
+    assert np.all(np.isfinite(est.position)) and np.all(est.valid)
+    assert np.abs(est.position - ref.position).max() < 0.01
+
+
 # ------------------------------------------------------------- faults the EKF peer handles
 def _fault_run(kind):
     """20 s dynamic dive (seed 3) with a fault, real front end, handshake from the truth;

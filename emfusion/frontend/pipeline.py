@@ -144,6 +144,7 @@ class FieldFrontend:
         keep_i, keep_m = imu_t >= t0, mag_t >= t0
         imu_t, imu_g, mag_t, mag_b = imu_t[keep_i], imu_g[keep_i], mag_t[keep_m], mag_b[keep_m]
         self.lockin = LockIn(cfg, t0_ns=t0, track=True)
+        self._psi0 = None  # a new lock-in: its own first tracked phase
         self.demod_H = WindowedDemodulator(cfg, t0_ns=t0, regularise_stamps=self.regularise_stamps)
         self.demod_M = WindowedDemodulator(cfg, t0_ns=t0, regularise_stamps=self.regularise_stamps)
         sig = _window_sigma(cfg)

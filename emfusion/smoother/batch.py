@@ -153,6 +153,8 @@ def gauss_newton(graph: gtsam.NonlinearFactorGraph, vals: gtsam.Values, max_iter
                  rel_tol: float = 1e-4) -> tuple[gtsam.Values, int, float, float]:
     """GN with step halving on Python-owned Values; returns (values, iterations, e0, e1)."""
     e0 = e = graph.error(vals)
+    if not math.isfinite(e0):
+        raise EstimationError(f"batch smoothing: the initial error is {e0}")
     it = 0
     for it in range(1, max_iter + 1):
         try:
@@ -166,7 +168,7 @@ def gauss_newton(graph: gtsam.NonlinearFactorGraph, vals: gtsam.Values, max_iter
             if en <= e or step < 1e-3:
                 break
             step *= 0.5
-        if en > e:
+        if not math.isfinite(en) or en > e:
             break
         done = (e - en) <= rel_tol * max(e, 1e-12)
         vals, e = new, en
@@ -183,7 +185,8 @@ def smooth(dive, cfg: Config, handshake, measurements: FieldMeasurements | None 
            params: SmootherParams | None = None, frontend=None, max_iter: int = 10,
            use_images: bool = False, progress: bool = False,
            measurement_grid: tuple[int, int] | None = None) -> BatchResult:
-    """Smooth a whole dive from the handshake on; estimates at every keyframe.
+    """Smooth a whole dive from the handshake on; estimates at the online smoother's output
+    schedule (every ``keyframe_dt_s`` and every window centre).
 
     Field windows come from ``measurements``, else from a streaming ``frontend`` fed
     during the replay, else from the whole-dive front end
@@ -220,6 +223,7 @@ def smooth(dive, cfg: Config, handshake, measurements: FieldMeasurements | None 
                                round(p.imu_gap_s * 1e9), p.valid_max_std_m)
             tt["interpolate"], tt["interpolate_cpu"] = time.perf_counter() - t, time.process_time() - c
     except EstimationError as exc:
+        t, c = time.perf_counter(), time.process_time()
         # never lose the dive to an ill-posed batch system (e.g. hardly any field windows):
         # the online smoother's fixed-lag estimates, with their covariances, are the answer
         log.warning("%s; falling back to the online (fixed-lag) smoother's estimates",
@@ -229,7 +233,8 @@ def smooth(dive, cfg: Config, handshake, measurements: FieldMeasurements | None 
         replay(on, dive, measurements, use_images=use_images)
         tt["fallback"], tt["fallback_cpu"] = time.perf_counter() - t, time.process_time() - c
         return BatchResult(on.log.rows, 0, math.nan, math.nan, tt, on, fallback=str(exc))
-    log.info("batch: %d keyframes, GN %d iterations, error %.4g -> %.4g", len(rows), it, e0, e1)
+    log.info("batch: %d keyframes, %d estimates, GN %d iterations, error %.4g -> %.4g",
+             len(sm.times), len(rows), it, e0, e1)
     return BatchResult(rows, it, e0, e1, tt, sm, graph=graph, values=vals)
 
 

@@ -388,7 +388,8 @@ class OnlineSmoother:
         re-ordering per keyframe); the lag then varies within [lag, lag + block). The block
         is at most the lag: a longer one would marginalise keyframes younger than the lag
         (a keyframe just before a block boundary would leave at once, with its fields)."""
-        q = round(min(self.p.marginalise_every_s, self.p.lag_s) * 1e9)
+        b = min(self.p.marginalise_every_s, self.p.lag_s)
+        q = max(round(b * 1e9), 1) if math.isfinite(b) else 10**18
         return float((int(t_ns) - self.t0) // q * q) * 1e-9
 
     def _update(self, g, v, stamps: dict, new_k: int | None = None, depth=None) -> None:

@@ -39,12 +39,17 @@ class Recorder:
         self.stored = max(self.stored, k_hi)
 
     def store_live(self, sm) -> None:
-        """Before a reset discards the smoother: store every live keyframe's finite estimates
-        (otherwise their initial predictions would start the batch Gauss-Newton)."""
+        """Before a reset discards the smoother: store every live keyframe's finite, not
+        diverged estimates (otherwise their initial predictions start the batch Gauss-Newton)."""
+        from emfusion.smoother.recovery import diverged, fetch_state
+
         for k in range(self.stored, len(sm.times)):
             try:
-                if sm._isam.valueExists(X(k)):
-                    self.store(sm, k, finite_only=True)
+                if not sm._isam.valueExists(X(k)):
+                    continue
+                if diverged(fetch_state(sm._isam, k), sm.p.diverge_speed_factor * sm.vmax):
+                    continue  # the update that diverged: its predictions are the better start
+                self.store(sm, k, finite_only=True)
             except RuntimeError:  # the failed iSAM2 cannot back-substitute: keep what we have
                 continue
 
