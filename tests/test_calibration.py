@@ -289,3 +289,30 @@ def test_continuous_carrier_phase_removes_the_tracker_start_step():
     amp = np.linalg.norm(fm.b[:n], axis=2) - np.linalg.norm(syn.b[:n], axis=2)
     z = amp / np.sqrt(np.trace(fm.cov[:n], axis1=2, axis2=3) / 3)
     assert np.abs(z[ok]).max() < 4.5
+
+
+def test_misalignment_yaw_within_half_a_degree_when_the_vehicle_rolls_and_pitches():
+    """Yaw misalignment (about body z) commutes with the vehicle's yaw, so heading turns
+    alone do not separate it from the dock's yaw (measured: 0.78 deg error with +-1 deg of
+    yaw, 0.56 deg with +-30 deg); rolling and pitching do (observability.md). Dynamic 40 s,
+    5 deg misalignment per axis, the vehicle rolling +-15 deg and pitching +-10 deg while it
+    yaws +-30 deg: every axis within the issue's 0.5 deg and within 3 reported sigma."""
+    from emfusion.calibration.calibrate import calibrate, tracked_measurements
+    from emfusion.frontend.handshake import manual_handshake
+    from emfusion.geometry import matrix_to_rpy, quat_to_matrix
+    from emfusion.simulation.impairments import Impairments
+    from emfusion.simulation.simulate import SimOptions, simulate
+    from emfusion.simulation.trajectory import Attitude, ScenarioOptions
+    from emfusion.smoother.graph import SmootherParams
+
+    opt = SimOptions(camera=False, duration_s=40.0, scenario=ScenarioOptions(
+        attitude=Attitude(amplitudes_deg=(15.0, 10.0, 30.0), periods_s=(7.0, 9.0, 30.0))))
+    dive, truth = simulate("dynamic", CFG, 1, Impairments(misalignment_deg=5.0, seed=1), opt)
+    k = int(np.searchsorted(truth.t_ns, truth.t_ns[0] + 4_000_000_000))  # in the first hold
+    hs = manual_handshake(truth.r_D[k], int(truth.t_ns[k]), R_DB=quat_to_matrix(truth.q_DB[k]),
+                          position_std_m=0.002)
+    fm = tracked_measurements(dive, CFG, hs)[0]
+    cal = calibrate(dive, CFG, hs, fm, SmootherParams(velocity_prior_sigma=0.02), rows=False)
+    err = np.degrees(matrix_to_rpy(cal.R_BM.T @ np.asarray(truth.meta["R_BM"])))
+    assert np.all(np.abs(err) < 0.5), err
+    assert np.all(np.abs(err) < 3 * cal.misalignment_std_deg), (err, cal.misalignment_std_deg)
