@@ -104,7 +104,10 @@ class SmootherParams:
     robust: str | None = "huber"
     robust_k: float | None = None
     loop_ratio: float = 0.1
-    speed_sigma: float = 0.02
+    # std of the speed-limit hinge [m/s]; 0.02 was so stiff that a velocity knocked off by an
+    # IMU outage at 1.4 m could not be pulled back through the hinge's kink (docking, online:
+    # never recovered, 24 cm RMSE -> back in 5 s, 12 cm); no effect on clean dives (inactive)
+    speed_sigma: float = 0.1
     velocity_prior_sigma: float | None = None  # None: the configured speed limit
     origin_depth_sigma: float = 1.0
     attach_tol_s: float = 0.002
