@@ -1,10 +1,6 @@
 """Tests of the smoother (emfusion/smoother): accuracy, no delay, causality, bounded memory,
-online/batch agreement, saturation handling, CLI end to end.
-
-A 25 s simulated dynamic dive (5 s hold, then 0.1 m/s along a line) with the simulator's
-noisy IMU and depth sensor; field windows are synthesised from the truth (the windowed
-demodulator's product: 0.5 s windows, 2.8e-8 T noise per component), so these tests
-isolate the smoother from the front end.
+online/batch agreement, saturation handling, CLI end to end. The dive: tests/smoother_dive.py
+(fixtures ``dyn`` and ``batch`` in conftest.py); recovery from faults: test_smoother_recovery.py.
 """
 
 from __future__ import annotations
@@ -13,9 +9,8 @@ import json
 
 import numpy as np
 import pytest
+from smoother_dive import CFG, WIN, handshake_from_truth, online_replay
 
-from emfusion.config import load_config
-from emfusion.frontend.handshake import manual_handshake, truth_handshake
 from emfusion.frontend.measurements import FieldMeasurements
 from emfusion.geometry import quat_to_matrix
 from emfusion.physics.beacon import coil_field_jacobians
@@ -24,33 +19,6 @@ from emfusion.smoother.batch import replay, smooth
 from emfusion.smoother.graph import Schedule, SmootherParams
 from emfusion.smoother.online import OnlineSmoother
 from emfusion.smoother.synthetic import default_sigma, synthetic_measurements
-
-CFG = load_config()
-WIN = 500_000_000
-
-
-def _handshake(truth, seed=0):
-    """Handshake at t0 from truth plus a draw from its own covariance (1 cm, 2 deg)."""
-    return truth_handshake(truth, 0.0, np.random.default_rng(seed))
-
-
-@pytest.fixture(scope="module")
-def dyn():
-    dive, truth = simulate("dynamic", CFG, seed=1, options=SimOptions(duration_s=25.0, camera=False))
-    fm = synthetic_measurements(truth, CFG, seed=2)
-    return dive, truth, fm, _handshake(truth)
-
-
-@pytest.fixture(scope="module")
-def batch(dyn):
-    dive, _truth, fm, hs = dyn
-    return smooth(dive, CFG, hs, fm)
-
-
-def _online(dyn, t_end=None, **kw):
-    dive, _truth, fm, hs = dyn
-    sm = OnlineSmoother(CFG, hs, SmootherParams(**kw), measurement_grid=(int(fm.t_ns[0]), WIN))
-    return replay(sm, dive, fm, t_end_ns=t_end)
 
 
 def _cruise(truth, t_ns):
@@ -127,28 +95,6 @@ def test_batch_without_windows_runs_the_front_end(dyn):
     assert np.sqrt(np.mean(np.sum(e**2, axis=1))) < 0.01
 
 
-def test_batch_falls_back_to_online_when_gauss_newton_fails(dyn, monkeypatch):
-    """A Gauss-Newton failure (GTSAM's indeterminate-system exception, raised here by a
-    patched solver) does not lose the dive: the online smoother's estimates, with their
-    covariances, come back and the result says why."""
-    import emfusion.smoother.batch as batch_mod
-    from emfusion.errors import EstimationError
-
-    dive, _truth, fm, hs = dyn
-
-    def fail(*_a, **_k):
-        raise EstimationError("batch smoothing: linear system failed: Indeterminate linear system")
-
-    monkeypatch.setattr(batch_mod, "gauss_newton", fail)
-    res = smooth(dive, CFG, hs, fm)
-    assert res.fallback is not None and "Indeterminate" in res.fallback
-    online = _online(dyn).estimates()
-    est = res.estimates()
-    np.testing.assert_array_equal(est.t_ns, online.t_ns)
-    np.testing.assert_allclose(est.position, online.position, atol=1e-9)
-    assert np.all(np.isfinite(est.cov)) and np.all(np.linalg.eigvalsh(est.cov) > 0)
-
-
 def test_static_better_than_single_window(dyn, batch):
     _dive, truth, _fm, _hs = dyn
     est = batch.estimates()
@@ -165,8 +111,8 @@ def test_static_better_than_single_window(dyn, batch):
 def test_online_accuracy_and_no_future_data(dyn):
     _dive, truth, _fm, _hs = dyn
     T = int(truth.t_ns[0]) + 15_000_000_000
-    full = _online(dyn)
-    part = _online(dyn, t_end=T)
+    full = online_replay(dyn)
+    part = online_replay(dyn, t_end=T)
     a, b = full.estimates(), part.estimates()
     n = int(np.sum(b.t_ns <= T))
     assert n > 100
@@ -194,7 +140,7 @@ def test_online_equals_batch_with_full_lag(dyn, batch):
 
     from emfusion.smoother.graph import D, X
 
-    sm = _online(dyn, lag_s=float("inf"), relinearize_threshold=1e-9)
+    sm = online_replay(dyn, lag_s=float("inf"), relinearize_threshold=1e-9)
     for _ in range(3):  # no new data: let iSAM2 iterate to convergence
         sm._update(gtsam.NonlinearFactorGraph(), gtsam.Values(), {})
     k = len(sm.times) - 1
@@ -210,7 +156,7 @@ def test_online_equals_batch_with_full_lag(dyn, batch):
 def test_bounded_memory_and_flat_update_time():
     dive, truth = simulate("dynamic", CFG, seed=4, options=SimOptions(duration_s=70.0, camera=False))
     fm = synthetic_measurements(truth, CFG, seed=5)
-    hs = _handshake(truth, 1)
+    hs = handshake_from_truth(truth, 1)
     # one replay over the whole dive, sampling the size as it goes
     sm = OnlineSmoother(CFG, hs, SmootherParams(lag_s=3.0), measurement_grid=(int(fm.t_ns[0]), WIN))
     seen = []
@@ -229,86 +175,6 @@ def test_bounded_memory_and_flat_update_time():
     lat = np.array(sm.latency_s)
     q = len(lat) // 3
     assert np.median(lat[-q:]) < 1.5 * np.median(lat[q:2 * q]) + 2e-4  # no growth
-
-
-class _Flaky:
-    """Fixed-lag smoother stand-in whose n-th update raises (as GTSAM's
-    IndeterminantLinearSystemException reaches Python: a RuntimeError)."""
-
-    def __init__(self, inner, n):
-        self.inner, self.n, self.calls = inner, n, 0
-
-    def update(self, *args):
-        self.calls += 1
-        if self.calls == self.n:
-            raise RuntimeError("injected: indeterminant linear system")
-        return self.inner.update(*args)
-
-    def __getattr__(self, name):
-        return getattr(self.inner, name)
-
-
-def _late_rmse(truth, est, after_s):
-    e = est.position - truth.interp_r(est.t_ns)
-    m = (est.t_ns - truth.t_ns[0]) * 1e-9 > after_s
-    return float(np.sqrt(np.mean(np.sum(e[m] ** 2, axis=1))))
-
-
-@pytest.mark.parametrize("fault", ["exception", "nan_once", "nan_persistent"])
-def test_reset_path_recovers(dyn, fault):
-    """A failed update (exception) or a diverged one (non-finite state; once, or also in
-    the re-read after the reset, so the next prediction would be NaN) at keyframe ~100
-    (10 s, moving) resets the smoother; the dive goes on with finite estimates and, once
-    the field windows have re-anchored the broad reset priors (5 cm), the usual accuracy."""
-    dive, truth, fm, hs = dyn
-    sm = OnlineSmoother(CFG, hs, measurement_grid=(int(fm.t_ns[0]), WIN))
-    if fault == "exception":
-        sm.smoother = _Flaky(sm.smoother, 100)
-    else:
-        orig = sm._fetch
-        hits = []
-
-        def fetch(k):
-            st = orig(k)
-            if k == 100 and (fault == "nan_persistent" or not hits):
-                hits.append(k)
-                import gtsam
-
-                st["x"] = gtsam.Pose3(gtsam.Rot3(), np.full(3, np.nan))
-            return st
-
-        sm._fetch = fetch
-    replay(sm, dive, fm)
-    assert sm.counts["reset"] == 1
-    # a state still non-finite after the reset is neither emitted nor predicted from
-    assert sm.counts["nonfinite_estimate"] == (1 if fault == "nan_persistent" else 0)
-    est = sm.estimates()
-    assert len(est.t_ns) == len(sm.times) and np.all(np.isfinite(est.position))
-    assert np.all(np.isfinite(est.cov)) and np.all(np.linalg.eigvalsh(est.cov) > 0)
-    # normal online RMSE after 5 s is ~6 mm (test above); 5 s after the reset, < 1.5 cm
-    assert _late_rmse(truth, est, 15.0) < 0.015
-    assert sm.num_variables() > 0
-
-
-def test_reset_from_nonfinite_prediction_uses_last_good_state(dyn):
-    import gtsam
-
-    from emfusion.smoother.graph import B, D, H, V, X
-
-    _dive, truth, _fm, _hs = dyn
-    sm = _online(dyn, t_end=int(truth.t_ns[0]) + 10_000_000_000)
-    k = len(sm.times) - 1
-    v = gtsam.Values()
-    v.insert(X(k), gtsam.Pose3(gtsam.Rot3(), np.full(3, np.nan)))
-    v.insert(D(k), gtsam.Pose3())
-    v.insert(V(k), np.full(3, np.nan))
-    v.insert(H(k), np.zeros(1))
-    v.insert(B(k), gtsam.imuBias.ConstantBias())
-    good = sm._good["x"].translation()
-    sm._reset(k, v, "test")
-    assert sm.counts["reset"] == 1
-    x = sm._isam.calculateEstimatePose3(X(k)).translation()
-    np.testing.assert_allclose(x, good, atol=1e-6)  # restarted at the last finite estimate
 
 
 def test_saturated_window_gives_no_factor(dyn):
@@ -398,143 +264,3 @@ def test_gauss_newton_step_halving_path():
     d = gtsam.VectorValues()
     d.insert(1, np.ones(6))
     np.testing.assert_array_equal(_scaled(d, 0.25).at(1), np.full(6, 0.25))
-
-
-def test_gauss_newton_never_accepts_a_nan_step():
-    """Every halving of the step lands where the error is NaN: the step is rejected, the
-    values and the reported error stay finite (it used to accept NaN: NaN < e is False);
-    a NaN start is an EstimationError."""
-    import gtsam
-
-    from emfusion.errors import EstimationError
-    from emfusion.smoother.batch import gauss_newton
-
-    def err(_f, v, H):
-        x = float(v.atVector(1)[0])
-        if H is not None:
-            H[0] = np.array([[1.0]])
-        return np.array([np.nan if x >= 1e-4 else x - 5.0])  # minimum at 5, NaN beyond 1e-4
-
-    g = gtsam.NonlinearFactorGraph()
-    g.add(gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(1), [1], err))
-    v = gtsam.Values()
-    v.insert(1, np.array([0.0]))
-    out, _it, e0, e1 = gauss_newton(g, v, 5)
-    assert np.isfinite(e1) and e1 <= e0 and float(out.atVector(1)[0]) < 1e-4
-    bad = gtsam.Values()
-    bad.insert(1, np.array([2.0]))
-    with pytest.raises(EstimationError, match="initial error"):
-        gauss_newton(g, bad, 5)
-
-
-def test_batch_output_ignores_imu_samples_the_smoother_drops(dyn, batch):
-    """A NaN and a repeated IMU stamp between two batch keyframes: the online pass drops
-    them, and so does the IMU prediction that fills the output between keyframes."""
-    from emfusion.dive import ImuSamples
-    from emfusion.simulation import faults
-
-    dive, _truth, fm, hs = dyn
-    d = faults._copy(dive, "bad imu")
-    i = int(np.searchsorted(d.imu.t_ns, int(hs.t_ns) + 10_100_000_000))  # inside (10.05, 10.15) s
-    acc = d.imu.accel.copy()
-    acc[i] = np.nan
-    t = d.imu.t_ns.copy()
-    t[i + 3] = t[i + 2]
-    d.imu = ImuSamples(t, d.imu.gyro, acc, d.imu.orientation)
-    est = smooth(d, CFG, hs, fm).estimates()
-    ref = batch.estimates()
-    np.testing.assert_array_equal(est.t_ns, ref.t_ns)
-    assert np.all(np.isfinite(est.position)) and np.all(est.valid)
-    assert np.abs(est.position - ref.position).max() < 0.01
-
-
-# ------------------------------------------------------------- faults the EKF peer handles
-def _fault_run(kind):
-    """20 s dynamic dive (seed 3) with a fault, real front end, handshake from the truth;
-    returns (t s, error m, reported position std m, counts)."""
-    from emfusion.frontend.pipeline import smoother_measurements
-    from emfusion.simulation import faults
-
-    dive, truth = simulate("dynamic", CFG, seed=3, options=SimOptions(camera=False, duration_s=20.0))
-    if kind == "leave_range":
-        dive, _ = faults.leave_range(dive, truth, 3.0, 4.0, cfg=CFG)
-    else:
-        dive, _ = faults.dropout(dive, truth, 8.0, 1.0, stream="imu")
-    hs = manual_handshake(truth.r_D[0], int(truth.t_ns[0]), R_DB=quat_to_matrix(truth.q_DB[0]))
-    fm = smoother_measurements(dive, CFG, hs)
-    sm = OnlineSmoother(CFG, hs, SmootherParams(),
-                        measurement_grid=(int(fm.t_ns[0]), int(np.median(np.diff(fm.t_ns)))))
-    replay(sm, dive, fm)
-    est = sm.estimates("online")
-    e = np.linalg.norm(est.position - truth.interp_r(est.t_ns), axis=1)
-    std = np.sqrt(np.trace(est.cov[:, :3, :3], axis1=1, axis2=2))
-    return (est.t_ns - truth.t_ns[0]) * 1e-9, e, std, sm.counts
-
-
-def test_leave_range_reacquires_without_handshake():
-    """Signal faded to its 3 m level over [3, 7) s (1 s ramps): the faded windows (which fit
-    a position further out perfectly) are gated out, the state coasts on the IMU with a
-    growing std, and a confirmed window-only fix re-acquires it after the return: the error
-    is back below max(3x the pre-fault level, 2 cm) within 3 s of the return (EKF peer: 2.3
-    cm over those 3 s; before the gate the smoother was at 55 cm)."""
-    t, e, std, counts = _fault_run("leave_range")
-    pre = float(np.sqrt(np.mean(e[(t >= 1.0) & (t < 3.0)] ** 2)))
-    assert pre < 0.04
-    assert counts["window_gated"] >= 2
-    # the reported std grows while the signal is gone (IMU only), and covers the drift
-    loss = (t >= 4.5) & (t < 7.0)
-    assert std[loss].max() > 2.0 * std[(t >= 2.0) & (t < 3.0)].max()
-    assert np.all(e[loss] < 3.0 * std[loss] + 0.01)
-    late = (t >= 9.0) & (t < 10.0)  # 2-3 s after the return
-    assert np.all(e[late] < max(3.0 * pre, 0.02))
-    assert np.all(np.isfinite(e)) and np.sqrt(np.mean(e[t >= 9.0] ** 2)) < max(3.0 * pre, 0.02)
-
-
-def test_imu_outage_coasts():
-    """1 s IMU outage at 8 s: the keyframes inside coast (constant velocity, vehicle
-    acceleration as 0.1 m/s^2/sqrt(Hz) white noise, so the position std grows by ~0.1
-    sqrt(T^3/3) = 5.8 cm over T = 1 s without fields) instead of holding the last sample
-    (6-21 cm before; EKF peer 1.3 cm). The field windows go on (every 0.5 s), so the std
-    grows far less than that: error bounded by that growth, std grown, no exception."""
-    t, e, std, counts = _fault_run("imu")
-    assert counts["coast_keyframes"] >= 9  # 1 s of 0.1 s keyframes (plus window centres)
-    win = (t >= 8.0) & (t < 12.0)
-    pre = float(std[(t >= 7.0) & (t < 8.0)].max())
-    assert std[(t >= 8.0) & (t < 9.2)].max() > 1.3 * pre
-    assert e[win].max() < 0.058
-    assert np.sqrt(np.mean(e[(t >= 10.0) & (t < 12.0)] ** 2)) < 0.02
-
-
-def test_integrate_imu_coasts_over_gap():
-    """A sample holds for at most gap_ns; beyond it the coast measurement is integrated."""
-    import gtsam
-
-    from emfusion.factors.imu import imu_gap, imu_params, integrate_imu, make_preintegrated
-
-    t = np.array([0, 10_000_000], dtype=np.int64)  # two samples, then nothing for 1 s
-    acc = np.array([[1.0, 0.0, 9.81], [1.0, 0.0, 9.81]])
-    gyr = np.zeros((2, 3))
-    gap = 50_000_000
-    assert imu_gap(t, 0, 1_000_000_000, gap) and not imu_gap(t, 0, 50_000_000, gap)
-    pim = make_preintegrated(imu_params(CFG.imu))
-    integrate_imu(pim, t, gyr, acc, 0, 1_000_000_000, gap, (np.array([0.0, 0.0, 9.81]), np.zeros(3)))
-    nav = pim.predict(gtsam.NavState(gtsam.Pose3(), np.zeros(3)), gtsam.imuBias.ConstantBias())
-    # 1 m/s^2 along x for 0.06 s (the last sample's stamp + the 50 ms hold), then coasting
-    np.testing.assert_allclose(nav.velocity(), [0.06, 0.0, 0.0], atol=1e-9)
-    np.testing.assert_allclose(nav.pose().translation()[0], 0.5 * 0.06**2 + 0.06 * 0.94, atol=1e-9)
-
-
-def test_online_recovers_from_a_failed_update_without_a_new_keyframe():
-    """2 ms rms magnetometer stamp jitter (seed 2) made an iSAM2 update that only added field
-    factors fail (indeterminate system); the smoother restarts from its last good state and
-    runs on instead of raising."""
-    from emfusion.simulation import faults
-
-    dive, truth = simulate("dynamic", CFG, seed=2, options=SimOptions(duration_s=20.0, camera=False))
-    jittered, _ = faults.jitter(dive, truth, 0.002, stream="mag", seed=2)
-    sm = OnlineSmoother(CFG, truth_handshake(truth, 0.0, np.random.default_rng(2)), frontend="auto")
-    replay(sm, jittered)
-    est = sm.estimates()
-    assert sm.counts["reset"] >= 1
-    assert np.all(np.isfinite(est.position)) and np.all(np.isfinite(est.cov))
-    assert len(est.t_ns) > 150
