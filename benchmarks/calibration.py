@@ -19,7 +19,7 @@ import numpy as np
 from emfusion.calibration.calibrate import calibrate
 from emfusion.config import load_config
 from emfusion.evaluation import error_stats, position_errors
-from emfusion.frontend.handshake import manual_handshake
+from emfusion.frontend.handshake import manual_handshake, truth_handshake
 from emfusion.frontend.pipeline import smoother_measurements
 from emfusion.geometry import quat_to_matrix
 from emfusion.simulation.impairments import Impairments
@@ -136,11 +136,6 @@ def _cal_cols(cal, truth, cfg):
 def run_online(scenario, dur, seed, mask, me, mis, synthetic=False, cfg=None, hw_seed=None):
     """Online and batch smoother, config ``cfg`` (default nominal) held and calibrating, on
     one dive with impairments drawn with ``hw_seed`` (default: the dive's seed)."""
-    import sys
-
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
-    from test_smoother import _handshake
-
     from emfusion.smoother.batch import replay
     from emfusion.smoother.calibration import batch_estimate, online_estimate
     from emfusion.smoother.online import OnlineSmoother
@@ -149,7 +144,7 @@ def run_online(scenario, dur, seed, mask, me, mis, synthetic=False, cfg=None, hw
     c = cfg or CFG_
     imp = Impairments(moment_error=me, misalignment_deg=mis, seed=seed if hw_seed is None else hw_seed)
     dive, truth = simulate(scenario, CFG_, seed, imp, SimOptions(camera=False, duration_s=dur))
-    hs = _handshake(truth, seed)
+    hs = truth_handshake(truth, 0.0, np.random.default_rng(seed))
     fm = (synthetic_measurements(truth, CFG_, seed=seed + 100) if synthetic
           else smoother_measurements(dive, c, hs))
     out = {}
@@ -261,7 +256,6 @@ def run_frequency(scenario, dur, seed, fe, t_hs, mask):
     """Tracked frequencies vs truth; online/batch RMSE flying the nominal references and
     the tracked ones (what `emfusion calibrate` writes)."""
     from emfusion.calibration.calibrate import _frequencies, tracked_measurements, with_frequencies
-    from emfusion.frontend.handshake import truth_handshake
     from emfusion.smoother.batch import replay
     from emfusion.smoother.online import OnlineSmoother
 

@@ -10,22 +10,25 @@ Run: python benchmarks/smoother.py [--quick]
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 from scipy.stats import chi2
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
-from test_smoother import _handshake
-
 from emfusion.config import load_config
+from emfusion.frontend.handshake import truth_handshake
 from emfusion.frontend.pipeline import smoother_measurements
 from emfusion.simulation.simulate import SimOptions, simulate
 from emfusion.smoother.batch import replay, smooth
 from emfusion.smoother.online import OnlineSmoother
 from emfusion.smoother.synthetic import synthetic_measurements
+
+
+def _handshake(truth, seed=0):
+    """Handshake at t0 from truth plus a draw from its own covariance (1 cm, 2 deg)."""
+    return truth_handshake(truth, 0.0, np.random.default_rng(seed))
+
 
 CFG = load_config()
 WIN = 500_000_000

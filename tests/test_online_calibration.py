@@ -19,7 +19,7 @@ from gtsam.utils.numerical_derivative import (
     numericalDerivative32,
     numericalDerivative33,
 )
-from test_smoother import _handshake
+from smoother_dive import handshake_from_truth
 
 from emfusion.calibration.factors import make_calibration_factor
 from emfusion.config import config_from_dict, config_to_toml, load_config
@@ -42,7 +42,7 @@ CHI2_3_975 = 9.348  # scipy.stats.chi2.ppf(0.975, 3)
 def dive():
     d, truth = simulate("dynamic", CFG, 1, Impairments(moment_error=0.1, misalignment_deg=5.0, seed=1),
                         SimOptions(duration_s=25.0, camera=False))
-    return d, truth, synthetic_measurements(truth, CFG, seed=2), _handshake(truth, 1)
+    return d, truth, synthetic_measurements(truth, CFG, seed=2), handshake_from_truth(truth, 1)
 
 
 def _run(dive, calibrate, hook=None):
@@ -123,7 +123,7 @@ def test_config_priors_and_switches():
         config_from_dict(bad)
     # off by default: no calibration variables
     assert SmootherParams().calibrate is False
-    hs = _handshake(simulate("dynamic", CFG, 1, options=SimOptions(duration_s=2.0, camera=False))[1])
+    hs = handshake_from_truth(simulate("dynamic", CFG, 1, options=SimOptions(duration_s=2.0, camera=False))[1])
     assert OnlineSmoother(CFG, hs).builder.calib is None
     # per-parameter: a coil with sigma 0 keeps its moment, misalignment sigmas 0 -> no Q
     import dataclasses
@@ -256,7 +256,7 @@ def test_frequency_errors_tracked_calibrated_and_flown():
 
     d, truth = simulate("dynamic", CFG, 1, Impairments(frequency_error=0.006, seed=1),
                         SimOptions(duration_s=30.0, camera=False))
-    hs = _handshake(truth, 1)
+    hs = handshake_from_truth(truth, 1)
     res = calibrate(d, CFG, hs, rows=False)
     f_true = np.asarray(truth.meta["true_frequencies_hz"])
     assert np.all(np.abs(res.frequencies_hz - f_true) < 4 * res.frequency_std_hz)
