@@ -2,15 +2,17 @@
 
 :func:`replay` pushes a dive's samples (and field windows, each released when its window
 has ended, i.e. when the front end could have produced it) into an :class:`OnlineSmoother`
-in stamp order. :func:`smooth` runs that replay with ``record=True`` (the fixed-lag pass
-gives every keyframe a good linearisation point), then polishes the full graph with a
-Gauss-Newton loop on Python-owned Values (GTSAM_NOTES pitfall 2: LM's internal Values
-would be copied into every CustomFactor callback) with step halving, and returns the
-smoothed estimate and joint (X, D) marginal of every keyframe
+in stamp order. :func:`smooth` runs that replay with ``record=True`` on a graph of
+``batch_keyframe_dt_s`` keyframes (the fixed-lag pass gives every keyframe a good
+linearisation point), then polishes the full graph with a Gauss-Newton loop on
+Python-owned Values (GTSAM_NOTES pitfall 2: LM's internal Values would be copied into every
+CustomFactor callback) with step halving, takes the joint (X, D) marginal of every keyframe
 (:mod:`emfusion.smoother.marginals`, block-tridiagonal; if the graph is not a keyframe
-chain, ``gtsam.Marginals`` for every ``batch_cov_every``-th keyframe, reused in between).
+chain, ``gtsam.Marginals`` for every ``batch_cov_every``-th keyframe, reused in between), and
+fills the online smoother's output schedule by IMU prediction between keyframes
+(:mod:`emfusion.smoother.interpolate`). If Gauss-Newton or the marginals fail, the online
+smoother's estimates are returned with the reason (``BatchResult.fallback``).
 """
-
 from __future__ import annotations
 
 import dataclasses
