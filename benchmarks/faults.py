@@ -42,13 +42,11 @@ from pathlib import Path
 
 import numpy as np
 from findings import write_keeping_findings
-from runners import estimator_runs
+from runners import estimator_runs, handshake
 
 from emfusion.baseline.dive import lockin_delay_s
 from emfusion.config import load_config
-from emfusion.frontend.handshake import manual_handshake
 from emfusion.frontend.pipeline import baseline_measurements, config_R_BM, smoother_measurements
-from emfusion.geometry import quat_to_matrix, so3_exp
 from emfusion.physics.beacon import coil_fields
 from emfusion.simulation import faults as F
 from emfusion.simulation.simulate import SimOptions, simulate
@@ -84,15 +82,6 @@ def fault_list(T: float) -> dict:
 
 DOCKING_SUBSET = ("clean", "mag dropout 1 s", "mag dropout 3 s", "leave range 4 s",
                   "coil 2 failure 3 s", "IMU dropout 1 s")
-
-
-def handshake(truth, seed):
-    rng = np.random.default_rng(seed + 100)
-    hs = manual_handshake(truth.r_D[0], int(truth.t_ns[0]), R_DB=quat_to_matrix(truth.q_DB[0]))
-    d = rng.multivariate_normal(np.zeros(6), hs.cov)
-    hs.r_D = hs.r_D + d[:3]
-    hs.R_DB = so3_exp(d[3:]) @ hs.R_DB
-    return hs
 
 
 def _R(truth, t_ns, q):

@@ -26,12 +26,10 @@ from pathlib import Path
 
 import numpy as np
 from findings import write_keeping_findings
-from runners import estimator_runs
+from runners import estimator_runs, handshake
 
 from emfusion.config import load_config
-from emfusion.frontend.handshake import manual_handshake
 from emfusion.frontend.pipeline import smoother_measurements
-from emfusion.geometry import quat_to_matrix, so3_exp
 from emfusion.simulation import faults
 from emfusion.simulation.impairments import Impairments
 from emfusion.simulation.simulate import SimOptions, simulate
@@ -41,15 +39,6 @@ SEEDS = (1, 2)
 DROP = (12.0, 15.0)  # dropout interval, s after the dive start (cruise)
 LEAVE = (12.0, 16.0)  # out of range (signal back at the end), s
 IMU_DROP = (12.0, 13.0)  # IMU outage, s
-
-
-def handshake(truth, seed):
-    rng = np.random.default_rng(seed + 100)
-    hs = manual_handshake(truth.r_D[0], int(truth.t_ns[0]), R_DB=quat_to_matrix(truth.q_DB[0]))
-    d = rng.multivariate_normal(np.zeros(6), hs.cov)
-    hs.r_D = hs.r_D + d[:3]
-    hs.R_DB = so3_exp(d[3:]) @ hs.R_DB
-    return hs
 
 
 def make_case(name, seed):

@@ -1,12 +1,24 @@
-"""The three causal/non-causal estimators of the benchmarks, on one dive's field windows."""
+"""The benchmarks' shared set-up: the handshake from the truth and the three estimators."""
 
 from __future__ import annotations
 
 import numpy as np
 
 from emfusion.filter.dive import filter_dive
+from emfusion.frontend.handshake import manual_handshake
+from emfusion.geometry import quat_to_matrix, so3_exp
 from emfusion.smoother.batch import replay, smooth
 from emfusion.smoother.online import OnlineSmoother
+
+
+def handshake(truth, seed: int):
+    """Handshake at the truth's first pose plus a draw (seed + 100) from its own covariance."""
+    rng = np.random.default_rng(seed + 100)
+    hs = manual_handshake(truth.r_D[0], int(truth.t_ns[0]), R_DB=quat_to_matrix(truth.q_DB[0]))
+    d = rng.multivariate_normal(np.zeros(6), hs.cov)
+    hs.r_D = hs.r_D + d[:3]
+    hs.R_DB = so3_exp(d[3:]) @ hs.R_DB
+    return hs
 
 
 def estimator_runs(dive, cfg, hs, fm) -> dict:
