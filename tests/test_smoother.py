@@ -140,15 +140,20 @@ def test_online_equals_batch_with_full_lag(dyn, batch):
 
     from emfusion.smoother.graph import D, X
 
-    sm = online_replay(dyn, lag_s=float("inf"), relinearize_threshold=1e-9)
+    # the online graph on the batch graph's keyframes (the batch outputs in between are
+    # IMU predictions; compare at the last keyframe)
+    sm = online_replay(dyn, lag_s=float("inf"), relinearize_threshold=1e-9,
+                       online_keyframe_dt_s=SmootherParams().batch_keyframe_dt_s)
     for _ in range(3):  # no new data: let iSAM2 iterate to convergence
         sm._update(gtsam.NonlinearFactorGraph(), gtsam.Values(), {})
-    k = len(sm.times) - 1
+    assert sm.times == batch.online.times
+    rows = {e.t_ns: e for e in batch.rows}
+    k = max(j for j, t in enumerate(sm.times) if t in rows)  # the last keyframe output as itself
+    assert k >= len(sm.times) - 2
     x = sm._isam.calculateEstimatePose3(X(k))
     d = sm._isam.calculateEstimatePose3(D(k))
     r_online = np.asarray(d.transformTo(x.translation()))
-    last = batch.rows[-1]
-    assert last.t_ns == sm.times[k]
+    last = rows[sm.times[k]]
     sigma = last.position_std
     assert np.all(np.abs(r_online - last.r_D) < 0.05 * sigma), (r_online - last.r_D, sigma)
 
@@ -164,13 +169,14 @@ def test_bounded_memory_and_flat_update_time():
 
     def emit(k):
         orig(k)
-        if k % 50 == 0:
+        if k % 10 == 0:
             seen.append(sm.smoother.getISAM2().size())
 
     sm._emit = emit
     replay(sm, dive, fm)
-    # lag 3 s + marginalisation block + 0.1 s, 10 keyframes/s, 5 variables each, + O, M
-    bound = int((3.0 + sm.p.marginalise_every_s + 0.2) * 10) * 5 + 2
+    # lag 3 s + marginalisation block + 2 keyframes, 1 / kf_dt_s keyframes/s, 5 variables
+    # each, + O, M
+    bound = int((3.0 + sm.p.marginalise_every_s + 2 * sm.kf_dt_s) / sm.kf_dt_s) * 5 + 2
     assert max(seen) <= bound and len(seen) > 10
     lat = np.array(sm.latency_s)
     q = len(lat) // 3

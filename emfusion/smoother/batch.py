@@ -57,8 +57,8 @@ _KINDS = ("field", "mag", "imu", "pressure", "image")  # tie order: (order, kind
 
 
 def _merged(dive, fm: FieldMeasurements | None, window_s: float, t_start: int, with_mag: bool):
-    """The event order of :func:`_events` (plus magnetometer samples) as (stamps, kinds,
-    indices) lists by one lexsort, or None if some stream's stamps are not sorted (then
+    """The event order of :func:`_events` (plus magnetometer samples) as (stamps, kind codes
+    (indices into _KINDS), indices) arrays by one lexsort, or None if some stream's stamps are not sorted (then
     heapq.merge's order, which keeps each stream's own order, is used as is)."""
     half = round(window_s * 1e9) // 2
     streams = [(np.asarray(dive.imu.t_ns, np.int64), 2, 1)]
@@ -81,7 +81,44 @@ def _merged(dive, fm: FieldMeasurements | None, window_s: float, t_start: int, w
         keep = (kind != 4) | (t > t_start)
         t, kind, order, idx = t[keep], kind[keep], order[keep], idx[keep]
     o = np.lexsort((idx, kind, order, t))
-    return zip(t[o].tolist(), [_KINDS[k] for k in kind[o].tolist()], idx[o].tolist(), strict=True)
+    return t[o], kind[o], idx[o]
+
+
+def _replay_chunks(sm: OnlineSmoother, dive, fm, events, use_images: bool, bar, t_end_ns) -> None:
+    """Push the lexsorted ``events`` (stamps, kind codes of _KINDS, indices) in chunks that end
+    at the IMU sample making the next estimate due (every other event in a chunk only
+    buffers, so the order inside a chunk does not matter): per kind, one array push."""
+    t_all, kind, idx = events
+    n = len(t_all) if t_end_ns is None else int(np.searchsorted(t_all, t_end_ns, side="right"))
+    imu_pos = np.flatnonzero(kind[:n] == 2)
+    imu_t = t_all[imu_pos]
+    imu, mag, pr = dive.imu, dive.mag, dive.pressure
+    t_min = sm.t0 - 10**9  # IMU samples earlier than this are not replayed
+    pos, last_s = 0, 0
+    while pos < n:
+        j = max(int(np.searchsorted(imu_t, max(sm._t_next, t_min), side="left")),
+                int(np.searchsorted(imu_pos, pos, side="left")))  # (a dropped sample: the next)
+        end = int(imu_pos[j]) + 1 if j < len(imu_pos) else n
+        k, ix = kind[pos:end], idx[pos:end]
+        f = ix[k == 0]
+        if len(f):
+            sm.push_field(fm.select(f))
+        f = ix[k == 1]
+        if len(f):
+            sm.push_mag_batch(mag.t_ns[f], mag.field[f])
+        for i in ix[k == 3]:
+            sm.push_pressure(int(pr.t_ns[i]), pr.pressure_pa[i])
+        if use_images:
+            for i in ix[k == 4]:
+                sm.push_image(dive.images[i], dive.camera_info)
+        i = ix[k == 2]
+        i = i[imu.t_ns[i] >= t_min]
+        if len(i):
+            sm.push_imu_batch(imu.t_ns[i], imu.gyro[i], imu.accel[i])
+        pos = end
+        if bar is not None and (int(t_all[end - 1]) - sm.t0) // 10**9 > last_s:
+            bar.update(int((int(t_all[end - 1]) - sm.t0) // 10**9 - last_s))
+            last_s = int((int(t_all[end - 1]) - sm.t0) // 10**9)
 
 
 def replay(sm: OnlineSmoother, dive, fm: FieldMeasurements | None = None,
@@ -110,6 +147,9 @@ def replay(sm: OnlineSmoother, dive, fm: FieldMeasurements | None = None,
         from tqdm import tqdm
 
         bar = tqdm(total=int(dive.imu.t_ns[-1] - sm.t0) // 10**9, unit="s", desc="replay")
+    if isinstance(events, tuple):  # sorted streams: array pushes
+        _replay_chunks(sm, dive, fm, events, use_images, bar, t_end_ns)
+        events = ()
     last_s = 0
     imu, pr = dive.imu, dive.pressure
     for t, kind, i in events:
@@ -208,7 +248,8 @@ def smooth(dive, cfg: Config, handshake, measurements: FieldMeasurements | None 
         measurement_grid = (int(measurements.t_ns[0]), win)
     # the fixed-lag pass only initialises Gauss-Newton: a 2 s lag is 20 % cheaper than 5 s
     # (120 s docking: same iterations and result), an infinite one 3x dearer
-    pi = dataclasses.replace(p, lag_s=min(p.lag_s, p.batch_lag_s), keyframe_dt_s=p.batch_keyframe_dt_s)
+    pi = dataclasses.replace(p, lag_s=min(p.lag_s, p.batch_lag_s), keyframe_dt_s=p.batch_keyframe_dt_s,
+                             online_keyframe_dt_s=p.batch_keyframe_dt_s)
     sm = OnlineSmoother(cfg, handshake, pi, frontend=frontend, measurement_grid=measurement_grid,
                         record=True, keep_history=False)
     sm.covariances = False  # only the recorded graph and values are used

@@ -115,3 +115,57 @@ def sight_markers(frame, cfg, camera_info):
         log.warning("camera frame at %d ns skipped: %s", int(frame.t_ns), exc)
         return None
     return None if obs is None else body_in_dock(obs, cfg)
+
+
+class ImuBuffer:
+    """IMU samples (int64 ns, gyro rad/s, accel m/s^2, frame B) in growable NumPy arrays:
+    per-sample :meth:`append` or chunk :meth:`extend`; :meth:`arrays` are views."""
+
+    def __init__(self, capacity: int = 1024) -> None:
+        self.t = np.zeros(capacity, np.int64)
+        self.g = np.zeros((capacity, 3))
+        self.a = np.zeros((capacity, 3))
+        self.n = 0
+
+    def _reserve(self, m: int) -> None:
+        if self.n + m > len(self.t):
+            cap = max(2 * len(self.t), self.n + m)
+            for name in ("t", "g", "a"):
+                old = getattr(self, name)
+                new = np.zeros((cap,) + old.shape[1:], old.dtype)
+                new[:self.n] = old[:self.n]
+                setattr(self, name, new)
+
+    def append(self, t: int, g, a) -> None:
+        self._reserve(1)
+        self.t[self.n] = t
+        self.g[self.n] = g
+        self.a[self.n] = a
+        self.n += 1
+
+    def extend(self, t: np.ndarray, g: np.ndarray, a: np.ndarray) -> None:
+        m = len(t)
+        self._reserve(m)
+        self.t[self.n:self.n + m] = t
+        self.g[self.n:self.n + m] = g
+        self.a[self.n:self.n + m] = a
+        self.n += m
+
+    def last(self) -> int | None:
+        return int(self.t[self.n - 1]) if self.n else None
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return self.t[:self.n], self.g[:self.n], self.a[:self.n]
+
+    def drop_before(self, t_ns: int) -> None:
+        """Keep the sample in force at t_ns (the last one stamped <= t_ns) and later ones."""
+        j = max(int(np.searchsorted(self.t[:self.n], t_ns, side="right")) - 1, 0)
+        if j:
+            m = self.n - j
+            self.t[:m] = self.t[j:self.n]
+            self.g[:m] = self.g[j:self.n]
+            self.a[:m] = self.a[j:self.n]
+            self.n = m
+
+    def __len__(self) -> int:
+        return self.n

@@ -89,7 +89,8 @@ def keyframe_keys(k: int) -> tuple[int, ...]:
 class SmootherParams:
     """Smoother tuning (SI). Defaults are the ones the benchmarks use.
 
-    keyframe_dt_s: regular keyframe spacing (field-window centres are added to it);
+    keyframe_dt_s: spacing of the estimates (field-window centres are added to it);
+    online_keyframe_dt_s / batch_keyframe_dt_s: keyframe spacing of the online / batch graph;
     lag_s: fixed lag of the online smoother (variables older are marginalised; inf =
     never); robust/robust_k: loss on field factors; loop_ratio: :func:`choose_model`
     threshold; attach_tol_s: a measurement further than this from every keyframe is
@@ -100,6 +101,9 @@ class SmootherParams:
     """
 
     keyframe_dt_s: float = 0.1
+    # keyframe spacing of the online graph (plus the window centres); its estimates keep
+    # keyframe_dt_s by IMU prediction from the newest keyframe (smoother.predict)
+    online_keyframe_dt_s: float = 0.5
     lag_s: float = 5.0
     robust: str | None = "huber"
     robust_k: float | None = None
@@ -149,7 +153,7 @@ class SmootherParams:
             n = getattr(self, name)
             if not (isinstance(n, int) and n >= 1):
                 raise EstimationError(f"SmootherParams.{name} must be an int >= 1, got {n}")
-        for name in ("keyframe_dt_s", "lag_s", "speed_sigma", "origin_depth_sigma",
+        for name in ("keyframe_dt_s", "online_keyframe_dt_s", "lag_s", "speed_sigma", "origin_depth_sigma",
                      "attach_tol_s", "field_timeout_s", "valid_max_std_m", "marginalise_every_s",
                      "batch_lag_s", "batch_keyframe_dt_s"):
             if not getattr(self, name) > 0:

@@ -25,12 +25,11 @@ import numpy as np
 
 from emfusion.config import Config
 from emfusion.errors import EstimationError
-from emfusion.factors.imu import GRAVITY, imu_gap, integrate_imu, make_preintegrated
 from emfusion.factors.motion import pressure_to_depth
 from emfusion.frontend.measurements import FieldMeasurements
-from emfusion.smoother import reacquire, recovery
+from emfusion.smoother import emit, reacquire, recovery
 from emfusion.smoother.depth import DepthBuffer
-from emfusion.smoother.feed import FrontendFeed, floats, sight_markers, window_valid
+from emfusion.smoother.feed import FrontendFeed, ImuBuffer, floats, sight_markers, window_valid
 from emfusion.smoother.graph import (
     M_KEY,
     O_KEY,
@@ -39,11 +38,11 @@ from emfusion.smoother.graph import (
     Schedule,
     SmootherParams,
     X,
-    joint_xd,
     keyframe_keys,
     resolve,
 )
-from emfusion.smoother.output import Estimate, EstimateLog, make_estimate
+from emfusion.smoother.output import Estimate, EstimateLog
+from emfusion.smoother.predict import Predictor
 from emfusion.smoother.record import Recorder
 
 log = logging.getLogger(__name__)
@@ -78,6 +77,7 @@ class OnlineSmoother:
         self.t0 = int(handshake.t_ns)
         self.vmax = cfg.limits.max_speed_m_s
         dt_ns = round(self.p.keyframe_dt_s * 1e9)
+        self.kf_dt_s = self.p.online_keyframe_dt_s  # keyframe spacing of the graph
         if frontend == "auto":
             from emfusion.frontend.pipeline import FieldFrontend
 
@@ -88,7 +88,10 @@ class OnlineSmoother:
             start = frontend.start_ns(cfg, handshake, getattr(frontend, "pre_ns", 0))
             measurement_grid = (int(start) + win // 2, win)
         self.measurement_grid = measurement_grid  # (origin_ns, period_ns) of window centres or None
-        self.schedule = Schedule.keyframes(self.t0, dt_ns, measurement_grid)
+        self.schedule = Schedule.keyframes(self.t0, round(self.kf_dt_s * 1e9), measurement_grid)
+        # estimates: every dt_ns and at the window centres and keyframes
+        grids = Schedule.keyframes(self.t0, dt_ns, measurement_grid).grids
+        self.out_schedule = Schedule(self.t0, grids + [g for g in self.schedule.grids if g not in grids])
         self.times: list[int] = [self.t0]
         self._new_smoother()
         self.record = record
@@ -96,10 +99,13 @@ class OnlineSmoother:
         self.log = EstimateLog(keep_history)
         self.latency_s: list[float] = []  # wall time per update + emit [s]
         self.cpu_s: list[float] = []  # process CPU time per update + emit [s]
+        self.output_cpu_s: list[float] = []  # ... per predicted estimate [s]
+        self.output_latency_s: list[float] = []
         self.counts = collections.Counter()
-        self._imu_t: list[int] = []
-        self._imu_g: list[np.ndarray] = []
-        self._imu_a: list[np.ndarray] = []
+        self._imu = ImuBuffer()
+        self._imu_last: int | None = None  # newest IMU stamp accepted
+        self.pred = Predictor(self.builder.pim_params, self.builder.coast_params, self.p.heave,
+                              round(self.p.imu_gap_s * 1e9))
         self._pending = gtsam.NonlinearFactorGraph()
         self._future_fields: list[tuple[int, np.ndarray, np.ndarray, np.ndarray, str]] = []
         self._future_aruco: list = []
@@ -108,13 +114,13 @@ class OnlineSmoother:
         self._sat: collections.deque = collections.deque(maxlen=4096)
         self._has_origin = False
         self.feed = FrontendFeed(frontend, handshake, self.t0) if frontend is not None else None
-        self._t_next = self.schedule.after(self.t0)
+        self._t_next = self.out_schedule.after(self.t0)
         self._last_field_t: int | None = None
         self._reacquire = False
         self.gate = reacquire.WindowGate(self.p, cfg.beacon)
         self._latest = None  # (k, estimates of keyframe k) fetched after its update
-        self._joint = None
         self._joint_k = -1
+        self._fields_pending = False  # field (or ArUco) factors wait for an update
         self.covariances = True  # False: emitted covariances stay the first one (batch pass)
         self._fields_new = False  # field factors added since the last joint marginal
         self._camera_info = camera_info
@@ -172,22 +178,60 @@ class OnlineSmoother:
         if len(g) != 3 or len(a) != 3 or not all(map(math.isfinite, g + a)):
             self.counts["imu_bad"] += 1
             return
-        if self._imu_t and t <= self._imu_t[-1]:
+        last = self._imu_last
+        if last is not None and t <= last:
             self.counts["imu_out_of_order"] += 1
             return
+        self._imu_last = t
         if self.feed is not None:
             self.feed.imu.append((t, g))
         if t < self.t0 - 10**9:  # long before the handshake: only the front end needs it
             return
-        self._imu_t.append(t)
-        self._imu_g.append(g)
-        self._imu_a.append(a)
-        if t < self._t_next:
+        self._imu.append(t, g, a)
+        if t >= self._t_next:
+            self._feed_frontend()
+            self._advance(t)
+
+    def push_imu_batch(self, t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray) -> None:
+        """IMU samples (N,) int64 ns, (N, 3) rad/s and m/s^2 in B, in arrival order: the same
+        as N :meth:`push_imu` calls when no other sample arrives in between (estimates and
+        keyframes due at the last sample are made after all of them are buffered; each uses
+        only the samples up to its own stamp)."""
+        t = np.asarray(t_ns, dtype=np.int64)
+        g, a = np.asarray(gyro, dtype=float).reshape(-1, 3), np.asarray(accel, dtype=float).reshape(-1, 3)
+        if len(t) != len(g) or len(t) != len(a):
+            raise EstimationError(f"push_imu_batch: {len(t)} stamps, {len(g)} gyro, {len(a)} accel rows")
+        ok = np.isfinite(g).all(axis=1) & np.isfinite(a).all(axis=1)
+        self.counts["imu_bad"] += int((~ok).sum())
+        t, g, a = t[ok], g[ok], a[ok]
+        last = self._imu_last if self._imu_last is not None else np.iinfo(np.int64).min
+        prev = np.maximum.accumulate(np.r_[last, t[:-1]]) if len(t) else t
+        inc = t > prev
+        self.counts["imu_out_of_order"] += int((~inc).sum())
+        t, g, a = t[inc], g[inc], a[inc]
+        if not len(t):
             return
-        self._feed_frontend()
-        while t >= (t1 := self.schedule.after(self.times[-1])):
-            self._keyframe(t1)
-        self._t_next = self.schedule.after(self.times[-1])
+        self._imu_last = int(t[-1])
+        if self.feed is not None:
+            self.feed.imu.extend(zip(t.tolist(), map(tuple, g.tolist()), strict=True))
+        keep = t >= self.t0 - 10**9
+        if keep.any():
+            self._imu.extend(t[keep], g[keep], a[keep])
+            if int(t[-1]) >= self._t_next:
+                self._feed_frontend()
+                self._advance(int(t[-1]))
+
+    def _advance(self, t: int) -> None:
+        """Keyframes and estimates at every output stamp <= t, in order."""
+        while t >= (s := self._t_next):
+            if s == self.schedule.after(self.times[-1]):
+                self._keyframe(s)
+            else:
+                if self._fields_pending:  # new windows on existing keyframes: update first
+                    self._update(gtsam.NonlinearFactorGraph(), gtsam.Values(), {})
+                    emit.refresh(self, len(self.times) - 1)
+                emit.output(self, s)
+            self._t_next = self.out_schedule.after(s)
 
     def push_mag(self, t_ns: int, field) -> None:
         """One magnetometer sample (T, frame M): saturation check, then the front end."""
@@ -197,6 +241,21 @@ class OnlineSmoother:
             self.counts["mag_saturated"] += 1
         if self.feed is not None:
             self.feed.mag.append((int(t_ns), f))
+            if len(self.feed.mag) >= 200:
+                self._feed_frontend()
+
+    def push_mag_batch(self, t_ns: np.ndarray, field: np.ndarray) -> None:
+        """Magnetometer samples (N,) int64 ns, (N, 3) T in M (as N :meth:`push_mag` calls)."""
+        t = np.asarray(t_ns, dtype=np.int64)
+        f = np.asarray(field, dtype=float).reshape(-1, 3)
+        if len(t) != len(f):
+            raise EstimationError(f"push_mag_batch: {len(t)} stamps, {len(f)} field rows")
+        sat = np.flatnonzero((np.abs(f) >= self._sat_level).any(axis=1))
+        if len(sat):
+            self._sat.extend(t[sat].tolist())
+            self.counts["mag_saturated"] += len(sat)
+        if self.feed is not None:
+            self.feed.mag.extend(zip(t.tolist(), map(tuple, f.tolist()), strict=True))
             if len(self.feed.mag) >= 200:
                 self._feed_frontend()
 
@@ -254,10 +313,11 @@ class OnlineSmoother:
             self._future_aruco.append(bid)
         else:
             self._attach_aruco(bid)
+            self._fields_pending = True
 
     # ----------------------------------------------------------------- output
     def poll(self) -> Estimate | None:
-        """Latest emitted estimate (the newest keyframe)."""
+        """Latest emitted estimate (the newest output stamp)."""
         return self.log.last
 
     def estimates(self, label: str = "online"):
@@ -294,7 +354,7 @@ class OnlineSmoother:
 
     def _alive(self, k: int) -> bool:
         return self._isam.valueExists(X(k)) and (
-            (self.times[-1] - self.times[k]) * 1e-9 < self.p.lag_s - self.p.keyframe_dt_s)
+            (self.times[-1] - self.times[k]) * 1e-9 < self.p.lag_s - self.kf_dt_s)
 
     def _attach_field(self, item, k_new: int | None = None, v=None) -> None:
         """Field factors of one window on its keyframe; ``k_new``/``v``: the keyframe being
@@ -328,6 +388,7 @@ class OnlineSmoother:
     def _note_field(self, t: int, n: int) -> None:
         self.counts["field_factors"] += n
         self._fields_new = True
+        self._fields_pending = True
         last = self._last_field_t
         if last is None or (t - last) * 1e-9 > self.p.reacquire_gap_s:
             self._reacquire = True  # IMU-only drift: the new window may be far off
@@ -342,23 +403,16 @@ class OnlineSmoother:
     def _keyframe(self, t1: int) -> None:
         k = len(self.times)
         t0 = self.times[-1]
-        ts = np.array(self._imu_t, dtype=np.int64)
-        gap = round(self.p.imu_gap_s * 1e9)
-        coasting = imu_gap(ts, t0, t1, gap)  # an IMU outage: coast (constant velocity)
+        # the predictor's preintegration from keyframe k-1 (its anchor), coast parameters
+        # over an IMU outage (constant velocity)
+        pim = self.pred.preintegrated(t1, *self._imu.arrays())
+        coasting = self.pred.coasting
         self.counts["coast_keyframes"] += coasting
         self._fields_new |= coasting  # the covariance grows fast: a fresh joint marginal
-        pim = make_preintegrated(self.builder.coast_params if coasting else self.builder.pim_params,
-                                 self.cur["b"])
-        b = self.cur["b"]
-        coast = (self.cur["x"].rotation().unrotate(np.array([0.0, 0.0, GRAVITY])) + b.accelerometer(),
-                 b.gyroscope())
-        integrate_imu(pim, ts, np.array(self._imu_g), np.array(self._imu_a), t0, t1, gap, coast)
         g, v = self.builder.next(k, (t1 - t0) * 1e-9, pim, self.cur, (t1 - self.t0) * 1e-9)
         self.times.append(t1)
-        # keep the sample in force at t1 and later ones
-        j = max(int(np.searchsorted(ts, t1, side="right")) - 1, 0)
-        del self._imu_t[:j], self._imu_g[:j], self._imu_a[:j]
         self._update_new(k, g, v)
+        self._imu.drop_before(t1)  # keep the sample in force at t1 and later ones
 
     def _update_new(self, k: int, g, v) -> None:
         tk = self.times[k]
@@ -396,6 +450,7 @@ class OnlineSmoother:
         start, cpu = time.perf_counter(), time.process_time()
         g.push_back(self._pending)
         self._pending = gtsam.NonlinearFactorGraph()
+        self._fields_pending = False
         if new_k is not None and depth is not None:
             if depth == "later":
                 self._await_depth.append(new_k)
@@ -455,30 +510,12 @@ class OnlineSmoother:
         self.counts["depth_factors"] += 1
 
     def _emit(self, k: int) -> None:
+        """After keyframe k's update: anchor the predictor there, emit its estimate."""
         start, cpu = time.perf_counter(), time.process_time()
-        st = self._latest[1] if self._latest is not None and self._latest[0] == k else self._fetch(k)
+        st = self._latest[1] if self._latest is not None and self._latest[0] == k else None
         self._latest = None
-        if recovery.finite_state(st):
-            self.cur = self._good = st
-        else:  # never predict (or emit) from a non-finite state: keep the last good one
-            self.counts["nonfinite_estimate"] += 1
-            st = self.cur = self._good
-        x, d, vel, h = st["x"], st["d"], st["v"], st["h"]
-        # joint (X, D) marginal (~1/3 of an update) every cov_every keyframes and after fields;
-        # in between the last one is reused (missing <= cov_every - 1 keyframes of IMU growth)
-        if self._joint is None or (self.covariances and (k - self._joint_k >= self.p.cov_every
-                                                         or self._fields_new)):
-            self._joint = joint_xd(self._isam, X(k), D(k))
-            self._joint_k = k
-            self._fields_new = False
-        joint = self._joint
-        stale = (self._last_field_t is None
-                 or (self.times[k] - self._last_field_t) * 1e-9 > self.p.field_timeout_s)
-        i = bisect.bisect_right(self._sat, self.times[k])  # samples up to t_k only
-        sat = i > 0 and (self.times[k] - self._sat[i - 1]) < 10**9
-        est = make_estimate(self.times[k], x, d, vel, h, joint, self.p.valid_max_std_m,
-                            field_stale=stale, saturated=sat)
-        self.log.append(est)
+        emit.refresh(self, k, st)
+        emit.output(self, self.times[k])
         if self.latency_s:
             self.latency_s[-1] += time.perf_counter() - start
             self.cpu_s[-1] += time.process_time() - cpu

@@ -14,38 +14,92 @@ re-fix becomes the new keyframe's initial value and a soft prior D_k -> X_k."""
 from __future__ import annotations
 
 import logging
+import math
 
 import gtsam
 import numpy as np
-from scipy.optimize import least_squares
 
-from emfusion.config import Beacon
-from emfusion.physics.beacon import coil_field_jacobians, coil_fields
+from emfusion.config import MU0, Beacon
 from emfusion.smoother.graph import D, X
 
 log = logging.getLogger(__name__)
+_I3 = np.eye(3)
+
+
+def dipole_fields(r: np.ndarray, beacon: Beacon) -> tuple[np.ndarray, np.ndarray]:
+    """(B (n, 3) [T], dB/dr (n, 3, 3) [T/m]) of every coil's dipole at one point r (3,) [m, D]:
+    :func:`~emfusion.physics.beacon.coil_fields` and ``coil_field_jacobians`` (model
+    "dipole") for a single point, in one pass."""
+    return _dipoles(np.asarray(r, dtype=float), beacon.moments, MU0 * beacon.mu_r / (4.0 * np.pi))
+
+
+def _dipoles(r: np.ndarray, Mm: np.ndarray, k0: float) -> tuple[np.ndarray, np.ndarray]:
+    r2 = float(r @ r)
+    k = k0 * r2**-2.5
+    mr = Mm @ r
+    B = k * (3.0 * mr[:, None] * r - r2 * Mm)
+    J = 3.0 * (r[:, None] * Mm[:, None, :] + Mm[:, :, None] * r + mr[:, None, None] * _I3) \
+        - (15.0 / r2) * mr[:, None, None] * (r[:, None] * r)
+    return B, k * J
+
+
+def _whitened(b, cov, valid, R_AD):
+    """(coil indices, whitened design W_i = L_i R_AD (m, 3, 3), whitened data L_i b_i (m, 3))."""
+    idx = np.flatnonzero(np.asarray(valid) & np.all(np.isfinite(b), axis=1))
+    L = np.linalg.inv(np.linalg.cholesky(np.asarray(cov, dtype=float)[idx]))  # whitening
+    return idx, L @ R_AD, np.einsum("nij,nj->ni", L, np.asarray(b, dtype=float)[idx])
 
 
 def window_position(b: np.ndarray, cov: np.ndarray, valid: np.ndarray, R_AD: np.ndarray,
-                    r0: np.ndarray, beacon: Beacon) -> tuple[np.ndarray, float, float]:
+                    r0: np.ndarray, beacon: Beacon, max_iter: int = 50) -> tuple[np.ndarray, float, float]:
     """(r (3,) [m, D], whitened RMS residual at r, at r0) fitting the window's coil fields b (n, 3) in
-    frame A (R_AD: D -> A) with covariance cov (n, 3, 3), from the start r0 (3,)."""
-    idx = np.flatnonzero(np.asarray(valid) & np.all(np.isfinite(b), axis=1))
-    L = np.array([np.linalg.inv(np.linalg.cholesky(cov[i])) for i in idx])  # whitening
-    z = np.asarray(b, dtype=float)[idx]
+    frame A (R_AD: D -> A) with covariance cov (n, 3, 3), from the start r0 (3,).
 
-    def res(r):
-        B = coil_fields(r[None], beacon, "dipole")[0][idx] @ R_AD.T
-        return np.einsum("nij,nj->ni", L, B - z).ravel()
+    Levenberg-Marquardt in NumPy with the analytic dipole Jacobians (warm-started at the
+    prediction: 2-3 steps; from far off, damped steps as MINPACK's): stops when the step
+    is below 1e-9 m (1e-6 of the window noise next to the beacon) or the cost stops
+    falling (relative 1e-14)."""
+    idx, W, zw = _whitened(b, cov, valid, R_AD)
+    r = np.asarray(r0, dtype=float).copy()
+    Mm, k0 = beacon.moments[idx], MU0 * beacon.mu_r / (4.0 * np.pi)
 
-    def jac(r):
-        J = coil_field_jacobians(r[None], beacon, "dipole")[0][idx]  # (n, 3, 3)
-        return np.einsum("nij,jk,nkl->nil", L, R_AD, J).reshape(-1, 3)
+    def evaluate(r):
+        B, J = _dipoles(r, Mm, k0)
+        e = (np.einsum("nij,nj->ni", W, B) - zw).ravel()
+        return e, np.einsum("nij,njk->nik", W, J).reshape(-1, 3)
 
-    r0 = np.asarray(r0, dtype=float)
-    rms0 = float(np.sqrt(np.mean(res(r0) ** 2)))
-    sol = least_squares(res, r0, jac=jac, method="lm", max_nfev=50)
-    return sol.x, float(np.sqrt(np.mean(sol.fun**2))), rms0
+    e, Jw = evaluate(r)
+    cost = float(e @ e)
+    rms0 = math.sqrt(cost / max(len(e), 1))
+    lam = 0.0  # Gauss-Newton first (warm start); damped as Levenberg-Marquardt if a step fails
+    for _ in range(max_iter):
+        if not math.isfinite(cost):
+            break
+        A = Jw.T @ Jw
+        g = Jw.T @ e
+        dA = np.diag(np.diag(A))
+        while True:
+            try:
+                step = -np.linalg.solve(A + lam * dA, g)
+            except np.linalg.LinAlgError:
+                step = np.full(3, np.nan)
+            if np.all(np.isfinite(step)):
+                en, Jn = evaluate(r + step)
+                cn = float(en @ en)
+            else:
+                cn = math.inf
+            if cn <= cost or lam > 1e12:
+                break
+            lam = max(10.0 * lam, 1e-3)
+        if not cn <= cost:
+            break
+        lam /= 10.0
+        # converged: the step is below 1e-4 of the fix's std (Mahalanobis), or no decrease
+        small = float(step @ A @ step) < 1e-8 or cost - cn <= 1e-14 * cost
+        r, e, Jw, cost = r + step, en, Jn, cn
+        if small:
+            break
+    return r, math.sqrt(cost / max(len(e), 1)), rms0
 
 
 def window_fix(x, d, b, cov, valid, r_pred: np.ndarray, beacon: Beacon, R_BM, params):
@@ -68,8 +122,9 @@ def window_nis(b: np.ndarray, cov: np.ndarray, valid: np.ndarray, R_AD: np.ndarr
     """(NIS, dof) of a window (b (n, 3) [T] in A, cov (n, 3, 3) [T^2] incl. the model floor)
     at the predicted r (3,) [m, D] with position covariance P_r (3, 3) [m^2, D]."""
     idx = np.flatnonzero(np.asarray(valid) & np.all(np.isfinite(b), axis=1))
-    h = coil_fields(r[None], beacon, "dipole")[0][idx] @ R_AD.T
-    J = np.einsum("ij,njk->nik", R_AD, coil_field_jacobians(r[None], beacon, "dipole")[0][idx])
+    Bd, Jd = dipole_fields(r, beacon)
+    h = Bd[idx] @ R_AD.T
+    J = np.einsum("ij,njk->nik", R_AD, Jd[idx])
     Jm = J.reshape(-1, 3)
     y = (np.asarray(b, float)[idx] - h).ravel()
     S = Jm @ P_r @ Jm.T
@@ -87,9 +142,9 @@ def fix_cov(b, cov, valid, R_AD, r, rms, beacon: Beacon) -> np.ndarray | None:
     idx = np.flatnonzero(np.asarray(valid) & np.all(np.isfinite(b), axis=1))
     if len(idx) < 2:  # one coil vector: a 1-D family of positions
         return None
-    J = coil_field_jacobians(r[None], beacon, "dipole")[0][idx]
-    L = np.array([np.linalg.inv(np.linalg.cholesky(cov[i])) for i in idx])
-    Jw = np.einsum("nij,jk,nkl->nil", L, R_AD, J).reshape(-1, 3)
+    J = dipole_fields(r, beacon)[1][idx]
+    _idx, W, _zw = _whitened(b, cov, valid, R_AD)
+    Jw = np.einsum("nij,njk->nik", W, J).reshape(-1, 3)
     try:
         c = np.linalg.inv(Jw.T @ Jw)
     except np.linalg.LinAlgError:

@@ -31,7 +31,7 @@ class Recorder:
         """Store the latest estimates of keyframes about to leave the lag window."""
         if not math.isfinite(sm.p.lag_s):
             return  # nothing is marginalised; finish() reads every keyframe at the end
-        horizon = sm.times[-1] - round((sm.p.lag_s - 2 * sm.p.keyframe_dt_s) * 1e9)
+        horizon = sm.times[-1] - round((sm.p.lag_s - 2 * sm.kf_dt_s) * 1e9)
         k_hi = bisect.bisect_left(sm.times, horizon)
         for k in range(self.stored, min(k_hi, len(sm.times))):
             if sm._isam.valueExists(X(k)):

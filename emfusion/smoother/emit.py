@@ -1,0 +1,63 @@
+"""Estimates of the online smoother: keyframe anchors and IMU-predicted outputs.
+
+The online graph has sparse keyframes (``online_keyframe_dt_s`` plus the window centres);
+estimates come at the output schedule (``keyframe_dt_s`` plus the window centres and the
+keyframes). After every iSAM2 update the newest keyframe's estimate becomes the anchor of
+a :class:`~emfusion.smoother.predict.Predictor`, with its (X, V, B, D, H) joint marginal
+when it is fresh (field factors since the last one, an IMU outage, or ``cov_every``
+keyframes since), else the previous anchor's covariance propagated to it (the IMU and dock
+models are the factors the update added; the depth factor's information is left out,
+which is conservative). An output at t is the anchor predicted with the IMU samples
+stamped <= t: strictly causal, with the covariance grown by the preintegration noise.
+"""
+
+from __future__ import annotations
+
+import bisect
+import time
+
+import numpy as np
+
+from emfusion.smoother import recovery
+from emfusion.smoother.graph import M_KEY
+from emfusion.smoother.output import make_estimate
+from emfusion.smoother.predict import Anchor, anchor_cov
+
+
+def refresh(sm, k: int, st: dict | None = None, fresh: bool = False) -> None:
+    """Anchor ``sm``'s predictor at keyframe k (the newest) from its iSAM2 estimate ``st``
+    (fetched if None); ``fresh`` forces a new joint marginal."""
+    st = st if st is not None else sm._fetch(k)
+    if recovery.finite_state(st):
+        sm.cur = sm._good = st
+    else:  # never predict (or emit) from a non-finite state: keep the last good one
+        sm.counts["nonfinite_estimate"] += 1
+        st = sm.cur = sm._good
+    tk = sm.times[k]
+    old = sm.pred.anchor
+    if old is None or (sm.covariances and (fresh or sm._fields_new or k - sm._joint_k >= sm.p.cov_every)):
+        cov = anchor_cov(sm._isam, k)
+        sm._joint_k = k
+        sm._fields_new = False
+    elif not sm.covariances or old.t_ns == tk:
+        cov = old.cov
+    else:  # propagate the previous anchor to this keyframe (same IMU and dock models)
+        cov = sm.pred.predict(tk, *sm._imu.arrays()).cov
+    m = 0.0
+    if sm.builder.has_mean and sm._isam.valueExists(M_KEY):
+        m = float(sm._isam.calculateEstimateVector(M_KEY)[0])
+    sm.pred.set_anchor(Anchor(tk, st["x"], np.asarray(st["v"], float), st["b"], st["d"], st["h"], m, cov))
+
+
+def output(sm, t_ns: int) -> None:
+    """Append the estimate at t_ns (>= the anchor's stamp) to ``sm.log``."""
+    start, cpu = time.perf_counter(), time.process_time()
+    t = int(t_ns)
+    p = sm.pred.predict(t, *sm._imu.arrays())
+    stale = sm._last_field_t is None or (t - sm._last_field_t) * 1e-9 > sm.p.field_timeout_s
+    i = bisect.bisect_right(sm._sat, t)  # samples up to t only
+    sat = i > 0 and (t - sm._sat[i - 1]) < 10**9
+    sm.log.append(make_estimate(t, p.x, p.d, p.v, p.h, p.joint_xd, sm.p.valid_max_std_m,
+                                field_stale=stale, saturated=sat))
+    sm.output_cpu_s.append(time.process_time() - cpu)
+    sm.output_latency_s.append(time.perf_counter() - start)

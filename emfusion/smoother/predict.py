@@ -1,0 +1,241 @@
+"""IMU prediction of a keyframe's state to a later stamp, with its covariance.
+
+Shared by the online smoother (estimates between its sparse keyframes, strictly causal:
+the newest keyframe's estimate plus the IMU samples up to the output stamp) and the batch
+output (:mod:`emfusion.smoother.interpolate`: the smoothed keyframe before each stamp).
+
+State of an anchor (keyframe k at t_k): X = T_WB (Pose3), V (m/s, W), B (bias, accel then
+gyro), D = T_WD (Pose3), H (heave rate, m/s, W), with a (22, 22) covariance in GTSAM's
+tangent layout (X rot, X trans (body), V, B acc, B gyro, D rot, D trans (dock body), H),
+the layout of :mod:`emfusion.smoother.marginals`. The dock's mean depth m (W) is taken as
+known (its uncertainty enters through (Phi_zz - 1) sigma_m, < 10 % of sigma_m over 0.5 s).
+
+Vehicle (preintegration Delta R, Delta p, Delta v over dt at the anchor's bias):
+R_j = R_i dR, p_j = p_i + v_i dt + g dt^2 / 2 + R_i dp, v_j = v_i + g dt + R_i dv
+(``PreintegratedCombinedMeasurements.predict``). First-order propagation (right
+perturbations): th_j = dR^T th_i - dt bg, p_j = dR^T (p_i - [dp]x th_i) + dt R_j^T v
+- dR^T dt^2/2 ba, v_j = v - R_i [dv]x th_i - R_i dt ba (bias Jacobians to leading order
+in dt), plus the preintegration noise (``preintMeasCov``: th, p, v, ba, bg in frame i).
+Dock: attitude held, x/y Gauss-Markov (or random walk), z and H through the heave
+oscillator's transition Phi(dt) about m (or a z random walk), process noise from the dock
+model (:mod:`emfusion.factors.heave`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from emfusion.factors.heave import HeaveParams, oscillator_transition
+from emfusion.factors.imu import GRAVITY, imu_gap, integrate_imu, make_preintegrated
+
+NS = 22  # anchor tangent dimension
+XR, XT, VV, BA, BG, DR, DT, HH = (slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12),
+                                  slice(12, 15), slice(15, 18), slice(18, 21), slice(21, 22))
+XD = np.r_[0:6, 15:21]  # (X, D) inside the anchor layout
+_EZ = np.array([0.0, 0.0, 1.0])
+
+
+def skew(w: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+
+
+@dataclass
+class Anchor:
+    """A keyframe's estimate: t_ns, x (Pose3), v (3,), b (ConstantBias), d (Pose3), h
+    [m/s], m (dock mean depth in W [m]), cov (22, 22) (module layout) or None."""
+
+    t_ns: int
+    x: gtsam.Pose3
+    v: np.ndarray
+    b: gtsam.imuBias.ConstantBias
+    d: gtsam.Pose3
+    h: float
+    m: float
+    cov: np.ndarray | None
+
+
+@dataclass
+class Prediction:
+    """Predicted state at t_ns: x, v, d, h as in :class:`Anchor`; cov (22, 22)."""
+
+    t_ns: int
+    x: gtsam.Pose3
+    v: np.ndarray
+    d: gtsam.Pose3
+    h: float
+    cov: np.ndarray
+
+    @property
+    def joint_xd(self) -> np.ndarray:
+        """(12, 12) joint covariance of (X, D), the order of :func:`make_estimate`."""
+        return self.cov[np.ix_(XD, XD)]
+
+
+class DockModel:
+    """Mean and first-order transition of the dock (D, H) over dt, from :class:`HeaveParams`."""
+
+    def __init__(self, hp: HeaveParams) -> None:
+        self.hp = hp
+        self._cache: dict[int, tuple] = {}
+
+    def terms(self, dt_ns: int) -> tuple:
+        """(a_xy, Phi (2, 2), Q_xy [m^2], Q_zh (2, 2), rot variances (3,)) over dt_ns."""
+        c = self._cache.get(dt_ns)
+        if c is None:
+            hp, dt = self.hp, dt_ns * 1e-9
+            if hp.xy_model == "stationary":
+                a = math.exp(-dt / hp.xy_tau_s)
+                qxy = hp.xy_sigma_m**2 * (1.0 - a * a)
+            else:
+                a, qxy = 1.0, hp.xy_random_walk**2 * dt
+            if hp.model == "oscillator":
+                Phi, Q = oscillator_transition(hp.omega, hp.damping, hp.amplitude_m, dt)
+                Phi, Q = np.array(Phi), np.array(Q)
+            else:  # z random walk; H is not a dock state then (held)
+                Phi, Q = np.eye(2), np.diag([hp.z_random_walk**2 * dt, 0.0])
+            rot = np.array([hp.roll_pitch_random_walk**2, hp.roll_pitch_random_walk**2,
+                            hp.yaw_random_walk**2]) * dt
+            c = self._cache[dt_ns] = (a, Phi, qxy, Q, rot)
+        return c
+
+    def predict(self, d: gtsam.Pose3, h: float, m: float, dt_ns: int, F: np.ndarray, Qn: np.ndarray
+                ) -> tuple[gtsam.Pose3, float]:
+        """Predicted (D, H); fills the dock rows of F (22, 22) and Qn (22, 22)."""
+        a, Phi, qxy, Q, rot = self.terms(dt_ns)
+        R = d.rotation().matrix()
+        t = np.asarray(d.translation(), dtype=float)
+        zm = t[2] - m
+        t_new = np.array([a * t[0], a * t[1], m + Phi[0, 0] * zm + Phi[0, 1] * h])
+        h_new = float(Phi[1, 0] * zm + Phi[1, 1] * h)
+        A = np.diag([a, a, Phi[0, 0]])
+        rz = R[2]  # e_z^T R (d z_W / d dock body translation)
+        F[DR, DR] = np.eye(3)
+        F[DT, DT] = R.T @ A @ R
+        F[DT, HH] = (rz * Phi[0, 1])[:, None]
+        F[HH, DT] = Phi[1, 0] * rz
+        F[HH, HH] = Phi[1, 1]
+        Qn[DR, DR] = np.diag(rot)
+        QW = np.diag([qxy, qxy, Q[0, 0]])
+        Qn[DT, DT] = R.T @ QW @ R
+        Qn[DT, HH] = (rz * Q[0, 1])[:, None]
+        Qn[HH, DT] = Q[0, 1] * rz
+        Qn[HH, HH] = Q[1, 1]
+        return gtsam.Pose3(d.rotation(), t_new), h_new
+
+
+class Predictor:
+    """IMU (and dock model) prediction from an :class:`Anchor` to later stamps.
+
+    ``pim_params`` / ``coast_params``: preintegration parameters of normal IMU data and of
+    an outage (a sample held longer than ``gap_ns``: the coast reading, bias-corrected
+    constant velocity and attitude, integrated with the wider coast noise). Stamps passed
+    to :meth:`predict` must not decrease for one anchor; IMU arrays are (N,) int64 ns and
+    (N, 3) gyro [rad/s], accel [m/s^2] in B, and must cover [t_anchor, t] (the sample in
+    force at t_anchor first).
+    """
+
+    def __init__(self, pim_params, coast_params, heave: HeaveParams, gap_ns: int) -> None:
+        self.pim_params = pim_params
+        self.coast_params = coast_params
+        self.dock = DockModel(heave)
+        self.gap_ns = int(gap_ns)
+        self.anchor: Anchor | None = None
+        self._pim = None
+        self._t_pim = 0
+        self._coasting = False
+
+    def set_anchor(self, a: Anchor) -> None:
+        """Predict from ``a`` from now on (a new preintegration if its stamp changed; a new
+        bias estimate at the same stamp is applied by GTSAM's first-order bias correction)."""
+        old = self.anchor
+        self.anchor = a
+        if old is None or old.t_ns != a.t_ns:
+            self._pim = None
+
+    def preintegrated(self, t_ns: int, imu_t, imu_g, imu_a):
+        """The anchor's preintegration over [t_anchor, t_ns] (integrated incrementally)."""
+        a = self.anchor
+        t = int(t_ns)
+        if self._pim is None or t < self._t_pim:
+            self._pim, self._t_pim, self._coasting = make_preintegrated(self.pim_params, a.b), a.t_ns, False
+        if t > self._t_pim:
+            if not self._coasting and imu_gap(imu_t, self._t_pim, t, self.gap_ns):
+                # an outage: the whole interval with the coast noise (as the keyframe factor)
+                self._pim, self._t_pim, self._coasting = make_preintegrated(self.coast_params, a.b), a.t_ns, True
+            b = a.b
+            coast = (a.x.rotation().unrotate(np.array([0.0, 0.0, GRAVITY])) + b.accelerometer(), b.gyroscope())
+            lo = max(int(np.searchsorted(imu_t, self._t_pim, side="right")) - 1, 0)
+            hi = int(np.searchsorted(imu_t, t, side="left")) + 1
+            integrate_imu(self._pim, imu_t[lo:hi], imu_g[lo:hi], imu_a[lo:hi], self._t_pim, t,
+                          self.gap_ns, coast)
+            self._t_pim = t
+        return self._pim
+
+    @property
+    def coasting(self) -> bool:
+        """True if the current preintegration uses the coast parameters (an IMU outage)."""
+        return self._coasting
+
+    def predict(self, t_ns: int, imu_t, imu_g, imu_a, b: gtsam.imuBias.ConstantBias | None = None
+                ) -> Prediction:
+        """State and (22, 22) covariance at t_ns (>= the anchor's stamp); ``b``: bias to
+        predict with (default the anchor's; first-order corrected by GTSAM)."""
+        a = self.anchor
+        t = int(t_ns)
+        cov = a.cov if a.cov is not None else np.zeros((NS, NS))
+        if t == a.t_ns:
+            return Prediction(t, a.x, np.asarray(a.v, float), a.d, a.h, cov)
+        pim = self.preintegrated(t, imu_t, imu_g, imu_a)
+        nav = pim.predict(gtsam.NavState(a.x, a.v), a.b if b is None else b)
+        dt = pim.deltaTij()
+        dR = pim.deltaRij().matrix()
+        dp, dv = np.asarray(pim.deltaPij()), np.asarray(pim.deltaVij())
+        Ri = a.x.rotation().matrix()
+        x_j = nav.pose()
+        Rj = x_j.rotation().matrix()
+        F = np.zeros((NS, NS))
+        Qn = np.zeros((NS, NS))
+        dRt = dR.T
+        F[XR, XR] = dRt
+        F[XR, BG] = -dt * np.eye(3)
+        F[XT, XR] = -dRt @ skew(dp)
+        F[XT, XT] = dRt
+        F[XT, VV] = dt * Rj.T
+        F[XT, BA] = -0.5 * dt * dt * dRt
+        F[VV, XR] = -Ri @ skew(dv)
+        F[VV, VV] = np.eye(3)
+        F[VV, BA] = -dt * Ri
+        F[9:15, 9:15] = np.eye(6)
+        # preintegration noise (th, p, v, ba, bg in frame i) into (X rot, X trans, V, B)
+        G = np.zeros((15, 15))
+        G[0:3, 0:3] = np.eye(3)
+        G[3:6, 3:6] = dRt
+        G[6:9, 6:9] = Ri
+        G[9:15, 9:15] = np.eye(6)
+        C = pim.preintMeasCov()
+        Qn[:15, :15] = G @ C @ G.T
+        d_j, h_j = self.dock.predict(a.d, a.h, a.m, t - a.t_ns, F, Qn)
+        P = F @ cov @ F.T + Qn
+        return Prediction(t, x_j, np.asarray(nav.velocity(), float), d_j, h_j, 0.5 * (P + P.T))
+
+
+def anchor_cov(marginals, k: int) -> np.ndarray:
+    """(22, 22) joint covariance of keyframe k's (X, V, B, D, H) in the module layout from an
+    iSAM2 / Marginals object (JointMarginal blocks read by key)."""
+    from emfusion.smoother.graph import B, D, H, V, X
+
+    keys = (X(k), V(k), B(k), D(k), H(k))
+    sl = (slice(0, 6), VV, slice(9, 15), slice(15, 21), HH)
+    jm = marginals.jointMarginalCovariance(gtsam.KeyVector(list(keys)))
+    out = np.empty((NS, NS))
+    for i, ki in enumerate(keys):
+        for j in range(i, len(keys)):
+            blk = jm.at(ki, keys[j])
+            out[sl[i], sl[j]] = blk
+            if j != i:
+                out[sl[j], sl[i]] = blk.T
+    return out
