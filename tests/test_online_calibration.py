@@ -172,7 +172,7 @@ def test_online_calibration_survives_a_reset(dive):
 
         def upd(k, g, v):
             orig(k, g, v)
-            if k == 150:
+            if k == round(15.0 / sm.kf_dt_s):  # the keyframe at 15 s
                 seen["before"] = online_estimate(sm)
                 sm._reset(k, None, "test")
                 seen["after"] = online_estimate(sm)

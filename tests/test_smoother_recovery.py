@@ -65,20 +65,21 @@ def _late_rmse(truth, est, after_s):
 @pytest.mark.parametrize("fault", ["exception", "nan_once", "nan_persistent"])
 def test_reset_path_recovers(dyn, fault):
     """A failed update (exception) or a diverged one (non-finite state; once, or also in
-    the re-read after the reset, so the next prediction would be NaN) at keyframe ~100
-    (10 s, moving) resets the smoother; the dive goes on with finite estimates and, once
+    the re-read after the reset, so the next prediction would be NaN) at the keyframe at
+    10 s (moving) resets the smoother; the dive goes on with finite estimates and, once
     the field windows have re-anchored the broad reset priors (5 cm), the usual accuracy."""
     dive, truth, fm, hs = dyn
     sm = OnlineSmoother(CFG, hs, measurement_grid=(int(fm.t_ns[0]), WIN))
-    if fault == "exception":
-        sm.smoother = _Flaky(sm.smoother, 100)
+    k_fault = round(10.0 / sm.kf_dt_s)
+    hits = []
+    if fault == "exception":  # two updates per keyframe (the keyframe, its window)
+        sm.smoother = _Flaky(sm.smoother, 2 * k_fault)
     else:
         orig = sm._fetch
-        hits = []
 
         def fetch(k):
             st = orig(k)
-            if k == 100 and (fault == "nan_persistent" or not hits):
+            if k == k_fault and (fault == "nan_persistent" or not hits):
                 hits.append(k)
                 import gtsam
 
@@ -88,10 +89,15 @@ def test_reset_path_recovers(dyn, fault):
         sm._fetch = fetch
     replay(sm, dive, fm)
     assert sm.counts["reset"] == 1
-    # a state still non-finite after the reset is neither emitted nor predicted from
-    assert sm.counts["nonfinite_estimate"] == (1 if fault == "nan_persistent" else 0)
+    # a state still non-finite after the reset is neither emitted nor predicted from: every
+    # read-back after the one that triggered the reset (the keyframe's, its window update's)
+    assert len(hits) == (1 if fault == "nan_once" else 0 if fault == "exception" else len(hits))
+    assert sm.counts["nonfinite_estimate"] == max(len(hits) - 1, 0)
+    assert fault != "nan_persistent" or len(hits) >= 2
     est = sm.estimates()
-    assert len(est.t_ns) == len(sm.times) and np.all(np.isfinite(est.position))
+    assert set(sm.times) <= set(est.t_ns.tolist()) and np.all(np.diff(est.t_ns) > 0)
+    assert len(est.t_ns) == len(sm.out_schedule.times(int(dive.imu.t_ns[-1])))
+    assert np.all(np.isfinite(est.position))
     assert np.all(np.isfinite(est.cov)) and np.all(np.linalg.eigvalsh(est.cov) > 0)
     # normal online RMSE after 5 s is ~6 mm (test above); 5 s after the reset, < 1.5 cm
     assert _late_rmse(truth, est, 15.0) < 0.015
@@ -216,7 +222,8 @@ def test_imu_outage_coasts():
     (6-21 cm before; EKF peer 1.3 cm). The field windows go on (every 0.5 s), so the std
     grows far less than that: error bounded by that growth, std grown, no exception."""
     t, e, std, counts = _fault_run("imu")
-    assert counts["coast_keyframes"] >= 9  # 1 s of 0.1 s keyframes (plus window centres)
+    # every keyframe interval inside the 1 s outage coasts
+    assert counts["coast_keyframes"] >= round(1.0 / SmootherParams().online_keyframe_dt_s)
     win = (t >= 8.0) & (t < 12.0)
     pre = float(std[(t >= 7.0) & (t < 8.0)].max())
     assert std[(t >= 8.0) & (t < 9.2)].max() > 1.3 * pre
@@ -244,16 +251,31 @@ def test_integrate_imu_coasts_over_gap():
 
 
 def test_online_recovers_from_a_failed_update_without_a_new_keyframe():
-    """2 ms rms magnetometer stamp jitter (seed 2) made an iSAM2 update that only added field
-    factors fail (indeterminate system); the smoother restarts from its last good state and
-    runs on instead of raising."""
+    """2 ms rms magnetometer stamp jitter (seed 2) once made an iSAM2 update that only added
+    field factors fail (indeterminate system; with 0.1 s keyframes); such a failure (injected
+    here into the first field-only update after 10 s) restarts the smoother from its last
+    good state and it runs on instead of raising."""
     from emfusion.simulation import faults
 
     dive, truth = simulate("dynamic", CFG, seed=2, options=SimOptions(duration_s=20.0, camera=False))
     jittered, _ = faults.jitter(dive, truth, 0.002, stream="mag", seed=2)
     sm = OnlineSmoother(CFG, truth_handshake(truth, 0.0, np.random.default_rng(2)), frontend="auto")
+    inner, failed = sm.smoother, []
+
+    class _FailFieldUpdate:
+        def update(self, *args):
+            if (len(args) == 3 and args[1].size() == 0 and args[0].size() > 0 and not failed
+                    and sm.times[-1] - sm.t0 > 10_000_000_000):
+                failed.append(len(sm.times) - 1)
+                raise RuntimeError("injected: indeterminant linear system")
+            return inner.update(*args)
+
+        def __getattr__(self, name):
+            return getattr(inner, name)
+
+    sm.smoother = _FailFieldUpdate()
     replay(sm, jittered)
     est = sm.estimates()
-    assert sm.counts["reset"] >= 1
+    assert len(failed) == 1 and sm.counts["reset"] >= 1
     assert np.all(np.isfinite(est.position)) and np.all(np.isfinite(est.cov))
     assert len(est.t_ns) > 150

@@ -77,12 +77,16 @@ def integrate_imu(pim, t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
         raise EstimationError(f"IMU interval [{t0_ns}, {t1_ns}] ns is empty")
     if len(t_ns) == 0:
         raise EstimationError(f"no IMU samples for interval [{t0_ns}, {t1_ns}] ns")
-    inside = t_ns[(t_ns > t0_ns) & (t_ns < t1_ns)]
-    cuts = [inside]
+    lo = int(np.searchsorted(t_ns, t0_ns, side="right"))
+    hi = int(np.searchsorted(t_ns, t1_ns, side="left"))
+    edges = np.concatenate(([t0_ns], t_ns[lo:hi], [t1_ns]))  # strictly increasing
     if gap_ns is not None and coast is not None:  # a piece ends where its sample expires
-        hold = t_ns + int(gap_ns)
-        cuts.append(hold[(hold > t0_ns) & (hold < t1_ns)])
-    edges = np.unique(np.concatenate([[t0_ns], *cuts, [t1_ns]]))
+        seg = t_ns[max(lo - 1, 0):hi]  # the samples in force somewhere on [t0, t1)
+        hold = seg + int(gap_ns)
+        nxt = np.concatenate((seg[1:], [t1_ns]))
+        cut = hold[(hold < nxt) & (hold > t0_ns) & (hold < t1_ns)]
+        if len(cut):
+            edges = np.unique(np.concatenate((edges, cut)))
     # sample in force on each piece: the last stamp <= piece start (or the first sample)
     raw = np.searchsorted(t_ns, edges[:-1], side="right") - 1
     idx = np.clip(raw, 0, len(t_ns) - 1)
@@ -93,8 +97,9 @@ def integrate_imu(pim, t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
         stale = (raw >= 0) & (edges[:-1] >= t_ns[idx] + int(gap_ns))
         a[stale] = np.asarray(coast[0], dtype=float)
         g[stale] = np.asarray(coast[1], dtype=float)
-    for k in range(len(dts)):
-        pim.integrateMeasurement(a[k], g[k], dts[k])
+    integrate = pim.integrateMeasurement
+    for ak, gk, dk in zip(a, g, dts.tolist(), strict=True):
+        integrate(ak, gk, dk)
     return len(dts)
 
 

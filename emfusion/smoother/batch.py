@@ -28,11 +28,12 @@ import numpy as np
 from emfusion.config import Config
 from emfusion.errors import EstimationError
 from emfusion.frontend.measurements import FieldMeasurements
-from emfusion.smoother.graph import D, H, Schedule, SmootherParams, V, X, joint_xd, resolve
+from emfusion.smoother.graph import D, H, Schedule, SmootherParams, V, X, resolve
 from emfusion.smoother.interpolate import output_rows
 from emfusion.smoother.marginals import XD_INDEX, keyframe_marginals
 from emfusion.smoother.online import OnlineSmoother
 from emfusion.smoother.output import Estimate, make_estimate, to_pose_estimates
+from emfusion.smoother.predict import Predictor, anchor_cov
 
 log = logging.getLogger(__name__)
 
@@ -258,12 +259,13 @@ def smooth(dive, cfg: Config, handshake, measurements: FieldMeasurements | None 
     tt["online_pass"], tt["online_pass_cpu"] = time.perf_counter() - t, time.process_time() - c
     t, c = time.perf_counter(), time.process_time()
     try:
-        rows, it, e0, e1, vals, joints = _polish(graph, vals, sm.times, p, max_iter, tt)
+        rows, it, e0, e1, vals, covs = _polish(graph, vals, sm.times, p, max_iter, tt)
         if p.batch_keyframe_dt_s != p.keyframe_dt_s:  # the output schedule of the online smoother
             t, c = time.perf_counter(), time.process_time()
             out = Schedule.keyframes(sm.t0, round(p.keyframe_dt_s * 1e9), sm.measurement_grid)
-            rows = output_rows(sm.times, vals, joints, dive.imu, sm.builder.pim_params, out,
-                               round(p.imu_gap_s * 1e9), p.valid_max_std_m)
+            pred = Predictor(sm.builder.pim_params, sm.builder.coast_params, sm.p.heave,
+                             round(p.imu_gap_s * 1e9))
+            rows = output_rows(sm.times, vals, covs, dive.imu, pred, out, p.valid_max_std_m)
             tt["interpolate"], tt["interpolate_cpu"] = time.perf_counter() - t, time.process_time() - c
     except EstimationError as exc:
         t, c = time.perf_counter(), time.process_time()
@@ -282,8 +284,8 @@ def smooth(dive, cfg: Config, handshake, measurements: FieldMeasurements | None 
 
 
 def _polish(graph, vals, times: list[int], p: SmootherParams, max_iter: int, tt: dict):
-    """Gauss-Newton on the recorded graph, then (X, D) marginals; (rows, iterations, e0, e1,
-    values, (12, 12) joint per keyframe)."""
+    """Gauss-Newton on the recorded graph, then marginals; (rows, iterations, e0, e1,
+    values, (22, 22) (X, V, B, D, H) marginal per keyframe)."""
     t, c = time.perf_counter(), time.process_time()
     vals, it, e0, e1 = gauss_newton(graph, vals, max_iter)
     tt["gauss_newton"], tt["gauss_newton_cpu"] = time.perf_counter() - t, time.process_time() - c
@@ -295,16 +297,16 @@ def _polish(graph, vals, times: list[int], p: SmootherParams, max_iter: int, tt:
             marg = gtsam.Marginals(graph, vals)
         except RuntimeError as exc:
             raise EstimationError(f"batch smoothing: marginals failed: {exc}") from exc
-    rows, joints = [], []
-    joint = None
+    rows, covs = [], []
+    cov = None
     for k, tk in enumerate(times):
         x, d = vals.atPose3(X(k)), vals.atPose3(D(k))
         if sig is not None:
-            joint = sig[k][XD_INDEX][:, XD_INDEX]
-        elif k % p.batch_cov_every == 0 or joint is None:
-            joint = joint_xd(marg, X(k), D(k))
-        joints.append(joint)
+            cov = sig[k]
+        elif k % p.batch_cov_every == 0 or cov is None:
+            cov = anchor_cov(marg, k)
+        covs.append(cov)
         rows.append(make_estimate(tk, x, d, vals.atVector(V(k)), float(vals.atVector(H(k))[0]),
-                                  joint, p.valid_max_std_m))
+                                  cov[XD_INDEX][:, XD_INDEX], p.valid_max_std_m))
     tt["marginals"], tt["marginals_cpu"] = time.perf_counter() - t, time.process_time() - c
-    return rows, it, e0, e1, vals, joints
+    return rows, it, e0, e1, vals, covs

@@ -2,13 +2,19 @@
 
 The batch graph may use sparser keyframes (``SmootherParams.batch_keyframe_dt_s``) than the
 output schedule (``keyframe_dt_s``, 10 Hz, plus the window centres, as online). An output
-stamp t in [t_k, t_k+1) gets the vehicle pose and velocity by preintegrating the IMU from
-t_k with the smoothed bias B_k, starting at the smoothed (X_k, V_k); the dock pose and the
-heave rate interpolated between keyframes k and k+1 (the dock moves slowly); the joint
-(X, D) covariance interpolated linearly between the two keyframes' (a convex combination
-of positive semi-definite matrices). At a keyframe stamp the keyframe itself is used;
-after the last keyframe (the dive's final < ``batch_keyframe_dt_s``) the IMU prediction
-with the last keyframe's covariance.
+stamp t in [t_k, t_k+1) is keyframe k's smoothed estimate predicted to t with the IMU
+samples in between and the dock model (:class:`~emfusion.smoother.predict.Predictor`, the
+one the online smoother emits with): the vehicle by preintegration with the smoothed bias
+B_k, the dock pose and heave rate by the heave oscillator about the smoothed mean depth.
+Covariance: the smoothed state between two keyframes is pinned by both, so the
+keyframes' (X, D) marginals are interpolated, (1 - s) P_k + s P_k+1 (s the fraction of
+the interval), plus the IMU and dock process noise of the bridge between them,
+s (1 - s) Q_k,k+1 ~ (1 - s) Q(t_k, t) (the noise grows about linearly over the
+interval). (The forward prediction's own covariance, F P_k F^T + Q, which ignores
+keyframe k+1, was measured up to 2.5x the variance of a dense 0.1 s batch graph's at the
+same stamps, whose errors are those of the keyframes; this one: within 1.4x.)
+After the last keyframe, the forward prediction with its covariance. At a keyframe
+stamp the keyframe itself is used.
 """
 
 from __future__ import annotations
@@ -18,44 +24,44 @@ import bisect
 import gtsam
 import numpy as np
 
-from emfusion.factors.imu import GRAVITY, integrate_imu, make_preintegrated
-from emfusion.smoother.graph import B, D, H, Schedule, V, X
+from emfusion.smoother.graph import M_KEY, B, D, H, Schedule, V, X
 from emfusion.smoother.output import Estimate, make_estimate
+from emfusion.smoother.predict import XD, Anchor, Predictor
 
 
-def output_rows(times: list[int], vals: gtsam.Values, joints: list[np.ndarray], imu,
-                pim_params, schedule: Schedule, gap_ns: int, valid_max_std_m: float) -> list[Estimate]:
+def output_rows(times: list[int], vals: gtsam.Values, covs: list[np.ndarray], imu,
+                predictor: Predictor, schedule: Schedule, valid_max_std_m: float) -> list[Estimate]:
     """Estimates at every stamp of ``schedule`` up to the last IMU sample (keyframe stamps
-    ``times`` [ns], smoothed ``vals``, (12, 12) joints per keyframe, the dive's ImuSamples)."""
+    ``times`` [ns], smoothed ``vals``, (22, 22) marginal of each keyframe's (X, V, B, D, H)
+    in :mod:`emfusion.smoother.predict`'s layout, the dive's ImuSamples)."""
     t_imu, gyr, acc = _usable_imu(imu)
     out_t = schedule.times(max(int(times[-1]), int(t_imu[-1]) if len(t_imu) else int(times[-1])))
+    m = float(vals.atVector(M_KEY)[0]) if vals.exists(M_KEY) else 0.0
     rows: list[Estimate] = []
-    k_cur, pim, t_pim = -1, None, 0
+    k_cur = -1
     for t in (int(x) for x in out_t):
         k = bisect.bisect_right(times, t) - 1
-        x_k, d_k = vals.atPose3(X(k)), vals.atPose3(D(k))
         if times[k] == t or not len(t_imu):
-            rows.append(make_estimate(t, x_k, d_k, vals.atVector(V(k)), float(vals.atVector(H(k))[0]),
-                                      joints[k], valid_max_std_m))
+            rows.append(make_estimate(t, vals.atPose3(X(k)), vals.atPose3(D(k)), vals.atVector(V(k)),
+                                      float(vals.atVector(H(k))[0]), _xd(covs[k]), valid_max_std_m))
             continue
-        b = vals.atConstantBias(B(k))
-        if k != k_cur:  # a fresh preintegration from keyframe k
-            k_cur, pim, t_pim = k, make_preintegrated(pim_params, b), times[k]
-        coast = (x_k.rotation().unrotate(np.array([0.0, 0.0, GRAVITY])) + b.accelerometer(), b.gyroscope())
-        lo = max(int(np.searchsorted(t_imu, t_pim, side="right")) - 1, 0)  # the sample in force
-        hi = int(np.searchsorted(t_imu, t, side="left")) + 1
-        integrate_imu(pim, t_imu[lo:hi], gyr[lo:hi], acc[lo:hi], t_pim, t, gap_ns, coast)
-        t_pim = t
-        nav = pim.predict(gtsam.NavState(x_k, vals.atVector(V(k))), b)
-        if k + 1 < len(times):
+        if k != k_cur:
+            k_cur = k
+            predictor.set_anchor(Anchor(times[k], vals.atPose3(X(k)), np.asarray(vals.atVector(V(k))),
+                                        vals.atConstantBias(B(k)), vals.atPose3(D(k)),
+                                        float(vals.atVector(H(k))[0]), m, covs[k]))
+        p = predictor.predict(t, t_imu, gyr, acc)
+        if k + 1 < len(times):  # smoothed: both keyframes' marginals, plus the bridge's noise
             s = (t - times[k]) / (times[k + 1] - times[k])
-            d = d_k.slerp(s, vals.atPose3(D(k + 1)))
-            h = (1 - s) * float(vals.atVector(H(k))[0]) + s * float(vals.atVector(H(k + 1))[0])
-            joint = (1 - s) * joints[k] + s * joints[k + 1]
-        else:  # after the last keyframe (< one keyframe spacing): the IMU alone
-            d, h, joint = d_k, float(vals.atVector(H(k))[0]), joints[k]
-        rows.append(make_estimate(t, nav.pose(), d, np.asarray(nav.velocity()), h, joint, valid_max_std_m))
+            joint = (1 - s) * _xd(covs[k]) + s * _xd(covs[k + 1]) + (1 - s) * _xd(p.noise)
+        else:  # after the last keyframe (< one keyframe spacing): the forward prediction
+            joint = p.joint_xd
+        rows.append(make_estimate(t, p.x, p.d, p.v, p.h, joint, valid_max_std_m))
     return rows
+
+
+def _xd(cov: np.ndarray) -> np.ndarray:
+    return cov[np.ix_(XD, XD)]
 
 
 def _usable_imu(imu) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

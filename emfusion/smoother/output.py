@@ -16,9 +16,9 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from emfusion.geometry import matrix_to_quat
-from emfusion.io.estimates import PoseEstimates, gtsam_cov_to_ros
-from emfusion.smoother.graph import relative_cov
+from emfusion.io.estimates import PoseEstimates
+
+_I6 = np.eye(6)
 
 IMU_ONLY, SATURATED, LARGE_COV, NONFINITE = 1, 2, 4, 8
 HEALTH_BITS = {"imu_only": IMU_ONLY, "saturated": SATURATED, "large_cov": LARGE_COV,
@@ -52,9 +52,19 @@ def make_estimate(t_ns: int, x: gtsam.Pose3, d: gtsam.Pose3, vel: np.ndarray, h:
                   saturated: bool = False) -> Estimate:
     """Estimate from X = T_WB, D = T_WD and their joint (12, 12) GTSAM covariance."""
     T = d.between(x)
-    R = T.rotation().matrix()
-    cov = gtsam_cov_to_ros(relative_cov(x, d, joint), R)
+    rot = T.rotation()
+    R = rot.matrix()
+    # relative_cov and gtsam_cov_to_ros inlined (hot path: every emitted estimate)
+    J = np.hstack([_I6, -T.inverse().AdjointMap()])
+    Z = np.zeros((6, 6))
+    Z[:3, 3:] = R  # ROS order (translation first), rotated into the dock frame
+    Z[3:, :3] = R
+    ZJ = Z @ J
+    cov = ZJ @ joint @ ZJ.T
+    cov = 0.5 * (cov + cov.T)
     r = np.asarray(T.translation(), dtype=float)
+    q = rot.toQuaternion().coeffs()  # (x, y, z, w)
+    q = (q if q[3] >= 0 else -q) / np.linalg.norm(q)
     health = (IMU_ONLY if field_stale else 0) | (SATURATED if saturated else 0)
     ok = bool(np.all(np.isfinite(r)) and np.all(np.isfinite(cov)))
     if not ok:
@@ -62,7 +72,7 @@ def make_estimate(t_ns: int, x: gtsam.Pose3, d: gtsam.Pose3, vel: np.ndarray, h:
     elif np.sqrt(max(np.max(np.diag(cov)[:3]), 0.0)) > valid_max_std_m:
         health |= LARGE_COV
         ok = False
-    return Estimate(int(t_ns), r, matrix_to_quat(R), cov, np.asarray(vel, dtype=float).copy(),
+    return Estimate(int(t_ns), r, q, cov, np.asarray(vel, dtype=float).copy(),
                     float(d.translation()[2]), float(h), ok, health)
 
 

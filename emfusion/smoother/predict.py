@@ -13,9 +13,9 @@ known (its uncertainty enters through (Phi_zz - 1) sigma_m, < 10 % of sigma_m ov
 Vehicle (preintegration Delta R, Delta p, Delta v over dt at the anchor's bias):
 R_j = R_i dR, p_j = p_i + v_i dt + g dt^2 / 2 + R_i dp, v_j = v_i + g dt + R_i dv
 (``PreintegratedCombinedMeasurements.predict``). First-order propagation (right
-perturbations): th_j = dR^T th_i - dt bg, p_j = dR^T (p_i - [dp]x th_i) + dt R_j^T v
-- dR^T dt^2/2 ba, v_j = v - R_i [dv]x th_i - R_i dt ba (bias Jacobians to leading order
-in dt), plus the preintegration noise (``preintMeasCov``: th, p, v, ba, bg in frame i).
+perturbations): th_j = dR^T th_i - dt bg, p_j = dR^T (p_i - [dp]x th_i - dt^2/2 ba
++ dt^3/6 [f]x bg) + dt R_j^T v, v_j = v - R_i [dv]x th_i - R_i (dt ba - dt^2/2 [f]x bg)
+(f = dv / dt, the mean specific force in frame i; bias Jacobians to leading order in dt), plus the preintegration noise (``preintMeasCov``: th, p, v, ba, bg in frame i).
 Dock: attitude held, x/y Gauss-Markov (or random walk), z and H through the heave
 oscillator's transition Phi(dt) about m (or a z random walk), process noise from the dock
 model (:mod:`emfusion.factors.heave`).
@@ -30,13 +30,25 @@ import gtsam
 import numpy as np
 
 from emfusion.factors.heave import HeaveParams, oscillator_transition
-from emfusion.factors.imu import GRAVITY, imu_gap, integrate_imu, make_preintegrated
+from emfusion.factors.imu import GRAVITY, integrate_imu, make_preintegrated
 
 NS = 22  # anchor tangent dimension
 XR, XT, VV, BA, BG, DR, DT, HH = (slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12),
                                   slice(12, 15), slice(15, 18), slice(18, 21), slice(21, 22))
 XD = np.r_[0:6, 15:21]  # (X, D) inside the anchor layout
-_EZ = np.array([0.0, 0.0, 1.0])
+_G = np.array([0.0, 0.0, GRAVITY])
+_I3 = np.eye(3)
+_I6 = np.eye(6)
+
+
+def _gap(ts: np.ndarray, t0: int, t1: int, gap_ns: int) -> bool:
+    """:func:`~emfusion.factors.imu.imu_gap` for ts = the sample in force at t0 (if any) and
+    the later ones before t1."""
+    if len(ts) and ts[0] <= t0:
+        start, inside = ts[0], ts[1:]
+    else:
+        start, inside = t0, ts
+    return bool(np.any(np.diff(np.concatenate(([start], inside, [t1]))) > gap_ns))
 
 
 def skew(w: np.ndarray) -> np.ndarray:
@@ -60,7 +72,8 @@ class Anchor:
 
 @dataclass
 class Prediction:
-    """Predicted state at t_ns: x, v, d, h as in :class:`Anchor`; cov (22, 22)."""
+    """Predicted state at t_ns: x, v, d, h as in :class:`Anchor`; cov (22, 22), and noise
+    (22, 22): its part from the process noise since the anchor (IMU, dock model)."""
 
     t_ns: int
     x: gtsam.Pose3
@@ -68,6 +81,7 @@ class Prediction:
     d: gtsam.Pose3
     h: float
     cov: np.ndarray
+    noise: np.ndarray | None = None
 
     @property
     def joint_xd(self) -> np.ndarray:
@@ -163,14 +177,15 @@ class Predictor:
         if self._pim is None or t < self._t_pim:
             self._pim, self._t_pim, self._coasting = make_preintegrated(self.pim_params, a.b), a.t_ns, False
         if t > self._t_pim:
-            if not self._coasting and imu_gap(imu_t, self._t_pim, t, self.gap_ns):
+            lo = max(int(np.searchsorted(imu_t, self._t_pim, side="right")) - 1, 0)  # in force
+            hi = int(np.searchsorted(imu_t, t, side="left"))
+            if not self._coasting and _gap(imu_t[lo:hi], self._t_pim, t, self.gap_ns):
                 # an outage: the whole interval with the coast noise (as the keyframe factor)
                 self._pim, self._t_pim, self._coasting = make_preintegrated(self.coast_params, a.b), a.t_ns, True
+                lo = max(int(np.searchsorted(imu_t, self._t_pim, side="right")) - 1, 0)
             b = a.b
-            coast = (a.x.rotation().unrotate(np.array([0.0, 0.0, GRAVITY])) + b.accelerometer(), b.gyroscope())
-            lo = max(int(np.searchsorted(imu_t, self._t_pim, side="right")) - 1, 0)
-            hi = int(np.searchsorted(imu_t, t, side="left")) + 1
-            integrate_imu(self._pim, imu_t[lo:hi], imu_g[lo:hi], imu_a[lo:hi], self._t_pim, t,
+            coast = (a.x.rotation().unrotate(_G) + b.accelerometer(), b.gyroscope())
+            integrate_imu(self._pim, imu_t[lo:hi + 1], imu_g[lo:hi + 1], imu_a[lo:hi + 1], self._t_pim, t,
                           self.gap_ns, coast)
             self._t_pim = t
         return self._pim
@@ -200,27 +215,29 @@ class Predictor:
         F = np.zeros((NS, NS))
         Qn = np.zeros((NS, NS))
         dRt = dR.T
+        Sa = skew(dv / dt)  # mean specific force over the interval, frame i
         F[XR, XR] = dRt
-        F[XR, BG] = -dt * np.eye(3)
+        F[XR, BG] = -dt * _I3
         F[XT, XR] = -dRt @ skew(dp)
         F[XT, XT] = dRt
         F[XT, VV] = dt * Rj.T
-        F[XT, BA] = -0.5 * dt * dt * dRt
+        F[XT, BA] = (-0.5 * dt * dt) * dRt
+        F[XT, BG] = (dt**3 / 6.0) * (dRt @ Sa)
         F[VV, XR] = -Ri @ skew(dv)
-        F[VV, VV] = np.eye(3)
+        F[VV, VV] = _I3
         F[VV, BA] = -dt * Ri
-        F[9:15, 9:15] = np.eye(6)
+        F[VV, BG] = (0.5 * dt * dt) * (Ri @ Sa)
+        F[9:15, 9:15] = _I6
         # preintegration noise (th, p, v, ba, bg in frame i) into (X rot, X trans, V, B)
         G = np.zeros((15, 15))
-        G[0:3, 0:3] = np.eye(3)
+        G[0:3, 0:3] = _I3
         G[3:6, 3:6] = dRt
         G[6:9, 6:9] = Ri
-        G[9:15, 9:15] = np.eye(6)
-        C = pim.preintMeasCov()
-        Qn[:15, :15] = G @ C @ G.T
+        G[9:15, 9:15] = _I6
+        Qn[:15, :15] = G @ pim.preintMeasCov() @ G.T
         d_j, h_j = self.dock.predict(a.d, a.h, a.m, t - a.t_ns, F, Qn)
         P = F @ cov @ F.T + Qn
-        return Prediction(t, x_j, np.asarray(nav.velocity(), float), d_j, h_j, 0.5 * (P + P.T))
+        return Prediction(t, x_j, np.asarray(nav.velocity(), float), d_j, h_j, 0.5 * (P + P.T), Qn)
 
 
 def anchor_cov(marginals, k: int) -> np.ndarray:
