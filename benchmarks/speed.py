@@ -7,7 +7,13 @@ Online: ``OnlineSmoother(cfg, hs, frontend="auto")`` fed the raw samples by
 Accuracy: docking 60 s (seeds 1, 3) within 1.5 m of the beacon, dynamic 40 s (seed 1)
 while moving; handshake from truth plus a draw from its covariance (seed = dive seed).
 
-Run: python benchmarks/speed.py [--keyframe-dt 0.1 0.25] [--only online|batch|long] [--json OUT] [--write]
+Online keyframes: ``SmootherParams.online_keyframe_dt_s`` (default 0.5 s: the window centres;
+estimates at the 0.1 s schedule by IMU prediction from the newest keyframe, smoother/predict.py);
+``--keyframe-dt`` sets that spacing for the online runs (and the batch graph's,
+``batch_keyframe_dt_s``, to at most its default 0.25 s); the estimates stay at
+``keyframe_dt_s`` = 0.1 s.
+
+Run: python benchmarks/speed.py [--keyframe-dt 0.5 0.25] [--only online|batch|long] [--json OUT] [--write]
 (--write replaces the Speed section of benchmarks/smoother.md)
 (CPU time via time.process_time is the meaningful figure on a shared machine.)
 """
@@ -78,11 +84,17 @@ def online(scenario, dur, seed, params: SmootherParams | None = None) -> dict:
     replay(sm, dive)
     wall, cpu = time.perf_counter() - t, time.process_time() - c
     span = (dive.imu.t_ns[-1] - hs.t_ns) * 1e-9
+    est = sm.estimates()
+    out_cpu = getattr(sm, "output_cpu_s", None) or [0.0]
     return {"case": f"{scenario} {dur:.0f} s seed {seed}", "span_s": span, "cpu_s": cpu,
             "wall_s": wall, "rtf_cpu": span / cpu, "rtf_wall": span / wall,
             "p99_cpu_ms": float(np.percentile(sm.cpu_s, 99) * 1e3),
             "p99_wall_ms": float(np.percentile(sm.latency_s, 99) * 1e3),
             "max_cpu_ms": float(np.max(sm.cpu_s) * 1e3),
+            "updates": len(sm.cpu_s), "estimates": len(est.t_ns),
+            "estimate_rate_hz": (len(est.t_ns) - 1) / span,
+            "max_gap_s": float(np.max(np.diff(est.t_ns)) * 1e-9),
+            "p99_output_cpu_ms": float(np.percentile(out_cpu, 99) * 1e3),
             "frontend_cpu_s": frontend_only(dive, hs),
             "rmse_mm": _rmse_mm(scenario, truth, sm.estimates())}
 
@@ -139,7 +151,8 @@ machine): the front end now runs once per window (~4 ms) instead of ~1 ms per ke
 
 def _fmt_online(r) -> str:
     return (f"| {r['kf']} | {r['case']} | {r['rtf_cpu']:.1f} / {r['rtf_wall']:.1f} | "
-            f"{r['p99_cpu_ms']:.1f} / {r['p99_wall_ms']:.1f} | {r['frontend_cpu_s']:.2f} | {r['rmse_mm']:.1f} |")
+            f"{r['p99_cpu_ms']:.1f} / {r['p99_wall_ms']:.1f} | {r.get('p99_output_cpu_ms', 0):.2f} | "
+            f"{r.get('estimate_rate_hz', 0):.1f} | {r['frontend_cpu_s']:.2f} | {r['rmse_mm']:.1f} |")
 
 
 def _fmt_batch(r) -> str:
@@ -158,14 +171,15 @@ def section(results: list[dict], cmd: str) -> str:
              "time.process_time is the meaningful figure; wall times include waiting for the other core)."), "",
              ("Online, `OnlineSmoother(cfg, hs, frontend=\"auto\")` fed the raw 200 Hz magnetometer and "
              "IMU samples by `replay` (what `emfusion run` does), front end included:"), "",
-             "| keyframe s | dive | x real time CPU / wall | update p99 ms CPU / wall | front end alone CPU s | RMSE mm |",
-             "|---|---|---|---|---|---|", *map(_fmt_online, on), "",
+             ("| graph keyframes s | dive | x real time CPU / wall | update p99 ms CPU / wall | "
+              "predicted estimate p99 ms CPU | estimates Hz | front end alone CPU s | RMSE mm |"),
+             "|---|---|---|---|---|---|---|---|", *map(_fmt_online, on), "",
              ("Batch, `smooth(dive, cfg, hs)`: whole-dive front end + fixed-lag pass + Gauss-Newton + "
              "marginals (MCAP reading not included):"), "",
-             "| keyframe s | dive | CPU / wall s | CPU phases: front end + pass + GN + marginals | GN iterations | RMSE mm |",
+             "| graph keyframes s | dive | CPU / wall s | CPU phases: front end + pass + GN + marginals | GN iterations | RMSE mm |",
              "|---|---|---|---|---|---|", *map(_fmt_batch, ba), "",
-             ("RMSE: docking within 1.5 m of the beacon, dynamic while moving (> 0.05 m/s), at each "
-             "run's own keyframes."), "", NOTES.strip(), ""]
+             ("RMSE: docking within 1.5 m of the beacon, dynamic while moving (> 0.05 m/s), at every "
+             "estimate (the 0.1 s schedule and the window centres)."), "", NOTES.strip(), ""]
     return "\n".join(lines)
 
 
@@ -182,7 +196,8 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--long", type=float, default=600.0, help="long docking dive [s] (0: skip)")
     ap.add_argument("--only", choices=("online", "batch", "long"))
-    ap.add_argument("--keyframe-dt", type=float, nargs="+", default=[0.1], help="keyframe spacings [s]")
+    ap.add_argument("--keyframe-dt", type=float, nargs="+", default=[0.5],
+                    help="graph keyframe spacings [s] (online and batch; estimates stay at 0.1 s)")
     ap.add_argument("--json", help="write the results here")
     ap.add_argument("--write", action="store_true", help="replace the Speed section of smoother.md")
     ap.add_argument("--from-json", metavar="FILE", help="with --write: results of an earlier --json run")
@@ -194,7 +209,7 @@ def main() -> None:
         results = results if isinstance(results, list) else [results]
         args.keyframe_dt = [r["keyframe_dt_s"] for r in results]
     for kf in [] if args.from_json else args.keyframe_dt:
-        p = SmootherParams(keyframe_dt_s=kf)
+        p = SmootherParams(online_keyframe_dt_s=kf, batch_keyframe_dt_s=min(kf, 0.25))
         res: dict = {"keyframe_dt_s": kf}
         if args.only in (None, "online"):
             res["online"] = []
@@ -215,7 +230,7 @@ def main() -> None:
             json.dump(results if len(results) > 1 else results[0], f, indent=1, default=float)
     if args.write:
         cmd = "python benchmarks/speed.py --write" + (
-            f" --keyframe-dt {' '.join(map(str, args.keyframe_dt))}" if args.keyframe_dt != [0.1] else "")
+            f" --keyframe-dt {' '.join(map(str, args.keyframe_dt))}" if args.keyframe_dt != [0.5] else "")
         write_section(section(results, cmd))
 
 

@@ -43,7 +43,7 @@ def gaussian_noise(cov: np.ndarray, what: str) -> gtsam.noiseModel.Gaussian:
     n = c.shape[0] if c.ndim == 2 else -1
     if c.ndim != 2 or c.shape != (n, n) or not np.all(np.isfinite(c)):
         raise EstimationError(f"{what}: covariance must be a finite square matrix, got shape {c.shape}")
-    if not np.allclose(c, c.T, rtol=1e-9, atol=0.0):
+    if not np.all(np.abs(c - c.T) <= 1e-9 * np.abs(c.T)):  # np.allclose(rtol=1e-9, atol=0), faster
         raise EstimationError(f"{what}: covariance is not symmetric")
     try:
         np.linalg.cholesky(c)

@@ -61,7 +61,7 @@ def output_rows(times: list[int], vals: gtsam.Values, covs: list[np.ndarray], im
 
 
 def _xd(cov: np.ndarray) -> np.ndarray:
-    return cov[np.ix_(XD, XD)]
+    return cov.take(XD, 0).take(XD, 1)
 
 
 def _usable_imu(imu) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -29,6 +29,7 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
+from emfusion.errors import EstimationError
 from emfusion.factors.heave import HeaveParams, oscillator_transition
 from emfusion.factors.imu import GRAVITY, integrate_imu, make_preintegrated
 
@@ -38,17 +39,8 @@ XR, XT, VV, BA, BG, DR, DT, HH = (slice(0, 3), slice(3, 6), slice(6, 9), slice(9
 XD = np.r_[0:6, 15:21]  # (X, D) inside the anchor layout
 _G = np.array([0.0, 0.0, GRAVITY])
 _I3 = np.eye(3)
-_I6 = np.eye(6)
-
-
-def _gap(ts: np.ndarray, t0: int, t1: int, gap_ns: int) -> bool:
-    """:func:`~emfusion.factors.imu.imu_gap` for ts = the sample in force at t0 (if any) and
-    the later ones before t1."""
-    if len(ts) and ts[0] <= t0:
-        start, inside = ts[0], ts[1:]
-    else:
-        start, inside = t0, ts
-    return bool(np.any(np.diff(np.concatenate(([start], inside, [t1]))) > gap_ns))
+_F0 = np.eye(NS)  # template of the transition (V, B and dock attitude rows: identity)
+_G0 = np.eye(15)
 
 
 def skew(w: np.ndarray) -> np.ndarray:
@@ -86,7 +78,7 @@ class Prediction:
     @property
     def joint_xd(self) -> np.ndarray:
         """(12, 12) joint covariance of (X, D), the order of :func:`make_estimate`."""
-        return self.cov[np.ix_(XD, XD)]
+        return self.cov.take(XD, 0).take(XD, 1)
 
 
 class DockModel:
@@ -97,7 +89,8 @@ class DockModel:
         self._cache: dict[int, tuple] = {}
 
     def terms(self, dt_ns: int) -> tuple:
-        """(a_xy, Phi (2, 2), Q_xy [m^2], Q_zh (2, 2), rot variances (3,)) over dt_ns."""
+        """(a_xy, Phi (2, 2), Q_xy [m^2], Q_zh (2, 2), rot covariance (3, 3), translation
+        transition diag(a, a, Phi_zz) and noise diag(Q_xy, Q_xy, Q_zz) in W) over dt_ns."""
         c = self._cache.get(dt_ns)
         if c is None:
             hp, dt = self.hp, dt_ns * 1e-9
@@ -111,34 +104,34 @@ class DockModel:
                 Phi, Q = np.array(Phi), np.array(Q)
             else:  # z random walk; H is not a dock state then (held)
                 Phi, Q = np.eye(2), np.diag([hp.z_random_walk**2 * dt, 0.0])
-            rot = np.array([hp.roll_pitch_random_walk**2, hp.roll_pitch_random_walk**2,
-                            hp.yaw_random_walk**2]) * dt
-            c = self._cache[dt_ns] = (a, Phi, qxy, Q, rot)
+            rot = np.diag(np.array([hp.roll_pitch_random_walk**2, hp.roll_pitch_random_walk**2,
+                                    hp.yaw_random_walk**2]) * dt)
+            c = self._cache[dt_ns] = (a, Phi, qxy, Q, rot, np.diag([a, a, Phi[0, 0]]),
+                                      np.diag([qxy, qxy, Q[0, 0]]))
         return c
 
     def predict(self, d: gtsam.Pose3, h: float, m: float, dt_ns: int, F: np.ndarray, Qn: np.ndarray
                 ) -> tuple[gtsam.Pose3, float]:
-        """Predicted (D, H); fills the dock rows of F (22, 22) and Qn (22, 22)."""
-        a, Phi, qxy, Q, rot = self.terms(dt_ns)
-        R = d.rotation().matrix()
-        t = np.asarray(d.translation(), dtype=float)
+        """Predicted (D, H); fills the dock rows of F (22, 22) and Qn (22, 22) (the
+        attitude block of F is expected to be the identity already)."""
+        a, Phi, _qxy, Q, rot, A, QW = self.terms(dt_ns)
+        rot3 = d.rotation()
+        R = rot3.matrix()
+        t = d.translation()
         zm = t[2] - m
         t_new = np.array([a * t[0], a * t[1], m + Phi[0, 0] * zm + Phi[0, 1] * h])
         h_new = float(Phi[1, 0] * zm + Phi[1, 1] * h)
-        A = np.diag([a, a, Phi[0, 0]])
         rz = R[2]  # e_z^T R (d z_W / d dock body translation)
-        F[DR, DR] = np.eye(3)
-        F[DT, DT] = R.T @ A @ R
-        F[DT, HH] = (rz * Phi[0, 1])[:, None]
-        F[HH, DT] = Phi[1, 0] * rz
-        F[HH, HH] = Phi[1, 1]
-        Qn[DR, DR] = np.diag(rot)
-        QW = np.diag([qxy, qxy, Q[0, 0]])
-        Qn[DT, DT] = R.T @ QW @ R
-        Qn[DT, HH] = (rz * Q[0, 1])[:, None]
-        Qn[HH, DT] = Q[0, 1] * rz
-        Qn[HH, HH] = Q[1, 1]
-        return gtsam.Pose3(d.rotation(), t_new), h_new
+        Rt = R.T
+        F[18:21, 18:21] = Rt @ A @ R
+        F[18:21, 21] = rz * Phi[0, 1]
+        F[21, 18:21] = Phi[1, 0] * rz
+        F[21, 21] = Phi[1, 1]
+        Qn[15:18, 15:18] = rot
+        Qn[18:21, 18:21] = Rt @ QW @ R
+        Qn[18:21, 21] = Qn[21, 18:21] = rz * Q[0, 1]
+        Qn[21, 21] = Q[1, 1]
+        return gtsam.Pose3(rot3, t_new), h_new
 
 
 class Predictor:
@@ -174,19 +167,34 @@ class Predictor:
         """The anchor's preintegration over [t_anchor, t_ns] (integrated incrementally)."""
         a = self.anchor
         t = int(t_ns)
+        if not len(imu_t):
+            raise EstimationError(f"no IMU samples to predict to {t} ns")
         if self._pim is None or t < self._t_pim:
             self._pim, self._t_pim, self._coasting = make_preintegrated(self.pim_params, a.b), a.t_ns, False
         if t > self._t_pim:
-            lo = max(int(np.searchsorted(imu_t, self._t_pim, side="right")) - 1, 0)  # in force
+            tp = self._t_pim
+            lo = max(int(np.searchsorted(imu_t, tp, side="right")) - 1, 0)  # the sample in force
             hi = int(np.searchsorted(imu_t, t, side="left"))
-            if not self._coasting and _gap(imu_t[lo:hi], self._t_pim, t, self.gap_ns):
+            ts = imu_t[lo:hi]
+            first = 1 if len(ts) and ts[0] <= tp else 0  # (else the first sample holds back to tp)
+            ends = np.concatenate((ts[first:], [t]))
+            holds = np.diff(np.concatenate(([ts[0] if first else tp], ends)))  # as imu_gap
+            if not self._coasting and holds.max() > self.gap_ns:
                 # an outage: the whole interval with the coast noise (as the keyframe factor)
-                self._pim, self._t_pim, self._coasting = make_preintegrated(self.coast_params, a.b), a.t_ns, True
-                lo = max(int(np.searchsorted(imu_t, self._t_pim, side="right")) - 1, 0)
-            b = a.b
-            coast = (a.x.rotation().unrotate(_G) + b.accelerometer(), b.gyroscope())
-            integrate_imu(self._pim, imu_t[lo:hi + 1], imu_g[lo:hi + 1], imu_a[lo:hi + 1], self._t_pim, t,
-                          self.gap_ns, coast)
+                self._pim, tp, self._coasting = make_preintegrated(self.coast_params, a.b), a.t_ns, True
+                lo = max(int(np.searchsorted(imu_t, tp, side="right")) - 1, 0)
+            if self._coasting:
+                b = a.b
+                coast = (a.x.rotation().unrotate(_G) + b.accelerometer(), b.gyroscope())
+                integrate_imu(self._pim, imu_t[lo:hi + 1], imu_g[lo:hi + 1], imu_a[lo:hi + 1],
+                              tp, t, self.gap_ns, coast)
+            else:  # zero-order hold of each sample (integrate_imu without a gap, inlined)
+                dts = (holds * 1e-9).tolist()
+                dts[0] = (int(ends[0]) - tp) * 1e-9
+                rows = range(lo, hi) if first else [lo, *range(lo, hi)]
+                integrate = self._pim.integrateMeasurement
+                for i, dt in zip(rows, dts, strict=True):
+                    integrate(imu_a[i], imu_g[i], dt)
             self._t_pim = t
         return self._pim
 
@@ -212,28 +220,24 @@ class Predictor:
         Ri = a.x.rotation().matrix()
         x_j = nav.pose()
         Rj = x_j.rotation().matrix()
-        F = np.zeros((NS, NS))
+        F = _F0.copy()  # identity blocks: V, B, D attitude
         Qn = np.zeros((NS, NS))
         dRt = dR.T
         Sa = skew(dv / dt)  # mean specific force over the interval, frame i
-        F[XR, XR] = dRt
-        F[XR, BG] = -dt * _I3
-        F[XT, XR] = -dRt @ skew(dp)
-        F[XT, XT] = dRt
-        F[XT, VV] = dt * Rj.T
-        F[XT, BA] = (-0.5 * dt * dt) * dRt
-        F[XT, BG] = (dt**3 / 6.0) * (dRt @ Sa)
-        F[VV, XR] = -Ri @ skew(dv)
-        F[VV, VV] = _I3
-        F[VV, BA] = -dt * Ri
-        F[VV, BG] = (0.5 * dt * dt) * (Ri @ Sa)
-        F[9:15, 9:15] = _I6
+        F[0:3, 0:3] = dRt
+        F[0:3, 12:15] = -dt * _I3
+        F[3:6, 0:3] = -dRt @ skew(dp)
+        F[3:6, 3:6] = dRt
+        F[3:6, 6:9] = dt * Rj.T
+        F[3:6, 9:12] = (-0.5 * dt * dt) * dRt
+        F[3:6, 12:15] = (dt**3 / 6.0) * (dRt @ Sa)
+        F[6:9, 0:3] = -Ri @ skew(dv)
+        F[6:9, 9:12] = -dt * Ri
+        F[6:9, 12:15] = (0.5 * dt * dt) * (Ri @ Sa)
         # preintegration noise (th, p, v, ba, bg in frame i) into (X rot, X trans, V, B)
-        G = np.zeros((15, 15))
-        G[0:3, 0:3] = _I3
+        G = _G0.copy()
         G[3:6, 3:6] = dRt
         G[6:9, 6:9] = Ri
-        G[9:15, 9:15] = _I6
         Qn[:15, :15] = G @ pim.preintMeasCov() @ G.T
         d_j, h_j = self.dock.predict(a.d, a.h, a.m, t - a.t_ns, F, Qn)
         P = F @ cov @ F.T + Qn
