@@ -7,13 +7,14 @@ Online: ``OnlineSmoother(cfg, hs, frontend="auto")`` fed the raw samples by
 Accuracy: docking 60 s (seeds 1, 3) within 1.5 m of the beacon, dynamic 40 s (seed 1)
 while moving; handshake from truth plus a draw from its covariance (seed = dive seed).
 
-Online keyframes: ``SmootherParams.online_keyframe_dt_s`` (default 0.5 s: the window centres;
-estimates at the 0.1 s schedule by IMU prediction from the newest keyframe, smoother/predict.py);
+Online keyframes: ``SmootherParams.online_keyframe_dt_s`` (default 0.25 s: the window centres
+and ends; estimates at the 0.1 s schedule by IMU prediction from the newest keyframe,
+smoother/predict.py);
 ``--keyframe-dt`` sets that spacing for the online runs (and the batch graph's,
 ``batch_keyframe_dt_s``, to at most its default 0.25 s); the estimates stay at
 ``keyframe_dt_s`` = 0.1 s.
 
-Run: python benchmarks/speed.py [--keyframe-dt 0.5 0.25] [--only online|batch|long] [--json OUT] [--write]
+Run: python benchmarks/speed.py [--keyframe-dt 0.25 0.5] [--only online|batch|long] [--json OUT] [--write]
 (--write replaces the Speed section of benchmarks/smoother.md)
 (CPU time via time.process_time is the meaningful figure on a shared machine.)
 """
@@ -196,7 +197,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--long", type=float, default=600.0, help="long docking dive [s] (0: skip)")
     ap.add_argument("--only", choices=("online", "batch", "long"))
-    ap.add_argument("--keyframe-dt", type=float, nargs="+", default=[0.5],
+    ap.add_argument("--keyframe-dt", type=float, nargs="+", default=[0.25],
                     help="graph keyframe spacings [s] (online and batch; estimates stay at 0.1 s)")
     ap.add_argument("--json", help="write the results here")
     ap.add_argument("--write", action="store_true", help="replace the Speed section of smoother.md")
@@ -230,7 +231,7 @@ def main() -> None:
             json.dump(results if len(results) > 1 else results[0], f, indent=1, default=float)
     if args.write:
         cmd = "python benchmarks/speed.py --write" + (
-            f" --keyframe-dt {' '.join(map(str, args.keyframe_dt))}" if args.keyframe_dt != [0.5] else "")
+            f" --keyframe-dt {' '.join(map(str, args.keyframe_dt))}" if args.keyframe_dt != [0.25] else "")
         write_section(section(results, cmd))
 
 

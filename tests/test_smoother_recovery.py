@@ -21,12 +21,14 @@ class _Flaky:
     """Fixed-lag smoother stand-in whose n-th update raises (as GTSAM's
     IndeterminantLinearSystemException reaches Python: a RuntimeError)."""
 
-    def __init__(self, inner, n):
-        self.inner, self.n, self.calls = inner, n, 0
+    def __init__(self, inner, n, when=None):
+        self.inner, self.n, self.calls, self.when, self.failed = inner, n, 0, when, False
 
     def update(self, *args):
         self.calls += 1
-        if self.calls == self.n:
+        due = self.calls == self.n if self.when is None else (not self.failed and self.when())
+        if due:
+            self.failed = True
             raise RuntimeError("injected: indeterminant linear system")
         return self.inner.update(*args)
 
@@ -72,8 +74,8 @@ def test_reset_path_recovers(dyn, fault):
     sm = OnlineSmoother(CFG, hs, measurement_grid=(int(fm.t_ns[0]), WIN))
     k_fault = round(10.0 / sm.kf_dt_s)
     hits = []
-    if fault == "exception":  # two updates per keyframe (the keyframe, its window)
-        sm.smoother = _Flaky(sm.smoother, 2 * k_fault)
+    if fault == "exception":  # the first update at or after the keyframe at 10 s
+        sm.smoother = _Flaky(sm.smoother, 0, lambda: len(sm.times) - 1 >= k_fault)
     else:
         orig = sm._fetch
 
@@ -95,8 +97,7 @@ def test_reset_path_recovers(dyn, fault):
     assert sm.counts["nonfinite_estimate"] == max(len(hits) - 1, 0)
     assert fault != "nan_persistent" or len(hits) >= 2
     est = sm.estimates()
-    assert set(sm.times) <= set(est.t_ns.tolist()) and np.all(np.diff(est.t_ns) > 0)
-    assert len(est.t_ns) == len(sm.out_schedule.times(int(dive.imu.t_ns[-1])))
+    np.testing.assert_array_equal(est.t_ns, sm.out_schedule.times(int(dive.imu.t_ns[-1])))
     assert np.all(np.isfinite(est.position))
     assert np.all(np.isfinite(est.cov)) and np.all(np.linalg.eigvalsh(est.cov) > 0)
     # normal online RMSE after 5 s is ~6 mm (test above); 5 s after the reset, < 1.5 cm

@@ -1,7 +1,8 @@
 """``emfusion run DIVE.mcap -o OUT``: online replay of a dive through the iSAM2 smoother.
 
 Samples are pushed in header-stamp order (as they would arrive), an estimate with
-covariance is emitted at every keyframe from data stamped <= its time. OUT (a directory)
+covariance is emitted every --keyframe-dt (and at every window centre) from data stamped
+<= its time (the newest graph keyframe predicted with the IMU). OUT (a directory)
 gets estimates.mcap (pose, dock heave, velocity), estimates.tum and summary.json (counts,
 speed, update-latency percentiles, and RMSE when --truth is given).
 """
@@ -20,7 +21,8 @@ def add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--truth", metavar="TRUTH", help="truth.npz (or its directory) of a simulated dive")
     p.add_argument("--lag", type=float, default=5.0, metavar="S", help="fixed lag, s (default 5)")
     p.add_argument("--keyframe-dt", type=float, default=0.1, metavar="S",
-                   help="keyframe spacing, s (default 0.1)")
+                   help="estimate spacing, s (default 0.1; the graph's keyframes: the window "
+                        "centres, SmootherParams.online_keyframe_dt_s)")
     p.add_argument("--no-camera", action="store_true", help="ignore marker sightings after the handshake")
     p.add_argument("--calibrate", action="store_true",
                    help="estimate the coil moment scales and the magnetometer misalignment in the "

@@ -1,8 +1,7 @@
 """Estimates of the online smoother: keyframe anchors and IMU-predicted outputs.
 
 The online graph has sparse keyframes (``online_keyframe_dt_s`` plus the window centres);
-estimates come at the output schedule (``keyframe_dt_s`` plus the window centres and the
-keyframes). After every iSAM2 update the newest keyframe's estimate becomes the anchor of
+estimates come at the output schedule (``keyframe_dt_s`` plus the window centres). After every iSAM2 update the newest keyframe's estimate becomes the anchor of
 a :class:`~emfusion.smoother.predict.Predictor`, with its (X, V, B, D, H) joint marginal
 when it is fresh (field factors since the last one, an IMU outage, or ``cov_every``
 keyframes since), else the previous anchor's covariance propagated to it (the IMU and dock

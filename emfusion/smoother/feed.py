@@ -12,6 +12,7 @@ import logging
 
 import numpy as np
 
+from emfusion.errors import EstimationError
 from emfusion.frontend.demodulator import FLAG_FEW, FLAG_RESIDUAL, FLAG_SATURATED
 
 log = logging.getLogger(__name__)
@@ -169,3 +170,19 @@ class ImuBuffer:
 
     def __len__(self) -> int:
         return self.n
+
+
+def imu_chunk(t_ns, gyro, accel, last: int | None, counts) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """IMU samples (N,) ns, (N, 3), (N, 3) without the non-finite ones and those not after
+    the newest accepted stamp ``last`` (counted in ``counts`` as imu_bad / imu_out_of_order)."""
+    t = np.asarray(t_ns, dtype=np.int64).reshape(-1)
+    g, a = np.asarray(gyro, dtype=float).reshape(-1, 3), np.asarray(accel, dtype=float).reshape(-1, 3)
+    if len(t) != len(g) or len(t) != len(a):
+        raise EstimationError(f"IMU chunk: {len(t)} stamps, {len(g)} gyro, {len(a)} accel rows")
+    ok = np.isfinite(g).all(axis=1) & np.isfinite(a).all(axis=1)
+    counts["imu_bad"] += int((~ok).sum())
+    t, g, a = t[ok], g[ok], a[ok]
+    lo = last if last is not None else np.iinfo(np.int64).min
+    inc = t > (np.maximum.accumulate(np.r_[lo, t[:-1]]) if len(t) else t)
+    counts["imu_out_of_order"] += int((~inc).sum())
+    return t[inc], g[inc], a[inc]

@@ -1,9 +1,14 @@
 """Online fusion: samples pushed in arrival order, iSAM2 fixed-lag smoother, poll estimates.
 
-:class:`OnlineSmoother` creates a keyframe each time the IMU passes the next scheduled
-stamp (regular grid at ``keyframe_dt_s`` plus the field-window centres), runs one iSAM2
-update with everything that arrived since, and emits the estimate of that keyframe: a
-filtered estimate using only samples stamped <= its time. Field windows (from a streaming
+:class:`OnlineSmoother` keeps a sparse keyframe graph (every ``online_keyframe_dt_s``
+plus the field-window centres) and emits estimates at the output schedule (every
+``keyframe_dt_s`` plus the window centres): when the IMU passes a keyframe
+stamp, one iSAM2 update with everything that arrived since; when field windows arrived
+since the last update, one update before the next estimate; every estimate is the newest
+keyframe predicted with the IMU samples up to its stamp (:mod:`emfusion.smoother.emit`),
+a filtered estimate using only samples stamped <= its time. Samples come one at a time
+(``push_imu``, ``push_mag``) or in arrival-ordered chunks (``push_imu_batch``,
+``push_mag_batch``). Field windows (from a streaming
 front end, or pushed directly as :class:`FieldMeasurements`) attach to the keyframe at
 their centre stamp, which already exists when the window completes. Memory is bounded by
 ``gtsam.IncrementalFixedLagSmoother`` (variables older than ``lag_s`` are marginalised;
@@ -27,13 +32,19 @@ from emfusion.config import Config
 from emfusion.errors import EstimationError
 from emfusion.factors.motion import pressure_to_depth
 from emfusion.frontend.measurements import FieldMeasurements
-from emfusion.smoother import emit, reacquire, recovery
+from emfusion.smoother import attach, emit, reacquire, recovery
 from emfusion.smoother.depth import DepthBuffer
-from emfusion.smoother.feed import FrontendFeed, ImuBuffer, floats, sight_markers, window_valid
+from emfusion.smoother.feed import (
+    FrontendFeed,
+    ImuBuffer,
+    floats,
+    imu_chunk,
+    sight_markers,
+    window_valid,
+)
 from emfusion.smoother.graph import (
     M_KEY,
     O_KEY,
-    D,
     GraphBuilder,
     Schedule,
     SmootherParams,
@@ -89,9 +100,9 @@ class OnlineSmoother:
             measurement_grid = (int(start) + win // 2, win)
         self.measurement_grid = measurement_grid  # (origin_ns, period_ns) of window centres or None
         self.schedule = Schedule.keyframes(self.t0, round(self.kf_dt_s * 1e9), measurement_grid)
-        # estimates: every dt_ns and at the window centres and keyframes
-        grids = Schedule.keyframes(self.t0, dt_ns, measurement_grid).grids
-        self.out_schedule = Schedule(self.t0, grids + [g for g in self.schedule.grids if g not in grids])
+        # estimates: every dt_ns and at the window centres (keyframes elsewhere emit nothing)
+        self.out_schedule = Schedule.keyframes(self.t0, dt_ns, measurement_grid)
+        self._emit_keyframe = True  # the keyframe being made is also an output stamp
         self.times: list[int] = [self.t0]
         self._new_smoother()
         self.record = record
@@ -114,7 +125,7 @@ class OnlineSmoother:
         self._sat: collections.deque = collections.deque(maxlen=4096)
         self._has_origin = False
         self.feed = FrontendFeed(frontend, handshake, self.t0) if frontend is not None else None
-        self._t_next = self.out_schedule.after(self.t0)
+        self._t_next = min(self.schedule.after(self.t0), self.out_schedule.after(self.t0))
         self._last_field_t: int | None = None
         self._reacquire = False
         self.gate = reacquire.WindowGate(self.p, cfg.beacon)
@@ -197,18 +208,7 @@ class OnlineSmoother:
         as N :meth:`push_imu` calls when no other sample arrives in between (estimates and
         keyframes due at the last sample are made after all of them are buffered; each uses
         only the samples up to its own stamp)."""
-        t = np.asarray(t_ns, dtype=np.int64)
-        g, a = np.asarray(gyro, dtype=float).reshape(-1, 3), np.asarray(accel, dtype=float).reshape(-1, 3)
-        if len(t) != len(g) or len(t) != len(a):
-            raise EstimationError(f"push_imu_batch: {len(t)} stamps, {len(g)} gyro, {len(a)} accel rows")
-        ok = np.isfinite(g).all(axis=1) & np.isfinite(a).all(axis=1)
-        self.counts["imu_bad"] += int((~ok).sum())
-        t, g, a = t[ok], g[ok], a[ok]
-        last = self._imu_last if self._imu_last is not None else np.iinfo(np.int64).min
-        prev = np.maximum.accumulate(np.r_[last, t[:-1]]) if len(t) else t
-        inc = t > prev
-        self.counts["imu_out_of_order"] += int((~inc).sum())
-        t, g, a = t[inc], g[inc], a[inc]
+        t, g, a = imu_chunk(t_ns, gyro, accel, self._imu_last, self.counts)
         if not len(t):
             return
         self._imu_last = int(t[-1])
@@ -224,14 +224,16 @@ class OnlineSmoother:
     def _advance(self, t: int) -> None:
         """Keyframes and estimates at every output stamp <= t, in order."""
         while t >= (s := self._t_next):
+            out = s == self.out_schedule.after(s - 1)
             if s == self.schedule.after(self.times[-1]):
+                self._emit_keyframe = out
                 self._keyframe(s)
-            else:
+            elif out:
                 if self._fields_pending:  # new windows on existing keyframes: update first
                     self._update(gtsam.NonlinearFactorGraph(), gtsam.Values(), {})
-                    emit.refresh(self, len(self.times) - 1)
+                    emit.refresh(self, len(self.times) - 1, fresh=True)
                 emit.output(self, s)
-            self._t_next = self.out_schedule.after(s)
+            self._t_next = min(self.schedule.after(s), self.out_schedule.after(s))
 
     def push_mag(self, t_ns: int, field) -> None:
         """One magnetometer sample (T, frame M): saturation check, then the front end."""
@@ -313,7 +315,6 @@ class OnlineSmoother:
             self._future_aruco.append(bid)
         else:
             self._attach_aruco(bid)
-            self._fields_pending = True
 
     # ----------------------------------------------------------------- output
     def poll(self) -> Estimate | None:
@@ -347,58 +348,17 @@ class OnlineSmoother:
         return i < len(self._sat) and self._sat[i] <= hi
 
     def _nearest(self, t: int) -> tuple[int, int]:
-        i = bisect.bisect_left(self.times, t)
-        cands = [j for j in (i - 1, i) if 0 <= j < len(self.times)]
-        j = min(cands, key=lambda j: abs(self.times[j] - t))
-        return j, t - self.times[j]
+        return attach.nearest(self.times, t)
 
     def _alive(self, k: int) -> bool:
         return self._isam.valueExists(X(k)) and (
             (self.times[-1] - self.times[k]) * 1e-9 < self.p.lag_s - self.kf_dt_s)
 
     def _attach_field(self, item, k_new: int | None = None, v=None) -> None:
-        """Field factors of one window on its keyframe; ``k_new``/``v``: the keyframe being
-        created and its predicted values (not in iSAM2 yet)."""
-        t, b, cov, valid, frame = item
-        k, off = self._nearest(t)
-        pred = k_new is not None and k == k_new
-        if not pred and not self._alive(k):
-            self.counts["window_too_old"] += 1
-            return
-        if abs(off) > self.p.attach_tol_s * 1e9:
-            self.counts["window_off_grid"] += 1
-            if self.counts["window_off_grid"] == 1:
-                log.warning("field window at %d ns is %.1f ms from the nearest keyframe; pass "
-                            "measurement_grid so windows get their own keyframes", t, off * 1e-6)
-        if pred:
-            x, d = v.atPose3(X(k)), v.atPose3(D(k))
-        else:
-            x, d = self._isam.calculateEstimatePose3(X(k)), self._isam.calculateEstimatePose3(D(k))
-        r = np.asarray(d.transformTo(x.translation()))
-        if frame == "M":
-            r = reacquire.screen(self, k, x, d, b, cov, valid, r, v if pred else None)
-            if r is None:
-                return
-        fs = self.builder.field_factors(k, b, cov, valid, r, frame)
-        for f in fs:
-            self._pending.add(f)
-        if fs:
-            self._note_field(t, len(fs))
-
-    def _note_field(self, t: int, n: int) -> None:
-        self.counts["field_factors"] += n
-        self._fields_new = True
-        self._fields_pending = True
-        last = self._last_field_t
-        if last is None or (t - last) * 1e-9 > self.p.reacquire_gap_s:
-            self._reacquire = True  # IMU-only drift: the new window may be far off
-        self._last_field_t = t if last is None else max(last, t)
+        attach.field(self, item, k_new, v)
 
     def _attach_aruco(self, bid, k_new: int | None = None) -> None:
-        k, off = self._nearest(int(bid.t_ns))
-        if k != k_new and not self._alive(k):
-            return
-        self._pending.add(self.builder.aruco_factor(k, bid.r_D, bid.R_DB, bid.cov, off * 1e-9))
+        attach.aruco(self, bid, k_new)
 
     def _keyframe(self, t1: int) -> None:
         k = len(self.times)
@@ -510,12 +470,14 @@ class OnlineSmoother:
         self.counts["depth_factors"] += 1
 
     def _emit(self, k: int) -> None:
-        """After keyframe k's update: anchor the predictor there, emit its estimate."""
+        """After keyframe k's update: anchor the predictor there, emit its estimate (if k's
+        stamp is on the output schedule)."""
         start, cpu = time.perf_counter(), time.process_time()
         st = self._latest[1] if self._latest is not None and self._latest[0] == k else None
         self._latest = None
         emit.refresh(self, k, st)
-        emit.output(self, self.times[k])
+        if self._emit_keyframe:
+            emit.output(self, self.times[k])
         if self.latency_s:
             self.latency_s[-1] += time.perf_counter() - start
             self.cpu_s[-1] += time.process_time() - cpu

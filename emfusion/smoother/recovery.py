@@ -67,6 +67,7 @@ def reset(sm, k: int, v: gtsam.Values, why: str) -> None:
     if sm.record:
         sm.recorder.store_live(sm)
     sm._new_smoother()
+    sm._joint_k = -(10**9)  # the next estimate takes a fresh marginal (the broad reset priors)
     sm._pending = gtsam.NonlinearFactorGraph()
     sm._await_depth = []
     g = gtsam.NonlinearFactorGraph()

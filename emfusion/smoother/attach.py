@@ -1,0 +1,77 @@
+"""Attaching field windows and marker sightings to the online smoother's keyframes.
+
+A window (or sighting) goes to the keyframe nearest its stamp (the schedule contains the
+window centres, so normally exactly there) if that keyframe is still inside the lag; a
+magnetometer-frame window is screened by the gate (:func:`emfusion.smoother.reacquire.screen`)
+first. Its factors wait in the smoother's pending graph for the next iSAM2 update.
+"""
+
+from __future__ import annotations
+
+import bisect
+import logging
+
+import numpy as np
+
+from emfusion.smoother import reacquire
+from emfusion.smoother.graph import D, X
+
+log = logging.getLogger(__name__)
+
+
+def nearest(times: list[int], t: int) -> tuple[int, int]:
+    """(index of the stamp in ``times`` nearest t, t minus that stamp) [ns]."""
+    i = bisect.bisect_left(times, t)
+    cands = [j for j in (i - 1, i) if 0 <= j < len(times)]
+    j = min(cands, key=lambda j: abs(times[j] - t))
+    return j, t - times[j]
+
+
+def field(sm, item, k_new: int | None = None, v=None) -> None:
+    """Field factors of one window ``item`` = (t_ns, b, cov, valid, frame) on its keyframe of
+    the online smoother ``sm``; ``k_new``/``v``: the keyframe being created and its
+    predicted values (not in iSAM2 yet)."""
+    t, b, cov, valid, frame = item
+    k, off = nearest(sm.times, t)
+    pred = k_new is not None and k == k_new
+    if not pred and not sm._alive(k):
+        sm.counts["window_too_old"] += 1
+        return
+    if abs(off) > sm.p.attach_tol_s * 1e9:
+        sm.counts["window_off_grid"] += 1
+        if sm.counts["window_off_grid"] == 1:
+            log.warning("field window at %d ns is %.1f ms from the nearest keyframe; pass "
+                        "measurement_grid so windows get their own keyframes", t, off * 1e-6)
+    if pred:
+        x, d = v.atPose3(X(k)), v.atPose3(D(k))
+    else:
+        x, d = sm._isam.calculateEstimatePose3(X(k)), sm._isam.calculateEstimatePose3(D(k))
+    r = np.asarray(d.transformTo(x.translation()))
+    if frame == "M":
+        r = reacquire.screen(sm, k, x, d, b, cov, valid, r, v if pred else None)
+        if r is None:
+            return
+    fs = sm.builder.field_factors(k, b, cov, valid, r, frame)
+    for f in fs:
+        sm._pending.add(f)
+    if fs:
+        _note(sm, t, len(fs))
+
+
+def _note(sm, t: int, n: int) -> None:
+    sm.counts["field_factors"] += n
+    sm._fields_new = True
+    sm._fields_pending = True
+    last = sm._last_field_t
+    if last is None or (t - last) * 1e-9 > sm.p.reacquire_gap_s:
+        sm._reacquire = True  # IMU-only drift: the new window may be far off
+    sm._last_field_t = t if last is None else max(last, t)
+
+
+def aruco(sm, bid, k_new: int | None = None) -> None:
+    """ArUco prior of a sighting ``bid`` (:func:`~emfusion.frontend.aruco.body_in_dock`)."""
+    k, off = nearest(sm.times, int(bid.t_ns))
+    if k != k_new and not sm._alive(k):
+        return
+    sm._pending.add(sm.builder.aruco_factor(k, bid.r_D, bid.R_DB, bid.cov, off * 1e-9))
+    sm._fields_pending = True
