@@ -114,39 +114,60 @@ def batch(scenario, dur, seed, params: SmootherParams | None = None) -> dict:
 
 
 NOTES = """\
-Before (commit e0a185e, same script and dives, 0.1 s keyframes; CPU times shift +-15 %
-with the other jobs' load, so the A/B pairs below ran back to back): online docking 1 /
-docking 3 / dynamic 14.5 / 14.1 / 15.5x real time by CPU -> now 17.4 / 19.4 / 20.3x
-(a quieter run of the baseline: 16.2 / 16.8 / 18.1x); update p99 CPU 7.3 / 8.2 / 3.7 ms ->
-9.0 / 7.3 / 4.5 ms (noise; nothing in the update changed). Batch 10-minute docking, A/B:
-44.1 -> 37.5 s CPU (front end 3.2 -> 2.6,
-fixed-lag pass 22.5 -> 21.7, Gauss-Newton 9.0 -> 9.3, marginals 9.3 -> 3.9; heavily loaded
-machine, a quieter baseline run: 39.0 s, marginals 7.7; the pass marginalises every 2 s
-since e0a185e: 16.9 s before that commit). Accuracy unchanged: online 46.7 / 42.9 / 8.4 mm, batch 19.7 / 17.8 / 2.5 mm, 10-minute
-batch 11.1 mm; front-end windows equal to 1e-14 (relative), online estimates to 1e-10 m.
+**Before / after, side by side** (the online rows' script run on commit 29628a6 and on this
+tree, alternating per dive, twice each, while another helper's two workers loaded the
+machine: CPU times are inflated ~1.2-1.5x against a quiet machine, the ratio is the figure):
+docking 1 / docking 3 / dynamic 20.3-22.6 / 23.6-24.3 / 21.2-23.0x real time by CPU ->
+34.4-34.9 / 35.6-36.7 / 36.6-39.2x; update p99 CPU 6.4-8.8 / 5.9-7.1 / 6.3-6.9 ms ->
+5.1-6.4 / 5.3-5.7 / 5.6-6.1 ms (max 10-22 -> 6-7 ms); RMSE 45.1 / 42.0 / 7.6 -> 45.2 /
+42.0 / 7.5 mm (at the same 10 Hz estimates). Position NEES (consistency.py's Monte Carlo,
+real front end, 16 dives), online: docking 2.25 -> 1.64, still dock with the "fixed" model
+2.95 -> 1.94, with "hanging" 1.32 -> 0.81 (band [1.10, 5.83] / [1.37, 5.25]); batch
+2.01 -> 1.93, 2.03 -> 2.02, 0.73 -> 0.70. Not overconfident: the online NEES fell because
+the old smoother reused a keyframe's joint marginal for up to 4 keyframes without the IMU
+growth (the old code with a fresh marginal at every keyframe, cov_every=1: 1.76 on docking
+seeds 1-2, the new one 1.69; keyframes 1.68 and predicted estimates 1.69 alike).
 
-What changed: the online front end is fed once per 0.5 s window instead of at every
-keyframe (same windows at the same calls; its cost per push is mostly Python overhead:
-within the online run 1.31 -> 0.59 s per minute); lock-in tracking vectorised; per-sample
-values as Python floats; replay ordered by one lexsort; batch marginals by block-tridiagonal
-selected inversion (smoother/marginals.py: every keyframe, equal to gtsam.Marginals to
-1e-8; before: every 5th keyframe by Bayes-tree joint queries, reused in between).
+What changed (online):
+- Sparse graph: keyframes every ``online_keyframe_dt_s`` = 0.25 s on the window grid (the
+  centres and the ends), 240 instead of 600 iSAM2 updates per minute; a window completes at
+  its end and joins that keyframe's update (if it completes later, one update before the
+  next estimate). 0.5 s (centres only) needs that extra update for every window: same CPU,
+  RMSE 43.1 / 45.0 mm; without the extra update 49.1 / 46.2 / 9.0 mm; 0.1 s: 1.6x the CPU.
+- Estimates at the 0.1 s schedule (``keyframe_dt_s`` plus the window centres) by IMU
+  prediction from the newest keyframe (smoother/predict.py ``Predictor``, smoother/emit.py):
+  its preintegration (also the next keyframe's IMU factor, integrated once) and the heave
+  oscillator for the dock; covariance: the keyframe's (X, V, B, D, H) joint marginal
+  (fresh after fields, an IMU outage, a reset, or every ``cov_every`` keyframes; else the
+  previous anchor's propagated) through the prediction Jacobians plus the preintegration and
+  dock process noise (tests/test_predict.py: Jacobians against numerical differences of the
+  prediction to 1e-4, the noise against a Monte Carlo of noisy IMU samples). Strictly causal:
+  an estimate at t uses the IMU samples stamped <= t (test_online_accuracy_and_no_future_data).
+- Window gate: Gauss-Newton (Levenberg-Marquardt when a step fails) in NumPy with analytic
+  dipole Jacobians instead of scipy least_squares: the same fixes to 3e-5 of their std
+  (tests/test_gate.py), ~3x cheaper.
+- ``replay`` pushes arrival-ordered chunks (``push_imu_batch``, ``push_mag_batch``; a chunk
+  ends at the IMU sample that makes the next estimate due): estimates identical to the
+  per-sample pushes (0 difference, docking 60 s).
+- Hot paths: ``make_estimate`` (2x), zero-order-hold preintegration, ``gaussian_noise``.
+- Batch: output between its 0.25 s keyframes by the same ``Predictor``; covariance: the two
+  keyframes' marginals interpolated plus the process noise of the bridge between them (the
+  IMU growth the linear interpolation lacked; the forward prediction's own covariance was up
+  to 2.5x the variance of a dense 0.1 s graph at the same stamps, this one within 1.4x).
+  Its fixed-lag pass gains from the chunked replay: docking 60 s 2.2 / 2.0 -> 1.7 / 1.8 s
+  CPU, 10-minute dive 19.8 -> 15.3 s; RMSE 20.0 / 17.8 / 2.5 -> 19.5 / 17.9 / 2.4 mm, 10-minute
+  11.1 mm as before.
 
-Not met: 50x online (at 0.1 s keyframes the floor is iSAM2 itself, ~1 ms update + ~0.5 ms
-back-substitution per keyframe = 0.9 s CPU per minute before any Python, against a budget of
-1.2 s); even 0.25 s keyframes (window centres and midpoints, estimates at 4 Hz instead of
-10 Hz, accuracy on the common 0.5 s grid unchanged: smoother alone 46.1 / 43.0 / 8.3 vs
-46.5 / 42.8 / 8.3 mm) give ~30x. The 10-minute batch <= 30 s is met with 0.25 s keyframes
-(front end + smoother, MCAP reading excluded), not with 0.1 s. Largest remaining Python costs
-(docking, 0.1 s keyframes, per minute): front end 0.5 s (two windowed LS fits and the
-lock-in per window), the window gate's scipy least-squares fix (reacquire.window_position)
-0.34 s, make_estimate 0.15 s, IMU preintegration loop 0.13 s, GraphBuilder.next 0.2 s
-(0.06 s of it Values.insert of the bias: pybind overload resolution, 58 us per call).
+Cost per minute of dive now (docking seed 1, CPU, loaded machine; total 1.74 s): front end
+0.51 s, iSAM2 updates 0.25, predicted estimates 0.25 (preintegration 0.11, make_estimate
+0.07), window gate 0.12, keyframe marginals and read-back 0.12, GraphBuilder.next 0.07, field
+factors 0.04, the rest (~0.3 s) Python glue spread over the pushes, the replay and the
+updates. relinearize_skip 2 or threshold 0.1: no gain.
 
-The update p99 is the iSAM2 update plus the emit. The whole IMU push that makes a keyframe
-(front end on completing a window, window screening, factor creation, update, emit) has a
-CPU p99 of ~21 ms both before and after (p50 5.7 -> 3.5 ms; docking 60 s, heavily loaded
-machine): the front end now runs once per window (~4 ms) instead of ~1 ms per keyframe.
+Not met: 50x online (now ~35-39x by CPU on the loaded machine, ~40-45x when quiet; budget
+1.2 s per minute). The front end alone (0.4-0.5 s per minute: the lock-in's filters and
+carrier tracker, two windowed fits, gyro integration per 0.5 s window, mostly NumPy
+small-array overhead) is the largest part; then the iSAM2 updates (~1 ms each).
 """
 
 
@@ -160,7 +181,7 @@ def _fmt_batch(r) -> str:
     ph = r["phases_cpu_s"]
     return (f"| {r['kf']} | {r['case']} | {r['cpu_s']:.1f} / {r['wall_s']:.1f} | "
             f"{ph.get('frontend', 0):.1f} + {ph.get('online_pass', 0):.1f} + {ph.get('gauss_newton', 0):.1f}"
-            f" + {ph.get('marginals', 0):.1f} | {r['iterations']} | {r['rmse_mm']:.1f} |")
+            f" + {ph.get('marginals', 0):.1f} + {ph.get('interpolate', 0):.1f} | {r['iterations']} | {r['rmse_mm']:.1f} |")
 
 
 def section(results: list[dict], cmd: str) -> str:
@@ -177,7 +198,7 @@ def section(results: list[dict], cmd: str) -> str:
              "|---|---|---|---|---|---|---|---|", *map(_fmt_online, on), "",
              ("Batch, `smooth(dive, cfg, hs)`: whole-dive front end + fixed-lag pass + Gauss-Newton + "
              "marginals (MCAP reading not included):"), "",
-             "| graph keyframes s | dive | CPU / wall s | CPU phases: front end + pass + GN + marginals | GN iterations | RMSE mm |",
+             "| graph keyframes s | dive | CPU / wall s | CPU phases: front end + pass + GN + marginals + interpolation | GN iterations | RMSE mm |",
              "|---|---|---|---|---|---|", *map(_fmt_batch, ba), "",
              ("RMSE: docking within 1.5 m of the beacon, dynamic while moving (> 0.05 m/s), at every "
              "estimate (the 0.1 s schedule and the window centres)."), "", NOTES.strip(), ""]
