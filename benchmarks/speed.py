@@ -132,8 +132,9 @@ What changed (online):
 - Sparse graph: keyframes every ``online_keyframe_dt_s`` = 0.25 s on the window grid (the
   centres and the ends), 240 instead of 600 iSAM2 updates per minute; a window completes at
   its end and joins that keyframe's update (if it completes later, one update before the
-  next estimate). 0.5 s (centres only) needs that extra update for every window: same CPU,
-  RMSE 43.1 / 45.0 mm; without the extra update 49.1 / 46.2 / 9.0 mm; 0.1 s: 1.6x the CPU.
+  next estimate). 0.5 s (centres only) needs that extra update for every window: about the
+  same CPU, RMSE 45.0 / 43.1 / 7.5 mm; without the extra update 49.1 / 46.2 / 9.0 mm; 0.1 s:
+  1.6x the CPU.
 - Estimates at the 0.1 s schedule (``keyframe_dt_s`` plus the window centres) by IMU
   prediction from the newest keyframe (smoother/predict.py ``Predictor``, smoother/emit.py):
   its preintegration (also the next keyframe's IMU factor, integrated once) and the heave

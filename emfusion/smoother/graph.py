@@ -104,8 +104,8 @@ class SmootherParams:
     # keyframe spacing of the online graph (plus the window centres); its estimates keep
     # keyframe_dt_s by IMU prediction from the newest keyframe (smoother.predict). 0.25 s:
     # the window centres and ends, so a window's factors join the update of the keyframe at
-    # its end (0.5 s, centres only, needs an extra update per window: same CPU, docking
-    # RMSE 43.1 / 45.0 vs 41.5 / 44.5 mm; 0.1 s: 1.6x the CPU, 42.0 / 45.1 mm)
+    # its end (0.5 s, centres only, needs an extra update per window: about the same CPU,
+    # docking seeds 1 / 3 RMSE 45.0 / 43.1 mm vs 45.2 / 42.0; 0.1 s: 1.6x the CPU, 45.1 / 42.0)
     online_keyframe_dt_s: float = 0.25
     lag_s: float = 5.0
     robust: str | None = "huber"
