@@ -88,35 +88,41 @@ def _merged(dive, fm: FieldMeasurements | None, window_s: float, t_start: int, w
 def _replay_chunks(sm: OnlineSmoother, dive, fm, events, use_images: bool, bar, t_end_ns) -> None:
     """Push the lexsorted ``events`` (stamps, kind codes of _KINDS, indices) in chunks that end
     at the IMU sample making the next estimate due (every other event in a chunk only
-    buffers, so the order inside a chunk does not matter): per kind, one array push."""
+    buffers, so the order inside a chunk does not matter): per kind, one array push. Each
+    stream's events keep their index order, so a chunk holds a contiguous range of each."""
     t_all, kind, idx = events
     n = len(t_all) if t_end_ns is None else int(np.searchsorted(t_all, t_end_ns, side="right"))
-    imu_pos = np.flatnonzero(kind[:n] == 2)
-    imu_t = t_all[imu_pos]
+    pos = [np.flatnonzero(kind[:n] == c) for c in range(len(_KINDS))]  # merged positions per kind
+    first = [int(idx[p[0]]) if len(p) else 0 for p in pos]  # stream index of each kind's first event
+    imu_pos, imu_t = pos[2], t_all[pos[2]]
     imu, mag, pr = dive.imu, dive.mag, dive.pressure
     t_min = sm.t0 - 10**9  # IMU samples earlier than this are not replayed
-    pos, last_s = 0, 0
-    while pos < n:
-        j = max(int(np.searchsorted(imu_t, max(sm._t_next, t_min), side="left")),
-                int(np.searchsorted(imu_pos, pos, side="left")))  # (a dropped sample: the next)
+    done = [0] * len(_KINDS)  # events of each kind pushed so far
+    at, last_s = 0, 0
+    while at < n:
+        j = max(int(np.searchsorted(imu_t, max(sm._t_next, t_min), side="left")), done[2])
         end = int(imu_pos[j]) + 1 if j < len(imu_pos) else n
-        k, ix = kind[pos:end], idx[pos:end]
-        f = ix[k == 0]
-        if len(f):
-            sm.push_field(fm.select(f))
-        f = ix[k == 1]
-        if len(f):
-            sm.push_mag_batch(mag.t_ns[f], mag.field[f])
-        for i in ix[k == 3]:
+        lo, hi = [], []
+        for c in range(len(_KINDS)):
+            m = int(np.searchsorted(pos[c], end)) if c != 2 else min(j + 1, len(imu_pos))
+            lo.append(first[c] + done[c])
+            hi.append(first[c] + m)
+            done[c] = m
+        if hi[0] > lo[0]:
+            sm.push_field(fm.select(np.arange(lo[0], hi[0])))
+        if hi[1] > lo[1]:
+            sm.push_mag_batch(mag.t_ns[lo[1]:hi[1]], mag.field[lo[1]:hi[1]])
+        for i in range(lo[3], hi[3]):
             sm.push_pressure(int(pr.t_ns[i]), pr.pressure_pa[i])
         if use_images:
-            for i in ix[k == 4]:
+            for i in idx[pos[4][done[4] - (hi[4] - lo[4]):done[4]]]:
                 sm.push_image(dive.images[i], dive.camera_info)
-        i = ix[k == 2]
-        i = i[imu.t_ns[i] >= t_min]
-        if len(i):
-            sm.push_imu_batch(imu.t_ns[i], imu.gyro[i], imu.accel[i])
-        pos = end
+        a, b = lo[2], hi[2]
+        if b > a:
+            a = max(a, int(np.searchsorted(imu.t_ns[a:b], t_min)) + a)
+            if b > a:
+                sm.push_imu_batch(imu.t_ns[a:b], imu.gyro[a:b], imu.accel[a:b])
+        at = end
         if bar is not None and (int(t_all[end - 1]) - sm.t0) // 10**9 > last_s:
             bar.update(int((int(t_all[end - 1]) - sm.t0) // 10**9 - last_s))
             last_s = int((int(t_all[end - 1]) - sm.t0) // 10**9)

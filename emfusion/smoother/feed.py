@@ -179,10 +179,12 @@ def imu_chunk(t_ns, gyro, accel, last: int | None, counts) -> tuple[np.ndarray, 
     g, a = np.asarray(gyro, dtype=float).reshape(-1, 3), np.asarray(accel, dtype=float).reshape(-1, 3)
     if len(t) != len(g) or len(t) != len(a):
         raise EstimationError(f"IMU chunk: {len(t)} stamps, {len(g)} gyro, {len(a)} accel rows")
+    lo = last if last is not None else np.iinfo(np.int64).min
+    if len(t) and np.isfinite(g.sum() + a.sum()) and t[0] > lo and (len(t) == 1 or np.diff(t).min() > 0):
+        return t, g, a  # the usual chunk: finite, in order
     ok = np.isfinite(g).all(axis=1) & np.isfinite(a).all(axis=1)
     counts["imu_bad"] += int((~ok).sum())
     t, g, a = t[ok], g[ok], a[ok]
-    lo = last if last is not None else np.iinfo(np.int64).min
-    inc = t > (np.maximum.accumulate(np.r_[lo, t[:-1]]) if len(t) else t)
+    inc = t > (np.maximum.accumulate(np.concatenate(([lo], t[:-1]))) if len(t) else t)
     counts["imu_out_of_order"] += int((~inc).sum())
     return t[inc], g[inc], a[inc]
