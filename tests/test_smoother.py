@@ -140,15 +140,20 @@ def test_online_equals_batch_with_full_lag(dyn, batch):
 
     from emfusion.smoother.graph import D, X
 
-    sm = online_replay(dyn, lag_s=float("inf"), relinearize_threshold=1e-9)
+    # the online graph on the batch graph's keyframes (the batch outputs in between are
+    # IMU predictions; compare at the last keyframe)
+    sm = online_replay(dyn, lag_s=float("inf"), relinearize_threshold=1e-9,
+                       online_keyframe_dt_s=SmootherParams().batch_keyframe_dt_s)
     for _ in range(3):  # no new data: let iSAM2 iterate to convergence
         sm._update(gtsam.NonlinearFactorGraph(), gtsam.Values(), {})
-    k = len(sm.times) - 1
+    assert sm.times == batch.online.times
+    rows = {e.t_ns: e for e in batch.rows}
+    k = max(j for j, t in enumerate(sm.times) if t in rows)  # the last keyframe output as itself
+    assert k >= len(sm.times) - 2
     x = sm._isam.calculateEstimatePose3(X(k))
     d = sm._isam.calculateEstimatePose3(D(k))
     r_online = np.asarray(d.transformTo(x.translation()))
-    last = batch.rows[-1]
-    assert last.t_ns == sm.times[k]
+    last = rows[sm.times[k]]
     sigma = last.position_std
     assert np.all(np.abs(r_online - last.r_D) < 0.05 * sigma), (r_online - last.r_D, sigma)
 
@@ -164,13 +169,14 @@ def test_bounded_memory_and_flat_update_time():
 
     def emit(k):
         orig(k)
-        if k % 50 == 0:
+        if k % 10 == 0:
             seen.append(sm.smoother.getISAM2().size())
 
     sm._emit = emit
     replay(sm, dive, fm)
-    # lag 3 s + marginalisation block + 0.1 s, 10 keyframes/s, 5 variables each, + O, M
-    bound = int((3.0 + sm.p.marginalise_every_s + 0.2) * 10) * 5 + 2
+    # lag 3 s + marginalisation block + 2 keyframes, 1 / kf_dt_s keyframes/s, 5 variables
+    # each, + O, M
+    bound = int((3.0 + sm.p.marginalise_every_s + 2 * sm.kf_dt_s) / sm.kf_dt_s) * 5 + 2
     assert max(seen) <= bound and len(seen) > 10
     lat = np.array(sm.latency_s)
     q = len(lat) // 3
@@ -264,3 +270,30 @@ def test_gauss_newton_step_halving_path():
     d = gtsam.VectorValues()
     d.insert(1, np.ones(6))
     np.testing.assert_array_equal(_scaled(d, 0.25).at(1), np.full(6, 0.25))
+
+
+def test_per_sample_pushes_equal_the_chunked_replay(dyn):
+    """A navigation stack pushing one sample at a time (push_imu, push_pressure, push_field
+    in arrival order) gets exactly the estimates of replay's chunked array pushes."""
+    from emfusion.smoother.batch import _KINDS, _merged
+
+    dive, _truth, fm, hs = dyn
+    T = int(hs.t_ns) + 8_000_000_000
+    a = online_replay(dyn, t_end=T)
+    sm = OnlineSmoother(CFG, hs, SmootherParams(), measurement_grid=(int(fm.t_ns[0]), WIN))
+    t_all, kind, idx = _merged(dive, fm, CFG.frontend.window_s, sm.t0, False)
+    for t, k, i in zip(t_all.tolist(), kind.tolist(), idx.tolist(), strict=True):
+        if t > T:
+            break
+        if _KINDS[k] == "imu" and t >= sm.t0 - 10**9:
+            sm.push_imu(t, dive.imu.gyro[i], dive.imu.accel[i])
+        elif _KINDS[k] == "pressure":
+            sm.push_pressure(t, dive.pressure.pressure_pa[i])
+        elif _KINDS[k] == "field":
+            sm.push_field(fm.select(np.array([i])))
+    sm.finish()
+    ea, eb = a.estimates(), sm.estimates()
+    assert len(ea.t_ns) > 70
+    np.testing.assert_array_equal(ea.t_ns, eb.t_ns)
+    np.testing.assert_array_equal(ea.position, eb.position)
+    np.testing.assert_array_equal(ea.cov, eb.cov)

@@ -28,11 +28,12 @@ import numpy as np
 from emfusion.config import Config
 from emfusion.errors import EstimationError
 from emfusion.frontend.measurements import FieldMeasurements
-from emfusion.smoother.graph import D, H, Schedule, SmootherParams, V, X, joint_xd, resolve
+from emfusion.smoother.graph import D, H, Schedule, SmootherParams, V, X, resolve
 from emfusion.smoother.interpolate import output_rows
 from emfusion.smoother.marginals import XD_INDEX, keyframe_marginals
 from emfusion.smoother.online import OnlineSmoother
 from emfusion.smoother.output import Estimate, make_estimate, to_pose_estimates
+from emfusion.smoother.predict import Predictor, anchor_cov
 
 log = logging.getLogger(__name__)
 
@@ -57,8 +58,8 @@ _KINDS = ("field", "mag", "imu", "pressure", "image")  # tie order: (order, kind
 
 
 def _merged(dive, fm: FieldMeasurements | None, window_s: float, t_start: int, with_mag: bool):
-    """The event order of :func:`_events` (plus magnetometer samples) as (stamps, kinds,
-    indices) lists by one lexsort, or None if some stream's stamps are not sorted (then
+    """The event order of :func:`_events` (plus magnetometer samples) as (stamps, kind codes
+    (indices into _KINDS), indices) arrays by one lexsort, or None if some stream's stamps are not sorted (then
     heapq.merge's order, which keeps each stream's own order, is used as is)."""
     half = round(window_s * 1e9) // 2
     streams = [(np.asarray(dive.imu.t_ns, np.int64), 2, 1)]
@@ -81,7 +82,50 @@ def _merged(dive, fm: FieldMeasurements | None, window_s: float, t_start: int, w
         keep = (kind != 4) | (t > t_start)
         t, kind, order, idx = t[keep], kind[keep], order[keep], idx[keep]
     o = np.lexsort((idx, kind, order, t))
-    return zip(t[o].tolist(), [_KINDS[k] for k in kind[o].tolist()], idx[o].tolist(), strict=True)
+    return t[o], kind[o], idx[o]
+
+
+def _replay_chunks(sm: OnlineSmoother, dive, fm, events, use_images: bool, bar, t_end_ns) -> None:
+    """Push the lexsorted ``events`` (stamps, kind codes of _KINDS, indices) in chunks that end
+    at the IMU sample making the next estimate due (every other event in a chunk only
+    buffers, so the order inside a chunk does not matter): per kind, one array push. Each
+    stream's events keep their index order, so a chunk holds a contiguous range of each."""
+    t_all, kind, idx = events
+    n = len(t_all) if t_end_ns is None else int(np.searchsorted(t_all, t_end_ns, side="right"))
+    pos = [np.flatnonzero(kind[:n] == c) for c in range(len(_KINDS))]  # merged positions per kind
+    first = [int(idx[p[0]]) if len(p) else 0 for p in pos]  # stream index of each kind's first event
+    imu_pos, imu_t = pos[2], t_all[pos[2]]
+    imu, mag, pr = dive.imu, dive.mag, dive.pressure
+    t_min = sm.t0 - 10**9  # IMU samples earlier than this are not replayed
+    done = [0] * len(_KINDS)  # events of each kind pushed so far
+    at, last_s = 0, 0
+    while at < n:
+        j = max(int(np.searchsorted(imu_t, max(sm._t_next, t_min), side="left")), done[2])
+        end = int(imu_pos[j]) + 1 if j < len(imu_pos) else n
+        lo, hi = [], []
+        for c in range(len(_KINDS)):
+            m = int(np.searchsorted(pos[c], end)) if c != 2 else min(j + 1, len(imu_pos))
+            lo.append(first[c] + done[c])
+            hi.append(first[c] + m)
+            done[c] = m
+        if hi[0] > lo[0]:
+            sm.push_field(fm.select(np.arange(lo[0], hi[0])))
+        if hi[1] > lo[1]:
+            sm.push_mag_batch(mag.t_ns[lo[1]:hi[1]], mag.field[lo[1]:hi[1]])
+        for i in range(lo[3], hi[3]):
+            sm.push_pressure(int(pr.t_ns[i]), pr.pressure_pa[i])
+        if use_images:
+            for i in idx[pos[4][done[4] - (hi[4] - lo[4]):done[4]]]:
+                sm.push_image(dive.images[i], dive.camera_info)
+        a, b = lo[2], hi[2]
+        if b > a:
+            a = max(a, int(np.searchsorted(imu.t_ns[a:b], t_min)) + a)
+            if b > a:
+                sm.push_imu_batch(imu.t_ns[a:b], imu.gyro[a:b], imu.accel[a:b])
+        at = end
+        if bar is not None and (int(t_all[end - 1]) - sm.t0) // 10**9 > last_s:
+            bar.update(int((int(t_all[end - 1]) - sm.t0) // 10**9 - last_s))
+            last_s = int((int(t_all[end - 1]) - sm.t0) // 10**9)
 
 
 def replay(sm: OnlineSmoother, dive, fm: FieldMeasurements | None = None,
@@ -110,6 +154,9 @@ def replay(sm: OnlineSmoother, dive, fm: FieldMeasurements | None = None,
         from tqdm import tqdm
 
         bar = tqdm(total=int(dive.imu.t_ns[-1] - sm.t0) // 10**9, unit="s", desc="replay")
+    if isinstance(events, tuple):  # sorted streams: array pushes
+        _replay_chunks(sm, dive, fm, events, use_images, bar, t_end_ns)
+        events = ()
     last_s = 0
     imu, pr = dive.imu, dive.pressure
     for t, kind, i in events:
@@ -208,7 +255,8 @@ def smooth(dive, cfg: Config, handshake, measurements: FieldMeasurements | None 
         measurement_grid = (int(measurements.t_ns[0]), win)
     # the fixed-lag pass only initialises Gauss-Newton: a 2 s lag is 20 % cheaper than 5 s
     # (120 s docking: same iterations and result), an infinite one 3x dearer
-    pi = dataclasses.replace(p, lag_s=min(p.lag_s, p.batch_lag_s), keyframe_dt_s=p.batch_keyframe_dt_s)
+    pi = dataclasses.replace(p, lag_s=min(p.lag_s, p.batch_lag_s), keyframe_dt_s=p.batch_keyframe_dt_s,
+                             online_keyframe_dt_s=p.batch_keyframe_dt_s)
     sm = OnlineSmoother(cfg, handshake, pi, frontend=frontend, measurement_grid=measurement_grid,
                         record=True, keep_history=False)
     sm.covariances = False  # only the recorded graph and values are used
@@ -217,12 +265,13 @@ def smooth(dive, cfg: Config, handshake, measurements: FieldMeasurements | None 
     tt["online_pass"], tt["online_pass_cpu"] = time.perf_counter() - t, time.process_time() - c
     t, c = time.perf_counter(), time.process_time()
     try:
-        rows, it, e0, e1, vals, joints = _polish(graph, vals, sm.times, p, max_iter, tt)
+        rows, it, e0, e1, vals, covs = _polish(graph, vals, sm.times, p, max_iter, tt)
         if p.batch_keyframe_dt_s != p.keyframe_dt_s:  # the output schedule of the online smoother
             t, c = time.perf_counter(), time.process_time()
             out = Schedule.keyframes(sm.t0, round(p.keyframe_dt_s * 1e9), sm.measurement_grid)
-            rows = output_rows(sm.times, vals, joints, dive.imu, sm.builder.pim_params, out,
-                               round(p.imu_gap_s * 1e9), p.valid_max_std_m)
+            pred = Predictor(sm.builder.pim_params, sm.builder.coast_params, sm.p.heave,
+                             round(p.imu_gap_s * 1e9))
+            rows = output_rows(sm.times, vals, covs, dive.imu, pred, out, p.valid_max_std_m)
             tt["interpolate"], tt["interpolate_cpu"] = time.perf_counter() - t, time.process_time() - c
     except EstimationError as exc:
         t, c = time.perf_counter(), time.process_time()
@@ -241,8 +290,8 @@ def smooth(dive, cfg: Config, handshake, measurements: FieldMeasurements | None 
 
 
 def _polish(graph, vals, times: list[int], p: SmootherParams, max_iter: int, tt: dict):
-    """Gauss-Newton on the recorded graph, then (X, D) marginals; (rows, iterations, e0, e1,
-    values, (12, 12) joint per keyframe)."""
+    """Gauss-Newton on the recorded graph, then marginals; (rows, iterations, e0, e1,
+    values, (22, 22) (X, V, B, D, H) marginal per keyframe)."""
     t, c = time.perf_counter(), time.process_time()
     vals, it, e0, e1 = gauss_newton(graph, vals, max_iter)
     tt["gauss_newton"], tt["gauss_newton_cpu"] = time.perf_counter() - t, time.process_time() - c
@@ -254,16 +303,16 @@ def _polish(graph, vals, times: list[int], p: SmootherParams, max_iter: int, tt:
             marg = gtsam.Marginals(graph, vals)
         except RuntimeError as exc:
             raise EstimationError(f"batch smoothing: marginals failed: {exc}") from exc
-    rows, joints = [], []
-    joint = None
+    rows, covs = [], []
+    cov = None
     for k, tk in enumerate(times):
         x, d = vals.atPose3(X(k)), vals.atPose3(D(k))
         if sig is not None:
-            joint = sig[k][XD_INDEX][:, XD_INDEX]
-        elif k % p.batch_cov_every == 0 or joint is None:
-            joint = joint_xd(marg, X(k), D(k))
-        joints.append(joint)
+            cov = sig[k]
+        elif k % p.batch_cov_every == 0 or cov is None:
+            cov = anchor_cov(marg, k)
+        covs.append(cov)
         rows.append(make_estimate(tk, x, d, vals.atVector(V(k)), float(vals.atVector(H(k))[0]),
-                                  joint, p.valid_max_std_m))
+                                  cov[XD_INDEX][:, XD_INDEX], p.valid_max_std_m))
     tt["marginals"], tt["marginals_cpu"] = time.perf_counter() - t, time.process_time() - c
-    return rows, it, e0, e1, vals, joints
+    return rows, it, e0, e1, vals, covs

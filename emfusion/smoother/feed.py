@@ -12,6 +12,7 @@ import logging
 
 import numpy as np
 
+from emfusion.errors import EstimationError
 from emfusion.frontend.demodulator import FLAG_FEW, FLAG_RESIDUAL, FLAG_SATURATED
 
 log = logging.getLogger(__name__)
@@ -115,3 +116,75 @@ def sight_markers(frame, cfg, camera_info):
         log.warning("camera frame at %d ns skipped: %s", int(frame.t_ns), exc)
         return None
     return None if obs is None else body_in_dock(obs, cfg)
+
+
+class ImuBuffer:
+    """IMU samples (int64 ns, gyro rad/s, accel m/s^2, frame B) in growable NumPy arrays:
+    per-sample :meth:`append` or chunk :meth:`extend`; :meth:`arrays` are views."""
+
+    def __init__(self, capacity: int = 1024) -> None:
+        self.t = np.zeros(capacity, np.int64)
+        self.g = np.zeros((capacity, 3))
+        self.a = np.zeros((capacity, 3))
+        self.n = 0
+
+    def _reserve(self, m: int) -> None:
+        if self.n + m > len(self.t):
+            cap = max(2 * len(self.t), self.n + m)
+            for name in ("t", "g", "a"):
+                old = getattr(self, name)
+                new = np.zeros((cap,) + old.shape[1:], old.dtype)
+                new[:self.n] = old[:self.n]
+                setattr(self, name, new)
+
+    def append(self, t: int, g, a) -> None:
+        self._reserve(1)
+        self.t[self.n] = t
+        self.g[self.n] = g
+        self.a[self.n] = a
+        self.n += 1
+
+    def extend(self, t: np.ndarray, g: np.ndarray, a: np.ndarray) -> None:
+        m = len(t)
+        self._reserve(m)
+        self.t[self.n:self.n + m] = t
+        self.g[self.n:self.n + m] = g
+        self.a[self.n:self.n + m] = a
+        self.n += m
+
+    def last(self) -> int | None:
+        return int(self.t[self.n - 1]) if self.n else None
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return self.t[:self.n], self.g[:self.n], self.a[:self.n]
+
+    def drop_before(self, t_ns: int) -> None:
+        """Keep the sample in force at t_ns (the last one stamped <= t_ns) and later ones."""
+        j = max(int(np.searchsorted(self.t[:self.n], t_ns, side="right")) - 1, 0)
+        if j:
+            m = self.n - j
+            self.t[:m] = self.t[j:self.n]
+            self.g[:m] = self.g[j:self.n]
+            self.a[:m] = self.a[j:self.n]
+            self.n = m
+
+    def __len__(self) -> int:
+        return self.n
+
+
+def imu_chunk(t_ns, gyro, accel, last: int | None, counts) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """IMU samples (N,) ns, (N, 3), (N, 3) without the non-finite ones and those not after
+    the newest accepted stamp ``last`` (counted in ``counts`` as imu_bad / imu_out_of_order)."""
+    t = np.asarray(t_ns, dtype=np.int64).reshape(-1)
+    g, a = np.asarray(gyro, dtype=float).reshape(-1, 3), np.asarray(accel, dtype=float).reshape(-1, 3)
+    if len(t) != len(g) or len(t) != len(a):
+        raise EstimationError(f"IMU chunk: {len(t)} stamps, {len(g)} gyro, {len(a)} accel rows")
+    lo = last if last is not None else np.iinfo(np.int64).min
+    if len(t) and np.isfinite(g.sum() + a.sum()) and t[0] > lo and (len(t) == 1 or np.diff(t).min() > 0):
+        return t, g, a  # the usual chunk: finite, in order
+    ok = np.isfinite(g).all(axis=1) & np.isfinite(a).all(axis=1)
+    counts["imu_bad"] += int((~ok).sum())
+    t, g, a = t[ok], g[ok], a[ok]
+    inc = t > (np.maximum.accumulate(np.concatenate(([lo], t[:-1]))) if len(t) else t)
+    counts["imu_out_of_order"] += int((~inc).sum())
+    return t[inc], g[inc], a[inc]

@@ -89,7 +89,8 @@ def keyframe_keys(k: int) -> tuple[int, ...]:
 class SmootherParams:
     """Smoother tuning (SI). Defaults are the ones the benchmarks use.
 
-    keyframe_dt_s: regular keyframe spacing (field-window centres are added to it);
+    keyframe_dt_s: spacing of the estimates (field-window centres are added to it);
+    online_keyframe_dt_s / batch_keyframe_dt_s: keyframe spacing of the online / batch graph;
     lag_s: fixed lag of the online smoother (variables older are marginalised; inf =
     never); robust/robust_k: loss on field factors; loop_ratio: :func:`choose_model`
     threshold; attach_tol_s: a measurement further than this from every keyframe is
@@ -100,6 +101,12 @@ class SmootherParams:
     """
 
     keyframe_dt_s: float = 0.1
+    # keyframe spacing of the online graph (plus the window centres); its estimates keep
+    # keyframe_dt_s by IMU prediction from the newest keyframe (smoother.predict). 0.25 s:
+    # the window centres and ends, so a window's factors join the update of the keyframe at
+    # its end (0.5 s, centres only, needs an extra update per window: about the same CPU,
+    # docking seeds 1 / 3 RMSE 45.0 / 43.1 mm vs 45.2 / 42.0; 0.1 s: 1.6x the CPU, 45.1 / 42.0)
+    online_keyframe_dt_s: float = 0.25
     lag_s: float = 5.0
     robust: str | None = "huber"
     robust_k: float | None = None
@@ -149,7 +156,7 @@ class SmootherParams:
             n = getattr(self, name)
             if not (isinstance(n, int) and n >= 1):
                 raise EstimationError(f"SmootherParams.{name} must be an int >= 1, got {n}")
-        for name in ("keyframe_dt_s", "lag_s", "speed_sigma", "origin_depth_sigma",
+        for name in ("keyframe_dt_s", "online_keyframe_dt_s", "lag_s", "speed_sigma", "origin_depth_sigma",
                      "attach_tol_s", "field_timeout_s", "valid_max_std_m", "marginalise_every_s",
                      "batch_lag_s", "batch_keyframe_dt_s"):
             if not getattr(self, name) > 0:
