@@ -182,6 +182,12 @@ class Dock:
     sway_std_m: float = 0.01  # stationary std of the horizontal position
     sway_time_s: float = 30.0  # correlation time of the horizontal position
     yaw_walk_deg_rt_s: float = 0.1  # yaw random walk, deg/sqrt(s)
+    # heave as a sum of oscillators: one period each (overrides wave_period_s); stds and
+    # dampings per period or one value for all ([] = heave_std_m / sqrt(K), heave_damping)
+    wave_periods_s: tuple[float, ...] = ()
+    heave_stds_m: tuple[float, ...] = ()
+    heave_dampings: tuple[float, ...] = ()
+    fit_sea: bool = True  # batch smoothing: fit the heave oscillators to a first pass
 
 
 @dataclass(frozen=True)
@@ -367,6 +373,7 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> Config:
     cfg = Config(beacon=beacon, markers=markers, source=source, **sections)
     if cfg.dock.mount not in ("hanging", "fixed"):
         raise _err(source, "dock.mount", f"must be 'hanging' or 'fixed', got {cfg.dock.mount!r}")
+    _check_sea(cfg.dock, source)
     if min(cfg.magnetometer.misalignment_sigma_deg) < 0:
         raise _err(source, "magnetometer.misalignment_sigma_deg", "values must be >= 0")
     fe = cfg.frontend
@@ -380,6 +387,18 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> Config:
             raise _err(source, f"beacon.coils[{k}].frequency_hz",
                        f"{c.frequency_hz} Hz is above the magnetometer's Nyquist ({nyq} Hz)")
     return cfg
+
+
+def _check_sea(dock: Dock, source: str) -> None:
+    """[dock] oscillator lists: positive values; stds and dampings one per period or one."""
+    n = len(dock.wave_periods_s)
+    for key in ("wave_periods_s", "heave_stds_m", "heave_dampings"):
+        vals = getattr(dock, key)
+        if any(v <= 0 for v in vals):
+            raise _err(source, f"dock.{key}", f"values must be > 0, got {list(vals)}")
+        if key != "wave_periods_s" and vals and (n == 0 or len(vals) not in (1, n)):
+            raise _err(source, f"dock.{key}", f"needs one value per entry of dock.wave_periods_s "
+                       f"({n}) or a single value, got {len(vals)}")
 
 
 def load_config(path: str | Path | None = None) -> Config:

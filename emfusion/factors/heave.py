@@ -60,6 +60,8 @@ class HeaveParams:
     xy_model: str = "stationary"  # "stationary" (Gauss-Markov about x = y = 0) or "random_walk"
     xy_sigma_m: float = 0.01  # stationary std of the dock's x/y (stationary model)
     xy_tau_s: float = 30.0  # correlation time of the dock's x/y (stationary model)
+    # sum of K >= 2 oscillators, ((period_s, damping, std_m), ...); () = the single one above
+    components: tuple[tuple[float, float, float], ...] = ()
 
     def __post_init__(self) -> None:
         if self.model not in ("oscillator", "random_walk"):
@@ -71,10 +73,31 @@ class HeaveParams:
                      "xy_sigma_m", "xy_tau_s"):
             if not getattr(self, name) > 0:
                 raise EstimationError(f"HeaveParams.{name} must be > 0, got {getattr(self, name)}")
+        for c in self.components:
+            if len(c) != 3 or not all(math.isfinite(x) and x > 0 for x in c):
+                raise EstimationError(f"HeaveParams.components: each must be (period_s, damping, std_m), "
+                                      f"all > 0, got {c}")
 
     @property
     def omega(self) -> float:
         return 2.0 * math.pi / self.wave_period_s
+
+    @property
+    def oscillators(self) -> tuple[tuple[float, float, float], ...]:
+        """((omega rad/s, damping, std m), ...) of the heave's oscillators (K >= 1)."""
+        if not self.components:
+            return ((self.omega, self.damping, self.amplitude_m),)
+        return tuple((2.0 * math.pi / T, z, s) for T, z, s in self.components)
+
+    @property
+    def heave_std(self) -> float:
+        """Stationary std [m] of the whole heave about its mean."""
+        return math.sqrt(sum(s * s for _, _, s in self.oscillators))
+
+    @property
+    def state_dim(self) -> int:
+        """Dimension of the heave variable H: 2K - 1 (H[0] is the heave rate; 1 for random_walk)."""
+        return 2 * len(self.oscillators) - 1 if self.model == "oscillator" else 1
 
 
 FIXED_DOCK = HeaveParams(amplitude_m=1e-4, xy_sigma_m=1e-4, roll_pitch_sigma=1e-4,
@@ -83,11 +106,30 @@ FIXED_DOCK = HeaveParams(amplitude_m=1e-4, xy_sigma_m=1e-4, roll_pitch_sigma=1e-
 
 
 def heave_from_config(dock) -> HeaveParams:
-    """The dock model of a config's ``[dock]`` section (:class:`emfusion.config.Dock`)."""
+    """The dock model of a config's ``[dock]`` section (:class:`emfusion.config.Dock`).
+
+    ``wave_periods_s`` with two or more periods: a sum of oscillators (``heave_stds_m`` and
+    ``heave_dampings`` one per period or one for all; default heave_std_m / sqrt(K) and
+    heave_damping); one period: the single oscillator at that period; none: wave_period_s."""
     if dock.mount == "fixed":
         return FIXED_DOCK
-    return HeaveParams(wave_period_s=dock.wave_period_s, damping=dock.heave_damping,
-                       amplitude_m=dock.heave_std_m, xy_sigma_m=dock.sway_std_m,
+    periods = tuple(dock.wave_periods_s)
+    n = max(len(periods), 1)
+
+    def per(values, default):
+        v = tuple(values) or (default,)
+        return v * n if len(v) == 1 else v
+
+    stds = per(dock.heave_stds_m, dock.heave_std_m / math.sqrt(n))
+    damps = per(dock.heave_dampings, dock.heave_damping)
+    if len(stds) != n or len(damps) != n:
+        raise EstimationError(f"[dock] heave_stds_m / heave_dampings need {n} values (one per "
+                              f"wave period) or one, got {len(stds)} / {len(damps)}")
+    comps = tuple((float(T), float(z), float(s)) for T, z, s in zip(periods, damps, stds)) if n > 1 else ()
+    i = int(np.argmax(stds))  # the single-oscillator fields: the strongest component (EKF)
+    return HeaveParams(wave_period_s=float(periods[i]) if periods else dock.wave_period_s,
+                       damping=float(damps[i]), amplitude_m=float(math.sqrt(sum(x * x for x in stds))),
+                       components=comps, xy_sigma_m=dock.sway_std_m,
                        xy_tau_s=dock.sway_time_s, yaw_random_walk=math.radians(dock.yaw_walk_deg_rt_s))
 
 
@@ -138,49 +180,94 @@ def make_dock_between(key_d0: int, key_d1: int, dt: float, params: HeaveParams =
     return gtsam.BetweenFactorPose3(key_d0, key_d1, gtsam.Pose3(), gtsam.noiseModel.Diagonal.Sigmas(sig))
 
 
-def _heave_error(Phi, kd0, kw0, kd1, kw1, km, this, values, jacobians):
+@lru_cache(maxsize=256)
+def sum_transition(oscillators: tuple, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Block-diagonal (Phi, Q) (2K, 2K) over dt [s] of the full state (h_1, v_1, ..., h_K,
+    v_K) of independent oscillators ((omega, damping, std), ...)."""
+    K = len(oscillators)
+    Phi, Q = np.zeros((2 * K, 2 * K)), np.zeros((2 * K, 2 * K))
+    for i, (w, z, s) in enumerate(oscillators):
+        Phi[2 * i:2 * i + 2, 2 * i:2 * i + 2], Q[2 * i:2 * i + 2, 2 * i:2 * i + 2] = \
+            oscillator_transition(w, z, s, dt)
+    Phi.setflags(write=False)
+    Q.setflags(write=False)
+    return Phi, Q
+
+
+@lru_cache(maxsize=16)
+def state_map(K: int) -> np.ndarray:
+    """(2K, 2K) A with full state s = A (z - m, H), H = (sum v_i, h_1..h_K-1, v_1..v_K-1):
+    h_K = (z - m) - sum h_i, v_K = H[0] - sum v_i (K = 1: the identity, H = (v))."""
+    A = np.zeros((2 * K, 2 * K))  # columns: z - m, H[0] = sum v_i, h_1..h_K-1, v_1..v_K-1
+    for i in range(K - 1):
+        A[2 * i, 2 + i] = 1.0
+        A[2 * i + 1, K + 1 + i] = 1.0
+    A[2 * K - 2, 0] = 1.0
+    A[2 * K - 2, 2:K + 1] = -1.0
+    A[2 * K - 1, 1] = 1.0
+    A[2 * K - 1, K + 1:] = -1.0
+    A.setflags(write=False)
+    return A
+
+
+def stationary_state_cov(params: HeaveParams) -> np.ndarray:
+    """(2K, 2K) stationary covariance of the full oscillator state (h_i, v_i)."""
+    return np.diag([x for w, _, s in params.oscillators for x in (s * s, (w * s) ** 2)])
+
+
+def heave_state(params: HeaveParams, h: np.ndarray) -> np.ndarray:
+    """The heave variable H (2K - 1,) of full oscillator states h (2K,): (sum v_i, h_1..h_K-1,
+    v_1..v_K-1)."""
+    h = np.asarray(h, dtype=float)
+    return np.concatenate([[h[1::2].sum()], h[0:-2:2], h[1:-2:2]])
+
+
+def _heave_error(PA, A0, kd0, kw0, kd1, kw1, km, this, values, jacobians):
     T0 = values.atPose3(kd0).matrix()
     T1 = values.atPose3(kd1).matrix()
     m = values.atVector(km)[0] if km is not None else 0.0
-    x0 = np.array([T0[2, 3] - m, values.atVector(kw0)[0]])
-    x1 = np.array([T1[2, 3] - m, values.atVector(kw1)[0]])
+    x0 = np.concatenate([[T0[2, 3] - m], values.atVector(kw0)])
+    x1 = np.concatenate([[T1[2, 3] - m], values.atVector(kw1)])
     if jacobians is not None:
         if km is not None:
-            jacobians[4] = Phi[:, :1] - np.array([[1.0], [0.0]])
-        H0 = np.zeros((2, 6))
-        H0[:, 3:] = -Phi[:, :1] * T0[2, :3]  # d z / d v = row z of R_WD
-        H1 = np.zeros((2, 6))
-        H1[0, 3:] = T1[2, :3]
+            jacobians[4] = (PA[:, :1] - A0[:, :1]).copy()
+        H0 = np.zeros((len(x0), 6))
+        H0[:, 3:] = -PA[:, :1] * T0[2, :3]  # d z / d v = row z of R_WD
+        H1 = np.zeros((len(x0), 6))
+        H1[:, 3:] = A0[:, :1] * T1[2, :3]
         jacobians[0] = H0
-        jacobians[1] = -Phi[:, 1:2].copy()
+        jacobians[1] = -PA[:, 1:].copy()
         jacobians[2] = H1
-        jacobians[3] = np.array([[0.0], [1.0]])
-    return x1 - Phi @ x0
+        jacobians[3] = A0[:, 1:].copy()
+    return A0 @ x1 - PA @ x0
 
 
 def make_heave_factor(key_d0: int, key_w0: int, key_d1: int, key_w1: int, dt: float,
                       params: HeaveParams = HeaveParams(), key_mean: int | None = None
                       ) -> gtsam.CustomFactor:
-    """Damped-oscillator factor on (z_WD - m, zdot) of consecutive dock states.
+    """Oscillator-sum factor on (z_WD - m, H) of consecutive dock states.
 
-    Keys: dock poses D_k, D_k+1 (Pose3), heave rates w_k, w_k+1 (Vector1, m/s) and, if
-    given, the dock's mean depth m in W (Vector1, m; else m = 0). Error x_{k+1} - Phi x_k
-    with x = (z_WD - m, w), covariance Q(dt).
+    Keys: dock poses D_k, D_k+1 (Pose3), heave variables H_k, H_k+1 (Vector of
+    ``params.state_dim``; one oscillator: the heave rate, m/s) and, if given, the dock's
+    mean depth m in W (Vector1, m; else m = 0). Error s_{k+1} - Phi s_k of the full
+    oscillator state s = A (z_WD - m, H) (:func:`state_map`), covariance Q(dt).
     """
     if not dt > 0:
         raise EstimationError(f"heave factor needs dt > 0, got {dt}")
-    Phi, Q = oscillator_transition(params.omega, params.damping, params.amplitude_m, float(dt))
+    osc = params.oscillators
+    Phi, Q = sum_transition(osc, float(dt))
+    A = state_map(len(osc))
     noise = gtsam.noiseModel.Gaussian.Covariance(np.array(Q), False)  # keep correlations
-    fn = partial(_heave_error, np.array(Phi), key_d0, key_w0, key_d1, key_w1, key_mean)
+    fn = partial(_heave_error, Phi @ A, np.array(A), key_d0, key_w0, key_d1, key_w1, key_mean)
     keys = [key_d0, key_w0, key_d1, key_w1] + ([key_mean] if key_mean is not None else [])
     return gtsam.CustomFactor(noise, keys, fn)
 
 
 def make_mean_depth_prior(key_mean: int, params: HeaveParams = HeaveParams(), mean: float = 0.0,
                           sigma: float | None = None):
-    """Prior on the dock's mean depth m in W (Vector1, m): N(0, amplitude_m) at the start,
+    """Prior on the dock's mean depth m in W (Vector1, m): N(0, heave std) at the start,
     the stationary prior of the handshake heave h(0) = -m."""
-    s = params.amplitude_m if sigma is None else sigma
+    s = params.heave_std if sigma is None else sigma
     return gtsam.PriorFactorVector(key_mean, np.array([mean]), gtsam.noiseModel.Isotropic.Sigma(1, s))
 
 
@@ -208,8 +295,19 @@ def make_dock_xy_factor(key_d0: int, key_d1: int, dt: float, params: HeaveParams
                               partial(_xy_error, a, key_d0, key_d1))
 
 
-def make_heave_rate_prior(key_w: int, params: HeaveParams = HeaveParams(), rate: float = 0.0):
-    """Prior on a heave rate w (Vector1) at its stationary std omega * amplitude [m/s]."""
-    sigma = params.omega * params.amplitude_m
-    return gtsam.PriorFactorVector(key_w, np.array([rate]), gtsam.noiseModel.Isotropic.Sigma(1, sigma))
-
+def make_heave_rate_prior(key_w: int, params: HeaveParams = HeaveParams(), rate: float = 0.0,
+                          value: np.ndarray | None = None):
+    """Stationary prior on a heave variable H (:func:`heave_state` of the stationary state
+    covariance; one oscillator: the rate's std omega * amplitude [m/s]) at mean ``value``
+    (default: (rate, 0, ...))."""
+    n = params.state_dim
+    mean = np.zeros(n) if value is None else np.asarray(value, dtype=float).reshape(n)
+    if value is None:
+        mean[0] = rate
+    if n == 1:
+        sigma = params.omega * params.amplitude_m
+        return gtsam.PriorFactorVector(key_w, mean, gtsam.noiseModel.Isotropic.Sigma(1, sigma))
+    K = len(params.oscillators)
+    B = np.linalg.inv(state_map(K))[1:]  # H = rows 1.. of A^-1 s
+    C = B @ stationary_state_cov(params) @ B.T
+    return gtsam.PriorFactorVector(key_w, mean, gtsam.noiseModel.Gaussian.Covariance(0.5 * (C + C.T)))

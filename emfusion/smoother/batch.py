@@ -247,7 +247,7 @@ def _polish(graph, vals, times: list[int], p: SmootherParams, max_iter: int, tt:
     vals, it, e0, e1 = gauss_newton(graph, vals, max_iter)
     tt["gauss_newton"], tt["gauss_newton_cpu"] = time.perf_counter() - t, time.process_time() - c
     t, c = time.perf_counter(), time.process_time()
-    sig = keyframe_marginals(graph, vals, len(times))  # every keyframe, O(n)
+    sig = keyframe_marginals(graph, vals, len(times), p.heave.state_dim)  # every keyframe, O(n)
     marg = None
     if sig is None:
         try:

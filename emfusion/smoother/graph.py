@@ -258,7 +258,7 @@ class GraphBuilder:
         v.insert(V(0), np.zeros(3))
         v.insert(B(0), gtsam.imuBias.ConstantBias())
         v.insert(D(0), gtsam.Pose3())
-        v.insert(H(0), np.zeros(1))
+        v.insert(H(0), np.zeros(hp.state_dim))
         return g, v
 
     def next(self, k: int, dt_s: float, pim, prev: dict, since_start_s: float = math.inf
@@ -294,7 +294,7 @@ class GraphBuilder:
         vals.insert(V(k), np.asarray(nav.velocity()))
         vals.insert(B(k), prev["b"])
         vals.insert(D(k), prev["d"])
-        vals.insert(H(k), np.array([prev["h"]]))
+        vals.insert(H(k), heave_value(hp, prev))
         return g, vals
 
     # ------------------------------------------------------------- measurements
@@ -342,6 +342,17 @@ class GraphBuilder:
             cov = cov.copy()
             cov[3:, 3:] += np.eye(3) * (self.vmax * offset_s) ** 2
         return make_aruco_factor(D(k), X(k), T_DB, cov, robust="huber")
+
+
+def heave_value(hp: HeaveParams, st: dict) -> np.ndarray:
+    """Heave variable H (``hp.state_dim``,) of keyframe estimates ``st``: its "hv" (the whole
+    vector) if it has the right size, else (h, 0, ...)."""
+    hv = st.get("hv")
+    if hv is not None and len(hv) == hp.state_dim:
+        return np.asarray(hv, dtype=float)
+    out = np.zeros(hp.state_dim)
+    out[0] = st["h"]
+    return out
 
 
 def relative_pose(x: gtsam.Pose3, d: gtsam.Pose3) -> gtsam.Pose3:

@@ -34,54 +34,58 @@ _o = 0
 for _c, _n in _LAYOUT:
     _OFF[_c] = _o
     _o += _n
-NB = _o  # 22
+NB = _o  # 22 (with a 1-dimensional H)
 _GLOBAL_DIM = {"o": 1, "m": 1}
 XD_INDEX = np.r_[_OFF["x"]:_OFF["x"] + 6, _OFF["d"]:_OFF["d"] + 6]
 
 
-def _column_map(keys: list[int], n: int) -> tuple[np.ndarray, int] | None:
+def _column_map(keys: list[int], n: int, h_dim: int = 1) -> tuple[np.ndarray, int] | None:
     """(new column of every old column, number of global dims) for the natural (sorted-key)
-    column order of ``sparseJacobian_``, or None for an unknown variable."""
-    dims = {**dict(_LAYOUT), **_GLOBAL_DIM}
+    column order of ``sparseJacobian_``, or None for an unknown variable. ``h_dim``: the
+    dimension of H (the last block of a keyframe)."""
+    dims = {**dict(_LAYOUT), **_GLOBAL_DIM, "h": h_dim}
+    nb = NB - 1 + h_dim
     new = []
     g = 0
     for key in sorted(keys):
         s = gtsam.Symbol(key)
         c, k = chr(s.chr()), int(s.index())
         if c in _OFF and 0 <= k < n:
-            new.append(k * NB + _OFF[c] + np.arange(dims[c]))
+            new.append(k * nb + _OFF[c] + np.arange(dims[c]))
         elif c in _GLOBAL_DIM:
-            new.append(n * NB + g + np.arange(dims[c]))
+            new.append(n * nb + g + np.arange(dims[c]))
             g += dims[c]
         else:
             return None
     return np.concatenate(new), g
 
 
-def _information(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n: int):
+def _information(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n: int, h_dim: int = 1):
     """Lambda permuted to keyframe-block order (scipy COO), and the global dimension."""
     gfg = graph.linearize(values)
-    cmap = _column_map(list(gfg.keys()), n)
+    cmap = _column_map(list(gfg.keys()), n, h_dim)
     if cmap is None:
         return None
     perm, g = cmap
     S = gfg.sparseJacobian_()
     i, j, s = S[0].astype(np.int64) - 1, S[1].astype(np.int64) - 1, S[2]
     keep = j < len(perm)  # the last column is the right-hand side
-    N = n * NB + g
+    N = n * (NB - 1 + h_dim) + g
     A = sparse.csr_matrix((s[keep], (i[keep], perm[j[keep]])), shape=(int(i.max()) + 1, N))
     return (A.T @ A).tocoo(), g
 
 
-def keyframe_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n: int
-                       ) -> np.ndarray | None:
-    """(n, 22, 22) marginal covariance of each keyframe's (X, V, B, D, H) tangent (GTSAM
-    order, as ``gtsam.Marginals``) at ``values``; None if the graph is not a keyframe chain
-    (a factor spanning non-consecutive keyframes, unknown variables) or a block is singular."""
-    info = _information(graph, values, n)
+def keyframe_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n: int,
+                       h_dim: int = 1) -> np.ndarray | None:
+    """(n, 21 + h_dim, 21 + h_dim) marginal covariance of each keyframe's (X, V, B, D, H)
+    tangent (GTSAM order, as ``gtsam.Marginals``; H of dimension ``h_dim``) at ``values``;
+    None if the graph is not a keyframe chain (a factor spanning non-consecutive keyframes,
+    unknown variables) or a block is singular."""
+    info = _information(graph, values, n, h_dim)
     if info is None:
         return None
     L, g = info
+    NB = _OFF["h"] + h_dim  # this graph's keyframe block size
     r, c, v = L.row, L.col, L.data
     nT = n * NB
     kr, kc = r // NB, c // NB

@@ -20,7 +20,7 @@ import numpy as np
 
 from emfusion.factors.heave import make_heave_rate_prior, make_mean_depth_prior
 from emfusion.factors.imu import bias_prior
-from emfusion.smoother.graph import M_KEY, O_KEY, B, D, H, V, X, keyframe_keys
+from emfusion.smoother.graph import M_KEY, O_KEY, B, D, H, V, X, heave_value, keyframe_keys
 
 log = logging.getLogger(__name__)
 
@@ -30,7 +30,7 @@ def fetch_state(isam, k: int) -> dict:
     heave rate m/s; b bias), one back-substitution each (~0.2 ms per Pose3)."""
     return {"x": isam.calculateEstimatePose3(X(k)), "d": isam.calculateEstimatePose3(D(k)),
             "v": np.asarray(isam.calculateEstimateVector(V(k))),
-            "h": float(isam.calculateEstimateVector(H(k))[0]),
+            "h": float((hv := np.asarray(isam.calculateEstimateVector(H(k))))[0]), "hv": hv,
             "b": isam.calculateEstimateConstantBias(B(k))}
 
 
@@ -72,7 +72,8 @@ def reset(sm, k: int, v: gtsam.Values, why: str) -> None:
     g = gtsam.NonlinearFactorGraph()
     if v is not None and v.exists(X(k)):
         pred = {"x": v.atPose3(X(k)), "d": v.atPose3(D(k)), "v": v.atVector(V(k)),
-                "h": float(v.atVector(H(k))[0]), "b": v.atConstantBias(B(k))}
+                "h": float(v.atVector(H(k))[0]), "hv": np.asarray(v.atVector(H(k))),
+                "b": v.atConstantBias(B(k))}
     else:  # an update that added factors to existing keyframes failed: no prediction
         pred = None
     if pred is None or not finite_state(pred):  # restart from the last good state
@@ -81,7 +82,7 @@ def reset(sm, k: int, v: gtsam.Values, why: str) -> None:
     vals.insert(X(k), pred["x"])
     vals.insert(D(k), pred["d"])
     vals.insert(V(k), np.asarray(pred["v"], dtype=float))
-    vals.insert(H(k), np.array([pred["h"]]))
+    vals.insert(H(k), heave_value(sm.p.heave, pred))
     vals.insert(B(k), pred["b"])
     Dg = gtsam.noiseModel.Diagonal.Sigmas
     r2, r1 = math.radians(2.0), math.radians(1.0)
@@ -89,7 +90,7 @@ def reset(sm, k: int, v: gtsam.Values, why: str) -> None:
     g.add(gtsam.PriorFactorPose3(D(k), vals.atPose3(D(k)), Dg(np.r_[r1, r1, r2, 0.05, 0.05, 0.1])))
     g.add(gtsam.PriorFactorVector(V(k), vals.atVector(V(k)), gtsam.noiseModel.Isotropic.Sigma(3, 0.05)))
     g.add(bias_prior(B(k), sm.cfg.imu, vals.atConstantBias(B(k))))
-    g.add(make_heave_rate_prior(H(k), sm.p.heave, float(vals.atVector(H(k))[0])))
+    g.add(make_heave_rate_prior(H(k), sm.p.heave, value=vals.atVector(H(k))))
     stamp = sm._stamp(sm.times[k])
     stamps = {key: stamp for key in keyframe_keys(k)}
     if o is not None:
