@@ -203,14 +203,23 @@ def reported_sigma(e: PoseEstimates) -> float:
 
 
 def heave_rmse(e: PoseEstimates, truth) -> float:
-    """RMSE [m] of the dock heave estimate z_WD against the truth's p_WD z."""
+    """RMSE [m] of the dock heave estimate z_WD against the truth's dock z, both in the
+    estimator's W: the dock frame at the handshake, the estimates' first stamp (the truth's
+    W is the dock at dive start; the dock heaves in between, up to 8 cm/s in the docking sea)."""
     if e.dock_z is None or truth is None:
         return float("nan")
     m = e.valid & np.isfinite(e.dock_z) & (e.t_ns >= truth.t_ns[0]) & (e.t_ns <= truth.t_ns[-1])
     if not m.any():
         return float("nan")
-    zt = np.interp((e.t_ns[m] - truth.t_ns[0]).astype(float),
-                   (truth.t_ns - truth.t_ns[0]).astype(float), truth.p_WD[:, 2])
+    from emfusion.geometry import quat_to_matrix
+
+    tt = (truth.t_ns - truth.t_ns[0]).astype(float)
+    te = (e.t_ns[m] - truth.t_ns[0]).astype(float)
+    t_ref = float(max(int(e.t_ns[0]) - int(truth.t_ns[0]), 0))
+    p = np.column_stack([np.interp(te, tt, truth.p_WD[:, i]) for i in range(3)])
+    p0 = np.array([np.interp(t_ref, tt, truth.p_WD[:, i]) for i in range(3)])
+    R0 = quat_to_matrix(truth.q_WD[int(np.argmin(np.abs(tt - t_ref)))])
+    zt = ((p - p0) @ R0)[:, 2]  # R0^T (p - p0), z
     return float(np.sqrt(np.mean((e.dock_z[m] - zt) ** 2)))
 
 

@@ -146,6 +146,7 @@ class BatchResult:
     fallback: str | None = None  # why Gauss-Newton failed (rows are then the online estimates)
     graph: gtsam.NonlinearFactorGraph | None = None  # the polished graph and its solution
     values: gtsam.Values | None = None
+    sea: object | None = None  # the SeaFit used (emfusion.calibration.sea), if fitted
 
     def estimates(self, label: str = "batch"):
         return to_pose_estimates(self.rows, label)
@@ -186,13 +187,17 @@ def _scaled(delta: gtsam.VectorValues, s: float) -> gtsam.VectorValues:
 def smooth(dive, cfg: Config, handshake, measurements: FieldMeasurements | None = None,
            params: SmootherParams | None = None, frontend=None, max_iter: int = 10,
            use_images: bool = False, progress: bool = False,
-           measurement_grid: tuple[int, int] | None = None) -> BatchResult:
+           measurement_grid: tuple[int, int] | None = None, fit_sea: bool | None = None) -> BatchResult:
     """Smooth a whole dive from the handshake on; estimates at the online smoother's output
     schedule (every ``keyframe_dt_s`` and every window centre).
 
     Field windows come from ``measurements``, else from a streaming ``frontend`` fed
     during the replay, else from the whole-dive front end
     (:func:`~emfusion.frontend.pipeline.smoother_measurements`) run here.
+    ``fit_sea`` (None: the config's ``[dock] fit_sea``, hanging docks with the oscillator
+    model only): the heave oscillators are fitted (:func:`emfusion.calibration.sea.fit_sea`)
+    to the dock depths of a first fixed-lag pass, then the dive is smoothed with them
+    (``BatchResult.sea``; the configured model if the fit fails).
     """
     p = resolve(params, cfg)
     tt = {}
@@ -215,6 +220,22 @@ def smooth(dive, cfg: Config, handshake, measurements: FieldMeasurements | None 
     replay(sm, dive, measurements, use_images=use_images, progress=progress)
     graph, vals = sm.recorded()
     tt["online_pass"], tt["online_pass_cpu"] = time.perf_counter() - t, time.process_time() - c
+    fit = cfg.dock.fit_sea if fit_sea is None else fit_sea
+    sea = None
+    if fit and p.heave.model == "oscillator" and cfg.dock.mount != "fixed" and frontend is None:
+        t, c = time.perf_counter(), time.process_time()
+        sea, p2 = _fit_sea(sm.times, vals, p)
+        tt["sea_fit"], tt["sea_fit_cpu"] = time.perf_counter() - t, time.process_time() - c
+        if sea is not None:
+            t, c = time.perf_counter(), time.process_time()
+            p = p2
+            pi = dataclasses.replace(p, lag_s=min(p.lag_s, p.batch_lag_s), keyframe_dt_s=p.batch_keyframe_dt_s)
+            sm = OnlineSmoother(cfg, handshake, pi, measurement_grid=measurement_grid,
+                                record=True, keep_history=False)
+            sm.covariances = False
+            replay(sm, dive, measurements, use_images=use_images, progress=progress)
+            graph, vals = sm.recorded()
+            tt["online_pass2"], tt["online_pass2_cpu"] = time.perf_counter() - t, time.process_time() - c
     t, c = time.perf_counter(), time.process_time()
     try:
         rows, it, e0, e1, vals, joints = _polish(graph, vals, sm.times, p, max_iter, tt)
@@ -237,7 +258,22 @@ def smooth(dive, cfg: Config, handshake, measurements: FieldMeasurements | None 
         return BatchResult(on.log.rows, 0, math.nan, math.nan, tt, on, fallback=str(exc))
     log.info("batch: %d keyframes, %d estimates, GN %d iterations, error %.4g -> %.4g",
              len(sm.times), len(rows), it, e0, e1)
-    return BatchResult(rows, it, e0, e1, tt, sm, graph=graph, values=vals)
+    return BatchResult(rows, it, e0, e1, tt, sm, graph=graph, values=vals, sea=sea)
+
+
+def _fit_sea(times: list[int], vals: gtsam.Values, p: SmootherParams):
+    """(SeaFit, params with the fitted heave) from a pass's dock depths, or (None, p)."""
+    from emfusion.calibration.sea import fit_sea, with_sea
+
+    t = (np.asarray(times, np.int64) - int(times[0])) * 1e-9
+    z = np.array([vals.atPose3(D(k)).translation()[2] for k in range(len(times))])
+    try:
+        fit = fit_sea(t, z)
+    except EstimationError as exc:
+        log.warning("sea fit failed (%s); keeping the configured heave model", exc)
+        return None, p
+    log.info("sea fit: (period s, damping, std m) %s", fit.components)
+    return fit, dataclasses.replace(p, heave=with_sea(p.heave, fit))
 
 
 def _polish(graph, vals, times: list[int], p: SmootherParams, max_iter: int, tt: dict):

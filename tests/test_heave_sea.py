@@ -1,0 +1,154 @@
+"""Heave as a sum of oscillators, the sea fit, and their [dock] config fields."""
+
+from __future__ import annotations
+
+import math
+
+import gtsam
+import numpy as np
+import pytest
+from gtsam.utils.numerical_derivative import (
+    numericalDerivative51,
+    numericalDerivative52,
+    numericalDerivative53,
+    numericalDerivative54,
+    numericalDerivative55,
+)
+from scipy.linalg import expm
+from test_factors import check_jacobians
+
+from emfusion.calibration.sea import fit_sea, with_sea
+from emfusion.config import Dock, config_from_dict, load_config
+from emfusion.errors import ConfigError, EstimationError
+from emfusion.factors.heave import (
+    HeaveParams,
+    heave_from_config,
+    heave_state,
+    make_heave_factor,
+    make_heave_rate_prior,
+    state_map,
+    stationary_state_cov,
+    sum_transition,
+)
+
+THREE = HeaveParams(components=((7.0, 0.05, 0.035), (5.0, 0.1, 0.02), (4.0, 0.2, 0.01)))
+
+
+def _A(osc):
+    A = np.zeros((2 * len(osc), 2 * len(osc)))
+    for i, (w, z, _) in enumerate(osc):
+        A[2 * i:2 * i + 2, 2 * i:2 * i + 2] = [[0.0, 1.0], [-w * w, -2 * z * w]]
+    return A
+
+
+def test_sum_transition_matches_expm_and_stationary_cov():
+    osc = THREE.oscillators
+    Phi, Q = sum_transition(osc, 0.25)
+    np.testing.assert_allclose(Phi, expm(_A(osc) * 0.25), rtol=1e-10, atol=1e-12)
+    # stationary covariance P: P = Phi P Phi^T + Q (discrete Lyapunov), diag(s^2, (w s)^2)
+    P = stationary_state_cov(THREE)
+    np.testing.assert_allclose(Phi @ P @ Phi.T + Q, P, rtol=1e-9, atol=1e-14)
+
+
+def test_oscillator_sum_monte_carlo_stationary_std():
+    rng = np.random.default_rng(3)
+    Phi, Q = sum_transition(THREE.oscillators, 0.5)
+    L = np.linalg.cholesky(Q)
+    n_chain, n_step = 400, 400
+    s = rng.multivariate_normal(np.zeros(6), stationary_state_cov(THREE), n_chain)
+    for _ in range(n_step):
+        s = s @ Phi.T + rng.normal(size=(n_chain, 6)) @ L.T
+    z = s[:, 0::2].sum(axis=1)
+    # std of a sample std of n = 400 Gaussian values: ~ sigma / sqrt(2 n) = 3.5 %; 4 sigma
+    assert abs(z.std() / THREE.heave_std - 1.0) < 0.14
+
+
+def test_state_map_roundtrip():
+    rng = np.random.default_rng(4)
+    s = rng.normal(size=6)
+    H = heave_state(THREE, s)
+    assert H.shape == (THREE.state_dim,) == (5,)
+    np.testing.assert_allclose(state_map(3) @ np.r_[s[0::2].sum(), H], s, atol=1e-15)
+    np.testing.assert_array_equal(state_map(1), np.eye(2))
+
+
+def test_sum_factor_jacobians_and_zero_error():
+    rng = np.random.default_rng(5)
+    f = make_heave_factor(1, 2, 3, 4, 0.25, THREE, key_mean=5)
+    def pose():
+        return gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3) * 0.05), rng.normal(size=3) * 0.05)
+    args = [pose(), rng.normal(size=5) * 0.03, pose(), rng.normal(size=5) * 0.03, np.array([0.02])]
+    check_jacobians(f, args, [numericalDerivative51, numericalDerivative52, numericalDerivative53,
+                              numericalDerivative54, numericalDerivative55])
+    # the exact propagation of a full state s0 -> Phi s0 has zero error
+    Phi, _ = sum_transition(THREE.oscillators, 0.25)
+    s0 = rng.normal(size=6) * 0.02
+    s1 = Phi @ s0
+    m = 0.03
+    v2 = _vals([gtsam.Pose3(gtsam.Rot3(), [0, 0, m + s0[0::2].sum()]), heave_state(THREE, s0),
+                gtsam.Pose3(gtsam.Rot3(), [0, 0, m + s1[0::2].sum()]), heave_state(THREE, s1), np.array([m])])
+    np.testing.assert_allclose(f.unwhitenedError(v2), 0.0, atol=1e-12)
+
+
+def _vals(x):
+    v = gtsam.Values()
+    for k, a in enumerate(x, start=1):
+        v.insert(k, a)
+    return v
+
+
+def test_heave_rate_prior_dimension():
+    assert make_heave_rate_prior(1, THREE).dim() == 5
+    assert make_heave_rate_prior(1, HeaveParams()).dim() == 1
+
+
+def test_fit_sea_recovers_periods_of_two_lines():
+    rng = np.random.default_rng(6)
+    t = np.arange(0.0, 60.0, 0.25)
+    z = 0.05 * np.sin(2 * np.pi * t / 7 + 1) + 0.03 * np.sin(2 * np.pi * t / 5 + 2) + rng.normal(0, 0.005, len(t))
+    fit = fit_sea(t, z)
+    periods = sorted(c[0] for c in fit.components[:2])
+    # frequency CRLB of a line: ~ sqrt(12 / N) sigma / (2 pi A T); here < 0.2 % -> 1 % is loose
+    np.testing.assert_allclose(periods, [5.0, 7.0], rtol=0.01)
+    stds = [c[2] for c in sorted(fit.components[:2], key=lambda c: c[0])]
+    np.testing.assert_allclose(stds, [0.03 / math.sqrt(2), 0.05 / math.sqrt(2)], rtol=0.25)
+    hp = with_sea(HeaveParams(), fit)
+    assert len(hp.oscillators) == len(fit.components) >= 2
+
+
+def test_fit_sea_single_swell_and_short_record():
+    rng = np.random.default_rng(7)
+    t = np.arange(0.0, 60.0, 0.25)
+    fit = fit_sea(t, 0.06 * np.sin(2 * np.pi * t / 9 + 0.3) + rng.normal(0, 0.003, len(t)))
+    assert abs(fit.components[0][0] - 9.0) < 0.09
+    with pytest.raises(EstimationError, match="too short"):
+        fit_sea(t[:12], np.zeros(12))
+
+
+def test_dock_config_sum_of_oscillators():
+    hp = heave_from_config(Dock(wave_periods_s=(7.0, 5.0), heave_stds_m=(0.04, 0.02), heave_dampings=(0.05,)))
+    assert hp.components == ((7.0, 0.05, 0.04), (5.0, 0.05, 0.02))
+    assert hp.state_dim == 3 and math.isclose(hp.heave_std, math.hypot(0.04, 0.02))
+    # default: the single oscillator, unchanged
+    old = heave_from_config(Dock())
+    assert old.components == () and old.state_dim == 1 and old.amplitude_m == 0.05
+    one = heave_from_config(Dock(wave_periods_s=(8.0,)))
+    assert one.components == () and one.wave_period_s == 8.0
+
+
+@pytest.mark.parametrize("dock, key", [
+    ({"wave_periods_s": [7.0, -5.0]}, "dock.wave_periods_s"),
+    ({"wave_periods_s": [7.0, 5.0], "heave_stds_m": [0.01, 0.02, 0.03]}, "dock.heave_stds_m"),
+    ({"heave_dampings": [0.1]}, "dock.heave_dampings"),
+    ({"wave_periods_s": [7.0, 5.0], "heave_dampings": [0.0]}, "dock.heave_dampings"),
+    ({"fit_sea": 1}, "dock.fit_sea"),
+])
+def test_dock_config_validation_names_the_key(dock, key):
+    import tomllib
+
+    from emfusion.config import config_to_toml
+
+    data = tomllib.loads(config_to_toml(load_config()))
+    data["dock"].update(dock)
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        config_from_dict(data)
