@@ -16,5 +16,7 @@ def dyn():
 
 @pytest.fixture(scope="module")
 def batch(dyn):
+    """Batch with the configured dock model (no sea fit: the online smoother's graph; the
+    sea fit has its own tests in test_heave_sea.py)."""
     dive, _truth, fm, hs = dyn
-    return smooth(dive, CFG, hs, fm)
+    return smooth(dive, CFG, hs, fm, fit_sea=False)

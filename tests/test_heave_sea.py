@@ -152,3 +152,72 @@ def test_dock_config_validation_names_the_key(dock, key):
     data["dock"].update(dock)
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
         config_from_dict(data)
+
+
+def test_fit_sea_reference_guard():
+    """Lines: the fit beats the configured single oscillator; broadband filtered noise that a
+    few lines do not describe: the configured model is kept (accepted False)."""
+    from scipy.signal import butter, lfilter
+
+    ref = HeaveParams().oscillators
+    rng = np.random.default_rng(8)
+    t = np.arange(0.0, 60.0, 0.25)
+    z = 0.05 * np.sin(2 * np.pi * t / 7 + 1) + 0.03 * np.sin(2 * np.pi * t / 5 + 2) + rng.normal(0, 0.005, len(t))
+    assert fit_sea(t, z, reference=ref).accepted
+    b, a = butter(2, [0.1, 0.25], btype="band", fs=4.0)
+    zb = lfilter(b, a, rng.normal(size=len(t) + 400))[400:]
+    zb *= 0.04 / zb.std()
+    fit = fit_sea(t, zb + rng.normal(0, 0.02, len(t)), reference=ref)
+    assert not fit.accepted and fit.reference_bic <= min(fit.bic.values())
+
+
+def test_sea_dock_roundtrip_through_config():
+    import tomllib
+
+    from emfusion.calibration.sea import SeaFit, sea_dock
+    from emfusion.config import config_to_toml
+
+    fit = SeaFit(components=((7.0042, 0.02, 0.0325), (4.9843, 0.0204, 0.0172)), noise_std_m=0.01, bic={}, n=1)
+    cfg = load_config()
+    cfg2 = config_from_dict(tomllib.loads(config_to_toml(cfg.replace(dock=sea_dock(cfg.dock, fit)))))
+    hp = heave_from_config(cfg2.dock)
+    assert hp.components == ((7.0042, 0.02, 0.0325), (4.9843, 0.0204, 0.0172))
+    one = sea_dock(cfg.dock, SeaFit(components=((9.0, 0.03, 0.04),), noise_std_m=0.01, bic={}, n=1))
+    assert (one.wave_period_s, one.heave_damping, one.heave_std_m, one.wave_periods_s) == (9.0, 0.03, 0.04, ())
+
+
+def test_calibrate_writes_the_fitted_sea_into_dock():
+    """`emfusion calibrate`'s sea step on a simulated docking dive (5 + 3 cm at 7 / 5 s, not
+    told to the fit): the written [dock] loads and has the two periods within 2 %."""
+    import tomllib
+
+    from emfusion.cli.calibrate import _with_sea
+    from emfusion.config import config_to_toml
+    from emfusion.frontend.handshake import truth_handshake
+    from emfusion.simulation.simulate import SimOptions, simulate
+
+    cfg = load_config()
+    dive, truth = simulate("docking", cfg, 1, options=SimOptions(camera=False))
+    text = _with_sea("# header\n" + config_to_toml(cfg), dive, cfg, truth_handshake(truth))
+    new = config_from_dict(tomllib.loads(text))
+    assert text.startswith("# header") and "sea (dock heave oscillators" in text
+    periods = sorted(new.dock.wave_periods_s)[-2:]
+    np.testing.assert_allclose(periods, [5.0, 7.0], rtol=0.02)
+
+
+def test_batch_sea_fit_on_a_still_dock(dyn):
+    """The shared dynamic dive (the dock does not move) under the default hanging model: the
+    fit finds a dock that hardly heaves (std < 5 mm, vs 5 cm configured) and the batch
+    position RMSE drops (measured 2.12 -> 1.57 mm)."""
+    from emfusion.smoother.batch import smooth
+
+    dive, truth, fm, hs = dyn
+    cfg = load_config()
+    rmse = []
+    for fit in (False, True):
+        res = smooth(dive, cfg, hs, fm, fit_sea=fit)
+        e = res.estimates()
+        rmse.append(float(np.sqrt(np.mean(np.sum((e.position - truth.interp_r(e.t_ns)) ** 2, axis=1)))))
+    assert res.sea is not None and res.sea.accepted
+    assert math.sqrt(sum(c[2] ** 2 for c in res.sea.components)) < 0.005
+    assert rmse[1] < 0.9 * rmse[0], rmse

@@ -68,7 +68,7 @@ def test_sparse_batch_keyframes_keep_the_output_schedule(dyn, batch):
     (0.1 s + window centres) by IMU prediction between keyframes: same stamps as a 0.1 s
     graph, positions within a fraction of their reported std, covariances close."""
     dive, truth, fm, hs = dyn
-    dense = smooth(dive, CFG, hs, fm, SmootherParams(batch_keyframe_dt_s=0.1)).estimates()
+    dense = smooth(dive, CFG, hs, fm, SmootherParams(batch_keyframe_dt_s=0.1), fit_sea=False).estimates()
     sparse = batch.estimates()
     assert len(batch.online.times) < 0.5 * len(sparse.t_ns)  # fewer keyframes than outputs
     np.testing.assert_array_equal(sparse.t_ns, dense.t_ns)

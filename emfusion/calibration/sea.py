@@ -12,7 +12,10 @@ them to a dock-depth series z(t) [m, in W] (e.g. the dock z of a first smoothing
    likelihood (Kalman filter of the oscillator sum plus an unknown constant), dampings
    within [``min_damping``, ``max_damping``] (a 60 s dive cannot tell a pure line from a
    slowly decaying one);
-3. K by the BIC of step 2 (a component that does not pay for its 3 parameters is dropped).
+3. K by the BIC of step 2 (a component that does not pay for its 3 parameters is dropped);
+   with a ``reference`` (the configured model), the fit is only accepted if its BIC beats
+   the reference's (a broadband sea that a few lines do not describe keeps the configured
+   model).
 
 The fit is blind to the simulator: nothing but the series is used. Units: s, m.
 """
@@ -40,6 +43,8 @@ class SeaFit:
     noise_std_m: float  # white noise of the series about the model
     bic: dict  # K -> BIC of the maximum-likelihood fit
     n: int  # samples used
+    reference_bic: float = math.nan  # BIC of the reference (configured) model, if given
+    accepted: bool = True  # False: the reference explains the series as well (BIC)
 
 
 def resample(t_s: np.ndarray, z: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
@@ -131,8 +136,13 @@ def kalman_nll(z: np.ndarray, dt: float, osc: tuple, noise_std: float) -> float:
 
 def fit_sea(t_s: np.ndarray, z: np.ndarray, max_components: int = 3, dt_s: float = 0.5,
             period_range_s: tuple[float, float] = (2.5, 30.0), min_damping: float = 0.02,
-            max_damping: float = 1.0, ml_dt_s: float = 1.0, ml_max_samples: int = 300) -> SeaFit:
+            max_damping: float = 1.0, ml_dt_s: float = 1.0, ml_max_samples: int = 300,
+            reference: tuple | None = None) -> SeaFit:
     """Fit the heave oscillators to dock depths z [m] at times t_s [s] (see module doc).
+
+    ``reference``: the configured model's oscillators ((omega, damping, std), ...), not
+    fitted to this series (no parameters in its BIC): if its BIC is not above the best
+    fit's, the fit is returned with ``accepted=False`` (keep the configured model).
 
     Periods on a ``dt_s`` grid; the likelihood (step 2, a Python Kalman loop) on a
     ``ml_dt_s`` grid over the last ``ml_max_samples`` samples (cost: ~0.6 s)."""
@@ -175,7 +185,14 @@ def fit_sea(t_s: np.ndarray, z: np.ndarray, max_components: int = 3, dt_s: float
             break  # K did not pay for its parameters: K + 1 will not either
         best = (bic[K], comps, noise)
     comps = tuple(sorted(best[1], key=lambda c: -c[2]))
-    return SeaFit(components=comps, noise_std_m=best[2], bic=bic, n=len(t))
+    ref_bic, ok = math.nan, True
+    if reference is not None:
+        ref_bic = 2 * kalman_nll(zm, ml_dt_s, tuple(reference), best[2])
+        ok = best[0] < ref_bic
+        log.info("sea fit: BIC %.1f, reference (configured) %.1f: %s", best[0], ref_bic,
+                 "fitted model used" if ok else "keeping the configured model")
+    return SeaFit(components=comps, noise_std_m=best[2], bic=bic, n=len(t), reference_bic=ref_bic,
+                  accepted=ok)
 
 
 def with_sea(hp, fit: SeaFit):
@@ -186,3 +203,40 @@ def with_sea(hp, fit: SeaFit):
     total = math.sqrt(sum(x[2] ** 2 for x in c))
     return dataclasses.replace(hp, wave_period_s=c[0][0], damping=c[0][1], amplitude_m=total if len(c) > 1 else c[0][2],
                                components=c if len(c) > 1 else ())
+
+
+def fit_dive_sea(dive, cfg, handshake, measurements=None, use_images: bool = True) -> SeaFit:
+    """The sea of a recorded dive: one fixed-lag smoothing pass with the configured dock
+    model (:func:`emfusion.smoother.batch.fixed_lag_pass`), then :func:`fit_sea` on its dock
+    depths. Raises EstimationError if the record is too short."""
+    from emfusion.smoother.batch import fixed_lag_pass, pass_dock_depths
+    from emfusion.smoother.graph import resolve
+
+    if measurements is None:
+        from emfusion.frontend.pipeline import smoother_measurements
+
+        measurements = smoother_measurements(dive, cfg, handshake)
+    grid = None
+    if len(measurements) > 1:
+        grid = (int(measurements.t_ns[0]), int(np.median(np.diff(measurements.t_ns))))
+    p = resolve(None, cfg)
+    sm = fixed_lag_pass(dive, cfg, handshake, p, measurements, measurement_grid=grid,
+                        use_images=use_images)
+    return fit_sea(*pass_dock_depths(sm), reference=p.heave.oscillators)
+
+
+def sea_dock(dock, fit: SeaFit):
+    """The config's ``[dock]`` (:class:`emfusion.config.Dock`) with the fitted oscillators
+    (``wave_periods_s``, ``heave_stds_m``, ``heave_dampings``; one: the single-oscillator
+    fields), rounded to 4 digits."""
+    import dataclasses
+
+    c = fit.components
+    if len(c) == 1:
+        return dataclasses.replace(dock, wave_period_s=round(c[0][0], 4), heave_damping=round(c[0][1], 4),
+                                   heave_std_m=round(c[0][2], 4), wave_periods_s=(), heave_stds_m=(),
+                                   heave_dampings=())
+    return dataclasses.replace(dock, wave_periods_s=tuple(round(x[0], 4) for x in c),
+                               heave_stds_m=tuple(round(x[2], 4) for x in c),
+                               heave_dampings=tuple(round(x[1], 4) for x in c),
+                               heave_std_m=round(math.sqrt(sum(x[2] ** 2 for x in c)), 4))

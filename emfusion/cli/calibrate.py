@@ -29,6 +29,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="with --init-position: its std per axis, m (default 0.01). The common "
                         "moment scale is pinned to about 3 * std / range by it")
     p.add_argument("--no-zupt", action="store_true", help="no zero-velocity priors at detected dwells")
+    p.add_argument("--no-sea", action="store_true",
+                   help="keep the configured [dock] heave model (default: fit the sea's heave "
+                        "oscillators to this dive and write them into [dock] for online use)")
     p.add_argument("--iterations", type=int, default=15, help="maximum Gauss-Newton iterations")
     p.add_argument("--json", metavar="FILE", help="also write the estimates as JSON")
     add_init_arguments(p)
@@ -64,6 +67,8 @@ def run(args: argparse.Namespace) -> int:
     res = calibrate(dive, cfg, hs, priors=pri, max_iter=args.iterations, progress=True, rows=False,
                     rest=None if args.no_zupt else RestParams(), fixed_dock=args.fixed_dock)
     text = calibrated_toml(cfg, res, str(args.dive), frequencies=not args.no_frequencies)
+    if not (args.no_sea or args.fixed_dock or cfg.dock.mount == "fixed"):
+        text = _with_sea(text, dive, cfg, hs)
     out = Path(args.output)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(text, encoding="utf-8")
@@ -72,3 +77,35 @@ def run(args: argparse.Namespace) -> int:
         Path(args.json).write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
     print("\n".join(line for line in text.splitlines() if line.startswith("#")))
     return 0
+
+
+def _with_sea(text: str, dive, cfg, hs) -> str:
+    """The calibrated TOML ``text`` with the dive's fitted sea in [dock] (unchanged on failure)."""
+    import logging
+    import tomllib
+
+    from emfusion.calibration.sea import fit_dive_sea, sea_dock
+    from emfusion.config import config_from_dict, config_to_toml
+    from emfusion.errors import EstimationError
+
+    try:
+        fit = fit_dive_sea(dive, cfg, hs)
+    except EstimationError as exc:
+        logging.getLogger(__name__).warning("sea fit failed (%s); [dock] left as configured", exc)
+        return text
+    if not fit.accepted:
+        return _note(text, "#   sea: the fitted oscillators were not better "
+                                                          "than the configured [dock] model (kept)")
+    head = [line for line in text.splitlines() if line.startswith("#")]
+    new = config_from_dict(tomllib.loads(text), source=cfg.source)
+    new = new.replace(dock=sea_dock(new.dock, fit))
+    comps = ", ".join(f"{T:.2f} s / damping {z:.3f} / std {s * 100:.1f} cm" for T, z, s in fit.components)
+    head.append(f"#   sea (dock heave oscillators, fitted to this dive): {comps}")
+    return "\n".join(head) + "\n\n" + config_to_toml(new)
+
+
+def _note(text: str, line: str) -> str:
+    """``text`` with the comment ``line`` appended to its header."""
+    lines = text.splitlines()
+    i = next((k for k, x in enumerate(lines) if not x.startswith("#")), len(lines))
+    return "\n".join(lines[:i] + [line] + lines[i:]) + "\n"

@@ -211,17 +211,12 @@ def smooth(dive, cfg: Config, handshake, measurements: FieldMeasurements | None 
     if measurement_grid is None and measurements is not None and len(measurements) > 1:
         win = int(np.median(np.diff(measurements.t_ns)))
         measurement_grid = (int(measurements.t_ns[0]), win)
-    # the fixed-lag pass only initialises Gauss-Newton: a 2 s lag is 20 % cheaper than 5 s
-    # (120 s docking: same iterations and result), an infinite one 3x dearer
-    pi = dataclasses.replace(p, lag_s=min(p.lag_s, p.batch_lag_s), keyframe_dt_s=p.batch_keyframe_dt_s)
-    sm = OnlineSmoother(cfg, handshake, pi, frontend=frontend, measurement_grid=measurement_grid,
-                        record=True, keep_history=False)
-    sm.covariances = False  # only the recorded graph and values are used
-    replay(sm, dive, measurements, use_images=use_images, progress=progress)
+    sm = fixed_lag_pass(dive, cfg, handshake, p, measurements, frontend, measurement_grid,
+                        use_images, progress)
     graph, vals = sm.recorded()
     tt["online_pass"], tt["online_pass_cpu"] = time.perf_counter() - t, time.process_time() - c
     fit = cfg.dock.fit_sea if fit_sea is None else fit_sea
-    sea = None
+    sea, p_cfg = None, p  # the fallback below is the online smoother as configured
     if fit and p.heave.model == "oscillator" and cfg.dock.mount != "fixed" and frontend is None:
         t, c = time.perf_counter(), time.process_time()
         sea, p2 = _fit_sea(sm.times, vals, p)
@@ -229,11 +224,8 @@ def smooth(dive, cfg: Config, handshake, measurements: FieldMeasurements | None 
         if sea is not None:
             t, c = time.perf_counter(), time.process_time()
             p = p2
-            pi = dataclasses.replace(p, lag_s=min(p.lag_s, p.batch_lag_s), keyframe_dt_s=p.batch_keyframe_dt_s)
-            sm = OnlineSmoother(cfg, handshake, pi, measurement_grid=measurement_grid,
-                                record=True, keep_history=False)
-            sm.covariances = False
-            replay(sm, dive, measurements, use_images=use_images, progress=progress)
+            sm = fixed_lag_pass(dive, cfg, handshake, p, measurements, None, measurement_grid,
+                                use_images, progress)
             graph, vals = sm.recorded()
             tt["online_pass2"], tt["online_pass2_cpu"] = time.perf_counter() - t, time.process_time() - c
     t, c = time.perf_counter(), time.process_time()
@@ -251,7 +243,7 @@ def smooth(dive, cfg: Config, handshake, measurements: FieldMeasurements | None 
         # the online smoother's fixed-lag estimates, with their covariances, are the answer
         log.warning("%s; falling back to the online (fixed-lag) smoother's estimates",
                     str(exc).strip().splitlines()[0])
-        on = OnlineSmoother(cfg, handshake, p, measurement_grid=measurement_grid,
+        on = OnlineSmoother(cfg, handshake, p_cfg, measurement_grid=measurement_grid,
                             frontend=None if measurements is not None else "auto")
         replay(on, dive, measurements, use_images=use_images)
         tt["fallback"], tt["fallback_cpu"] = time.perf_counter() - t, time.process_time() - c
@@ -261,18 +253,43 @@ def smooth(dive, cfg: Config, handshake, measurements: FieldMeasurements | None 
     return BatchResult(rows, it, e0, e1, tt, sm, graph=graph, values=vals, sea=sea)
 
 
+def fixed_lag_pass(dive, cfg: Config, handshake, p: SmootherParams, measurements, frontend=None,
+                   measurement_grid=None, use_images: bool = False, progress: bool = False) -> OnlineSmoother:
+    """The recording fixed-lag pass of :func:`smooth` (``batch_lag_s`` lag, batch keyframes;
+    no covariances): ``.recorded()`` gives its graph and values, ``.times`` the keyframes."""
+    # the fixed-lag pass only initialises Gauss-Newton: a 2 s lag is 20 % cheaper than 5 s
+    # (120 s docking: same iterations and result), an infinite one 3x dearer
+    pi = dataclasses.replace(p, lag_s=min(p.lag_s, p.batch_lag_s), keyframe_dt_s=p.batch_keyframe_dt_s)
+    sm = OnlineSmoother(cfg, handshake, pi, frontend=frontend, measurement_grid=measurement_grid,
+                        record=True, keep_history=False)
+    sm.covariances = False  # only the recorded graph and values are used
+    replay(sm, dive, measurements, use_images=use_images, progress=progress)
+    return sm
+
+
+def pass_dock_depths(sm: OnlineSmoother) -> tuple[np.ndarray, np.ndarray]:
+    """(t s from the handshake, dock z_WD m) at the keyframes of a :func:`fixed_lag_pass`."""
+    _, vals = sm.recorded()
+    t = (np.asarray(sm.times, np.int64) - int(sm.times[0])) * 1e-9
+    return t, np.array([vals.atPose3(D(k)).translation()[2] for k in range(len(sm.times))])
+
+
 def _fit_sea(times: list[int], vals: gtsam.Values, p: SmootherParams):
-    """(SeaFit, params with the fitted heave) from a pass's dock depths, or (None, p)."""
+    """(SeaFit, params with the fitted heave) from a pass's dock depths, or (None, p) if the
+    fit failed or did not beat the configured model (BIC)."""
     from emfusion.calibration.sea import fit_sea, with_sea
 
     t = (np.asarray(times, np.int64) - int(times[0])) * 1e-9
     z = np.array([vals.atPose3(D(k)).translation()[2] for k in range(len(times))])
     try:
-        fit = fit_sea(t, z)
+        fit = fit_sea(t, z, reference=p.heave.oscillators)
     except EstimationError as exc:
         log.warning("sea fit failed (%s); keeping the configured heave model", exc)
         return None, p
-    log.info("sea fit: (period s, damping, std m) %s", fit.components)
+    log.info("sea fit: (period s, damping, std m) %s%s", fit.components,
+             "" if fit.accepted else " not better than the configured model: not used")
+    if not fit.accepted:
+        return None, p
     return fit, dataclasses.replace(p, heave=with_sea(p.heave, fit))
 
 
