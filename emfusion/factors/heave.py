@@ -8,6 +8,12 @@ walks), and the depth z_WD heaves with the waves. Choice for z (``HeaveParams.mo
   filter. It needs a dock heave-rate variable (Vector1, m/s, in W) per dock state. It is
   discretised exactly (Van Loan): x_{k+1} = Phi x_k + w_k, w_k ~ N(0, Q(dt)); q is set so
   the stationary std of z is ``amplitude_m`` (q^2 = 4 zeta w^3 amplitude^2).
+  With ``components`` ((period, damping, std), K >= 2), the heave is a sum of K such
+  independent oscillators, h = sum h_i; the heave variable H then has 2K - 1 entries,
+  (sum v_i, h_1..h_K-1, v_1..v_K-1) (H[0] is still the heave rate; h_K = z - m - sum h_i),
+  and the factor's error is the full state's s_k+1 - Phi s_k, block-diagonal Phi and Q
+  (:func:`sum_transition`, :func:`state_map`). The batch smoother can fit the components
+  to a first pass (:mod:`emfusion.calibration.sea`).
 * "random_walk": z is a random walk of ``z_random_walk`` m/sqrt(s) inside the dock's
   BetweenFactorPose3, no extra variable (robust to unknown wave periods, less informative).
 
