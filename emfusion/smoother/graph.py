@@ -59,6 +59,7 @@ log = logging.getLogger(__name__)
 
 O_KEY = gtsam.symbol("o", 0)
 M_KEY = gtsam.symbol("m", 0)  # the dock's mean depth in W (heave oscillator about it)
+ARUCO_HUBER_K = 10.0  # Huber threshold of marker sightings, whitened norm of the 6-D error
 
 
 def X(k: int) -> int:
@@ -341,7 +342,11 @@ class GraphBuilder:
         if offset_s:
             cov = cov.copy()
             cov[3:, 3:] += np.eye(3) * (self.vmax * offset_s) ** 2
-        return make_aruco_factor(D(k), X(k), T_DB, cov, robust="huber")
+        # Huber on the norm of the whole whitened 6-D error (GTSAM's Robust model): the
+        # scalar 95 %-efficiency k = 1.345 downweighted every consistent sighting (its norm is
+        # ~2.4); k = 10 keeps full weight up to 10 sigma and still caps a flipped pose
+        # (docking, online: 49.3 / 35.5 / 34.2 -> 42.4 / 29.9 / 26.9 mm on seeds 1 / 3 / 6)
+        return make_aruco_factor(D(k), X(k), T_DB, cov, robust="huber", k=ARUCO_HUBER_K)
 
 
 def heave_value(hp: HeaveParams, st: dict) -> np.ndarray:
