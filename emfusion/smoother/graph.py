@@ -51,6 +51,7 @@ from emfusion.factors.motion import (
     make_depth_factor,
     make_speed_limit_factor,
 )
+from emfusion.factors.sighting import make_sighting_factor
 from emfusion.geometry import rpy_to_matrix
 from emfusion.io.estimates import ros_cov_to_gtsam
 from emfusion.smoother.calibration import OnlineCalibration
@@ -60,6 +61,8 @@ log = logging.getLogger(__name__)
 O_KEY = gtsam.symbol("o", 0)
 M_KEY = gtsam.symbol("m", 0)  # the dock's mean depth in W (heave oscillator about it)
 ARUCO_HUBER_K = 10.0  # Huber threshold of marker sightings, whitened norm of the 6-D error
+SIGHTING_ACCEL = 0.5  # m/s^2: acceleration left out when a sighting is moved to its keyframe
+SIGHTING_RATE = 0.1  # rad/s: turn rate left out likewise
 
 
 def X(k: int) -> int:
@@ -336,17 +339,22 @@ class GraphBuilder:
 
     def aruco_factor(self, k: int, r_D: np.ndarray, R_DB: np.ndarray, cov_ros: np.ndarray,
                      offset_s: float = 0.0):
-        """ArUco prior D_k -> X_k; ``offset_s`` (sighting minus keyframe time) inflates the
-        position covariance by (v_max offset)^2 per axis."""
+        """ArUco prior D_k -> X_k. A sighting ``offset_s`` (sighting minus keyframe time)
+        away is moved to its stamp by keyframe k's velocities (:mod:`emfusion.factors.sighting`):
+        covariance + (0.5 a dt^2)^2 per axis for the unmodelled acceleration (a = 0.5 m/s^2)
+        and + (w dt)^2 per rotation axis for the turn rate (w = 0.1 rad/s)."""
         T_DB, cov = pose_prior_gtsam(r_D, R_DB, cov_ros)
-        if offset_s:
-            cov = cov.copy()
-            cov[3:, 3:] += np.eye(3) * (self.vmax * offset_s) ** 2
         # Huber on the norm of the whole whitened 6-D error (GTSAM's Robust model): the
         # scalar 95 %-efficiency k = 1.345 downweighted every consistent sighting (its norm is
         # ~2.4); k = 10 keeps full weight up to 10 sigma and still caps a flipped pose
         # (docking, online: 49.3 / 35.5 / 34.2 -> 42.4 / 29.9 / 26.9 mm on seeds 1 / 3 / 6)
-        return make_aruco_factor(D(k), X(k), T_DB, cov, robust="huber", k=ARUCO_HUBER_K)
+        if not offset_s:
+            return make_aruco_factor(D(k), X(k), T_DB, cov, robust="huber", k=ARUCO_HUBER_K)
+        cov = cov.copy()
+        cov[:3, :3] += np.eye(3) * (SIGHTING_RATE * offset_s) ** 2
+        cov[3:, 3:] += np.eye(3) * (0.5 * SIGHTING_ACCEL * offset_s**2) ** 2
+        return make_sighting_factor(D(k), X(k), V(k), H(k), T_DB, cov, offset_s, robust="huber",
+                                    k=ARUCO_HUBER_K)
 
 
 def heave_value(hp: HeaveParams, st: dict) -> np.ndarray:
