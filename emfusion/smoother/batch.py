@@ -197,7 +197,8 @@ def smooth(dive, cfg: Config, handshake, measurements: FieldMeasurements | None 
     ``fit_sea`` (None: the config's ``[dock] fit_sea``, hanging docks with the oscillator
     model only): the heave oscillators are fitted (:func:`emfusion.calibration.sea.fit_sea`)
     to the dock depths of a first fixed-lag pass, then the dive is smoothed with them
-    (``BatchResult.sea``; the configured model if the fit fails).
+    (``BatchResult.sea``; the configured model if the fit fails or does not beat it; not
+    with a streaming ``frontend``, whose windows cannot be replayed).
     """
     p = resolve(params, cfg)
     tt = {}
