@@ -129,6 +129,9 @@ def test_dock_config_sum_of_oscillators():
     hp = heave_from_config(Dock(wave_periods_s=(7.0, 5.0), heave_stds_m=(0.04, 0.02), heave_dampings=(0.05,)))
     assert hp.components == ((7.0, 0.05, 0.04), (5.0, 0.05, 0.02))
     assert hp.state_dim == 3 and math.isclose(hp.heave_std, math.hypot(0.04, 0.02))
+    # single-oscillator fields (the EKF's model): variance-weighted period, heave_damping
+    assert math.isclose(hp.wave_period_s, (0.04**2 * 7 + 0.02**2 * 5) / (0.04**2 + 0.02**2))
+    assert hp.damping == Dock().heave_damping and math.isclose(hp.amplitude_m, hp.heave_std)
     # default: the single oscillator, unchanged
     old = heave_from_config(Dock())
     assert old.components == () and old.state_dim == 1 and old.amplitude_m == 0.05

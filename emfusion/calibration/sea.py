@@ -196,13 +196,19 @@ def fit_sea(t_s: np.ndarray, z: np.ndarray, max_components: int = 3, dt_s: float
 
 
 def with_sea(hp, fit: SeaFit):
-    """HeaveParams ``hp`` with the fitted oscillators (one: the single-oscillator fields)."""
+    """HeaveParams ``hp`` with the fitted oscillators (one: the single-oscillator fields; a
+    sum: those fields get the variance-weighted mean period and the total std, as
+    :func:`emfusion.factors.heave.heave_from_config` does)."""
     import dataclasses
 
     c = fit.components
-    total = math.sqrt(sum(x[2] ** 2 for x in c))
-    return dataclasses.replace(hp, wave_period_s=c[0][0], damping=c[0][1], amplitude_m=total if len(c) > 1 else c[0][2],
-                               components=c if len(c) > 1 else ())
+    if len(c) == 1:
+        return dataclasses.replace(hp, wave_period_s=c[0][0], damping=c[0][1], amplitude_m=c[0][2],
+                                   components=())
+    w = np.array([x[2] ** 2 for x in c])
+    period = float(w @ np.array([x[0] for x in c]) / w.sum())
+    return dataclasses.replace(hp, wave_period_s=period, amplitude_m=float(math.sqrt(w.sum())),
+                               components=c)
 
 
 def fit_dive_sea(dive, cfg, handshake, measurements=None, use_images: bool = True) -> SeaFit:

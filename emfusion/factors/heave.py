@@ -132,9 +132,13 @@ def heave_from_config(dock) -> HeaveParams:
         raise EstimationError(f"[dock] heave_stds_m / heave_dampings need {n} values (one per "
                               f"wave period) or one, got {len(stds)} / {len(damps)}")
     comps = tuple((float(T), float(z), float(s)) for T, z, s in zip(periods, damps, stds)) if n > 1 else ()
-    i = int(np.argmax(stds))  # the single-oscillator fields: the strongest component (EKF)
-    return HeaveParams(wave_period_s=float(periods[i]) if periods else dock.wave_period_s,
-                       damping=float(damps[i]), amplitude_m=float(math.sqrt(sum(x * x for x in stds))),
+    # the single-oscillator fields (the EKF's model): with a sum, the variance-weighted mean
+    # period, heave_damping and the total std (the strongest line at its fitted 0.02 damping
+    # made the EKF overconfident: docking NEES 2.7 -> 11.9)
+    w = np.square(stds)
+    period = float(w @ np.asarray(periods) / w.sum()) if n > 1 else (float(periods[0]) if periods else dock.wave_period_s)
+    return HeaveParams(wave_period_s=period, damping=float(damps[0]) if n == 1 else dock.heave_damping,
+                       amplitude_m=float(math.sqrt(sum(x * x for x in stds))),
                        components=comps, xy_sigma_m=dock.sway_std_m,
                        xy_tau_s=dock.sway_time_s, yaw_random_walk=math.radians(dock.yaw_walk_deg_rt_s))
 
