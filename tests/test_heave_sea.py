@@ -189,23 +189,65 @@ def test_sea_dock_roundtrip_through_config():
     assert (one.wave_period_s, one.heave_damping, one.heave_std_m, one.wave_periods_s) == (9.0, 0.03, 0.04, ())
 
 
-def test_calibrate_writes_the_fitted_sea_into_dock():
-    """`emfusion calibrate`'s sea step on a simulated docking dive (5 + 3 cm at 7 / 5 s, not
-    told to the fit): the written [dock] loads and has the two periods within 2 %."""
+@pytest.fixture(scope="module")
+def docking():
+    """A simulated docking dive (5 + 3 cm heave at 7 / 5 s, not told to any fit), seed 1."""
+    from emfusion.frontend.handshake import truth_handshake
+    from emfusion.simulation.simulate import SimOptions, simulate
+
+    dive, truth = simulate("docking", load_config(), 1, options=SimOptions(camera=False))
+    return dive, truth, truth_handshake(truth)
+
+
+def test_calibrate_writes_the_fitted_sea_into_dock(docking):
+    """`emfusion calibrate`'s sea step on the docking dive: the written [dock] loads and has
+    the two periods within 2 %."""
     import tomllib
 
     from emfusion.cli.calibrate import _with_sea
     from emfusion.config import config_to_toml
-    from emfusion.frontend.handshake import truth_handshake
-    from emfusion.simulation.simulate import SimOptions, simulate
 
+    dive, _truth, hs = docking
     cfg = load_config()
-    dive, truth = simulate("docking", cfg, 1, options=SimOptions(camera=False))
-    text = _with_sea("# header\n" + config_to_toml(cfg), dive, cfg, truth_handshake(truth))
+    text = _with_sea("# header\n" + config_to_toml(cfg), dive, cfg, hs)
     new = config_from_dict(tomllib.loads(text))
     assert text.startswith("# header") and "sea (dock heave oscillators" in text
     periods = sorted(new.dock.wave_periods_s)[-2:]
     np.testing.assert_allclose(periods, [5.0, 7.0], rtol=0.02)
+
+
+def test_batch_and_online_fly_two_fitted_oscillators(docking):
+    """The batch's fitted sea (two oscillators: a 3-entry heave variable) runs through the
+    whole batch, including the IMU-predicted output between its keyframes, and the online
+    smoother flies the [dock] written from it: estimates every 0.1 s, finite, positive
+    definite. Measured (seed 1): batch heave 10.7 -> 4.6 mm with the fit, position within
+    1.5 m 18.2 -> 14.8 mm; online 47.1 -> 45.9 mm."""
+    from emfusion.calibration.sea import sea_dock
+    from emfusion.compare import heave_rmse
+    from emfusion.smoother.batch import replay, smooth
+    from emfusion.smoother.online import OnlineSmoother
+
+    dive, truth, hs = docking
+    cfg = load_config()
+
+    def check(e):
+        assert np.all(np.diff(e.t_ns[1:20]) == 100_000_000)
+        assert np.all(np.isfinite(e.position)) and np.linalg.eigvalsh(e.cov).min() > 0
+        near = np.linalg.norm(truth.interp_r(e.t_ns), axis=1) < 1.5
+        err = e.position[near] - truth.interp_r(e.t_ns[near])
+        return float(np.sqrt(np.mean(np.sum(err**2, axis=1)))), heave_rmse(e, truth)
+
+    plain = check(smooth(dive, cfg, hs, fit_sea=False).estimates())
+    res = smooth(dive, cfg, hs, fit_sea=True)
+    fitted = check(res.estimates())
+    assert res.sea is not None and res.sea.accepted and len(res.sea.components) == 2
+    np.testing.assert_allclose(sorted(c[0] for c in res.sea.components), [5.0, 7.0], rtol=0.02)
+    assert fitted[1] < 0.6 * plain[1] and fitted[0] < plain[0], (plain, fitted)
+    online = []
+    for c in (cfg, cfg.replace(dock=sea_dock(cfg.dock, res.sea))):
+        sm = OnlineSmoother(c, hs, frontend="auto")
+        online.append(check(replay(sm, dive).estimates()))
+    assert online[1][0] < 1.1 * online[0][0], online
 
 
 def test_batch_sea_fit_on_a_still_dock(dyn):

@@ -18,7 +18,7 @@ import time
 import numpy as np
 
 from emfusion.smoother import recovery
-from emfusion.smoother.graph import M_KEY
+from emfusion.smoother.graph import M_KEY, heave_value
 from emfusion.smoother.output import make_estimate
 from emfusion.smoother.predict import Anchor, anchor_cov
 
@@ -45,7 +45,8 @@ def refresh(sm, k: int, st: dict | None = None, fresh: bool = False) -> None:
     m = 0.0
     if sm.builder.has_mean and sm._isam.valueExists(M_KEY):
         m = float(sm._isam.calculateEstimateVector(M_KEY)[0])
-    sm.pred.set_anchor(Anchor(tk, st["x"], np.asarray(st["v"], float), st["b"], st["d"], st["h"], m, cov))
+    sm.pred.set_anchor(Anchor(tk, st["x"], np.asarray(st["v"], float), st["b"], st["d"],
+                               heave_value(sm.p.heave, st), m, cov))
 
 
 def output(sm, t_ns: int) -> None:
@@ -56,7 +57,7 @@ def output(sm, t_ns: int) -> None:
     stale = sm._last_field_t is None or (t - sm._last_field_t) * 1e-9 > sm.p.field_timeout_s
     i = bisect.bisect_right(sm._sat, t)  # samples up to t only
     sat = i > 0 and (t - sm._sat[i - 1]) < 10**9
-    sm.log.append(make_estimate(t, p.x, p.d, p.v, p.h, p.joint_xd, sm.p.valid_max_std_m,
+    sm.log.append(make_estimate(t, p.x, p.d, p.v, float(p.h[0]), p.joint_xd, sm.p.valid_max_std_m,
                                 field_stale=stale, saturated=sat))
     sm.output_cpu_s.append(time.process_time() - cpu)
     sm.output_latency_s.append(time.perf_counter() - start)

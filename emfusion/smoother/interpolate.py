@@ -32,7 +32,7 @@ from emfusion.smoother.predict import XD, Anchor, Predictor
 def output_rows(times: list[int], vals: gtsam.Values, covs: list[np.ndarray], imu,
                 predictor: Predictor, schedule: Schedule, valid_max_std_m: float) -> list[Estimate]:
     """Estimates at every stamp of ``schedule`` up to the last IMU sample (keyframe stamps
-    ``times`` [ns], smoothed ``vals``, (22, 22) marginal of each keyframe's (X, V, B, D, H)
+    ``times`` [ns], smoothed ``vals``, (21 + nh, 21 + nh) marginal of each keyframe's (X, V, B, D, H)
     in :mod:`emfusion.smoother.predict`'s layout, the dive's ImuSamples)."""
     t_imu, gyr, acc = _usable_imu(imu)
     out_t = schedule.times(max(int(times[-1]), int(t_imu[-1]) if len(t_imu) else int(times[-1])))
@@ -49,14 +49,14 @@ def output_rows(times: list[int], vals: gtsam.Values, covs: list[np.ndarray], im
             k_cur = k
             predictor.set_anchor(Anchor(times[k], vals.atPose3(X(k)), np.asarray(vals.atVector(V(k))),
                                         vals.atConstantBias(B(k)), vals.atPose3(D(k)),
-                                        float(vals.atVector(H(k))[0]), m, covs[k]))
+                                        np.asarray(vals.atVector(H(k)), float), m, covs[k]))
         p = predictor.predict(t, t_imu, gyr, acc)
         if k + 1 < len(times):  # smoothed: both keyframes' marginals, plus the bridge's noise
             s = (t - times[k]) / (times[k + 1] - times[k])
             joint = (1 - s) * _xd(covs[k]) + s * _xd(covs[k + 1]) + (1 - s) * _xd(p.noise)
         else:  # after the last keyframe (< one keyframe spacing): the forward prediction
             joint = p.joint_xd
-        rows.append(make_estimate(t, p.x, p.d, p.v, p.h, joint, valid_max_std_m))
+        rows.append(make_estimate(t, p.x, p.d, p.v, float(p.h[0]), joint, valid_max_std_m))
     return rows
 
 

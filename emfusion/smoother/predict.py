@@ -5,8 +5,10 @@ the newest keyframe's estimate plus the IMU samples up to the output stamp) and 
 output (:mod:`emfusion.smoother.interpolate`: the smoothed keyframe before each stamp).
 
 State of an anchor (keyframe k at t_k): X = T_WB (Pose3), V (m/s, W), B (bias, accel then
-gyro), D = T_WD (Pose3), H (heave rate, m/s, W), with a (22, 22) covariance in GTSAM's
-tangent layout (X rot, X trans (body), V, B acc, B gyro, D rot, D trans (dock body), H),
+gyro), D = T_WD (Pose3), H (the heave variable of :mod:`emfusion.factors.heave`, nh =
+``HeaveParams.state_dim`` entries, H[0] the heave rate, m/s, W), with a (21 + nh, 21 + nh)
+covariance in GTSAM's tangent layout (X rot, X trans (body), V, B acc, B gyro, D rot,
+D trans (dock body), H),
 the layout of :mod:`emfusion.smoother.marginals`. The dock's mean depth m (W) is taken as
 known (its uncertainty enters through (Phi_zz - 1) sigma_m, < 10 % of sigma_m over 0.5 s).
 
@@ -16,9 +18,10 @@ R_j = R_i dR, p_j = p_i + v_i dt + g dt^2 / 2 + R_i dp, v_j = v_i + g dt + R_i d
 perturbations): th_j = dR^T th_i - dt bg, p_j = dR^T (p_i - [dp]x th_i - dt^2/2 ba
 + dt^3/6 [f]x bg) + dt R_j^T v, v_j = v - R_i [dv]x th_i - R_i (dt ba - dt^2/2 [f]x bg)
 (f = dv / dt, the mean specific force in frame i; bias Jacobians to leading order in dt), plus the preintegration noise (``preintMeasCov``: th, p, v, ba, bg in frame i).
-Dock: attitude held, x/y Gauss-Markov (or random walk), z and H through the heave
-oscillator's transition Phi(dt) about m (or a z random walk), process noise from the dock
-model (:mod:`emfusion.factors.heave`).
+Dock: attitude held, x/y Gauss-Markov (or random walk), (z - m, H) through the heave
+oscillators' transition T = A^-1 Phi(dt) A (A: :func:`~emfusion.factors.heave.state_map`,
+Phi block-diagonal, the heave factor's model; or a z random walk), process noise
+A^-1 Q A^-T from the dock model (:mod:`emfusion.factors.heave`).
 """
 
 from __future__ import annotations
@@ -30,16 +33,16 @@ import gtsam
 import numpy as np
 
 from emfusion.errors import EstimationError
-from emfusion.factors.heave import HeaveParams, oscillator_transition
+from emfusion.factors.heave import HeaveParams, state_map, sum_transition
 from emfusion.factors.imu import GRAVITY, integrate_imu, make_preintegrated
 
-NS = 22  # anchor tangent dimension
-XR, XT, VV, BA, BG, DR, DT, HH = (slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12),
-                                  slice(12, 15), slice(15, 18), slice(18, 21), slice(21, 22))
+NS = 22  # anchor tangent dimension with one heave oscillator (21 + nh in general)
+XR, XT, VV, BA, BG, DR, DT = (slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12),
+                              slice(12, 15), slice(15, 18), slice(18, 21))
+H0 = 21  # first column of H
 XD = np.r_[0:6, 15:21]  # (X, D) inside the anchor layout
 _G = np.array([0.0, 0.0, GRAVITY])
 _I3 = np.eye(3)
-_F0 = np.eye(NS)  # template of the transition (V, B and dock attitude rows: identity)
 _G0 = np.eye(15)
 
 
@@ -49,29 +52,30 @@ def skew(w: np.ndarray) -> np.ndarray:
 
 @dataclass
 class Anchor:
-    """A keyframe's estimate: t_ns, x (Pose3), v (3,), b (ConstantBias), d (Pose3), h
-    [m/s], m (dock mean depth in W [m]), cov (22, 22) (module layout) or None."""
+    """A keyframe's estimate: t_ns, x (Pose3), v (3,), b (ConstantBias), d (Pose3), h (nh,)
+    (the heave variable H; h[0] the heave rate [m/s]), m (dock mean depth in W [m]), cov
+    (21 + nh, 21 + nh) (module layout) or None."""
 
     t_ns: int
     x: gtsam.Pose3
     v: np.ndarray
     b: gtsam.imuBias.ConstantBias
     d: gtsam.Pose3
-    h: float
+    h: np.ndarray
     m: float
     cov: np.ndarray | None
 
 
 @dataclass
 class Prediction:
-    """Predicted state at t_ns: x, v, d, h as in :class:`Anchor`; cov (22, 22), and noise
-    (22, 22): its part from the process noise since the anchor (IMU, dock model)."""
+    """Predicted state at t_ns: x, v, d, h as in :class:`Anchor`; cov (21 + nh, 21 + nh), and
+    noise (same shape): its part from the process noise since the anchor (IMU, dock model)."""
 
     t_ns: int
     x: gtsam.Pose3
     v: np.ndarray
     d: gtsam.Pose3
-    h: float
+    h: np.ndarray
     cov: np.ndarray
     noise: np.ndarray | None = None
 
@@ -86,11 +90,13 @@ class DockModel:
 
     def __init__(self, hp: HeaveParams) -> None:
         self.hp = hp
+        self.nh = hp.state_dim
         self._cache: dict[int, tuple] = {}
 
     def terms(self, dt_ns: int) -> tuple:
-        """(a_xy, Phi (2, 2), Q_xy [m^2], Q_zh (2, 2), rot covariance (3, 3), translation
-        transition diag(a, a, Phi_zz) and noise diag(Q_xy, Q_xy, Q_zz) in W) over dt_ns."""
+        """(T, Qx) (1 + nh, 1 + nh): transition and noise of (z - m, H) in W; translation
+        transition diag(a, a, T_zz) and noise diag(Q_xy, Q_xy, Qx_zz) in W [m^2]; rotation
+        noise (3, 3) [rad^2], over dt_ns."""
         c = self._cache.get(dt_ns)
         if c is None:
             hp, dt = self.hp, dt_ns * 1e-9
@@ -100,38 +106,41 @@ class DockModel:
             else:
                 a, qxy = 1.0, hp.xy_random_walk**2 * dt
             if hp.model == "oscillator":
-                Phi, Q = oscillator_transition(hp.omega, hp.damping, hp.amplitude_m, dt)
-                Phi, Q = np.array(Phi), np.array(Q)
+                Phi, Q = sum_transition(hp.oscillators, dt)
+                A = state_map(len(hp.oscillators))
+                Ai = np.linalg.inv(A)
+                T, Qx = Ai @ Phi @ A, Ai @ Q @ Ai.T
             else:  # z random walk; H is not a dock state then (held)
-                Phi, Q = np.eye(2), np.diag([hp.z_random_walk**2 * dt, 0.0])
+                T, Qx = np.eye(2), np.diag([hp.z_random_walk**2 * dt, 0.0])
             rot = np.diag(np.array([hp.roll_pitch_random_walk**2, hp.roll_pitch_random_walk**2,
                                     hp.yaw_random_walk**2]) * dt)
-            c = self._cache[dt_ns] = (a, Phi, qxy, Q, rot, np.diag([a, a, Phi[0, 0]]),
-                                      np.diag([qxy, qxy, Q[0, 0]]))
+            c = self._cache[dt_ns] = (T, 0.5 * (Qx + Qx.T), np.diag([a, a, T[0, 0]]),
+                                      np.diag([qxy, qxy, Qx[0, 0]]), rot)
         return c
 
-    def predict(self, d: gtsam.Pose3, h: float, m: float, dt_ns: int, F: np.ndarray, Qn: np.ndarray
-                ) -> tuple[gtsam.Pose3, float]:
-        """Predicted (D, H); fills the dock rows of F (22, 22) and Qn (22, 22) (the
-        attitude block of F is expected to be the identity already)."""
-        a, Phi, _qxy, Q, rot, A, QW = self.terms(dt_ns)
+    def predict(self, d: gtsam.Pose3, h: np.ndarray, m: float, dt_ns: int, F: np.ndarray,
+                Qn: np.ndarray) -> tuple[gtsam.Pose3, np.ndarray]:
+        """Predicted (D, H); fills the dock rows of F and Qn (21 + nh square; the attitude
+        block of F is expected to be the identity already)."""
+        T, Qx, A, QW, rot = self.terms(dt_ns)
         rot3 = d.rotation()
         R = rot3.matrix()
         t = d.translation()
-        zm = t[2] - m
-        t_new = np.array([a * t[0], a * t[1], m + Phi[0, 0] * zm + Phi[0, 1] * h])
-        h_new = float(Phi[1, 0] * zm + Phi[1, 1] * h)
+        x = np.concatenate(([t[2] - m], h))
+        x_new = T @ x
+        t_new = np.array([A[0, 0] * t[0], A[1, 1] * t[1], m + x_new[0]])
         rz = R[2]  # e_z^T R (d z_W / d dock body translation)
         Rt = R.T
         F[18:21, 18:21] = Rt @ A @ R
-        F[18:21, 21] = rz * Phi[0, 1]
-        F[21, 18:21] = Phi[1, 0] * rz
-        F[21, 21] = Phi[1, 1]
+        F[18:21, H0:] = np.outer(rz, T[0, 1:])
+        F[H0:, 18:21] = np.outer(T[1:, 0], rz)
+        F[H0:, H0:] = T[1:, 1:]
         Qn[15:18, 15:18] = rot
         Qn[18:21, 18:21] = Rt @ QW @ R
-        Qn[18:21, 21] = Qn[21, 18:21] = rz * Q[0, 1]
-        Qn[21, 21] = Q[1, 1]
-        return gtsam.Pose3(rot3, t_new), h_new
+        Qn[18:21, H0:] = np.outer(rz, Qx[0, 1:])
+        Qn[H0:, 18:21] = Qn[18:21, H0:].T
+        Qn[H0:, H0:] = Qx[1:, 1:]
+        return gtsam.Pose3(rot3, t_new), x_new[1:]
 
 
 class Predictor:
@@ -149,6 +158,8 @@ class Predictor:
         self.pim_params = pim_params
         self.coast_params = coast_params
         self.dock = DockModel(heave)
+        self.ns = H0 + self.dock.nh  # state dimension
+        self._F0 = np.eye(self.ns)  # template of the transition (V, B, dock attitude: identity)
         self.gap_ns = int(gap_ns)
         self.anchor: Anchor | None = None
         self._pim = None
@@ -205,11 +216,11 @@ class Predictor:
 
     def predict(self, t_ns: int, imu_t, imu_g, imu_a, b: gtsam.imuBias.ConstantBias | None = None
                 ) -> Prediction:
-        """State and (22, 22) covariance at t_ns (>= the anchor's stamp); ``b``: bias to
+        """State and (21 + nh, 21 + nh) covariance at t_ns (>= the anchor's stamp); ``b``: bias to
         predict with (default the anchor's; first-order corrected by GTSAM)."""
         a = self.anchor
         t = int(t_ns)
-        cov = a.cov if a.cov is not None else np.zeros((NS, NS))
+        cov = a.cov if a.cov is not None else np.zeros((self.ns, self.ns))
         if t == a.t_ns:
             return Prediction(t, a.x, np.asarray(a.v, float), a.d, a.h, cov)
         pim = self.preintegrated(t, imu_t, imu_g, imu_a)
@@ -220,8 +231,8 @@ class Predictor:
         Ri = a.x.rotation().matrix()
         x_j = nav.pose()
         Rj = x_j.rotation().matrix()
-        F = _F0.copy()  # identity blocks: V, B, D attitude
-        Qn = np.zeros((NS, NS))
+        F = self._F0.copy()  # identity blocks: V, B, D attitude
+        Qn = np.zeros((self.ns, self.ns))
         dRt = dR.T
         Sa = skew(dv / dt)  # mean specific force over the interval, frame i
         F[0:3, 0:3] = dRt
@@ -245,14 +256,15 @@ class Predictor:
 
 
 def anchor_cov(marginals, k: int) -> np.ndarray:
-    """(22, 22) joint covariance of keyframe k's (X, V, B, D, H) in the module layout from an
-    iSAM2 / Marginals object (JointMarginal blocks read by key)."""
+    """(21 + nh, 21 + nh) joint covariance of keyframe k's (X, V, B, D, H) in the module
+    layout from an iSAM2 / Marginals object (JointMarginal blocks read by key)."""
     from emfusion.smoother.graph import B, D, H, V, X
 
     keys = (X(k), V(k), B(k), D(k), H(k))
-    sl = (slice(0, 6), VV, slice(9, 15), slice(15, 21), HH)
     jm = marginals.jointMarginalCovariance(gtsam.KeyVector(list(keys)))
-    out = np.empty((NS, NS))
+    nh = jm.at(keys[4], keys[4]).shape[0]
+    sl = (slice(0, 6), VV, slice(9, 15), slice(15, H0), slice(H0, H0 + nh))
+    out = np.empty((H0 + nh, H0 + nh))
     for i, ki in enumerate(keys):
         for j in range(i, len(keys)):
             blk = jm.at(ki, keys[j])
