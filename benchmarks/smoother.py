@@ -4,7 +4,8 @@ Simulated dives with the paper's hardware; handshake from truth plus noise drawn
 covariance (1 cm, 2 deg). "synthetic" field windows come from the truth at the
 demodulator's noise level (isolates the smoother); "frontend" runs the real streaming
 front end (emfusion.frontend.pipeline) on the simulated magnetometer.
-Run: python benchmarks/smoother.py [--quick]
+Run: python benchmarks/smoother.py [--quick]  (replaces the table at the top of smoother.md;
+the sections from the first "## " on are kept: Speed comes from benchmarks/speed.py)
 """
 
 from __future__ import annotations
@@ -142,7 +143,10 @@ def main() -> None:
                + "; ".join(f"{k}: time-mean of the seed-averaged NEES {v[0]:.2f} (median {v[1]:.2f}), "
                            f"95 % bounds [{v[2]:.2f}, {v[3]:.2f}], fraction of keyframes inside {v[4]:.2f}"
                            for k, v in nees.items()) + ".")]
-    Path(__file__).with_suffix(".md").write_text("\n".join(lines) + "\n", encoding="utf-8")
+    md = Path(__file__).with_suffix(".md")
+    old = md.read_text(encoding="utf-8") if md.exists() else ""
+    keep = old[old.index("\n## ") + 1:] if "\n## " in old else ""  # the hand-written sections
+    md.write_text("\n".join(lines) + "\n\n" + keep, encoding="utf-8")
     print("\n".join(lines))
 
 
