@@ -15,6 +15,11 @@ from __future__ import annotations
 import numpy as np
 from scipy import signal
 
+try:  # the compiled kernel of scipy.signal.sosfilt (private; see SosFilter)
+    from scipy.signal._sosfilt import _sosfilt
+except ImportError:  # pragma: no cover
+    _sosfilt = None
+
 from emfusion.config import Frontend
 
 
@@ -42,26 +47,40 @@ def sos_response(sos: np.ndarray, f_hz: np.ndarray | float, fs_hz: float) -> np.
 class SosFilter:
     """Streaming SOS filter over ``nch`` channels (axis 0 is time); chunked == batch exactly.
 
-    State is kept as scipy's ``zi`` (n_sections, 2, nch). :meth:`reset` sets the state to
-    the steady state of a constant input ``x0`` (zeros: at rest).
+    State is scipy's ``zi`` (n_sections, 2, nch). :meth:`reset` sets the state to the
+    steady state of a constant input ``x0`` (zeros: at rest). :meth:`process` calls the
+    compiled kernel behind ``scipy.signal.sosfilt`` directly when it is available (the
+    same arithmetic, bit for bit; the public wrapper's argument handling costs ~4x the
+    filtering of a 0.5 s chunk), keeping the state in the kernel's layout (nch, n_sections, 2).
     """
 
     def __init__(self, sos: np.ndarray, nch: int) -> None:
-        self.sos = np.asarray(sos, dtype=float)
+        self.sos = np.ascontiguousarray(sos, dtype=float)
         self.nch = nch
         self._zi_unit = signal.sosfilt_zi(self.sos)  # (ns, 2) steady state for a unit step
-        self.zi = np.zeros((len(self.sos), 2, nch))
+        self._z = np.zeros((nch, len(self.sos), 2))
+
+    @property
+    def zi(self) -> np.ndarray:
+        """Filter state in scipy's layout (n_sections, 2, nch)."""
+        return self._z.transpose(1, 2, 0).copy()
 
     def reset(self, x0: np.ndarray | None = None) -> None:
         """Steady state for constant input x0 (nch,), or rest (zero state) if None."""
         if x0 is None:
-            self.zi = np.zeros((len(self.sos), 2, self.nch))
+            self._z = np.zeros((self.nch, len(self.sos), 2))
         else:
-            self.zi = self._zi_unit[:, :, None] * np.asarray(x0, dtype=float)[None, None, :]
+            zi = self._zi_unit[:, :, None] * np.asarray(x0, dtype=float)[None, None, :]
+            self._z = np.ascontiguousarray(zi.transpose(2, 0, 1))
 
     def process(self, x: np.ndarray) -> np.ndarray:
         """Filter x (n, nch) and carry the state; returns y (n, nch)."""
         if len(x) == 0:
             return np.empty((0, self.nch))
-        y, self.zi = signal.sosfilt(self.sos, x, axis=0, zi=self.zi)
-        return y
+        if _sosfilt is None:  # (no compiled kernel: the public function)
+            y, zi = signal.sosfilt(self.sos, x, axis=0, zi=self.zi)
+            self._z = np.ascontiguousarray(zi.transpose(2, 0, 1))
+            return y
+        y = np.array(np.asarray(x, dtype=float).T, order="C")  # (nch, n), filtered in place
+        _sosfilt(self.sos, y, self._z)
+        return y.T

@@ -137,21 +137,58 @@ class WindowedDemodulator:
         self._buf: list[tuple[np.ndarray, ...]] = []
         self._t_max: int | None = None
         self._cur: int | None = None  # window id of the buffered samples
+        self._nf: int | None = None  # frames per sample: 1 (push) or 2 (push_pair)
 
     def push(self, t_ns: np.ndarray, field: np.ndarray, R_HM: np.ndarray | None = None,
              carrier_phase: np.ndarray | None = None) -> WindowedDemod:
         """Add samples (t_ns (n,), field (n, 3) [T] in M, R_HM (n, 3, 3), psi (n, nc) [rad]);
-        returns the windows completed by them."""
+        returns the windows completed by them (fitted in H = R_HM field with R_HM, else in M)."""
+        return self._push(t_ns, field, R_HM, carrier_phase, pair=False)[0]
+
+    def push_pair(self, t_ns: np.ndarray, field: np.ndarray, R_HM: np.ndarray,
+                  carrier_phase: np.ndarray | None = None) -> tuple[WindowedDemod, WindowedDemod]:
+        """The windows completed by these samples, fitted in H (R_HM field) and in M (field).
+
+        The same as two demodulators fed ``push(t, field, R_HM, psi)`` and ``push(t, field,
+        None, psi)``: the two fits share their design matrix (same stamps and references), so
+        each window is factorised once for the six right-hand sides; only a window whose two
+        frames keep different samples (saturation is judged per frame) or that has spikes
+        (removed per frame) is refitted per frame. Do not mix with :meth:`push`.
+        """
+        return self._push(t_ns, field, R_HM, carrier_phase, pair=True)
+
+    def flush(self) -> WindowedDemod:
+        """Emit the buffered (last, possibly partial) window."""
+        return self._flush(pair=False)[0]
+
+    def flush_pair(self) -> tuple[WindowedDemod, WindowedDemod]:
+        """:meth:`flush` for :meth:`push_pair`: the last window in H and in M."""
+        return self._flush(pair=True)
+
+    # -------------------------------------------------------------- internals
+    def _frames(self, pair: bool) -> int:
+        nf = 2 if pair else 1
+        if self._nf is None:
+            self._nf = nf
+        elif self._nf != nf:
+            raise DiveError("demodulator: push and push_pair mixed on one demodulator")
+        return nf
+
+    def _push(self, t_ns, field, R_HM, carrier_phase, pair: bool) -> tuple[WindowedDemod, ...]:
+        nf = self._frames(pair)
         t = np.asarray(t_ns, dtype=np.int64).reshape(-1)
         x = np.asarray(field, dtype=float).reshape(-1, 3)
         if len(x) != len(t):
             raise DiveError(f"demodulator: {len(t)} stamps but field {x.shape}")
         if len(t) == 0:
-            return self._empty()
+            return (self._empty(),) * nf
         if self.t0_ns is None:
             self.t0_ns = int(t[0])
         if R_HM is not None:
-            x = np.einsum("nij,nj->ni", R_HM, x)
+            xH = np.einsum("nij,nj->ni", R_HM, x)
+            x = np.concatenate([xH, x], axis=1) if pair else xH  # (n, 3 nf): H [, M]
+        elif pair:
+            raise DiveError("demodulator: push_pair needs R_HM")
         psi = np.zeros((len(t), self.nc)) if carrier_phase is None else np.asarray(carrier_phase)
         prevmax = np.iinfo(np.int64).min if self._t_max is None else self._t_max
         acc = t > np.maximum.accumulate(np.concatenate([[prevmax], t]))[:-1]
@@ -170,44 +207,50 @@ class WindowedDemodulator:
                 outs.append(self._solve())
             self._cur = w
             self._buf.append((t[a:b], x[a:b], psi[a:b], acc[a:b]))
-        return WindowedDemod.concatenate(outs) if outs else self._empty()
+        return tuple(_join([o[f] for o in outs]) if outs else self._empty() for f in range(nf))
 
-    def flush(self) -> WindowedDemod:
-        """Emit the buffered (last, possibly partial) window."""
-        return self._solve() if self._buf else self._empty()
+    def _flush(self, pair: bool) -> tuple[WindowedDemod, ...]:
+        nf = self._frames(pair)
+        return self._solve() if self._buf else (self._empty(),) * nf
 
-    # -------------------------------------------------------------- internals
     def _empty(self) -> WindowedDemod:
         m = 2 * self.nc
         return WindowedDemod(np.zeros(0, np.int64), np.zeros((0, self.nc, 3), complex),
                              np.zeros((0, 3, m, m)), np.zeros((0, 3)), np.zeros(0, int),
                              np.zeros(0, np.uint16))
 
-    def _solve(self) -> WindowedDemod:
+    def _solve(self) -> tuple[WindowedDemod, ...]:
+        """Fit the buffered window; one result per frame (the buffer's columns in threes)."""
         t, x, psi, acc = (np.concatenate(c) for c in zip(*self._buf, strict=True))
         self._buf = []
         w = self._cur
         tc = self.t0_ns + w * self.win_ns + self.win_ns // 2
-        flags = 0
-        finite = np.isfinite(x).all(axis=1)
-        sat = finite & (np.abs(np.where(np.isfinite(x), x, 0.0)) >= self.sat_level).any(axis=1)
-        use = acc & finite & ~sat
-        if (~acc | ~finite).any():
-            flags |= FLAG_DROPPED
-        if sat.any():
-            flags |= FLAG_SATURATED
+        nf = x.shape[1] // 3
+        finite = np.isfinite(x).reshape(-1, nf, 3).all(axis=2)  # (n, nf)
+        big = np.abs(np.where(np.isfinite(x), x, 0.0)) >= self.sat_level
+        sat = finite & big.reshape(-1, nf, 3).any(axis=2)
+        use = acc[:, None] & finite & ~sat
+        flags = [(FLAG_DROPPED if (~acc | ~finite[:, f]).any() else 0)
+                 | (FLAG_SATURATED if sat[:, f].any() else 0) for f in range(nf)]
+        if nf == 1 or np.array_equal(use[:, 0], use[:, 1]):
+            return self._fit(t, x, psi, use[:, 0], tc, flags)
+        return tuple(self._fit(t, x[:, 3 * f:3 * f + 3], psi, use[:, f], tc, flags[f:f + 1])[0]
+                     for f in range(nf))
+
+    def _fit(self, t: np.ndarray, x: np.ndarray, psi: np.ndarray, use: np.ndarray, tc: int,
+             flags: list[int]) -> tuple[WindowedDemod, ...]:
+        """LS fit of one window's samples ``use`` for the frames in x's columns (n, 3 nf) [T]
+        sharing them: one design matrix A and one QR; per frame, its spike removal (which
+        refits that frame alone) and its residual statistics."""
         m = 2 * self.nc
         ms = m if self.slope else 0  # amplitude-slope columns
         k = m + ms + self.order + 1
         n = int(use.sum())
-        z = np.zeros((self.nc, 3), complex)
-        cov = np.zeros((3, m, m))
-        sigma = np.zeros(3)
         if n < self.min_fill * self.expected or n <= k + 1:
-            flags |= FLAG_FEW
+            flags = [f | FLAG_FEW for f in flags]
             if n <= k + 1:
-                return WindowedDemod(np.array([tc]), z[None], cov[None], sigma[None],
-                                     np.array([n]), np.array([flags], np.uint16))
+                return tuple(_window(tc, np.zeros((self.nc, 3), complex), np.zeros((3, m, m)),
+                                     np.zeros(3), n, f) for f in flags)
         tt, xx, pp = t[use], x[use], psi[use]
         trel = (tt - self.t0_ns).astype(float) * 1e-9
         if self.regularise:
@@ -221,22 +264,40 @@ class WindowedDemodulator:
             A[:, m:m + ms] = A[:, :m] * u[:, None]
         A[:, m + ms:] = legendre.legvander(u, self.order)
         q, r = np.linalg.qr(A)
-        coef = np.linalg.solve(r, q.T @ xx)  # (k, 3)
+        coef = np.linalg.solve(r, q.T @ xx)  # (k, 3 nf)
         res = xx - A @ coef
-        keep = self._spikes(A, xx, res, k)
-        if keep is not None:
+        spiky = self._outliers(res, np.ones(n, bool))  # (n, nf)
+        ata_inv = None  # (A^T A)^-1 [:m, :m] of the shared fit, once
+        out = []
+        for f, fl in enumerate(flags):
+            c = slice(3 * f, 3 * f + 3)
+            keep = self._spikes(A, xx[:, c], res[:, c], k, spiky[:, f]) if spiky[:, f].any() \
+                else None
+            if keep is None:
+                if ata_inv is None:
+                    rinv = np.linalg.inv(r)
+                    ata_inv = (rinv @ rinv.T)[:m, :m]
+                out.append(self._stats(tc, coef[:, c], res[:, c], ata_inv, n, k, fl))
+                continue
             # isolated spikes: one LS fit spreads a spike over the window; drop and refit
-            flags |= FLAG_OUTLIERS
-            A, xx, n = A[keep], xx[keep], int(keep.sum())
-            if n < self.min_fill * self.expected:
-                flags |= FLAG_FEW
-            q, r = np.linalg.qr(A)
-            coef = np.linalg.solve(r, q.T @ xx)
-            res = xx - A @ coef
+            fl |= FLAG_OUTLIERS
+            nk = int(keep.sum())
+            if nk < self.min_fill * self.expected:
+                fl |= FLAG_FEW
+            q2, r2 = np.linalg.qr(A[keep])
+            coef2 = np.linalg.solve(r2, q2.T @ xx[keep, c])
+            res2 = xx[keep, c] - A[keep] @ coef2
+            rinv = np.linalg.inv(r2)
+            out.append(self._stats(tc, coef2, res2, (rinv @ rinv.T)[:m, :m], nk, k, fl))
+        return tuple(out)
+
+    def _stats(self, tc: int, coef: np.ndarray, res: np.ndarray, ata_inv: np.ndarray, n: int,
+               k: int, flags: int) -> WindowedDemod:
+        """One frame's window from its coefficients (k, 3), residuals (n, 3) [T] and
+        (A^T A)^-1 restricted to the tone columns (m, m)."""
+        m = 2 * self.nc
         s2 = np.sum(res**2, axis=0) / (n - k)
         sigma = np.sqrt(s2)
-        rinv = np.linalg.inv(r)
-        ata_inv = (rinv @ rinv.T)[:m, :m]
         var = s2 if self.noise_std is None else np.full(3, self.noise_std**2)
         cov = var[:, None, None] * ata_inv[None]
         z = (coef[0:m:2] + 1j * coef[1:m:2])  # (nc, 3)
@@ -244,9 +305,7 @@ class WindowedDemodulator:
             flags |= FLAG_RESIDUAL
         if np.all(sigma < self.stuck_factor * self.sigma_expected):
             flags |= FLAG_STUCK
-        return WindowedDemod(np.array([tc]), z[None], cov[None], sigma[None], np.array([n]),
-                             np.array([flags], np.uint16))
-
+        return _window(tc, z, cov, sigma, n, flags)
 
     def _regular(self, tt: np.ndarray, trel: np.ndarray) -> np.ndarray:
         """Dive-relative times [s] of one window's samples: the line through stamp vs.
@@ -268,19 +327,25 @@ class WindowedDemodulator:
             return trel
         return trel - res * 1e-9
 
-    def _spikes(self, A: np.ndarray, xx: np.ndarray, res: np.ndarray, k: int,
+    def _outliers(self, res: np.ndarray, keep: np.ndarray) -> np.ndarray:
+        """(n, nf) outliers per frame among the kept samples: a residual res (n, 3 nf) [T]
+        above ``outlier_sigma`` x max(expected noise, robust (MAD) scale of the kept
+        samples' residuals, per axis) on some axis of that frame."""
+        a = np.abs(res)
+        scale = np.maximum(1.4826 * np.median(a[keep], axis=0), self.sigma_expected)
+        return keep[:, None] & (a > self.outlier_sigma * scale).reshape(len(a), -1, 3).any(axis=2)
+
+    def _spikes(self, A: np.ndarray, xx: np.ndarray, res: np.ndarray, k: int, out: np.ndarray,
                 max_iter: int = 4) -> np.ndarray | None:
-        """Mask of samples to keep after removing isolated spikes, or None (none found, or
-        too many: the window is then judged as is). A spike spreads over the whole first
-        fit, so the samples are dropped a few at a time, largest first: a sample is an
-        outlier when its residual exceeds ``outlier_sigma`` x max(expected noise, robust
-        (MAD) residual scale of the kept samples) on some axis."""
+        """Mask of one frame's samples (xx (n, 3)) to keep after removing isolated spikes,
+        or None (too many: the window is then judged as is). ``out``: the outliers of the
+        first fit (:meth:`_outliers`, not all False). A spike spreads over the whole first
+        fit, so the samples are dropped a few at a time, largest first, refitting between."""
         n = len(xx)
         keep = np.ones(n, bool)
-        for _ in range(max_iter):
-            a = np.abs(res)
-            scale = np.maximum(1.4826 * np.median(a[keep], axis=0), self.sigma_expected)
-            out = keep & np.any(a > self.outlier_sigma * scale, axis=1)
+        for it in range(max_iter):
+            if it:
+                out = self._outliers(res, keep)[:, 0]
             if not out.any():
                 break
             if (~keep | out).sum() > self.max_outliers * n or (keep & ~out).sum() <= k + 1:
@@ -289,6 +354,17 @@ class WindowedDemodulator:
             q, r = np.linalg.qr(A[keep])
             res = xx - A @ np.linalg.solve(r, q.T @ xx[keep])
         return None if keep.all() else keep
+
+
+def _window(tc: int, z: np.ndarray, cov: np.ndarray, sigma: np.ndarray, n: int,
+            flags: int) -> WindowedDemod:
+    """A one-window :class:`WindowedDemod`."""
+    return WindowedDemod(np.array([tc]), z[None], cov[None], sigma[None], np.array([n]),
+                         np.array([flags], np.uint16))
+
+
+def _join(parts: list[WindowedDemod]) -> WindowedDemod:
+    return parts[0] if len(parts) == 1 else WindowedDemod.concatenate(parts)
 
 
 def demodulate_windows(cfg: Config, t_ns: np.ndarray, field: np.ndarray,

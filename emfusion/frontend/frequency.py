@@ -58,13 +58,15 @@ class CarrierTracker:
                         for p, w, t0 in zip(self.psi, self.dw, self.t_last)])
         return psi, np.array(self.dw)
 
-    def update(self, t_s: float, z: np.ndarray, ok: bool = True) -> None:
-        """One measurement: lock-in output z (ncoils, 3) complex [T] at time t [s]."""
+    def update(self, t_s: float, z: np.ndarray | list, ok: bool = True) -> None:
+        """One measurement: lock-in output z (ncoils, 3) complex [T] (an array or nested
+        lists) at time t [s]."""
         if not ok:
             return
-        for i, row in enumerate(np.asarray(z).tolist()):  # Python complex: no small-array overhead
-            s = sum(c * c for c in row)
-            amp2 = sum(abs(c) ** 2 for c in row)
+        rows = z.tolist() if isinstance(z, np.ndarray) else z  # Python complex: no small-array overhead
+        for i, (a, b, c) in enumerate(rows):
+            s = a * a + b * b + c * c
+            amp2 = abs(a) ** 2 + abs(b) ** 2 + abs(c) ** 2
             if amp2 < self.min_amplitude**2:
                 continue
             m = 0.5 * math.atan2(s.imag, s.real)
@@ -84,6 +86,10 @@ class CarrierTracker:
             self.dw[i] += h * e / dt
             self.t_last[i] = t_s
             self.n[i] = k
+
+    def state(self) -> tuple[list[float], list[float], list[float], list[bool]]:
+        """Copies of (t_last [s], dw [rad/s], psi [rad], locked) per coil."""
+        return self.t_last[:], self.dw[:], self.psi[:], [n >= 10 for n in self.n]
 
     def locked(self) -> np.ndarray:
         """True per coil once the track has had at least 10 updates."""

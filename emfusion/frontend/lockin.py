@@ -319,7 +319,10 @@ class LockIn:
         k = self._kgrid + np.arange(len(ts), dtype=np.int64)
         self._kgrid += len(ts)
         u = (ts - self._grid0 - k * self.T_ns).astype(float) * 1e-9
-        us, self._tzi = signal.lfilter(self._tb, self._ta, u, zi=self._tzi)
+        if u.any() or self._tzi.any():
+            us, self._tzi = signal.lfilter(self._tb, self._ta, u, zi=self._tzi)
+        else:  # stamps on the grid and a filter at rest: it stays at rest (the usual case)
+            us = u
         return ((self._grid0 - self.t0_ns) + k * self.T_ns).astype(float) * 1e-9 + us
 
     def _track(self, trel, ia, z, ok):
@@ -328,20 +331,14 @@ class LockIn:
         one before the push, then the one after each update at or before the sample)."""
         tr = self.tracker
         upd = np.nonzero(ia % self.decim == 0)[0]
-        S = len(upd) + 1
-        t_last, w, base = np.empty((S, self.nc)), np.empty((S, self.nc)), np.empty((S, self.nc))
-        lk = np.empty((S, self.nc), bool)
-
-        def state(j: int) -> None:
-            t_last[j] = tr.t_last
-            w[j] = tr.dw
-            base[j] = tr.psi
-            lk[j] = tr.locked()
-
-        state(0)
-        for j, u in enumerate(upd, 1):
-            tr.update(float(trel[u]), z[u], bool(ok[u]))
-            state(j)
+        states = [tr.state()]
+        for tu, zu, oku in zip(trel[upd].tolist(), z[upd].tolist(), ok[upd].tolist(),
+                               strict=True):
+            tr.update(tu, zu, oku)
+            states.append(tr.state())
+        t_last, w, base, lk = (np.array(c, dtype=d) for c, d in
+                               zip(zip(*states, strict=True), (float, float, float, bool),
+                                   strict=True))
         base = np.where(np.isnan(t_last), 0.0, base)
         seg = np.searchsorted(upd, np.arange(len(trel)), side="right")
         psi = base[seg] + w[seg] * (trel[:, None] - np.nan_to_num(t_last)[seg])

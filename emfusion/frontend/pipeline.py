@@ -99,8 +99,7 @@ class FieldFrontend:
         self._hist_t = np.zeros(0, np.int64)  # recent IMU stamps and R_HB for interpolation
         self._hist_R = np.zeros((0, 3, 3))
         self.lockin: LockIn | None = None
-        self.demod_H: WindowedDemodulator | None = None
-        self.demod_M: WindowedDemodulator | None = None
+        self.demod: WindowedDemodulator | None = None  # fits in H and M (push_pair)
         self.tracker: CarrierSignTracker | None = None
         if handshake is not None:
             self.set_handshake(handshake)
@@ -145,8 +144,7 @@ class FieldFrontend:
         imu_t, imu_g, mag_t, mag_b = imu_t[keep_i], imu_g[keep_i], mag_t[keep_m], mag_b[keep_m]
         self.lockin = LockIn(cfg, t0_ns=t0, track=True)
         self._psi0 = None  # a new lock-in: its own first tracked phase
-        self.demod_H = WindowedDemodulator(cfg, t0_ns=t0, regularise_stamps=self.regularise_stamps)
-        self.demod_M = WindowedDemodulator(cfg, t0_ns=t0, regularise_stamps=self.regularise_stamps)
+        self.demod = WindowedDemodulator(cfg, t0_ns=t0, regularise_stamps=self.regularise_stamps)
         sig = _window_sigma(cfg)
         self.tracker = CarrierSignTracker(cfg.beacon.moments, sig, WINDOW_TRACKER)
         self.tracker.handshake(hs.r_D, hs.t_ns)
@@ -220,15 +218,13 @@ class FieldFrontend:
         if self.captured is not None:
             self.captured.append((lo.t_ns, lo.carrier_phase, lo.locked))
         psi, self._psi0 = continuous_phase(lo.carrier_phase, self._psi0)
-        wH = self.demod_H.push(t, b, R_HM, psi)
-        wM = self.demod_M.push(t, b, None, psi)
-        return self._measure(wH, wM)
+        return self._measure(*self.demod.push_pair(t, b, R_HM, psi))
 
     def flush(self) -> FieldMeasurements:
         """Emit the last (partial) window."""
         if self.hs is None:
             return _empty(self.n, "M")
-        return self._measure(self.demod_H.flush(), self.demod_M.flush())
+        return self._measure(*self.demod.flush_pair())
 
     def _measure(self, wH: WindowedDemod, wM: WindowedDemod) -> FieldMeasurements:
         W = len(wH)
