@@ -5,10 +5,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from numpy.polynomial import legendre
 
 from emfusion.config import load_config
 from emfusion.frontend import demodulator as D
 from emfusion.frontend.lockin import lockin_batch
+from emfusion.geometry import rpy_to_matrix_batch
 from emfusion.physics.beacon import coil_fields
 from emfusion.physics.magnetometer import digitise, excitation
 
@@ -162,3 +164,92 @@ def test_amplitude_slope_follows_a_vehicle_moving_near_the_beacon():
     _, valid0, sd0 = results[False]
     assert valid0.mean() < 0.5
     assert np.median(sd0 / sd) > 1.5
+
+
+def _pair_inputs(jitter_ns, seed=11):
+    """A moving-vehicle-like stream: tones + Earth field, a slowly turning R_HM, a tracked
+    carrier phase psi, one spike per few windows, NaNs, and samples that saturate only once
+    rotated into H (M components at 0.8 of the range along a diagonal)."""
+    rng = np.random.default_rng(seed)
+    t_ns, b, _ = dive(6.0, seed=seed, jitter_ns=jitter_ns)
+    t = (t_ns - T0) * 1e-9
+    R = rpy_to_matrix_batch(np.column_stack([0.1 * np.sin(0.7 * t), 0.05 * t, 0.3 + 0.2 * t]))
+    psi = np.column_stack([0.02 * t, -0.01 * t + 0.3, 0.5 * np.sin(0.2 * t)])
+    b[[130, 455, 777]] += np.array([4e-6, -3e-6, 5e-6])  # spikes (one axis each)
+    b[610] = np.nan
+    rng_m = CFG.magnetometer.range_tesla
+    b[905:908] = np.array([0.8, 0.8, 0.0]) * rng_m  # |H component| up to 1.13 x range
+    return t_ns, b, R, psi, rng
+
+
+@pytest.mark.parametrize("jitter_ns, regularise", [(0, False), (400_000, False), (400_000, True)])
+def test_pair_fit_equals_two_separate_fits(jitter_ns, regularise):
+    """push_pair (one factorisation for the H and M fits) == two demodulators fed the
+    H-frame and the M-frame samples separately (the formulation it replaces), in random
+    chunks: same windows, flags and sample counts; values to rounding."""
+    t_ns, b, R, psi, rng = _pair_inputs(jitter_ns)
+    pair = D.WindowedDemodulator(CFG, t0_ns=T0, regularise_stamps=regularise)
+    dH = D.WindowedDemodulator(CFG, t0_ns=T0, regularise_stamps=regularise)
+    dM = D.WindowedDemodulator(CFG, t0_ns=T0, regularise_stamps=regularise)
+    outs, k = [], 0
+    while k < len(t_ns):
+        m = int(rng.integers(1, 250))
+        s = slice(k, k + m)
+        outs.append((*pair.push_pair(t_ns[s], b[s], R[s], psi[s]),
+                     dH.push(t_ns[s], b[s], R[s], psi[s]), dM.push(t_ns[s], b[s], None, psi[s])))
+        k += m
+    outs.append((*pair.flush_pair(), dH.flush(), dM.flush()))
+    pH, pM, sH, sM = (D.WindowedDemod.concatenate(list(c)) for c in zip(*outs, strict=True))
+    # the saturated window differs between the frames (H only): fitted per frame
+    w_sat = int(np.searchsorted(pH.t_ns, T0 + (t_ns[906] - T0) // 500_000_000 * 500_000_000))
+    assert pH.flags[w_sat] & D.FLAG_SATURATED and not pM.flags[w_sat] & D.FLAG_SATURATED
+    assert np.count_nonzero(pM.flags & D.FLAG_OUTLIERS) >= 3
+    for p, s in ((pH, sH), (pM, sM)):
+        np.testing.assert_array_equal(p.t_ns, s.t_ns)
+        np.testing.assert_array_equal(p.flags, s.flags)
+        np.testing.assert_array_equal(p.n, s.n)
+        for f in ("z", "cov", "sigma"):
+            a, e = getattr(p, f), getattr(s, f)
+            np.testing.assert_allclose(a, e, rtol=0, atol=1e-12 * np.abs(e).max())
+    with pytest.raises(D.DiveError):
+        pair.push(t_ns[:3], b[:3])
+
+
+def _reference_fit(t_ns, x, psi, tc, keep, order=2):
+    """Textbook windowed LS (numpy lstsq, legvander): z (nc, 3), cov (3, m, m)."""
+    tt, xx, pp = t_ns[keep], x[keep], psi[keep]
+    theta = 2 * np.pi * ((tt - T0) * 1e-9)[:, None] * CFG.beacon.frequencies_hz[None] + pp
+    u = (tt - tc) / 250_000_000
+    tones = np.empty((len(tt), 6))
+    tones[:, 0::2], tones[:, 1::2] = np.sin(theta), np.cos(theta)
+    A = np.hstack([tones, tones * u[:, None], legendre.legvander(u, order)])
+    coef, *_ = np.linalg.lstsq(A, xx, rcond=None)
+    s2 = np.sum((xx - A @ coef) ** 2, axis=0) / (len(tt) - A.shape[1])
+    C = np.linalg.inv(A.T @ A)[:6, :6]
+    return coef[0:6:2] + 1j * coef[1:6:2], s2[:, None, None] * C[None]
+
+
+@pytest.mark.parametrize("jitter_ns", [0, 400_000])
+def test_fit_equals_textbook_least_squares(jitter_ns):
+    """Each window (H and M) against an independent lstsq fit on the same samples; a
+    spiked window against the fit without its spike (which the demodulator removed)."""
+    t_ns, b, R, psi, _ = _pair_inputs(jitter_ns)
+    good = np.isfinite(b).all(axis=1) & (np.arange(len(t_ns)) < 900)  # before the saturation
+    t_ns, b, R, psi = t_ns[good], b[good], R[good], psi[good]
+    dm = D.WindowedDemodulator(CFG, t0_ns=T0)
+    wH, wM = (D.WindowedDemod.concatenate(list(c)) for c in
+              zip(dm.push_pair(t_ns, b, R, psi), dm.flush_pair(), strict=True))
+    xH = np.einsum("nij,nj->ni", R, b)
+    spikes = np.searchsorted(t_ns, dive(6.0, seed=11, jitter_ns=jitter_ns)[0][[130, 455, 777]])
+    wid = np.floor_divide(t_ns - T0, 500_000_000)
+    for w in range(len(wM)):
+        tc = int(wM.t_ns[w])
+        keep = wid == (tc - T0) // 500_000_000
+        if keep.sum() < 90:  # the partial windows at the ends
+            continue
+        keep[spikes] = False
+        for out, x in ((wH, xH), (wM, b)):
+            assert out.n[w] == keep.sum()
+            z, cov = _reference_fit(t_ns, x, psi, tc, keep)
+            np.testing.assert_allclose(out.z[w], z, rtol=0, atol=1e-9 * np.abs(z).max())
+            np.testing.assert_allclose(out.cov[w], cov, rtol=0, atol=1e-9 * np.abs(cov).max())

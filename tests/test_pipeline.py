@@ -96,3 +96,45 @@ def test_streaming_in_arrival_order_matches_batch(dive_truth):
     assert len(common) == len(ref) - 1
     d = np.abs(b[ia] - ref.b[ib]) / ref.sigma[ib]
     assert np.max(d[ref.valid[ib]]) < 0.05  # far below the noise
+
+
+def test_streaming_attitude_equals_batch_geodesic_interpolation():
+    """R_HM at jittered magnetometer stamps from chunked gyro pushes (prefix products per
+    chunk, interpolation along each gyro increment, extrapolation past the newest gyro
+    sample) == the batch chain (whole-dive integration, geodesic interpolation) to rounding."""
+    from emfusion.frontend.attitude import handshake_rotations
+    from emfusion.frontend.handshake import manual_handshake
+
+    cfg = load_config()
+    rng = np.random.default_rng(3)
+    t0 = 1_700_000_000_000_000_000
+    n = 1200
+    t_imu = t0 + np.arange(n, dtype=np.int64) * 5_000_000 + rng.integers(-800_000, 800_000, n)
+    ti = (t_imu - t0) * 1e-9
+    gyro = np.column_stack([0.3 * np.sin(0.9 * ti), 0.2 * np.cos(0.4 * ti), 0.5 + 0.1 * ti])
+    t_mag = t0 + 3_000_000 + np.arange(n, dtype=np.int64) * 5_000_000 + rng.integers(-2_000_000, 2_000_000, n)
+    hs = manual_handshake((0.8, 0.1, 0.0), int(t_imu[200]) - 1_000_000, yaw=0.4)
+    fe = FieldFrontend(cfg)
+    fe.push_imu(t_imu[:150], gyro[:150])
+    fe.push_imu(t_imu[150:300], gyro[150:300])
+    fe.set_handshake(hs)  # the buffered 1.5 s: batch integration
+    got, want = [], []
+    for a in range(300, n, 97):
+        b = min(a + 97, n)
+        fe.push_imu(t_imu[a:b], gyro[a:b])
+        # magnetometer stamps within the kept 2 s of history, and up to 4 ms past the newest
+        tm = t_mag[(t_mag >= t_imu[b - 300]) & (t_mag <= t_imu[b - 1] + 4_000_000)]
+        R = fe._R_HM(tm)
+        ref = handshake_rotations(tm, t_imu[:b], gyro[:b], hs.R_DB, int(hs.t_ns), fe.R_BM)
+        inside = tm <= t_imu[b - 1]  # (past the newest: extrapolated; the batch holds)
+        got.append(R[inside])
+        want.append(ref[inside])
+        dt = (tm[~inside] - t_imu[b - 1]) * 1e-9
+        if not len(dt):
+            continue
+        last = handshake_rotations(t_imu[b - 1:b], t_imu[:b], gyro[:b], hs.R_DB, int(hs.t_ns))[0]
+        turn = np.array([quat_to_matrix(np.r_[np.sin(0.5 * w) * gyro[b - 1] / np.linalg.norm(gyro[b - 1]),
+                                               np.cos(0.5 * w)]) for w in np.linalg.norm(gyro[b - 1]) * dt])
+        got.append(R[~inside])
+        want.append(last @ turn @ fe.R_BM)
+    np.testing.assert_allclose(np.concatenate(got), np.concatenate(want), rtol=0, atol=1e-12)

@@ -27,10 +27,19 @@ def so3_exp_batch(phi: np.ndarray) -> np.ndarray:
     ths = np.where(small, 1.0, th)
     a = np.where(small, 1.0 - th**2 / 6.0, np.sin(ths) / ths)
     b = np.where(small, 0.5 - th**2 / 24.0, (1.0 - np.cos(ths)) / ths**2)
-    K = np.zeros((len(phi), 3, 3))
-    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -phi[:, 2], phi[:, 1], -phi[:, 0]
-    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = phi[:, 2], -phi[:, 1], phi[:, 0]
-    return np.eye(3) + a[:, None, None] * K + b[:, None, None] * (K @ K)
+    # R = I + a K + b K^2 with K = [phi]x and K^2 = phi phi^T - th^2 I
+    R = b[:, None, None] * (phi[:, :, None] * phi[:, None, :])
+    d = 1.0 - b * th**2
+    for i in range(3):
+        R[:, i, i] += d
+    ap = a[:, None] * phi
+    R[:, 0, 1] -= ap[:, 2]
+    R[:, 1, 0] += ap[:, 2]
+    R[:, 0, 2] += ap[:, 1]
+    R[:, 2, 0] -= ap[:, 1]
+    R[:, 1, 2] -= ap[:, 0]
+    R[:, 2, 1] += ap[:, 0]
+    return R
 
 
 def so3_log_batch(R: np.ndarray) -> np.ndarray:

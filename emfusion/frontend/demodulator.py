@@ -27,7 +27,6 @@ import itertools
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.polynomial import legendre
 
 from emfusion.config import Config
 from emfusion.errors import DiveError
@@ -262,48 +261,43 @@ class WindowedDemodulator:
         A[:, 1:m:2] = np.cos(theta)
         if ms:  # linearly varying amplitudes; the centre value (u = 0) stays coefficient 0..m
             A[:, m:m + ms] = A[:, :m] * u[:, None]
-        A[:, m + ms:] = legendre.legvander(u, self.order)
-        q, r = np.linalg.qr(A)
-        coef = np.linalg.solve(r, q.T @ xx)  # (k, 3 nf)
+        _legendre_columns(u, A[:, m + ms:])
+        coef, rinv = _lstsq(A, xx)  # (k, 3 nf), R^-1 (k, k)
         res = xx - A @ coef
+        s2 = np.sum(res**2, axis=0) / (n - k)  # (3 nf,)
         spiky = self._outliers(res, np.ones(n, bool))  # (n, nf)
-        ata_inv = None  # (A^T A)^-1 [:m, :m] of the shared fit, once
+        ata_inv = (rinv @ rinv.T)[:m, :m]  # (A^T A)^-1 of the tone columns
         out = []
         for f, fl in enumerate(flags):
             c = slice(3 * f, 3 * f + 3)
             keep = self._spikes(A, xx[:, c], res[:, c], k, spiky[:, f]) if spiky[:, f].any() \
                 else None
             if keep is None:
-                if ata_inv is None:
-                    rinv = np.linalg.inv(r)
-                    ata_inv = (rinv @ rinv.T)[:m, :m]
-                out.append(self._stats(tc, coef[:, c], res[:, c], ata_inv, n, k, fl))
+                out.append(self._stats(tc, coef[:, c], s2[c], ata_inv, n, fl))
                 continue
             # isolated spikes: one LS fit spreads a spike over the window; drop and refit
             fl |= FLAG_OUTLIERS
             nk = int(keep.sum())
             if nk < self.min_fill * self.expected:
                 fl |= FLAG_FEW
-            q2, r2 = np.linalg.qr(A[keep])
-            coef2 = np.linalg.solve(r2, q2.T @ xx[keep, c])
-            res2 = xx[keep, c] - A[keep] @ coef2
-            rinv = np.linalg.inv(r2)
-            out.append(self._stats(tc, coef2, res2, (rinv @ rinv.T)[:m, :m], nk, k, fl))
+            coef2, rinv2 = _lstsq(A[keep], xx[keep, c])
+            s2_2 = np.sum((xx[keep, c] - A[keep] @ coef2) ** 2, axis=0) / (nk - k)
+            out.append(self._stats(tc, coef2, s2_2, (rinv2 @ rinv2.T)[:m, :m], nk, fl))
         return tuple(out)
 
-    def _stats(self, tc: int, coef: np.ndarray, res: np.ndarray, ata_inv: np.ndarray, n: int,
-               k: int, flags: int) -> WindowedDemod:
-        """One frame's window from its coefficients (k, 3), residuals (n, 3) [T] and
-        (A^T A)^-1 restricted to the tone columns (m, m)."""
+    def _stats(self, tc: int, coef: np.ndarray, s2: np.ndarray, ata_inv: np.ndarray, n: int,
+               flags: int) -> WindowedDemod:
+        """One frame's window from its coefficients (k, 3), residual variance per axis s2
+        (3,) [T^2] and (A^T A)^-1 restricted to the tone columns (m, m)."""
         m = 2 * self.nc
-        s2 = np.sum(res**2, axis=0) / (n - k)
         sigma = np.sqrt(s2)
         var = s2 if self.noise_std is None else np.full(3, self.noise_std**2)
         cov = var[:, None, None] * ata_inv[None]
         z = (coef[0:m:2] + 1j * coef[1:m:2])  # (nc, 3)
-        if np.any(sigma > self.residual_factor * self.sigma_expected):
+        smax = float(sigma.max())
+        if smax > self.residual_factor * self.sigma_expected:
             flags |= FLAG_RESIDUAL
-        if np.all(sigma < self.stuck_factor * self.sigma_expected):
+        if smax < self.stuck_factor * self.sigma_expected:  # (every axis)
             flags |= FLAG_STUCK
         return _window(tc, z, cov, sigma, n, flags)
 
@@ -332,7 +326,7 @@ class WindowedDemodulator:
         above ``outlier_sigma`` x max(expected noise, robust (MAD) scale of the kept
         samples' residuals, per axis) on some axis of that frame."""
         a = np.abs(res)
-        scale = np.maximum(1.4826 * np.median(a[keep], axis=0), self.sigma_expected)
+        scale = np.maximum(1.4826 * _median0(a[keep]), self.sigma_expected)
         return keep[:, None] & (a > self.outlier_sigma * scale).reshape(len(a), -1, 3).any(axis=2)
 
     def _spikes(self, A: np.ndarray, xx: np.ndarray, res: np.ndarray, k: int, out: np.ndarray,
@@ -354,6 +348,34 @@ class WindowedDemodulator:
             q, r = np.linalg.qr(A[keep])
             res = xx - A @ np.linalg.solve(r, q.T @ xx[keep])
         return None if keep.all() else keep
+
+
+def _lstsq(A: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares coefficients of A (n, k) x = y (n, p) by QR, A = Q R, and R^-1 (k, k)
+    (for the covariance (A^T A)^-1 = R^-1 R^-T): x = R^-1 Q^T y."""
+    q, r = np.linalg.qr(A)
+    rinv = np.linalg.inv(r)
+    return rinv @ (q.T @ y), rinv
+
+
+def _legendre_columns(u: np.ndarray, out: np.ndarray) -> None:
+    """Legendre polynomials P_0 .. P_d of u (n,) into the columns of out (n, d + 1), by
+    the recurrence of numpy's ``legvander`` (the same values), without its overhead."""
+    out[:, 0] = 1.0
+    if out.shape[1] > 1:
+        out[:, 1] = u
+    for i in range(2, out.shape[1]):
+        out[:, i] = (out[:, i - 1] * u * (2 * i - 1) - out[:, i - 2] * (i - 1)) / i
+
+
+def _median0(a: np.ndarray) -> np.ndarray:
+    """np.median(a, axis=0) of finite a (n, p), n >= 1, by one partial sort (the same values)."""
+    n = len(a)
+    h = n // 2
+    if n % 2:
+        return np.partition(a, h, axis=0)[h]
+    p = np.partition(a, (h - 1, h), axis=0)
+    return (p[h - 1] + p[h]) / 2.0
 
 
 def _window(tc: int, z: np.ndarray, cov: np.ndarray, sigma: np.ndarray, n: int,

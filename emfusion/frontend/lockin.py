@@ -341,11 +341,15 @@ class LockIn:
                                    strict=True))
         base = np.where(np.isnan(t_last), 0.0, base)
         seg = np.searchsorted(upd, np.arange(len(trel)), side="right")
-        psi = base[seg] + w[seg] * (trel[:, None] - np.nan_to_num(t_last)[seg])
+        psi = base[seg] + w[seg] * (trel[:, None] - np.where(np.isnan(t_last), 0.0, t_last)[seg])
         return psi, w, lk, seg
 
     def _assemble(self, t, idx, flags, ai, res) -> LockInOutput:
         n = len(t)
+        if res is not None and len(ai) == n:  # every sample processed: the results as they are
+            z, f, psi, lk = res
+            self._last_out = (z[-1].copy(), f[-1].copy(), psi[-1].copy(), lk[-1].copy())
+            return LockInOutput(t, idx, z, flags, f, psi, lk)
         z = np.empty((n, self.nc, 3), complex)
         f = np.empty((n, self.nc))
         psi = np.empty((n, self.nc))

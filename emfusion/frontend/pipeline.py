@@ -32,8 +32,8 @@ from emfusion.config import Config
 from emfusion.dive import Dive
 from emfusion.errors import EstimationError
 from emfusion.frontend.attitude import (
+    _prefix_products,
     handshake_rotations,
-    interpolate_rotations,
     so3_exp_batch,
     usable_imu,
 )
@@ -54,6 +54,14 @@ log = logging.getLogger(__name__)
 # The carrier sign tracker runs at the window rate (2 Hz for 0.5 s windows); the lock-in
 # tracker already removes frequency offsets, so a slow loop suffices and stays stable.
 WINDOW_TRACKER = CarrierSignConfig(loop_bandwidth_hz=0.05, var_tau_s=10.0)
+_HIST = 400  # gyro samples kept for interpolating R_HB at magnetometer stamps (2 s at 200 Hz)
+
+
+def _increments(t_ns: np.ndarray, gyro: np.ndarray) -> np.ndarray:
+    """Rotation vectors (N - 1, 3) [rad, B] between consecutive gyro samples: the
+    trapezoidal rate times the stamp spacing (see :mod:`emfusion.frontend.attitude`)."""
+    dt = np.diff(t_ns).astype(float) * 1e-9
+    return 0.5 * (gyro[:-1] + gyro[1:]) * dt[:, None]
 
 
 def config_R_BM(cfg: Config) -> np.ndarray:
@@ -98,6 +106,7 @@ class FieldFrontend:
         self._g_last: np.ndarray | None = None
         self._hist_t = np.zeros(0, np.int64)  # recent IMU stamps and R_HB for interpolation
         self._hist_R = np.zeros((0, 3, 3))
+        self._hist_phi = np.zeros((0, 3))  # rotation vector [rad] from stamp k to k + 1 (B)
         self.lockin: LockIn | None = None
         self.demod: WindowedDemodulator | None = None  # fits in H and M (push_pair)
         self.tracker: CarrierSignTracker | None = None
@@ -155,12 +164,14 @@ class FieldFrontend:
 
             R = integrate_gyro(imu_t, imu_g, hs.R_DB, int(hs.t_ns))
             self._hist_t, self._hist_R = imu_t, R
+            self._hist_phi = _increments(imu_t, imu_g)
             self._R_last, self._t_last, self._g_last = R[-1], int(imu_t[-1]), imu_g[-1]
         else:
             self._R_last, self._t_last = np.asarray(hs.R_DB, float), int(hs.t_ns)
             self._g_last = np.zeros(3)
             self._hist_t = np.array([self._t_last], np.int64)
             self._hist_R = self._R_last[None].copy()
+            self._hist_phi = np.zeros((0, 3))
         if len(mag_t) == 0:
             return _empty(self.n, "M")
         return self._process(mag_t, mag_b)
@@ -186,31 +197,36 @@ class FieldFrontend:
         t, g = t[keep], g[keep]
         if len(t) == 0:
             return
-        tp = np.concatenate([[self._t_last], t])
-        gp = np.concatenate([self._g_last[None], g])
-        dt = np.diff(tp).astype(float) * 1e-9
-        inc = so3_exp_batch(0.5 * (gp[:-1] + gp[1:]) * dt[:, None])
-        R = np.empty((len(t), 3, 3))
-        cur = self._R_last
-        for k in range(len(t)):  # sequential product keeps the streaming result chunk-free
-            cur = cur @ inc[k]
-            R[k] = cur
-        self._R_last, self._t_last, self._g_last = cur, int(t[-1]), g[-1]
-        self._hist_t = np.concatenate([self._hist_t, t])[-400:]
-        self._hist_R = np.concatenate([self._hist_R, R])[-400:]
+        phi = _increments(np.concatenate([[self._t_last], t]),
+                          np.concatenate([self._g_last[None], g]))
+        # R_HB(t_k) = R_HB(t_last) Exp(phi_0) ... Exp(phi_k): the chunk's prefix products
+        # (a scan; the same products as one at a time up to rounding, ~1e-16)
+        R = self._R_last @ _prefix_products(so3_exp_batch(phi))
+        self._R_last, self._t_last, self._g_last = R[-1], int(t[-1]), g[-1]
+        self._hist_t = np.concatenate([self._hist_t, t])[-_HIST:]
+        self._hist_R = np.concatenate([self._hist_R, R])[-_HIST:]
+        self._hist_phi = np.concatenate([self._hist_phi, phi])[-(_HIST - 1):]
 
     def _R_HM(self, t: np.ndarray) -> np.ndarray:
-        """R_HM at magnetometer stamps: interpolated R_HB, extrapolated past the last gyro."""
+        """R_HM at magnetometer stamps t (n,) [ns]: R_HB interpolated along each gyro
+        increment, R_HB(t_k) Exp(u phi_k) with u the fraction of the interval (the geodesic
+        between R_HB(t_k) and R_HB(t_k+1)), extrapolated with the last rate past the last
+        gyro sample and held before the first one; times R_BM."""
         ht, hR = self._hist_t, self._hist_R
+        k = np.searchsorted(ht, t, side="right") - 1
+        ahead = k >= len(ht) - 1
+        k = np.maximum(k, 0)
+        u = np.zeros(len(t))
+        inside = ~ahead & (t >= ht[0])
         if len(ht) >= 2:
-            R = interpolate_rotations(ht, hR, np.minimum(t, ht[-1]))
-        else:
-            R = np.broadcast_to(hR[-1], (len(t), 3, 3)).copy()
-        ahead = t > ht[-1]
-        if ahead.any():
-            dt = (t[ahead] - ht[-1]).astype(float) * 1e-9
-            R[ahead] = hR[-1] @ so3_exp_batch(self._g_last[None] * dt[:, None])
-        return R @ self.R_BM
+            ki = k[inside]
+            u[inside] = (t[inside] - ht[ki]).astype(float) / (ht[ki + 1] - ht[ki]).astype(float)
+        phi = np.zeros((len(t), 3))
+        phi[inside] = self._hist_phi[k[inside]] * u[inside, None]
+        # past the last gyro sample: the last rate [rad/s] times the time since it
+        phi[ahead] = self._g_last[None] * ((t[ahead] - ht[-1]).astype(float) * 1e-9)[:, None]
+        k[ahead] = len(ht) - 1
+        return hR[k] @ so3_exp_batch(phi) @ self.R_BM
 
     def _process(self, t: np.ndarray, b: np.ndarray) -> FieldMeasurements:
         R_HM = self._R_HM(t)
