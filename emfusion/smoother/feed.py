@@ -46,6 +46,49 @@ def window_valid(fm, w: int, residual_windows: bool) -> tuple[np.ndarray, bool]:
     return valid, True
 
 
+class SampleBuffer:
+    """Stamped 3-vectors (int64 ns, values) in arrival order, added one at a time
+    (:meth:`append`, Python values) or as arrays (:meth:`extend`, copied), handed on as one
+    pair of arrays by :meth:`take`."""
+
+    def __init__(self) -> None:
+        self._parts: list[tuple[np.ndarray, np.ndarray]] = []
+        self._rows: list[tuple[int, tuple]] = []  # single samples since the last array part
+        self._n = 0
+        self.last_t: int | None = None  # newest stamp [ns]
+
+    def append(self, t_ns: int, v: tuple) -> None:
+        self._rows.append((t_ns, v))
+        self._n += 1
+        self.last_t = t_ns
+
+    def extend(self, t_ns: np.ndarray, v: np.ndarray) -> None:
+        if len(t_ns):
+            self._close()
+            self._parts.append((np.array(t_ns, np.int64), np.array(v, float).reshape(-1, 3)))
+            self._n += len(t_ns)
+            self.last_t = int(t_ns[-1])
+
+    def _close(self) -> None:
+        if self._rows:
+            self._parts.append((np.array([r[0] for r in self._rows], np.int64),
+                                np.array([r[1] for r in self._rows], float).reshape(-1, 3)))
+            self._rows = []
+
+    def take(self) -> tuple[np.ndarray, np.ndarray]:
+        """All buffered samples, (n,) [ns] and (n, 3), oldest first; the buffer is emptied."""
+        self._close()
+        parts, self._parts, self._n = self._parts, [], 0
+        if len(parts) == 1:
+            return parts[0]
+        if not parts:
+            return np.zeros(0, np.int64), np.zeros((0, 3))
+        return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+
+    def __len__(self) -> int:
+        return self._n
+
+
 class FrontendFeed:
     """Chunked gyro (rad/s, B) and magnetometer (T, M) samples into ``frontend``.
 
@@ -53,14 +96,15 @@ class FrontendFeed:
     it, completed by the first later sample, as :class:`~emfusion.frontend.pipeline.FieldFrontend`)
     gets the samples only once they reach into a new window (or ``max_buffer`` samples
     are buffered): the same windows at the same calls, with a fifth of the per-push cost.
+    Samples are added to :attr:`imu` and :attr:`mag` (:class:`SampleBuffer`).
     """
 
     def __init__(self, frontend, handshake, t0_ns: int, max_buffer: int = 400) -> None:
         self.fe = frontend
         self.hs = handshake
         self.t0 = int(t0_ns)
-        self.imu: list = []
-        self.mag: list = []
+        self.imu = SampleBuffer()
+        self.mag = SampleBuffer()
         self.win = getattr(frontend, "window_ns", None)
         self.max_buffer = max_buffer
         self._wid: int | None = None  # window of the last magnetometer sample passed on
@@ -69,7 +113,7 @@ class FrontendFeed:
         """True if the buffered samples may complete a window (or the buffer is full)."""
         if not self.win or getattr(self.fe, "hs", True) is None or len(self.mag) >= self.max_buffer:
             return True
-        return self._wid is None or self.mag[-1][0] // self.win != self._wid
+        return self._wid is None or self.mag.last_t // self.win != self._wid
 
     def feed(self, force: bool = False) -> list:
         """Pass the buffered samples on when due (or ``force``); returns the field windows
@@ -78,21 +122,19 @@ class FrontendFeed:
         if not (self.mag or self.imu) or not (force or (self.mag and self._due())):
             return out
         if self.imu:
-            fe.push_imu(np.array([x[0] for x in self.imu], np.int64), np.array([x[1] for x in self.imu]))
-            self.imu = []
-        if getattr(fe, "hs", True) is None and self.mag and self.mag[-1][0] >= self.t0:
-            pre = [m for m in self.mag if m[0] < self.t0]
-            self.mag = [m for m in self.mag if m[0] >= self.t0]
-            if pre:
-                fe.push_mag(np.array([m[0] for m in pre], np.int64), np.array([m[1] for m in pre]))
-            out.append(fe.set_handshake(self.hs))
+            fe.push_imu(*self.imu.take())
         if self.mag:
-            t = np.array([m[0] for m in self.mag], np.int64)
-            b = np.array([m[1] for m in self.mag])
-            self.mag = []
-            if self.win:
-                self._wid = int(t[-1]) // self.win
-            out.append(fe.push_mag(t, b))
+            t, b = self.mag.take()
+            if getattr(fe, "hs", True) is None and t[-1] >= self.t0:
+                pre = t < self.t0
+                if pre.any():
+                    fe.push_mag(t[pre], b[pre])
+                out.append(fe.set_handshake(self.hs))
+                t, b = t[~pre], b[~pre]
+            if len(t):
+                if self.win:
+                    self._wid = int(t[-1]) // self.win
+                out.append(fe.push_mag(t, b))
         return [fm for fm in out if fm is not None and len(fm)]
 
     def flush(self) -> list:

@@ -195,7 +195,7 @@ class OnlineSmoother:
             return
         self._imu_last = t
         if self.feed is not None:
-            self.feed.imu.append((t, g))
+            self.feed.imu.append(t, g)
         if t < self.t0 - 10**9:  # long before the handshake: only the front end needs it
             return
         self._imu.append(t, g, a)
@@ -213,7 +213,7 @@ class OnlineSmoother:
             return
         self._imu_last = int(t[-1])
         if self.feed is not None:
-            self.feed.imu.extend(zip(t.tolist(), map(tuple, g.tolist()), strict=True))
+            self.feed.imu.extend(t, g)
         keep = t >= self.t0 - 10**9
         if keep.any():
             self._imu.extend(t[keep], g[keep], a[keep])
@@ -242,7 +242,7 @@ class OnlineSmoother:
             self._sat.append(int(t_ns))
             self.counts["mag_saturated"] += 1
         if self.feed is not None:
-            self.feed.mag.append((int(t_ns), f))
+            self.feed.mag.append(int(t_ns), f)
             if len(self.feed.mag) >= 200:
                 self._feed_frontend()
 
@@ -257,7 +257,7 @@ class OnlineSmoother:
             self._sat.extend(t[sat].tolist())
             self.counts["mag_saturated"] += len(sat)
         if self.feed is not None:
-            self.feed.mag.extend(zip(t.tolist(), map(tuple, f.tolist()), strict=True))
+            self.feed.mag.extend(t, f)
             if len(self.feed.mag) >= 200:
                 self._feed_frontend()
 
