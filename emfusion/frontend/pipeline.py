@@ -249,7 +249,7 @@ class FieldFrontend:
         b = np.empty((W, self.n, 3))
         cov = np.zeros((W, self.n, 3, 3))
         valid = np.zeros((W, self.n), bool)
-        Cc = wM.cov_coil  # (W, n, 3, 2, 2)
+        re, im = np.arange(0, 2 * self.n, 2), np.arange(1, 2 * self.n, 2)
         k_min = 2 * self.n + self.cfg.frontend.ls_poly_order + 2
         for w in range(W):
             if wH.n[w] <= k_min or wM.n[w] <= k_min or not wH.valid[w]:
@@ -260,10 +260,12 @@ class FieldFrontend:
                 continue
             s = self.tracker.update(wH.z[w], int(wH.t_ns[w]))
             phi = self.tracker.carrier_phase
-            u = np.stack([np.cos(phi), np.sin(phi)], axis=1)  # (n, 2)
             b[w] = np.real(wM.z[w] * np.exp(-1j * phi)[:, None])
-            var = np.einsum("na,njab,nb->nj", u, Cc[w], u)
-            cov[w][:, [0, 1, 2], [0, 1, 2]] = var
+            # var = u^T C u, u = (cos phi, sin phi), C the (Re, Im) covariance per coil and axis
+            C = wM.cov[w]  # (3, 2n, 2n): (Re z_1, Im z_1, Re z_2, ...) per axis
+            c, sn = np.cos(phi)[None], np.sin(phi)[None]
+            var = c * c * C[:, re, re] + 2.0 * c * sn * C[:, re, im] + sn * sn * C[:, im, im]
+            cov[w][:, [0, 1, 2], [0, 1, 2]] = var.T  # (n, 3)
             valid[w] = s.valid & bool(wM.valid[w] and wH.valid[w]) & (s.t_ns >= self.hs.t_ns)
         return FieldMeasurements(wM.t_ns.copy(), b, cov, valid, wM.flags | wH.flags, "M", "windowed")
 
@@ -286,6 +288,8 @@ def continuous_phase(psi: np.ndarray, psi0: np.ndarray | None) -> tuple[np.ndarr
     (NaN: not yet), carried between chunks."""
     psi = np.array(psi, dtype=float)
     p0 = np.full(psi.shape[1], np.nan) if psi0 is None else np.array(psi0, dtype=float)
+    if np.isfinite(p0).all():  # (every coil latched: the usual case)
+        return np.where(psi != 0.0, psi - p0, 0.0), p0
     for i in range(psi.shape[1]):
         if np.isnan(p0[i]):
             nz = np.flatnonzero(psi[:, i] != 0.0)
