@@ -27,6 +27,7 @@ import itertools
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.linalg import lapack
 
 from emfusion.config import Config
 from emfusion.errors import DiveError
@@ -345,17 +346,25 @@ class WindowedDemodulator:
             if (~keep | out).sum() > self.max_outliers * n or (keep & ~out).sum() <= k + 1:
                 return None
             keep &= ~out
-            q, r = np.linalg.qr(A[keep])
-            res = xx - A @ np.linalg.solve(r, q.T @ xx[keep])
+            res = xx - A @ _lstsq(A[keep], xx[keep])[0]
         return None if keep.all() else keep
 
 
 def _lstsq(A: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Least-squares coefficients of A (n, k) x = y (n, p) by QR, A = Q R, and R^-1 (k, k)
-    (for the covariance (A^T A)^-1 = R^-1 R^-T): x = R^-1 Q^T y."""
-    q, r = np.linalg.qr(A)
-    rinv = np.linalg.inv(r)
-    return rinv @ (q.T @ y), rinv
+    """Least-squares coefficients of A (n, k) x = y (n, p) by Householder QR, A = Q R, and
+    R^-1 (k, k) (for the covariance (A^T A)^-1 = R^-1 R^-T): x = R^-1 (Q^T y)[:k].
+
+    LAPACK directly (dgeqrf, Q^T y by dormqr without forming Q, dtrtri): what
+    ``np.linalg.qr`` and ``inv`` compute, at half their call overhead on a 100 x 15 window."""
+    n, k = A.shape
+    qr, tau, _, info = lapack.dgeqrf(A)
+    if info == 0:
+        qty, _, info = lapack.dormqr("L", "T", qr, tau, y, max(64 * y.shape[1], 1))
+    if info == 0:
+        rinv, info = lapack.dtrtri(np.triu(qr[:k]))
+    if info != 0:  # (a zero pivot: the singular case np.linalg.inv refuses too)
+        raise np.linalg.LinAlgError(f"windowed LS: singular design matrix ({n} x {k}, info {info})")
+    return rinv @ qty[:k], rinv
 
 
 def _legendre_columns(u: np.ndarray, out: np.ndarray) -> None:
