@@ -114,61 +114,49 @@ def batch(scenario, dur, seed, params: SmootherParams | None = None) -> dict:
 
 
 NOTES = """\
-**Before / after, side by side** (the online rows' script run on commit 29628a6 and on this
-tree, alternating per dive, twice each, while another helper's two workers loaded the
-machine: CPU times are inflated ~1.2-1.5x against a quiet machine, the ratio is the figure):
-docking 1 / docking 3 / dynamic 20.3-22.6 / 23.6-24.3 / 21.2-23.0x real time by CPU ->
-34.4-34.9 / 35.6-36.7 / 36.6-39.2x; update p99 CPU 6.4-8.8 / 5.9-7.1 / 6.3-6.9 ms ->
-5.1-6.4 / 5.3-5.7 / 5.6-6.1 ms (max 10-22 -> 6-7 ms); RMSE 45.1 / 42.0 / 7.6 -> 45.2 /
-42.0 / 7.5 mm (at the same 10 Hz estimates). Position NEES (consistency.py's Monte Carlo,
-real front end, 16 dives), online: docking 2.25 -> 1.64, still dock with the "fixed" model
-2.95 -> 1.94, with "hanging" 1.32 -> 0.81 (band [1.10, 5.83] / [1.37, 5.25]); batch
-2.01 -> 1.93, 2.03 -> 2.02, 0.73 -> 0.70. Not overconfident: the online NEES fell because
-the old smoother reused a keyframe's joint marginal for up to 4 keyframes without the IMU
-growth (the old code with a fresh marginal at every keyframe, cov_every=1: 1.76 on docking
-seeds 1-2, the new one 1.69; keyframes 1.68 and predicted estimates 1.69 alike).
+**Before / after, side by side** (the streaming front end; commit 06593f1 and this tree,
+alternating per process on the shared 2-core VM, CPU by time.process_time; docking 60 s
+seed 1 / docking 60 s seed 3 / dynamic 40 s seed 1): front end alone (``frontend_only``,
+min of 3 per process, 5 alternations) 0.41-0.43 / 0.42-0.43 / 0.27-0.29 s -> 0.24-0.26 /
+0.24-0.25 / 0.16-0.17 s per dive (1.7x); online x real time by CPU (3 alternations)
+34.7-42.6 / 38.8-46.9 / 39.8-46.3 -> 40.8-47.0 / 44.9-49.9 / 46.0-55.7. Estimates equal to
+4e-11 m (RMSE unchanged). FieldMeasurements against 06593f1 on the three dives with
+regular stamps, 0.3 ms stamp jitter (with and without ``regularise_stamps``), 60 injected
+spikes and 37-sample pushes: stamps, validity and flags identical; b within 6e-14 of
+max |b| (2e-10 of its sigma), covariances within 3e-11 relative (the rotation's rounding
+moves the tracked carrier phase by ~1e-14 rad, and a window's residual variance moves with
+it by amplitude / noise ~1e3 times that); the demodulator changes alone were bit-identical.
 
-What changed (online):
-- Sparse graph: keyframes every ``online_keyframe_dt_s`` = 0.25 s on the window grid (the
-  centres and the ends), 240 instead of 600 iSAM2 updates per minute; a window completes at
-  its end and joins that keyframe's update (if it completes later, one update before the
-  next estimate). 0.5 s (centres only) needs that extra update for every window: about the
-  same CPU, RMSE 45.0 / 43.1 / 7.5 mm; without the extra update 49.1 / 46.2 / 9.0 mm; 0.1 s:
-  1.6x the CPU.
-- Estimates at the 0.1 s schedule (``keyframe_dt_s`` plus the window centres) by IMU
-  prediction from the newest keyframe (smoother/predict.py ``Predictor``, smoother/emit.py):
-  its preintegration (also the next keyframe's IMU factor, integrated once) and the heave
-  oscillator for the dock; covariance: the keyframe's (X, V, B, D, H) joint marginal
-  (fresh after fields, an IMU outage, a reset, or every ``cov_every`` keyframes; else the
-  previous anchor's propagated) through the prediction Jacobians plus the preintegration and
-  dock process noise (tests/test_predict.py: Jacobians against numerical differences of the
-  prediction to 1e-4, the noise against a Monte Carlo of noisy IMU samples). Strictly causal:
-  an estimate at t uses the IMU samples stamped <= t (test_online_accuracy_and_no_future_data).
-- Window gate: Gauss-Newton (Levenberg-Marquardt when a step fails) in NumPy with analytic
-  dipole Jacobians instead of scipy least_squares: the same fixes to 3e-5 of their std
-  (tests/test_gate.py), ~3x cheaper.
-- ``replay`` pushes arrival-ordered chunks (``push_imu_batch``, ``push_mag_batch``; a chunk
-  ends at the IMU sample that makes the next estimate due): estimates identical to the
-  per-sample pushes (0 difference, docking 60 s).
-- Hot paths: ``make_estimate`` (2x), zero-order-hold preintegration, ``gaussian_noise``.
-- Batch: output between its 0.25 s keyframes by the same ``Predictor``; covariance: the two
-  keyframes' marginals interpolated plus the process noise of the bridge between them (the
-  IMU growth the linear interpolation lacked; the forward prediction's own covariance was up
-  to 2.5x the variance of a dense 0.1 s graph at the same stamps, this one within 1.4x).
-  Its fixed-lag pass gains from the chunked replay: docking 60 s 2.2 / 2.0 -> 1.7 / 1.8 s
-  CPU, 10-minute dive 19.8 -> 15.3 s; RMSE 20.0 / 17.8 / 2.5 -> 19.5 / 17.9 / 2.4 mm, 10-minute
-  11.1 mm as before.
+What changed (front end, emfusion/frontend):
+- One factorisation per window for both windowed fits: ``WindowedDemodulator.push_pair``
+  fits the H-frame samples (for the carrier sign tracker) and the raw M-frame samples (the
+  measurement) with one design matrix and one Householder QR for the six right-hand sides;
+  saturation is judged per frame (frames keeping different samples are fitted apart) and
+  spikes are removed and refitted per frame. QR by LAPACK (dgeqrf, Q^T y by dormqr, R^-1 by
+  dtrtri: no explicit Q, no separate solve); Legendre columns and the MAD median without
+  numpy's wrappers. Tests: push_pair == two single-frame fits (regular, jittered and
+  regularised stamps, spikes, H-only saturation); every window == a textbook lstsq fit
+  (spiked windows: without the spike).
+- Lock-in: the compiled kernel of scipy.signal.sosfilt called directly (the public
+  wrapper's argument handling cost ~4x the filtering of a 0.5 s chunk; bit-identical, with
+  a fallback); the stamp smoother skipped while at rest on grid stamps; the carrier tracker
+  on Python numbers; no output reassembly when every sample is processed.
+- Attitude: gyro increments of a chunk by prefix products (a scan, not a Python loop);
+  R_HM interpolated along each gyro increment, R_HB(t_k) Exp(u phi_k) (the geodesic, no
+  log of relative rotations); closed-form Rodrigues. Test: streaming R_HM == the batch
+  chain to 1e-12.
+- ``FrontendFeed`` buffers array chunks (``SampleBuffer``), not per-sample tuples.
 
-Cost per minute of dive now (docking seed 1, CPU, loaded machine; total 1.74 s): front end
-0.51 s, iSAM2 updates 0.25, predicted estimates 0.25 (preintegration 0.11, make_estimate
-0.07), window gate 0.12, keyframe marginals and read-back 0.12, GraphBuilder.next 0.07, field
-factors 0.04, the rest (~0.3 s) Python glue spread over the pushes, the replay and the
-updates. relinearize_skip 2 or threshold 0.1: no gain.
+Front end per minute of dive now (docking seed 1, CPU): ~0.24 s: lock-in 0.08 (carrier
+tracker 0.025), windowed fits 0.06, sign tracker and projection 0.035, gyro integration
+0.03, R_HM 0.02; the rest of the online smoother as before (iSAM2 updates ~0.25 s,
+predicted estimates ~0.25, window gate ~0.12, keyframe marginals ~0.12, glue ~0.25).
 
-Not met: 50x online (now ~35-39x by CPU on the loaded machine, ~40-45x when quiet; budget
-1.2 s per minute). The front end alone (0.4-0.5 s per minute: the lock-in's filters and
-carrier tracker, two windowed fits, gyro integration per 0.5 s window, mostly NumPy
-small-array overhead) is the largest part; then the iSAM2 updates (~1 ms each).
+Not met: 50x online (now ~41-50x by CPU on the shared machine; budget 1.2 s per minute)
+and the halved front end (1.7x): what is left in it is NumPy call overhead on 0.5 s
+chunks (~300 calls per chunk), spread over the lock-in, the fits and the sign tracker.
+The notes of the previous Speed section (sparse keyframes, predicted estimates, NEES) are
+in git at 06593f1.
 """
 
 
