@@ -163,8 +163,8 @@ def lookup_state(signs: np.ndarray, weights: np.ndarray | None = None) -> int:
     on-axis entries carry no octant information and are ignored; a tie returns 0.
     """
     s = np.asarray(signs, dtype=float)
-    sw = s if weights is None else s * np.asarray(weights, dtype=float)
-    e = (sw[0, 1] + sw[1, 0], sw[1, 2] + sw[2, 1], sw[0, 2] + sw[2, 0])  # xy, yz, xz evidence
+    sw = (s if weights is None else s * np.asarray(weights, dtype=float)).tolist()  # Python floats
+    e = (sw[0][1] + sw[1][0], sw[1][2] + sw[2][1], sw[0][2] + sw[2][0])  # xy, yz, xz evidence
     if e[0] == 0.0 and e[1] == 0.0 and e[2] == 0.0:
         return 0
     scores = sorted(

@@ -361,7 +361,8 @@ class CarrierSignTracker(_SignTracker):
         c = snr2 / (snr2 + cfg.snr0**2)
         self.theta = pred + c * (2.0 * cfg.damping * wn * dt) * err
         # the frequency state adapts only at good SNR (c^2), so noise cannot spin it up
-        self.rate = np.clip(self.rate + c * c * (wn * wn * dt) * err, -cfg.max_rate_rad_s, cfg.max_rate_rad_s)
+        self.rate = np.minimum(np.maximum(self.rate + c * c * (wn * wn * dt) * err, -cfg.max_rate_rad_s),
+                               cfg.max_rate_rad_s)  # (np.clip, without its overhead)
         r0 = self._due(t_ns)
         phasor = np.exp(-1j * self.carrier_phase)[:, None]
         if r0 is not None:
@@ -388,7 +389,7 @@ class CarrierSignTracker(_SignTracker):
         """Off-axis pair consistency: sign(v_i[j] v_j[i] m_i m_j) must be +; undo one-coil slips."""
         cfg = self.cfg
         mag2 = np.sum(v * v, axis=1, keepdims=True)
-        z = np.clip(v / np.sqrt(self.var + cfg.cross_rel_tol**2 * mag2), -5.0, 5.0)
+        z = np.minimum(np.maximum(v / np.sqrt(self.var + cfg.cross_rel_tol**2 * mag2), -5.0), 5.0)
         g = min(1.0, dt / cfg.cross_tau_s)
         bad = []
         for i, j in ((0, 1), (0, 2), (1, 2)):
