@@ -289,3 +289,22 @@ def test_cli_lockin_writes_foxglove_topics(tmp_path):
     v = amp[-1].vector
     np.testing.assert_allclose([v.x, v.y, v.z], np.abs(ztrue[1]), atol=6e-8)  # ~4 sigma
     assert topics["/lockin/validity"][-1].vector.x == 1.0
+
+
+def test_sos_filter_kernel_equals_public_sosfilt(monkeypatch):
+    """SosFilter's direct kernel call (chunked, reset to a steady state) == the public
+    scipy.signal.sosfilt path it falls back to, bit for bit."""
+    from emfusion.frontend import bandpass
+    from emfusion.frontend.bandpass import SosFilter
+
+    assert bandpass._sosfilt is not None  # (this scipy has the kernel)
+    sos = design_lowpass(CFG.frontend, FS)
+    x = np.random.default_rng(4).normal(size=(700, 5))
+    outs = []
+    for kernel in (bandpass._sosfilt, None):
+        monkeypatch.setattr(bandpass, "_sosfilt", kernel)
+        f = SosFilter(sos, 5)
+        f.reset(x[0])
+        outs.append((np.concatenate([f.process(x[a:a + 123]) for a in range(0, 700, 123)]), f.zi))
+    np.testing.assert_array_equal(outs[0][0], outs[1][0])
+    np.testing.assert_array_equal(outs[0][1], outs[1][1])

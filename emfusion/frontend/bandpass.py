@@ -15,12 +15,29 @@ from __future__ import annotations
 import numpy as np
 from scipy import signal
 
-try:  # the compiled kernel of scipy.signal.sosfilt (private; see SosFilter)
-    from scipy.signal._sosfilt import _sosfilt
-except ImportError:  # pragma: no cover
-    _sosfilt = None
-
 from emfusion.config import Frontend
+
+
+def _kernel():
+    """The compiled kernel of scipy.signal.sosfilt (private: see :class:`SosFilter`), or None
+    if this scipy lacks it or it does not filter (rows of x in place, state (rows, n_sections,
+    2)) exactly as the public function."""
+    try:
+        from scipy.signal._sosfilt import _sosfilt as k
+
+        sos = signal.butter(2, 0.1, output="sos")
+        x = np.linspace(-1.0, 1.0, 14).reshape(2, 7)  # 2 channels (rows) of 7 samples
+        zi = np.arange(2.0 * len(sos) * 2).reshape(len(sos), 2, 2) / 8.0  # (sections, rows, 2)
+        y_ref, z_ref = signal.sosfilt(sos, x, axis=-1, zi=zi)
+        y, z = np.array(x, order="C"), np.ascontiguousarray(zi.transpose(1, 0, 2))
+        k(sos, y, z)
+        ok = np.array_equal(y, y_ref) and np.array_equal(z.transpose(1, 0, 2), z_ref)
+        return k if ok else None
+    except Exception:  # noqa: BLE001 any failure: the public function
+        return None
+
+
+_sosfilt = _kernel()
 
 
 def design_bandpass(fe: Frontend, fs_hz: float) -> np.ndarray:
