@@ -117,10 +117,10 @@ NOTES = """\
 **Before / after, side by side** (the streaming front end; commit 06593f1 and this tree,
 alternating per process on the shared 2-core VM, CPU by time.process_time; docking 60 s
 seed 1 / docking 60 s seed 3 / dynamic 40 s seed 1): front end alone (``frontend_only``,
-min of 3 per process, 5 alternations) 0.41-0.43 / 0.42-0.43 / 0.27-0.29 s -> 0.24-0.26 /
-0.24-0.25 / 0.16-0.17 s per dive (1.7x); online x real time by CPU (3 alternations)
-34.7-42.6 / 38.8-46.9 / 39.8-46.3 -> 40.8-47.0 / 44.9-49.9 / 46.0-55.7. Estimates equal to
-4e-11 m (RMSE unchanged). FieldMeasurements against 06593f1 on the three dives with
+min of 3 per process, 5 alternations) 0.43-0.44 / 0.43-0.44 / 0.29-0.30 s -> 0.20-0.28 /
+0.21-0.27 / 0.13-0.17 s per dive (medians 0.44 / 0.43 / 0.29 -> 0.26 / 0.26 / 0.17: 1.7x);
+online x real time by CPU (3 alternations) 34.6-35.7 / 38.1-38.3 / 39.3-40.1 -> 39.7-40.7 /
+44.5-46.1 / 45.2-45.8 (+15 %). Estimates equal to 4e-11 m (RMSE unchanged). FieldMeasurements against 06593f1 on the three dives with
 regular stamps, 0.3 ms stamp jitter (with and without ``regularise_stamps``), 60 injected
 spikes and 37-sample pushes: stamps, validity and flags identical; b within 6e-14 of
 max |b| (2e-10 of its sigma), covariances within 3e-11 relative (the rotation's rounding
@@ -147,12 +147,12 @@ What changed (front end, emfusion/frontend):
   chain to 1e-12.
 - ``FrontendFeed`` buffers array chunks (``SampleBuffer``), not per-sample tuples.
 
-Front end per minute of dive now (docking seed 1, CPU): ~0.24 s: lock-in 0.08 (carrier
+Front end per minute of dive now (docking seed 1, CPU): ~0.25 s: lock-in 0.08 (carrier
 tracker 0.025), windowed fits 0.06, sign tracker and projection 0.035, gyro integration
 0.03, R_HM 0.02; the rest of the online smoother as before (iSAM2 updates ~0.25 s,
 predicted estimates ~0.25, window gate ~0.12, keyframe marginals ~0.12, glue ~0.25).
 
-Not met: 50x online (now ~41-50x by CPU on the shared machine; budget 1.2 s per minute)
+Not met: 50x online (now ~40-46x by CPU on the shared machine; budget 1.2 s per minute)
 and the halved front end (1.7x): what is left in it is NumPy call overhead on 0.5 s
 chunks (~300 calls per chunk), spread over the lock-in, the fits and the sign tracker.
 The notes of the previous Speed section (sparse keyframes, predicted estimates, NEES) are
