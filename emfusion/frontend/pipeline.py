@@ -32,8 +32,8 @@ from emfusion.config import Config
 from emfusion.dive import Dive
 from emfusion.errors import EstimationError
 from emfusion.frontend.attitude import (
+    _prefix_products,
     handshake_rotations,
-    interpolate_rotations,
     so3_exp_batch,
     usable_imu,
 )
@@ -54,6 +54,14 @@ log = logging.getLogger(__name__)
 # The carrier sign tracker runs at the window rate (2 Hz for 0.5 s windows); the lock-in
 # tracker already removes frequency offsets, so a slow loop suffices and stays stable.
 WINDOW_TRACKER = CarrierSignConfig(loop_bandwidth_hz=0.05, var_tau_s=10.0)
+_HIST = 400  # gyro samples kept for interpolating R_HB at magnetometer stamps (2 s at 200 Hz)
+
+
+def _increments(t_ns: np.ndarray, gyro: np.ndarray) -> np.ndarray:
+    """Rotation vectors (N - 1, 3) [rad, B] between consecutive gyro samples: the
+    trapezoidal rate times the stamp spacing (see :mod:`emfusion.frontend.attitude`)."""
+    dt = np.diff(t_ns).astype(float) * 1e-9
+    return 0.5 * (gyro[:-1] + gyro[1:]) * dt[:, None]
 
 
 def config_R_BM(cfg: Config) -> np.ndarray:
@@ -98,9 +106,9 @@ class FieldFrontend:
         self._g_last: np.ndarray | None = None
         self._hist_t = np.zeros(0, np.int64)  # recent IMU stamps and R_HB for interpolation
         self._hist_R = np.zeros((0, 3, 3))
+        self._hist_phi = np.zeros((0, 3))  # rotation vector [rad] from stamp k to k + 1 (B)
         self.lockin: LockIn | None = None
-        self.demod_H: WindowedDemodulator | None = None
-        self.demod_M: WindowedDemodulator | None = None
+        self.demod: WindowedDemodulator | None = None  # fits in H and M (push_pair)
         self.tracker: CarrierSignTracker | None = None
         if handshake is not None:
             self.set_handshake(handshake)
@@ -145,8 +153,7 @@ class FieldFrontend:
         imu_t, imu_g, mag_t, mag_b = imu_t[keep_i], imu_g[keep_i], mag_t[keep_m], mag_b[keep_m]
         self.lockin = LockIn(cfg, t0_ns=t0, track=True)
         self._psi0 = None  # a new lock-in: its own first tracked phase
-        self.demod_H = WindowedDemodulator(cfg, t0_ns=t0, regularise_stamps=self.regularise_stamps)
-        self.demod_M = WindowedDemodulator(cfg, t0_ns=t0, regularise_stamps=self.regularise_stamps)
+        self.demod = WindowedDemodulator(cfg, t0_ns=t0, regularise_stamps=self.regularise_stamps)
         sig = _window_sigma(cfg)
         self.tracker = CarrierSignTracker(cfg.beacon.moments, sig, WINDOW_TRACKER)
         self.tracker.handshake(hs.r_D, hs.t_ns)
@@ -157,12 +164,14 @@ class FieldFrontend:
 
             R = integrate_gyro(imu_t, imu_g, hs.R_DB, int(hs.t_ns))
             self._hist_t, self._hist_R = imu_t, R
+            self._hist_phi = _increments(imu_t, imu_g)
             self._R_last, self._t_last, self._g_last = R[-1], int(imu_t[-1]), imu_g[-1]
         else:
             self._R_last, self._t_last = np.asarray(hs.R_DB, float), int(hs.t_ns)
             self._g_last = np.zeros(3)
             self._hist_t = np.array([self._t_last], np.int64)
             self._hist_R = self._R_last[None].copy()
+            self._hist_phi = np.zeros((0, 3))
         if len(mag_t) == 0:
             return _empty(self.n, "M")
         return self._process(mag_t, mag_b)
@@ -188,31 +197,36 @@ class FieldFrontend:
         t, g = t[keep], g[keep]
         if len(t) == 0:
             return
-        tp = np.concatenate([[self._t_last], t])
-        gp = np.concatenate([self._g_last[None], g])
-        dt = np.diff(tp).astype(float) * 1e-9
-        inc = so3_exp_batch(0.5 * (gp[:-1] + gp[1:]) * dt[:, None])
-        R = np.empty((len(t), 3, 3))
-        cur = self._R_last
-        for k in range(len(t)):  # sequential product keeps the streaming result chunk-free
-            cur = cur @ inc[k]
-            R[k] = cur
-        self._R_last, self._t_last, self._g_last = cur, int(t[-1]), g[-1]
-        self._hist_t = np.concatenate([self._hist_t, t])[-400:]
-        self._hist_R = np.concatenate([self._hist_R, R])[-400:]
+        phi = _increments(np.concatenate([[self._t_last], t]),
+                          np.concatenate([self._g_last[None], g]))
+        # R_HB(t_k) = R_HB(t_last) Exp(phi_0) ... Exp(phi_k): the chunk's prefix products
+        # (a scan; the same products as one at a time up to rounding, ~1e-16)
+        R = self._R_last @ _prefix_products(so3_exp_batch(phi))
+        self._R_last, self._t_last, self._g_last = R[-1], int(t[-1]), g[-1]
+        self._hist_t = np.concatenate([self._hist_t, t])[-_HIST:]
+        self._hist_R = np.concatenate([self._hist_R, R])[-_HIST:]
+        self._hist_phi = np.concatenate([self._hist_phi, phi])[-(_HIST - 1):]
 
     def _R_HM(self, t: np.ndarray) -> np.ndarray:
-        """R_HM at magnetometer stamps: interpolated R_HB, extrapolated past the last gyro."""
+        """R_HM at magnetometer stamps t (n,) [ns]: R_HB interpolated along each gyro
+        increment, R_HB(t_k) Exp(u phi_k) with u the fraction of the interval (the geodesic
+        between R_HB(t_k) and R_HB(t_k+1)), extrapolated with the last rate past the last
+        gyro sample and held before the first one; times R_BM."""
         ht, hR = self._hist_t, self._hist_R
+        k = np.searchsorted(ht, t, side="right") - 1
+        ahead = k >= len(ht) - 1
+        k = np.maximum(k, 0)
+        u = np.zeros(len(t))
+        inside = ~ahead & (t >= ht[0])
         if len(ht) >= 2:
-            R = interpolate_rotations(ht, hR, np.minimum(t, ht[-1]))
-        else:
-            R = np.broadcast_to(hR[-1], (len(t), 3, 3)).copy()
-        ahead = t > ht[-1]
-        if ahead.any():
-            dt = (t[ahead] - ht[-1]).astype(float) * 1e-9
-            R[ahead] = hR[-1] @ so3_exp_batch(self._g_last[None] * dt[:, None])
-        return R @ self.R_BM
+            ki = k[inside]
+            u[inside] = (t[inside] - ht[ki]).astype(float) / (ht[ki + 1] - ht[ki]).astype(float)
+        phi = np.zeros((len(t), 3))
+        phi[inside] = self._hist_phi[k[inside]] * u[inside, None]
+        # past the last gyro sample: the last rate [rad/s] times the time since it
+        phi[ahead] = self._g_last[None] * ((t[ahead] - ht[-1]).astype(float) * 1e-9)[:, None]
+        k[ahead] = len(ht) - 1
+        return hR[k] @ so3_exp_batch(phi) @ self.R_BM
 
     def _process(self, t: np.ndarray, b: np.ndarray) -> FieldMeasurements:
         R_HM = self._R_HM(t)
@@ -220,15 +234,13 @@ class FieldFrontend:
         if self.captured is not None:
             self.captured.append((lo.t_ns, lo.carrier_phase, lo.locked))
         psi, self._psi0 = continuous_phase(lo.carrier_phase, self._psi0)
-        wH = self.demod_H.push(t, b, R_HM, psi)
-        wM = self.demod_M.push(t, b, None, psi)
-        return self._measure(wH, wM)
+        return self._measure(*self.demod.push_pair(t, b, R_HM, psi))
 
     def flush(self) -> FieldMeasurements:
         """Emit the last (partial) window."""
         if self.hs is None:
             return _empty(self.n, "M")
-        return self._measure(self.demod_H.flush(), self.demod_M.flush())
+        return self._measure(*self.demod.flush_pair())
 
     def _measure(self, wH: WindowedDemod, wM: WindowedDemod) -> FieldMeasurements:
         W = len(wH)
@@ -237,7 +249,7 @@ class FieldFrontend:
         b = np.empty((W, self.n, 3))
         cov = np.zeros((W, self.n, 3, 3))
         valid = np.zeros((W, self.n), bool)
-        Cc = wM.cov_coil  # (W, n, 3, 2, 2)
+        re, im = np.arange(0, 2 * self.n, 2), np.arange(1, 2 * self.n, 2)
         k_min = 2 * self.n + self.cfg.frontend.ls_poly_order + 2
         for w in range(W):
             if wH.n[w] <= k_min or wM.n[w] <= k_min or not wH.valid[w]:
@@ -248,10 +260,12 @@ class FieldFrontend:
                 continue
             s = self.tracker.update(wH.z[w], int(wH.t_ns[w]))
             phi = self.tracker.carrier_phase
-            u = np.stack([np.cos(phi), np.sin(phi)], axis=1)  # (n, 2)
             b[w] = np.real(wM.z[w] * np.exp(-1j * phi)[:, None])
-            var = np.einsum("na,njab,nb->nj", u, Cc[w], u)
-            cov[w][:, [0, 1, 2], [0, 1, 2]] = var
+            # var = u^T C u, u = (cos phi, sin phi), C the (Re, Im) covariance per coil and axis
+            C = wM.cov[w]  # (3, 2n, 2n): (Re z_1, Im z_1, Re z_2, ...) per axis
+            c, sn = np.cos(phi)[None], np.sin(phi)[None]
+            var = c * c * C[:, re, re] + 2.0 * c * sn * C[:, re, im] + sn * sn * C[:, im, im]
+            cov[w][:, [0, 1, 2], [0, 1, 2]] = var.T  # (n, 3)
             valid[w] = s.valid & bool(wM.valid[w] and wH.valid[w]) & (s.t_ns >= self.hs.t_ns)
         return FieldMeasurements(wM.t_ns.copy(), b, cov, valid, wM.flags | wH.flags, "M", "windowed")
 
@@ -274,6 +288,8 @@ def continuous_phase(psi: np.ndarray, psi0: np.ndarray | None) -> tuple[np.ndarr
     (NaN: not yet), carried between chunks."""
     psi = np.array(psi, dtype=float)
     p0 = np.full(psi.shape[1], np.nan) if psi0 is None else np.array(psi0, dtype=float)
+    if np.isfinite(p0).all():  # (every coil latched: the usual case)
+        return np.where(psi != 0.0, psi - p0, 0.0), p0
     for i in range(psi.shape[1]):
         if np.isnan(p0[i]):
             nz = np.flatnonzero(psi[:, i] != 0.0)
