@@ -41,9 +41,9 @@ def gaussian_noise(cov: np.ndarray, what: str) -> gtsam.noiseModel.Gaussian:
     """Full-covariance Gaussian noise model; raises EstimationError if cov is not SPD."""
     c = np.asarray(cov, dtype=float)
     n = c.shape[0] if c.ndim == 2 else -1
-    if c.ndim != 2 or c.shape != (n, n) or not np.all(np.isfinite(c)):
+    if c.ndim != 2 or c.shape != (n, n) or not np.isfinite(c).all():
         raise EstimationError(f"{what}: covariance must be a finite square matrix, got shape {c.shape}")
-    if not np.all(np.abs(c - c.T) <= 1e-9 * np.abs(c.T)):  # np.allclose(rtol=1e-9, atol=0), faster
+    if not (np.abs(c - c.T) <= 1e-9 * np.abs(c.T)).all():  # np.allclose(rtol=1e-9, atol=0), faster
         raise EstimationError(f"{what}: covariance is not symmetric")
     try:
         np.linalg.cholesky(c)
@@ -181,7 +181,7 @@ def make_dipole_factor(
     key_scale : optional Vector1 key of a coil-moment scale s multiplying the field.
     """
     zz = np.asarray(z, dtype=float).reshape(-1)
-    if zz.shape != (3,) or not np.all(np.isfinite(zz)):
+    if zz.shape != (3,) or not np.isfinite(zz).all():
         raise EstimationError(f"coil {coil_index}: field measurement must be 3 finite numbers, got {z!r}")
     if frame not in ("M", "W"):
         raise EstimationError(f"frame must be 'M' or 'W', got {frame!r}")

@@ -315,7 +315,7 @@ class GraphBuilder:
         out = []
         beacon = self.cfg.beacon
         for i in range(len(beacon.coils)):
-            if not valid[i] or not np.all(np.isfinite(b[i])):
+            if not valid[i] or not np.isfinite(b[i]).all():
                 continue
             # model-error floor: near the beacon the fields are ~1000x the noise, so 0.1 %
             # model errors (dipole vs coil, window averaging, dock tilt) are sigmas
@@ -406,7 +406,7 @@ def joint_xd(marginals, kx: int, kd: int) -> np.ndarray:
 
 
 def is_finite_pose(p: gtsam.Pose3) -> bool:
-    return bool(np.all(np.isfinite(p.matrix())))
+    return bool(np.isfinite(p.matrix()).all())
 
 
 def angle_deg(R: np.ndarray) -> float:

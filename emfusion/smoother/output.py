@@ -11,6 +11,7 @@ also clears ``valid``), NONFINITE.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import gtsam
@@ -55,7 +56,9 @@ def make_estimate(t_ns: int, x: gtsam.Pose3, d: gtsam.Pose3, vel: np.ndarray, h:
     rot = T.rotation()
     R = rot.matrix()
     # relative_cov and gtsam_cov_to_ros inlined (hot path: every emitted estimate)
-    J = np.hstack([_I6, -T.inverse().AdjointMap()])
+    J = np.empty((6, 12))
+    J[:, :6] = _I6
+    np.negative(T.inverse().AdjointMap(), out=J[:, 6:])
     Z = np.zeros((6, 6))
     Z[:3, 3:] = R  # ROS order (translation first), rotated into the dock frame
     Z[3:, :3] = R
@@ -64,12 +67,12 @@ def make_estimate(t_ns: int, x: gtsam.Pose3, d: gtsam.Pose3, vel: np.ndarray, h:
     cov = 0.5 * (cov + cov.T)
     r = np.asarray(T.translation(), dtype=float)
     q = rot.toQuaternion().coeffs()  # (x, y, z, w)
-    q = (q if q[3] >= 0 else -q) / np.linalg.norm(q)
+    q = (q if q[3] >= 0 else -q) / math.sqrt(q.dot(q))  # = np.linalg.norm(q), without its wrapper
     health = (IMU_ONLY if field_stale else 0) | (SATURATED if saturated else 0)
-    ok = bool(np.all(np.isfinite(r)) and np.all(np.isfinite(cov)))
+    ok = bool(np.isfinite(r).all() and np.isfinite(cov).all())
     if not ok:
         health |= NONFINITE
-    elif np.sqrt(max(np.max(np.diag(cov)[:3]), 0.0)) > valid_max_std_m:
+    elif math.sqrt(max(max(cov[0, 0], cov[1, 1], cov[2, 2]), 0.0)) > valid_max_std_m:
         health |= LARGE_COV
         ok = False
     return Estimate(int(t_ns), r, q, cov, np.asarray(vel, dtype=float).copy(),

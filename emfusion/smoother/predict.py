@@ -47,7 +47,10 @@ _G0 = np.eye(15)
 
 
 def skew(w: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    """(3, 3) cross-product matrix [w]x of a 3-vector (read as Python floats: no NumPy
+    scalar indexing on the hot path)."""
+    x, y, z = w.tolist()
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
 @dataclass
@@ -92,6 +95,8 @@ class DockModel:
         self.hp = hp
         self.nh = hp.state_dim
         self._cache: dict[int, tuple] = {}
+        self._d = None  # the last dock pose predicted from, and its (Rot3, R, t)
+        self._d_parts: tuple = ()
 
     def terms(self, dt_ns: int) -> tuple:
         """(T, Qx) (1 + nh, 1 + nh): transition and noise of (z - m, H) in W; translation
@@ -123,9 +128,9 @@ class DockModel:
         """Predicted (D, H); fills the dock rows of F and Qn (21 + nh square; the attitude
         block of F is expected to be the identity already)."""
         T, Qx, A, QW, rot = self.terms(dt_ns)
-        rot3 = d.rotation()
-        R = rot3.matrix()
-        t = d.translation()
+        if d is not self._d:  # constant per anchor: convert once
+            self._d, self._d_parts = d, (d.rotation(), d.rotation().matrix(), d.translation())
+        rot3, R, t = self._d_parts
         x = np.concatenate(([t[2] - m], h))
         x_new = T @ x
         t_new = np.array([A[0, 0] * t[0], A[1, 1] * t[1], m + x_new[0]])
@@ -173,6 +178,9 @@ class Predictor:
         self.anchor = a
         if old is None or old.t_ns != a.t_ns:
             self._pim = None
+        # constant per anchor (the hot path of :meth:`predict` converts them once)
+        self._nav_i = gtsam.NavState(a.x, a.v)
+        self._Ri = a.x.rotation().matrix()
 
     def preintegrated(self, t_ns: int, imu_t, imu_g, imu_a):
         """The anchor's preintegration over [t_anchor, t_ns] (integrated incrementally)."""
@@ -224,11 +232,11 @@ class Predictor:
         if t == a.t_ns:
             return Prediction(t, a.x, np.asarray(a.v, float), a.d, a.h, cov)
         pim = self.preintegrated(t, imu_t, imu_g, imu_a)
-        nav = pim.predict(gtsam.NavState(a.x, a.v), a.b if b is None else b)
+        nav = pim.predict(self._nav_i, a.b if b is None else b)
         dt = pim.deltaTij()
         dR = pim.deltaRij().matrix()
         dp, dv = np.asarray(pim.deltaPij()), np.asarray(pim.deltaVij())
-        Ri = a.x.rotation().matrix()
+        Ri = self._Ri
         x_j = nav.pose()
         Rj = x_j.rotation().matrix()
         F = self._F0.copy()  # identity blocks: V, B, D attitude

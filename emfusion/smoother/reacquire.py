@@ -83,7 +83,7 @@ def window_position(b: np.ndarray, cov: np.ndarray, valid: np.ndarray, R_AD: np.
                 step = -np.linalg.solve(A + lam * dA, g)
             except np.linalg.LinAlgError:
                 step = np.full(3, np.nan)
-            if np.all(np.isfinite(step)):
+            if np.isfinite(step).all():
                 en, Jn = evaluate(r + step)
                 cn = float(en @ en)
             else:
@@ -112,7 +112,7 @@ def window_fix(x, d, b, cov, valid, r_pred: np.ndarray, beacon: Beacon, R_BM, pa
     if R_BM is not None:
         R_AD = R_BM.matrix().T @ R_AD
     r, rms, rms0 = window_position(b, cov, valid, R_AD, r_pred, beacon)
-    if not (np.all(np.isfinite(r)) and rms < params.reacquire_max_rms and rms0 > params.reacquire_min_rms):
+    if not (np.isfinite(r).all() and rms < params.reacquire_max_rms and rms0 > params.reacquire_min_rms):
         return None
     return r
 
@@ -189,7 +189,7 @@ class WindowGate:
             R_AD = R_BM.matrix().T @ R_AD
         nis, m = window_nis(b, cov, valid, R_AD, r_pred, P_r, self.beacon)
         r, rms, self.rms0 = window_position(b, cov, valid, R_AD, r_pred, self.beacon)
-        c = fix_cov(b, cov, valid, R_AD, r, rms, self.beacon) if np.all(np.isfinite(r)) else None
+        c = fix_cov(b, cov, valid, R_AD, r, rms, self.beacon) if np.isfinite(r).all() else None
         if c is not None and not rms < self.p.reacquire_max_rms:
             c = None
         d2 = 0.0
@@ -247,7 +247,7 @@ def screen(sm, k: int, x, d, b, cov, valid, r_pred: np.ndarray, v=None):
     to attach its factors at, or None (gated out). ``v``: the new keyframe's values (not in
     iSAM2 yet; a re-fix moves X_k there). Gate, then (after a field gap) :func:`window_fix`."""
     ci = np.array([cov[i] + (sm.p.field_rel_floor**2 * float(b[i] @ b[i])) * np.eye(3)
-                   if np.all(np.isfinite(b[i])) else cov[i] for i in range(len(b))])
+                   if np.isfinite(b[i]).all() else cov[i] for i in range(len(b))])
     last = sm.log.last
     P_r = last.cov[:3, :3] if last is not None else np.eye(3) * 1e-4
     dt = (sm.times[k] - last.t_ns) * 1e-9 if last is not None else 0.0

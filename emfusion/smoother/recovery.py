@@ -36,9 +36,9 @@ def fetch_state(isam, k: int) -> dict:
 
 def finite_state(st: dict) -> bool:
     """True if keyframe estimates ``st`` (x, d Pose3; v (3,); h; b bias) are all finite."""
-    return bool(np.all(np.isfinite(st["x"].matrix())) and np.all(np.isfinite(st["d"].matrix()))
-                and np.all(np.isfinite(st["v"])) and math.isfinite(st["h"])
-                and np.all(np.isfinite(st["b"].vector())))
+    return bool(np.isfinite(st["x"].matrix()).all() and np.isfinite(st["d"].matrix()).all()
+                and np.isfinite(st["v"]).all() and math.isfinite(st["h"])
+                and np.isfinite(st["b"].vector()).all())
 
 
 def diverged(st: dict, max_speed: float) -> bool:
@@ -51,7 +51,7 @@ def _global(isam, key, fallback):
         val = np.asarray(isam.calculateEstimateVector(key))
     except RuntimeError:
         return fallback
-    return val if np.all(np.isfinite(val)) else fallback
+    return val if np.isfinite(val).all() else fallback
 
 
 def reset(sm, k: int, v: gtsam.Values, why: str) -> None:
