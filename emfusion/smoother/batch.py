@@ -100,11 +100,11 @@ def _replay_chunks(sm: OnlineSmoother, dive, fm, events, use_images: bool, bar, 
     done = [0] * len(_KINDS)  # events of each kind pushed so far
     at, last_s = 0, 0
     while at < n:
-        j = max(int(np.searchsorted(imu_t, max(sm._t_next, t_min), side="left")), done[2])
+        j = max(int(imu_t.searchsorted(max(sm._t_next, t_min), side="left")), done[2])
         end = int(imu_pos[j]) + 1 if j < len(imu_pos) else n
         lo, hi = [], []
         for c in range(len(_KINDS)):
-            m = int(np.searchsorted(pos[c], end)) if c != 2 else min(j + 1, len(imu_pos))
+            m = int(pos[c].searchsorted(end)) if c != 2 else min(j + 1, len(imu_pos))
             lo.append(first[c] + done[c])
             hi.append(first[c] + m)
             done[c] = m

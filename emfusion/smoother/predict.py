@@ -137,12 +137,13 @@ class DockModel:
         rz = R[2]  # e_z^T R (d z_W / d dock body translation)
         Rt = R.T
         F[18:21, 18:21] = Rt @ A @ R
-        F[18:21, H0:] = np.outer(rz, T[0, 1:])
-        F[H0:, 18:21] = np.outer(T[1:, 0], rz)
+        rzc = rz[:, None]  # outer products by broadcasting (= np.outer, without its wrapper)
+        F[18:21, H0:] = rzc * T[0, 1:]
+        F[H0:, 18:21] = T[1:, 0, None] * rz
         F[H0:, H0:] = T[1:, 1:]
         Qn[15:18, 15:18] = rot
         Qn[18:21, 18:21] = Rt @ QW @ R
-        Qn[18:21, H0:] = np.outer(rz, Qx[0, 1:])
+        Qn[18:21, H0:] = rzc * Qx[0, 1:]
         Qn[H0:, 18:21] = Qn[18:21, H0:].T
         Qn[H0:, H0:] = Qx[1:, 1:]
         return gtsam.Pose3(rot3, t_new), x_new[1:]
@@ -192,8 +193,8 @@ class Predictor:
             self._pim, self._t_pim, self._coasting = make_preintegrated(self.pim_params, a.b), a.t_ns, False
         if t > self._t_pim:
             tp = self._t_pim
-            lo = max(int(np.searchsorted(imu_t, tp, side="right")) - 1, 0)  # the sample in force
-            hi = int(np.searchsorted(imu_t, t, side="left"))
+            lo = max(int(imu_t.searchsorted(tp, side="right")) - 1, 0)  # the sample in force
+            hi = int(imu_t.searchsorted(t, side="left"))
             ts = imu_t[lo:hi]
             first = 1 if len(ts) and ts[0] <= tp else 0  # (else the first sample holds back to tp)
             ends = np.concatenate((ts[first:], [t]))
@@ -201,7 +202,7 @@ class Predictor:
             if not self._coasting and holds.max() > self.gap_ns:
                 # an outage: the whole interval with the coast noise (as the keyframe factor)
                 self._pim, tp, self._coasting = make_preintegrated(self.coast_params, a.b), a.t_ns, True
-                lo = max(int(np.searchsorted(imu_t, tp, side="right")) - 1, 0)
+                lo = max(int(imu_t.searchsorted(tp, side="right")) - 1, 0)
             if self._coasting:
                 b = a.b
                 coast = (a.x.rotation().unrotate(_G) + b.accelerometer(), b.gyroscope())
