@@ -59,6 +59,12 @@ def window_position(b: np.ndarray, cov: np.ndarray, valid: np.ndarray, R_AD: np.
     prediction: 2-3 steps; from far off, damped steps as MINPACK's): stops when the step
     is below 1e-9 m (1e-6 of the window noise next to the beacon) or the cost stops
     falling (relative 1e-14)."""
+    return _fit(b, cov, valid, R_AD, r0, beacon, max_iter)[:3]
+
+
+def _fit(b, cov, valid, R_AD, r0, beacon: Beacon, max_iter: int = 50):
+    """:func:`window_position`, also returning the whitened Jacobian (3 m, 3) at the returned
+    r and the number m of coils used (for :func:`_gn_cov`, without refitting)."""
     idx, W, zw = _whitened(b, cov, valid, R_AD)
     r = np.asarray(r0, dtype=float).copy()
     Mm, k0 = beacon.moments[idx], MU0 * beacon.mu_r / (4.0 * np.pi)
@@ -99,7 +105,7 @@ def window_position(b: np.ndarray, cov: np.ndarray, valid: np.ndarray, R_AD: np.
         r, e, Jw, cost = r + step, en, Jn, cn
         if small:
             break
-    return r, math.sqrt(cost / max(len(e), 1)), rms0
+    return r, math.sqrt(cost / max(len(e), 1)), rms0, Jw, len(idx)
 
 
 def window_fix(x, d, b, cov, valid, r_pred: np.ndarray, beacon: Beacon, R_BM, params):
@@ -144,12 +150,16 @@ def fix_cov(b, cov, valid, R_AD, r, rms, beacon: Beacon) -> np.ndarray | None:
         return None
     J = dipole_fields(r, beacon)[1][idx]
     _idx, W, _zw = _whitened(b, cov, valid, R_AD)
-    Jw = np.einsum("nij,njk->nik", W, J).reshape(-1, 3)
+    return _gn_cov(np.einsum("nij,njk->nik", W, J).reshape(-1, 3), len(idx), rms)
+
+
+def _gn_cov(Jw: np.ndarray, n: int, rms: float) -> np.ndarray | None:
+    """:func:`fix_cov` from the whitened Jacobian Jw (3 n, 3) of n coils at the fix."""
     try:
         c = np.linalg.inv(Jw.T @ Jw)
     except np.linalg.LinAlgError:
         return None
-    m = 3 * len(idx)
+    m = 3 * n
     return 0.5 * (c + c.T) * max(1.0, rms**2 * m / (m - 3))
 
 
@@ -188,8 +198,9 @@ class WindowGate:
         if R_BM is not None:
             R_AD = R_BM.matrix().T @ R_AD
         nis, m = window_nis(b, cov, valid, R_AD, r_pred, P_r, self.beacon)
-        r, rms, self.rms0 = window_position(b, cov, valid, R_AD, r_pred, self.beacon)
-        c = fix_cov(b, cov, valid, R_AD, r, rms, self.beacon) if np.isfinite(r).all() else None
+        r, rms, self.rms0, Jw, n = _fit(b, cov, valid, R_AD, r_pred, self.beacon)
+        # = fix_cov(b, cov, valid, R_AD, r, rms, beacon), from the fit's last Jacobian at r
+        c = _gn_cov(Jw, n, rms) if n >= 2 and np.isfinite(r).all() else None
         if c is not None and not rms < self.p.reacquire_max_rms:
             c = None
         d2 = 0.0
@@ -199,8 +210,9 @@ class WindowGate:
                 d2 = float(e @ np.linalg.solve(P_r + c, e))
             except np.linalg.LinAlgError:
                 d2 = float("inf")
-        log.debug("window NIS %.1f (%d), fix %.1f cm off (d2 %.1f), std %.1f cm", nis, m,
-                  100 * float(np.linalg.norm(r - r_pred)), d2, 100 * np.sqrt(np.trace(P_r)))
+        if log.isEnabledFor(logging.DEBUG):  # (its arguments cost more than the check)
+            log.debug("window NIS %.1f (%d), fix %.1f cm off (d2 %.1f), std %.1f cm", nis, m,
+                      100 * float(np.linalg.norm(r - r_pred)), d2, 100 * np.sqrt(np.trace(P_r)))
         nis_ok = nis <= self._q.get(m, self._q[3] * m / 3)
         if (d2 <= self._q[3] and (nis_ok or not after_gap)) if c is not None else nis_ok:
             self.rejected = 0
