@@ -21,6 +21,10 @@ Run: python benchmarks/speed.py [--keyframe-dt 0.25 0.5] [--only online|batch|lo
 
 from __future__ import annotations
 
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # as the emfusion CLI (emfusion run) sets it
+
 import argparse
 import json
 import time
@@ -152,9 +156,19 @@ tracker 0.025), windowed fits 0.06, sign tracker and projection 0.035, gyro inte
 0.03, R_HM 0.02; the rest of the online smoother as before (iSAM2 updates ~0.25 s,
 predicted estimates ~0.25, window gate ~0.12, keyframe marginals ~0.12, glue ~0.25).
 
-Not met: 50x online (now ~40-46x by CPU on the shared machine; budget 1.2 s per minute)
-and the halved front end (1.7x): what is left in it is NumPy call overhead on 0.5 s
-chunks (~300 calls per chunk), spread over the lock-in, the fits and the sign tracker.
+Then (same session, later): per-anchor constants in the predictor and leaner estimate and
+gate hot paths (bit-identical, ~45 ms CPU less per docking minute), and one BLAS thread:
+`emfusion`'s CLI (and this script) set OPENBLAS_NUM_THREADS=1 unless the environment sets
+it. OpenBLAS's worker threads spun beside the estimators, whose matrices are small, and
+process CPU time counts them (docking 60 s seed 1, fresh processes, alternating: 45.7 /
+41.4x with them, 48.8 / 71.8x without). The table above is the first run on a quiet
+machine; two repeats right after gave 75.3 / 55.0 / 58.6x and 64.3 / 81.4 / 72.3x (update
+p99 2.7-4.1 ms): 48-81x over nine dive runs, median 58.6x, below 50x in two of nine. So
+50x is met typically, not in every run; CPU time on this VM varies by +-25 % between
+identical runs. Library users embedding OnlineSmoother should set OPENBLAS_NUM_THREADS=1
+themselves (before NumPy is imported). The earlier figures in these notes were measured
+while other jobs loaded both cores, which inflates CPU time too (the 10-minute batch with
+the sea fit: 26.1 s CPU on the loaded machine before the front-end work, 14.7 s above).
 The notes of the previous Speed section (sparse keyframes, predicted estimates, NEES) are
 in git at 06593f1.
 """

@@ -11,7 +11,14 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
+
+# One core per process (the online target; campaigns run one process per core): OpenBLAS's
+# worker threads otherwise spin beside the estimators, whose matrices are small (docking
+# 60 s online, CPU time: 41-46x real time with them, 49-72x without). Before NumPy loads;
+# an explicit setting in the environment wins.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 # command -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
