@@ -11,13 +11,14 @@ import pytest
 from emfusion.config import load_config
 from emfusion.factors.heave import HeaveParams, make_heave_factor
 from emfusion.factors.imu import imu_params
-from emfusion.smoother.predict import NS, Anchor, Predictor
+from emfusion.smoother.predict import Anchor, Predictor
 
 CFG = load_config()
 RATE = 200.0
 T0 = 1_000_000_000
 GAP = 50_000_000
 SEA1 = HeaveParams()  # one oscillator, nh = 1
+NS = 21 + SEA1.state_dim  # its anchor tangent dimension
 SEA2 = HeaveParams(components=((7.0, 0.05, 0.03), (5.0, 0.1, 0.02)))  # two oscillators, nh = 3
 
 

@@ -36,7 +36,6 @@ from emfusion.errors import EstimationError
 from emfusion.factors.heave import HeaveParams, state_map, sum_transition
 from emfusion.factors.imu import GRAVITY, integrate_imu, make_preintegrated
 
-NS = 22  # anchor tangent dimension with one heave oscillator (21 + nh in general)
 XR, XT, VV, BA, BG, DR, DT = (slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12),
                               slice(12, 15), slice(15, 18), slice(18, 21))
 H0 = 21  # first column of H
