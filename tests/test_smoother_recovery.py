@@ -280,3 +280,25 @@ def test_online_recovers_from_a_failed_update_without_a_new_keyframe():
     assert len(failed) == 1 and sm.counts["reset"] >= 1
     assert np.all(np.isfinite(est.position)) and np.all(np.isfinite(est.cov))
     assert len(est.t_ns) > 150
+
+
+def test_faded_windows_on_the_returning_ramp_are_gated():
+    """The fault benchmark's leave-range dive (dynamic seed 2, 20 s, signal at its 3 m level
+    over [8, 12) s): the NIS gate takes the prediction's covariance at the window's own
+    keyframe. With the covariance of the newest emitted estimate (an IMU prediction up to
+    0.35 s newer, grown since) partly faded windows on the returning ramp passed and pulled
+    the estimate 67 cm off (reported std 3 cm); now 4.2 cm, and 1 cm after 14 s."""
+    from emfusion.frontend.pipeline import smoother_measurements
+    from emfusion.simulation import faults
+
+    dive, truth = simulate("dynamic", CFG, seed=2, options=SimOptions(camera=False, duration_s=20.0))
+    dive, _ = faults.leave_range(dive, truth, 8.0, 4.0, cfg=CFG)
+    hs = manual_handshake(truth.r_D[0], int(truth.t_ns[0]), R_DB=quat_to_matrix(truth.q_DB[0]))
+    fm = smoother_measurements(dive, CFG, hs)
+    sm = OnlineSmoother(CFG, hs, measurement_grid=(int(fm.t_ns[0]), int(np.median(np.diff(fm.t_ns)))))
+    est = replay(sm, dive, fm).estimates()
+    e = np.linalg.norm(est.position - truth.interp_r(est.t_ns), axis=1)
+    t = (est.t_ns - truth.t_ns[0]) * 1e-9
+    assert e.max() < 0.10, e.max()
+    assert e[t > 14.0].max() < 0.03
+    assert sm.counts["gate_prior_anchor"] > 0

@@ -21,6 +21,8 @@ import numpy as np
 
 from emfusion.config import MU0, Beacon
 from emfusion.smoother.graph import D, X
+from emfusion.smoother.output import make_estimate
+from emfusion.smoother.predict import XD
 
 log = logging.getLogger(__name__)
 _I3 = np.eye(3)
@@ -254,16 +256,29 @@ def _prior(sm, k: int, x, d, r: np.ndarray, c: np.ndarray):
     sm._pending.add(gtsam.BetweenFactorPose3(D(k), X(k), T, gtsam.noiseModel.Gaussian.Covariance(cov)))
 
 
+def _prior_cov(sm, k: int) -> np.ndarray:
+    """Covariance (3, 3) [m^2, D] of the predicted r at keyframe k before its window: the
+    predictor's anchor when that is keyframe k (the newest emitted estimate may be an IMU
+    prediction up to a keyframe spacing newer, its covariance grown since, which made the
+    gate accept faded windows), else the newest estimate's, grown by the coast noise."""
+    a = sm.pred.anchor
+    if a is not None and a.t_ns == sm.times[k] and a.cov is not None:
+        sm.counts["gate_prior_anchor"] += 1
+        e = make_estimate(a.t_ns, a.x, a.d, a.v, float(a.h[0]), a.cov.take(XD, 0).take(XD, 1), math.inf)
+        return e.cov[:3, :3]
+    last = sm.log.last
+    P_r = last.cov[:3, :3] if last is not None else np.eye(3) * 1e-4
+    dt = (sm.times[k] - last.t_ns) * 1e-9 if last is not None else 0.0
+    return P_r + np.eye(3) * (sm.p.gap_accel_sigma**2 * max(dt, 0.0) ** 3 / 3.0)
+
+
 def screen(sm, k: int, x, d, b, cov, valid, r_pred: np.ndarray, v=None):
     """Screen one window (frame M) at keyframe k of the online smoother ``sm``: r (3,) [m, D]
     to attach its factors at, or None (gated out). ``v``: the new keyframe's values (not in
     iSAM2 yet; a re-fix moves X_k there). Gate, then (after a field gap) :func:`window_fix`."""
     ci = np.array([cov[i] + (sm.p.field_rel_floor**2 * float(b[i] @ b[i])) * np.eye(3)
                    if np.isfinite(b[i]).all() else cov[i] for i in range(len(b))])
-    last = sm.log.last
-    P_r = last.cov[:3, :3] if last is not None else np.eye(3) * 1e-4
-    dt = (sm.times[k] - last.t_ns) * 1e-9 if last is not None else 0.0
-    P_r = P_r + np.eye(3) * (sm.p.gap_accel_sigma**2 * max(dt, 0.0) ** 3 / 3.0)
+    P_r = _prior_cov(sm, k)
     lt = sm._last_field_t
     gap = lt is not None and (sm.times[k] - lt) * 1e-9 > sm.p.reacquire_gap_s
     verdict, r, c = sm.gate.screen(x, d, b, ci, valid, r_pred, P_r, sm.builder.R_BM, sm.counts, gap)
