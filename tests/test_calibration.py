@@ -14,6 +14,7 @@ from gtsam.utils.numerical_derivative import (
     numericalDerivative43,
     numericalDerivative44,
 )
+from jacobians import check_jacobians
 
 from emfusion.calibration.crlb import EpochNoise, epoch_jacobian, fisher, position_bound
 from emfusion.calibration.factors import make_calibration_factor
@@ -37,22 +38,8 @@ def test_calibration_factor_jacobians(model):
         s = np.array([rng.uniform(0.9, 1.1)])
         f = make_calibration_factor(1, 2, 3, 4, trial, np.full(3, 1e-6), COV, CFG.beacon,
                                     model=model, robust=None)
-        keys = list(f.keys())
-
-        def h(*xs, f=f, keys=keys):
-            v = gtsam.Values()
-            for k, x in zip(keys, xs):
-                v.insert(k, x)
-            return f.whitenedError(v)
-
-        v = gtsam.Values()
-        for k, x in zip(keys, (X, D, s, Q)):
-            v.insert(k, x)
-        A, _ = f.linearize(v).jacobian()
-        Hn = np.hstack([nd(h, X, D, s, Q) for nd in (numericalDerivative41, numericalDerivative42,
-                                                      numericalDerivative43, numericalDerivative44)])
-        assert A.shape == (3, 16)
-        assert np.abs(A - Hn).max() <= 1e-6 * np.abs(Hn).max()
+        check_jacobians(f, (X, D, s, Q), [numericalDerivative41, numericalDerivative42,
+                                          numericalDerivative43, numericalDerivative44])
 
 
 def test_calibration_factor_prediction_is_rotated_scaled_field():

@@ -24,6 +24,7 @@ from gtsam.utils.numerical_derivative import (
     numericalDerivative54,
     numericalDerivative55,
 )
+from jacobians import check_jacobians
 
 from emfusion.config import load_config
 from emfusion.errors import EstimationError
@@ -82,30 +83,6 @@ def values_of(**kv):
     for key, val in kv.items():
         v.insert({"x": X_, "d": D_, "s": S_}[key], val)
     return v
-
-
-def check_jacobians(factor, args, numdiffs, rtol=1e-6):
-    """Whitened analytic Jacobians (from linearize) against numerical ones, per key."""
-    keys = list(factor.keys())
-
-    def h(*xs):
-        v = gtsam.Values()
-        for k, x in zip(keys, xs):
-            v.insert(k, x)
-        return factor.whitenedError(v)
-
-    v = gtsam.Values()
-    for k, x in zip(keys, args):
-        v.insert(k, x)
-    A, _ = factor.linearize(v).jacobian()
-    col = 0
-    for nd in numdiffs:
-        Hn = nd(h, *args)
-        Ha = A[:, col:col + Hn.shape[1]]
-        col += Hn.shape[1]
-        scale = max(np.abs(Hn).max(), 1e-12)
-        assert np.abs(Ha - Hn).max() <= rtol * scale, (Ha, Hn)
-    assert col == A.shape[1]
 
 
 # ------------------------------------------------------------------ physics fast path

@@ -14,8 +14,8 @@ from gtsam.utils.numerical_derivative import (
     numericalDerivative54,
     numericalDerivative55,
 )
+from jacobians import check_jacobians
 from scipy.linalg import expm
-from test_factors import check_jacobians
 
 from emfusion.calibration.sea import fit_sea, with_sea
 from emfusion.config import Dock, config_from_dict, load_config

@@ -19,6 +19,7 @@ from gtsam.utils.numerical_derivative import (
     numericalDerivative32,
     numericalDerivative33,
 )
+from jacobians import check_jacobians
 from smoother_dive import handshake_from_truth
 
 from emfusion.calibration.factors import make_calibration_factor
@@ -87,23 +88,8 @@ def test_calibration_factor_without_scale_key_jacobians():
         X = gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3)), D.transformFrom(u / np.linalg.norm(u) * 0.5))
         Q = gtsam.Rot3.Expmap(rng.normal(size=3) * 0.1)
         f = make_calibration_factor(1, 2, None, 4, coil, np.full(3, 1e-6), cov, CFG.beacon, robust=None)
-        keys = list(f.keys())
-        assert keys == [1, 2, 4]
-
-        def h(*xs, f=f, keys=keys):
-            v = gtsam.Values()
-            for k, x in zip(keys, xs):
-                v.insert(k, x)
-            return f.whitenedError(v)
-
-        v = gtsam.Values()
-        for k, x in zip(keys, (X, D, Q)):
-            v.insert(k, x)
-        A, _ = f.linearize(v).jacobian()
-        Hn = np.hstack([nd(h, X, D, Q) for nd in (numericalDerivative31, numericalDerivative32,
-                                                   numericalDerivative33)])
-        assert A.shape == (3, 15)
-        assert np.abs(A - Hn).max() <= 1e-6 * np.abs(Hn).max()
+        assert list(f.keys()) == [1, 2, 4]
+        check_jacobians(f, (X, D, Q), [numericalDerivative31, numericalDerivative32, numericalDerivative33])
 
 
 def test_config_priors_and_switches():
