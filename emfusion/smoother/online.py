@@ -75,12 +75,14 @@ class OnlineSmoother:
         windows off the keyframe grid go to the nearest keyframe, with a warning).
     record : keep every factor and keyframe values (the batch smoother polishes them).
     keep_history : keep every emitted estimate (for files); poll() works either way.
+    aruco_min_interval_s : camera frames closer than this to the last decoded one are
+        skipped (0.25 s: docking hold error 17-20 -> 3-5 mm against 1 s; 0.1 s no better).
     """
 
     def __init__(self, cfg: Config, handshake, params: SmootherParams | None = None, *,
                  frontend=None, measurement_grid: tuple[int, int] | None = None,
                  record: bool = False, keep_history: bool = True, camera_info=None,
-                 aruco_min_interval_s: float = 1.0) -> None:
+                 aruco_min_interval_s: float = 0.25) -> None:
         self.cfg = cfg
         self.p = resolve(params, cfg)
         self.hs = handshake
@@ -300,11 +302,11 @@ class OnlineSmoother:
 
     def push_image(self, frame, camera_info=None) -> None:
         """Camera frame: after the handshake, a marker sighting becomes an ArUco prior
-        (at most one per ``aruco_min_interval_s``; decoding costs tens of ms)."""
+        (at most one per ``aruco_min_interval_s``: a decode costs ~20 ms CPU)."""
         t = int(frame.t_ns)
         if camera_info is not None:
             self._camera_info = camera_info
-        if t <= self._last_aruco_t + self._aruco_dt_ns:
+        if t - self._last_aruco_t < self._aruco_dt_ns:
             return
         bid = sight_markers(frame, self.cfg, self._camera_info)
         self._last_aruco_t = t
