@@ -10,7 +10,7 @@ from gtsam.utils.numerical_derivative import (
     numericalDerivative43,
     numericalDerivative44,
 )
-from test_factors import check_jacobians
+from jacobians import check_jacobians
 
 from emfusion.factors.sighting import make_sighting_factor
 
