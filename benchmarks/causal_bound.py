@@ -1,339 +1,41 @@
 """Causal (Kalman) and smoothing (RTS) Cramér-Rao bounds of r on the simulated docking dive.
 
-Independent of the smoother and of GTSAM: a linear-Gaussian error-state model evaluated
-along the TRUE trajectory (posterior CRLB of the linearised problem). Frames: W = the dock
-at the handshake, z up, gravity -9.81 z; B = IMU body (the magnetometer sits at its origin,
-R_BM = I). Fixed dock: W = D, so r = p_WB. Units SI (m, s, rad, T, Pa).
-
-Error state x (16, +5 with heave): dp (3, W), dv (3, W), dtheta (3, world-frame small angle,
-R = Exp(dtheta) R_hat), dba (3, B, m/s^2), dbg (3, B, rad/s), O (1: depth of W's origin
-below the surface, m), then [M, h1, h1', h2, h2'] (heave: dock mean height in W and two
-damped narrow-band oscillators, z_WD = M + h1 + h2). Dynamics: dp' = dv,
-dv' = -[f_W]x dtheta - R_WB dba + w_a, dtheta' = -R_WB dbg + w_g, bias random walks;
-discretised exactly (Van Loan) on a dt grid with R_WB and f_W = a_W + 9.81 z from the truth.
-
-Measurements: field windows every window_s (centres window_s/2 + k window_s after the
-handshake): b_i = R_WB^T B_i(r) (9 numbers, std EpochNoise.window_sigma each); depth
-O - p_z at [depth] rate_hz (std noise_std_pa / (rho g)); camera sightings of the body pose
-in D (6x6 covariance of emfusion.smoother.feed.sight_markers on the dive's frames, ROS order,
-rotation in D) on the frames the online smoother takes (>= 0.25 s apart) in the hold.
-Run: python benchmarks/causal_bound.py [--quick] (writes benchmarks/causal_bound.md).
+Writes benchmarks/causal_bound.md: the bounds of :mod:`emfusion.calibration.errorstate`
+(independent of the smoother and GTSAM) along the true path of seeds 1-6 (calm water, fixed
+dock; and the heaving dock), beside the measured RMSE of the online and batch smoothers on the
+same dives, a sensitivity table and the model's validation checks. Camera covariance and
+sighting times from emfusion.smoother.feed.sight_markers on the dive's frames (>= 0.25 s
+apart, as the online smoother). Run: python benchmarks/causal_bound.py [--no-measured]
+[--seeds 1 2 ...] (a few minutes with the smoother runs).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass, field
+import sys
+from pathlib import Path
 
 import numpy as np
 
-from emfusion.calibration.crlb import EpochNoise, fisher, position_bound
+from emfusion.calibration.crlb import fisher, position_bound
+from emfusion.calibration.errorstate import (
+    ALL,
+    SEGMENTS,
+    G,
+    Sensors,
+    TruthPath,
+    field_jacobian,
+    hold_extended,
+    path_from_truth,
+    pos_std,
+    rms,
+    run,
+    scaled_horizontal,
+    summary,
+)
 from emfusion.config import Config
-from emfusion.geometry import quat_to_matrix, skew, so3_exp
-from emfusion.physics.beacon import coil_field_jacobians, coil_fields
-
-G = 9.81
-NB = 16  # base state size
-P, V, TH, BA, BG, O = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15), 15
-SEGMENTS = (("hold 0-10 s", 0.0, 10.0), ("descent 10-27 s", 10.0, 27.0),
-            ("approach 27-33 s", 27.0, 33.0), ("near field 33 s+", 33.0, 1e9))
-
-
-@dataclass(frozen=True)
-class Sensors:
-    """Noise and priors (SI). IMU densities per sqrt(Hz); bias walks per sqrt(s)."""
-
-    accel_nd: float
-    gyro_nd: float
-    accel_rw: float
-    gyro_rw: float
-    accel_b0: float
-    gyro_b0: float
-    field_sigma: float  # T per component per window
-    window_s: float
-    depth_sigma: float  # m per sample
-    depth_dt: float
-    cam_cov: np.ndarray  # (6, 6) ROS order, per sighting
-    cam_times: np.ndarray  # s after the handshake
-    vel0: float = 0.01
-    flat: float = 1.0  # prior std of position [m] / attitude [rad] / depth origin [m]: flat
-    heave: tuple = ()  # ((amplitude m, period s), ...): damped oscillators, damping 0.02
-    tilt: tuple = ()  # ((amplitude rad, period s) about W x, (.. about W y)): the same
-
-    @classmethod
-    def from_config(cls, cfg: Config, cam_cov: np.ndarray, cam_times: np.ndarray) -> Sensors:
-        i, d = cfg.imu, cfg.depth
-        return cls(i.accel_noise_density, i.gyro_noise_density, i.accel_bias_random_walk,
-                   i.gyro_bias_random_walk, i.accel_bias_init, i.gyro_bias_init,
-                   EpochNoise.from_config(cfg).window_sigma, cfg.frontend.window_s,
-                   d.noise_std_pa / (d.water_density * d.gravity), 1.0 / d.rate_hz,
-                   np.asarray(cam_cov, float), np.asarray(cam_times, float))
-
-
-@dataclass
-class Path_:
-    """Truth on the filter grid: t [s from the handshake], p (N,3) r in D [m], R (N,3,3) R_WB,
-    f (N,3) specific force in W [m/s^2]."""
-
-    t: np.ndarray
-    p: np.ndarray
-    R: np.ndarray
-    f: np.ndarray
-    meta: dict = field(default_factory=dict)
-
-
-def path_from_truth(truth, dt: float = 0.05) -> Path_:
-    """Resample the truth every ``dt`` s from the handshake; f_W = dv/dt + 9.81 z."""
-    t = truth.t_s
-    t0 = (int(truth.meta.get("t_handshake_ns", truth.t_ns[0])) - int(truth.t_ns[0])) * 1e-9
-    a = np.gradient(truth.v_WB, t, axis=0)
-    tg = np.arange(t0, t[-1] + 1e-9, dt)
-    idx = np.clip(np.searchsorted(t, tg - 1e-9), 0, len(t) - 1)
-    R = np.array([quat_to_matrix(q) for q in truth.q_WB[idx]])
-    return Path_(tg - t0, truth.r_D[idx].copy(), R, a[idx] + [0.0, 0.0, G], dict(truth.meta))
-
-
-def hold_extended(path: Path_, extra_s: float) -> Path_:
-    """The same path with the handshake hold ``extra_s`` longer (the first sample repeated)."""
-    dt = path.t[1] - path.t[0]
-    n = round(extra_s / dt)
-    rep = lambda a: np.concatenate([np.repeat(a[:1], n, axis=0), a])
-    return Path_(np.arange(len(path.t) + n) * dt, rep(path.p), rep(path.R), rep(path.f), path.meta)
-
-
-def scaled_horizontal(path: Path_, k: float) -> Path_:
-    """The path with x, y (and horizontal accelerations) scaled by k: handshake at k * 1.4 m."""
-    s = np.array([k, k, 1.0])
-    return Path_(path.t, path.p * s, path.R, (path.f - [0, 0, G]) * s + [0, 0, G], path.meta)
-
-
-def oscillators(s: Sensors) -> list[tuple[int, float, float]]:
-    """(first state index, stationary std, period s) of every dock oscillator: heave (m) then
-    tilt about W x, y (rad); each has states (value, rate)."""
-    i = NB + (1 if s.heave else 0)
-    out = []
-    for amp, period in (*s.heave, *s.tilt):
-        out.append((i, amp / math.sqrt(2.0), period))
-        i += 2
-    return out
-
-
-def state_size(s: Sensors) -> int:
-    return NB + (1 if s.heave else 0) + 2 * (len(s.heave) + len(s.tilt))
-
-
-def rel_maps(s: Sensors, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """d r / d x and d phi / d x (3, n each): r = R_WD^T (p - p_WD) in D with z_WD = M + sum h,
-    R_WD = Exp(alpha) (alpha = the tilt oscillators, about W x and y, small); phi is the
-    relative attitude error in D, R_DB = Exp(phi) R_DB_hat, phi = dtheta - alpha."""
-    n = state_size(s)
-    Ar, Ath = np.zeros((3, n)), np.zeros((3, n))
-    Ar[:, P] = np.eye(3)
-    Ath[:, TH] = np.eye(3)
-    osc = oscillators(s)
-    if s.heave:
-        Ar[2, NB] = -1.0
-        for i, _, _ in osc[:len(s.heave)]:
-            Ar[2, i] = -1.0
-    for ax, (i, _, _) in enumerate(osc[len(s.heave):]):
-        Ar[:, i] = skew(r)[:, ax]  # -alpha x r = r x alpha
-        Ath[ax, i] = -1.0
-    return Ar, Ath
-
-
-def continuous(R: np.ndarray, f: np.ndarray, s: Sensors) -> tuple[np.ndarray, np.ndarray]:
-    """Continuous error dynamics F (n,n) and noise spectral density Qc (n,n) at one instant."""
-    n = state_size(s)
-    F = np.zeros((n, n))
-    Qc = np.zeros((n, n))
-    F[P, V] = np.eye(3)
-    F[V, TH] = -skew(f)
-    F[V, BA] = -R
-    F[TH, BG] = -R
-    Qc[V, V] = s.accel_nd**2 * np.eye(3)  # R Q R^T = Q (isotropic)
-    Qc[TH, TH] = s.gyro_nd**2 * np.eye(3)
-    Qc[BA, BA] = s.accel_rw**2 * np.eye(3)
-    Qc[BG, BG] = s.gyro_rw**2 * np.eye(3)
-    for i, std, period in oscillators(s):
-        w, zeta = 2 * math.pi / period, 0.02
-        F[i, i + 1] = 1.0
-        F[i + 1, i] = -w * w
-        F[i + 1, i + 1] = -2 * zeta * w
-        Qc[i + 1, i + 1] = 4 * zeta * w**3 * std**2  # stationary var = std^2
-    return F, Qc
-
-
-def _expm(A: np.ndarray) -> np.ndarray:
-    """Matrix exponential by scaling and squaring of a 12-term Taylor series (|A| / 2^s < 0.25:
-    truncation < 1e-16); much faster than scipy's Pade for these small, well-scaled blocks."""
-    nrm = float(np.max(np.sum(np.abs(A), axis=1)))
-    sq = max(0, math.ceil(math.log2(nrm / 0.25))) if nrm > 0 else 0
-    X = A / 2.0**sq
-    E = np.eye(len(A))
-    term = np.eye(len(A))
-    for j in range(1, 13):
-        term = term @ X / j
-        E = E + term
-    for _ in range(sq):
-        E = E @ E
-    return E
-
-
-def discretise(F: np.ndarray, Qc: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """Van Loan: Phi = exp(F dt), Qd = int Phi Qc Phi^T."""
-    n = len(F)
-    A = np.zeros((2 * n, 2 * n))
-    A[:n, :n] = -F
-    A[:n, n:] = Qc
-    A[n:, n:] = F.T
-    E = _expm(A * dt)
-    Phi = E[n:, n:].T
-    Qd = Phi @ E[:n, n:]
-    return Phi, 0.5 * (Qd + Qd.T)
-
-
-def field_jacobian(r: np.ndarray, R: np.ndarray, cfg: Config) -> tuple[np.ndarray, np.ndarray]:
-    """Fields b_i = R^T B_i(r) (9,) [T] and d b / d [dp, dtheta] (9, 6) (coil-major rows)."""
-    B = coil_fields(r[None], cfg.beacon)[0]
-    J = coil_field_jacobians(r[None], cfg.beacon)[0]
-    n = len(B)
-    H = np.zeros((3 * n, 6))
-    for i in range(n):  # R = Exp(th) R_hat: b = R_hat^T (B - th x B) = R_hat^T (B + [B]x th)
-        H[3 * i:3 * i + 3, :3] = R.T @ J[i]
-        H[3 * i:3 * i + 3, 3:] = R.T @ skew(B[i])
-    return (B @ R).reshape(-1), H
-
-
-def initial_cov(s: Sensors) -> np.ndarray:
-    """Flat position, attitude and depth origin (and dock mean height); hover velocity prior;
-    biases from the turn-on stds; oscillators stationary."""
-    n = state_size(s)
-    d = np.zeros(n)
-    d[P] = d[TH] = s.flat**2
-    d[V] = s.vel0**2
-    d[BA] = s.accel_b0**2
-    d[BG] = s.gyro_b0**2
-    d[O] = s.flat**2
-    if s.heave:
-        d[NB] = s.flat**2
-    for i, std, period in oscillators(s):
-        d[i], d[i + 1] = std**2, (2 * math.pi / period * std) ** 2
-    return np.diag(d)
-
-
-def _update(Pm: np.ndarray, H: np.ndarray, Rn: np.ndarray) -> np.ndarray:
-    S = H @ Pm @ H.T + Rn
-    K = np.linalg.solve(S, H @ Pm).T
-    IKH = np.eye(len(Pm)) - K @ H
-    Pn = IKH @ Pm @ IKH.T + K @ Rn @ K.T  # Joseph form
-    return 0.5 * (Pn + Pn.T)
-
-
-def schedule(path: Path_, s: Sensors) -> dict[str, set]:
-    """Grid steps carrying each measurement kind (the grid step must divide the periods)."""
-    dt, N = path.t[1] - path.t[0], len(path.t)
-    nd, nw = max(round(s.depth_dt / dt), 1), max(round(s.window_s / dt), 1)
-    half = round(s.window_s / 2 / dt)
-    cam = {round(c / dt) for c in s.cam_times if 0 <= round(c / dt) < N}
-    return {"cam": cam, "depth": set(range(0, N, nd)), "field": set(range(half, N, nw)),
-            "dock0": {0}}
-
-
-def measurements(path: Path_, s: Sensors, cfg: Config, k: int, kinds: set):
-    """(H, Rn) blocks applying at grid step k for the measurement ``kinds`` due there."""
-    n = state_size(s)
-    Ar, Ath = rel_maps(s, path.p[k])
-    out = []
-    if "dock0" in kinds and state_size(s) > NB:  # W is the dock at the handshake: pin it
-        rows = []
-        if s.heave:
-            rows.append(-Ar[2] + np.eye(n)[2])  # z_WD(0) = M + sum h(0) = 0
-        rows += [np.eye(n)[i] for i, _, _ in oscillators(s)[len(s.heave):]]  # alpha(0) = 0
-        out.append((np.array(rows), 1e-14 * np.eye(len(rows))))
-    if "cam" in kinds:  # body pose in D: [r; phi], ROS order
-        out.append((np.vstack([Ar, Ath]), s.cam_cov))
-    if "depth" in kinds:  # depth = O - z_WB (vehicle only)
-        H = np.zeros((1, n))
-        H[0, 2], H[0, O] = -1.0, 1.0
-        out.append((H, np.array([[s.depth_sigma**2]])))
-    if "field" in kinds:  # b = R_WB^T R_WD B(r): through r and through phi
-        _, Hf = field_jacobian(path.p[k], path.R[k], cfg)
-        out.append((Hf[:, :3] @ Ar + Hf[:, 3:] @ Ath, s.field_sigma**2 * np.eye(len(Hf))))
-    return out
-
-
-ALL = frozenset({"cam", "depth", "field", "dock0"})
-
-
-def run(path: Path_, s: Sensors, cfg: Config, use: frozenset = ALL, smooth: bool = True,
-        P0: np.ndarray | None = None) -> dict:
-    """Kalman filter (causal) and RTS (smoothing) covariances along the path.
-
-    Returns t (N,), Pf (N,n,n) filtered (data <= t), Ps (N,n,n) smoothed (all data) or None."""
-    N, n = len(path.t), state_size(s)
-    dt = path.t[1] - path.t[0]
-    Pf = np.empty((N, n, n))
-    Pp = np.empty((N, n, n))
-    Phis = np.empty((N, n, n))
-    Pk = initial_cov(s) if P0 is None else P0
-    sched = schedule(path, s)
-    for k in range(N):
-        if k:
-            Rm = path.R[k - 1] @ so3_exp(_log(path.R[k - 1].T @ path.R[k]) / 2)
-            F, Qc = continuous(Rm, 0.5 * (path.f[k - 1] + path.f[k]), s)
-            Phi, Qd = discretise(F, Qc, dt)
-            Phis[k] = Phi
-            Pk = Phi @ Pk @ Phi.T + Qd
-        Pp[k] = Pk
-        kinds = {u for u in use if k in sched[u]}
-        for H, Rn in measurements(path, s, cfg, k, kinds):
-            Pk = _update(Pk, H, Rn)
-        Pf[k] = Pk
-    Ps = None
-    if smooth:
-        Ps = np.empty_like(Pf)
-        Ps[-1] = Pf[-1]
-        for k in range(N - 2, -1, -1):
-            C = np.linalg.solve(Pp[k + 1], Phis[k + 1] @ Pf[k]).T
-            Pk = Pf[k] + C @ (Ps[k + 1] - Pp[k + 1]) @ C.T
-            Ps[k] = 0.5 * (Pk + Pk.T)
-    return {"t": path.t, "Pf": Pf, "Ps": Ps}
-
-
-def _log(R: np.ndarray) -> np.ndarray:
-    c = np.clip((np.trace(R) - 1) / 2, -1.0, 1.0)
-    a = math.acos(c)
-    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    return w / 2 if a < 1e-9 else w * a / (2 * math.sin(a))
-
-
-def pos_std(path: Path_, cov: np.ndarray, s: Sensors) -> np.ndarray:
-    """std (N, 3) of r in D per axis [m] from state covariances (N, n, n) along the path."""
-    out = np.empty((len(cov), 3))
-    for k in range(len(cov)):
-        Ar = rel_maps(s, path.p[k])[0]
-        out[k] = np.sqrt(np.diag(Ar @ cov[k] @ Ar.T))
-    return out
-
-
-def rms(x: np.ndarray) -> float:
-    return float(np.sqrt(np.mean(np.square(x)))) if len(x) else float("nan")
-
-
-def summary(path: Path_, res: dict, s: Sensors, key: str = "Pf") -> dict:
-    """RMS of sqrt(trace P_r) [m] within 1.5 m, per segment, and per axis at 1.3-1.5 m."""
-    sd = pos_std(path, res[key], s)
-    tr = np.linalg.norm(sd, axis=1)
-    rng = np.linalg.norm(path.p, axis=1)
-    m = rng < 1.5
-    out = {"within 1.5 m": rms(tr[m])}
-    for name, a, b in SEGMENTS:
-        sel = m & (path.t >= a) & (path.t < b)
-        out[name] = rms(tr[sel])
-    band = m & (rng > 1.3) & (path.t >= 10.0)
-    out["axes 1.3-1.5 m (moving)"] = [rms(sd[band, i]) for i in range(3)]
-    return out
+from emfusion.geometry import so3_exp
 
 
 # ---------------------------------------------------------------- dives and measured RMSE
@@ -391,9 +93,9 @@ def measured(seed: int, dv, truth, cfg0: Config) -> dict:
 
 
 # ---------------------------------------------------------------- validation
-def _static_path(T: float, dt: float) -> Path_:
+def _static_path(T: float, dt: float) -> TruthPath:
     t = np.arange(0.0, T + 1e-9, dt)
-    return Path_(t, np.tile([1.27, 0.59, 0.0], (len(t), 1)), np.tile(np.eye(3), (len(t), 1, 1)),
+    return TruthPath(t, np.tile([1.27, 0.59, 0.0], (len(t), 1)), np.tile(np.eye(3), (len(t), 1, 1)),
                  np.tile([0.0, 0.0, G], (len(t), 1)))
 
 
@@ -422,7 +124,7 @@ def validate(cfg: Config, s: Sensors) -> list[str]:
     # one field window, flat position prior, attitude known: crlb.position_bound
 
     for r in (np.array([1.2688, 0.5917, 0.0]), np.array([1.2688, 0.5917, -0.5]), np.array([0.3, 0.15, -0.5])):
-        one = Path_(np.array([0.0, s.window_s / 2]), np.tile(r, (2, 1)),
+        one = TruthPath(np.array([0.0, s.window_s / 2]), np.tile(r, (2, 1)),
                     np.tile(path.R[0], (2, 1, 1)), np.tile([0, 0, G], (2, 1)))
         si = dataclasses.replace(s, flat=10.0, **z)  # no IMU noise between prior and window
         P0 = np.diag(np.r_[np.full(3, 100.0), np.zeros(3), np.full(3, 1e-20), np.zeros(6), 1.0])
@@ -449,3 +151,162 @@ def validate(cfg: Config, s: Sensors) -> list[str]:
     lines.append(f"- field Jacobian d b/d[dp, dtheta] vs central differences: max rel. error {err:.1e}")
     assert err < 1e-6
     return lines
+
+
+# ---------------------------------------------------------------- benchmark
+def sensitivity(cfg: Config, path: TruthPath, s: Sensors) -> list[tuple[str, dict, dict]]:
+    """(variant, causal summary, smoothing summary) for IMU / hold / range / sensor variants."""
+    def acc(k):
+        return dataclasses.replace(s, accel_nd=s.accel_nd / k, accel_rw=s.accel_rw / k, accel_b0=s.accel_b0 / k)
+
+    def gyr(k):
+        return dataclasses.replace(s, gyro_nd=s.gyro_nd / k, gyro_rw=s.gyro_rw / k, gyro_b0=s.gyro_b0 / k)
+
+    def hold(extra):
+        cam = np.concatenate([np.arange(0.0, extra - 1e-9, 0.3), s.cam_times + extra])
+        return hold_extended(path, extra), dataclasses.replace(s, cam_times=cam)
+
+    variants = [("as configured (VN-100 class)", path, s),
+                ("accel noise + bias (init, walk) 3x better", path, acc(3)),
+                ("accel noise + bias 10x better", path, acc(10)),
+                ("gyro noise + bias 3x better", path, gyr(3)),
+                ("gyro noise + bias 10x better", path, gyr(10)),
+                ("accel and gyro 10x better", path, dataclasses.replace(acc(10), gyro_nd=s.gyro_nd / 10,
+                                                                       gyro_rw=s.gyro_rw / 10, gyro_b0=s.gyro_b0 / 10)),
+                ("camera hold 20 s (10 s longer)", *hold(10.0)),
+                ("camera hold 30 s", *hold(20.0)),
+                ("handshake + descent at 1.0 m (path x, y scaled 1/1.4)", scaled_horizontal(path, 1 / 1.4), s),
+                ("field noise / 2 (magnetometer 2x quieter)", path, dataclasses.replace(s, field_sigma=s.field_sigma / 2)),
+                ("no field windows (IMU + camera + depth)", path, s, frozenset({"cam", "depth", "dock0"})),
+                ("no depth", path, s, frozenset({"cam", "field", "dock0"}))]
+    out = []
+    for name, p, si, *use in variants:
+        res = run(p, si, cfg, use=use[0] if use else ALL)
+        shift = p.t[-1] - path.t[-1]  # hold variants: report on the original clock
+        q = TruthPath(p.t - shift, p.p, p.R, p.f)
+        out.append((name, summary(q, res, si, "Pf"), summary(q, res, si, "Ps")))
+    return out
+
+
+def mm(x: float) -> str:
+    return "n/a" if math.isnan(x) else f"{x * 1e3:.1f}"
+
+
+def _q(xs) -> float:  # RMS over seeds of per-seed RMS values
+    xs = [x for x in xs if not math.isnan(x)]
+    return rms(np.asarray(xs)) if xs else float("nan")
+
+
+FINDINGS = ""  # filled in below the tables (see the end of this file)
+
+
+def report(rows, heave, sens, val, s: Sensors, cfg: Config) -> str:
+    sd = np.sqrt(np.diag(s.cam_cov))
+    L = ["# Causal and smoothing bounds of r on the docking dive", "",
+         ("Generated by `python benchmarks/causal_bound.py` (independent of the smoother and GTSAM): "
+          "a linear-Gaussian error-state model (position, velocity, attitude, accel and gyro biases, "
+         "depth origin; + dock heave/tilt oscillators in the wave case) evaluated along the TRUE "
+         "trajectory of the simulated `docking` dive, calm water (NO_WAVES), dock fixed. The Kalman "
+         "filter covariance is the posterior Cramer-Rao bound of any causal estimator (data <= t) "
+         "with these sensors on this path; the RTS covariance is the bound of any smoother (all "
+         "data). Metric: RMS over time of sqrt(trace P_r) where |r| < 1.5 m (the issue's metric; the "
+         "measured columns are the RMSE of the lead's online/batch smoother runs on the same dives)."),
+         "",
+         (f"Sensors: IMU accel {s.accel_nd:g} m/s^2/rtHz, bias walk {s.accel_rw:g}, init {s.accel_b0:g}; "
+         f"gyro {s.gyro_nd:g} rad/s/rtHz, walk {s.gyro_rw:g}, init {s.gyro_b0:g} (data/paper.toml); "
+         f"field windows every {s.window_s:g} s, {s.field_sigma * 1e7:.3f} mG per component; depth "
+         f"{s.depth_sigma * 1e3:.2f} mm every {s.depth_dt:g} s (depth origin unknown, flat prior); "
+         f"camera sightings (sight_markers on the dive's frames, >= 0.25 s apart: every 0.3 s in "
+         f"0-9.9 s) std {', '.join(f'{x * 1e3:.2f}' for x in sd[:3])} mm, "
+         f"{', '.join(f'{math.degrees(x):.3f}' for x in sd[3:])} deg (full 6x6 covariance used); "
+         f"velocity prior {s.vel0:g} m/s; position/attitude otherwise flat. Grid 0.05 s."), "",
+         "## Calm water, fixed dock: bound vs measured (mm, within 1.5 m)", "",
+         "| seed | causal bound | online measured | online / bound | smoothing bound | batch measured | batch / bound |",
+         "|---|---|---|---|---|---|---|"]
+    for seed, f, sm, meas, _ in rows:
+        on, ba = meas.get("online", float("nan")), meas.get("batch", float("nan"))
+        L.append(f"| {seed} | {mm(f['within 1.5 m'])} | {mm(on)} | {on / f['within 1.5 m']:.2f} | "
+                 f"{mm(sm['within 1.5 m'])} | {mm(ba)} | {ba / sm['within 1.5 m']:.2f} |")
+    cf = _q([r[1]["within 1.5 m"] for r in rows])
+    cs = _q([r[2]["within 1.5 m"] for r in rows])
+    on = _q([r[3].get("online", float("nan")) for r in rows])
+    ba = _q([r[3].get("batch", float("nan")) for r in rows])
+    L += [f"| RMS | {mm(cf)} | {mm(on)} | {on / cf:.2f} | {mm(cs)} | {mm(ba)} | {ba / cs:.2f} |", "",
+          "## Per segment (RMS over seeds; mm)", "",
+          "| segment | causal bound | online measured | smoothing bound | batch measured |", "|---|---|---|---|---|"]
+    for name, _, _ in SEGMENTS:
+        L.append(f"| {name} | {mm(_q([r[1][name] for r in rows]))} | "
+                 f"{mm(_q([r[3].get('online seg', {}).get(name, float('nan')) for r in rows]))} | "
+                 f"{mm(_q([r[2][name] for r in rows]))} | "
+                 f"{mm(_q([r[3].get('batch seg', {}).get(name, float('nan')) for r in rows]))} |")
+    ax = "axes 1.3-1.5 m (moving)"
+    cx = [_q([r[1][ax][i] for r in rows]) for i in range(3)]
+    sx = [_q([r[2][ax][i] for r in rows]) for i in range(3)]
+    L += ["", (f"Per axis (D frame) while moving at 1.3-1.5 m (t >= 10 s): causal x/y/z "
+               f"{' / '.join(mm(x) for x in cx)} mm, smoothing {' / '.join(mm(x) for x in sx)} mm."), "",
+          "## Heaving dock (bounds only; mm, within 1.5 m)", "",
+          ("Default sea of the simulator (heave 5 + 3 cm at 7 and 5 s; dock roll/pitch 0.5 deg at 6 "
+          "and 7.8 s), each modelled as a damped oscillator (damping 0.02, stationary std "
+          "amplitude/sqrt 2), W pinned to the dock at the handshake; field and camera measure "
+          "r = R_WD^T (p - p_WD), the depth sensor the vehicle only."), "",
+          "| seed | heave: causal | heave: smoothing | heave + tilt: causal | heave + tilt: smoothing | heave+tilt causal descent |",
+          "|---|---|---|---|---|---|"]
+    for seed, hf, hs, tf, ts in heave:
+        L.append(f"| {seed} | {mm(hf['within 1.5 m'])} | {mm(hs['within 1.5 m'])} | "
+                 f"{mm(tf['within 1.5 m'])} | {mm(ts['within 1.5 m'])} | {mm(tf['descent 10-27 s'])} |")
+    L += ["", f"## Sensitivity (seed {rows[0][0]}, calm, fixed dock; mm)", "",
+          "| variant | causal, within 1.5 m | causal, descent 10-27 s | causal, 1.3-1.5 m x/y/z | smoothing, within 1.5 m |",
+          "|---|---|---|---|---|"]
+    for name, f, sm in sens:
+        L.append(f"| {name} | {mm(f['within 1.5 m'])} | {mm(f['descent 10-27 s'])} | "
+                 f"{' / '.join(mm(x) for x in f[ax])} | {mm(sm['within 1.5 m'])} |")
+    L += ["", ("Hold variants: the hold is longer before the same path (segments on the original "
+          "clock, the extra hold counted in 'within 1.5 m'); IMU variants scale noise density, bias "
+          "random walk and turn-on bias together."), "", "## Validation of the model", "", *val, "",
+          "## Findings", "", FINDINGS.strip(), ""]
+    return "\n".join(L)
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    from emfusion.config import load_config
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3, 4, 5, 6])
+    ap.add_argument("--no-measured", action="store_true", help="skip the smoother runs")
+    ap.add_argument("--dt", type=float, default=0.05)
+    ap.add_argument("--out", default=str(Path(__file__).with_suffix(".md")))
+    args = ap.parse_args(argv)
+    cfg = load_config()
+    rows, heave, first = [], [], None
+    for seed in args.seeds:
+        dv, truth = dive(seed, cfg)
+        ct, cc = camera_sightings(dv, truth, cfg)
+        s = Sensors.from_config(cfg, cc, ct)
+        path = path_from_truth(truth, args.dt)
+        res = run(path, s, cfg)
+        f, sm = summary(path, res, s, "Pf"), summary(path, res, s, "Ps")
+        meas = {} if args.no_measured else measured(seed, dv, truth, cfg)
+        rows.append((seed, f, sm, meas, len(ct)))
+        if first is None:
+            first = (path, s)
+        tw = dive(seed, cfg, waves=True)[1]
+        m = tw.meta
+        pw = path_from_truth(tw, args.dt)
+        sh = dataclasses.replace(s, heave=tuple(zip(m["heave_amplitudes_m"], m["heave_periods_s"])))
+        a = math.radians(m["dock_tilt_deg"])
+        st = dataclasses.replace(sh, tilt=((a, 6.0), (a, 6.0 / 0.77)))  # trajectory.Waves periods
+        heave.append((seed, *(summary(pw, run(pw, x, cfg), x, k) for x in (sh, st) for k in ("Pf", "Ps"))))
+        print(f"seed {seed}: causal {mm(f['within 1.5 m'])} mm, smoothing {mm(sm['within 1.5 m'])} mm, "
+              f"measured {({k: mm(v) for k, v in meas.items() if 'seg' not in k})}", file=sys.stderr)
+    sens = sensitivity(cfg, *first)
+    val = validate(cfg, first[1])
+    text = report(rows, heave, sens, val, first[1], cfg)
+    Path(args.out).write_text(text)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
