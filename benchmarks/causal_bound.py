@@ -30,6 +30,7 @@ from emfusion.calibration.errorstate import (
     path_from_truth,
     pos_std,
     rms,
+    rmse_spread,
     run,
     scaled_horizontal,
     summary,
@@ -81,14 +82,19 @@ def measured(seed: int, dv, truth, cfg0: Config) -> dict:
     sm = OnlineSmoother(cfg, hs, None, measurement_grid=grid, camera_info=dv.camera_info,
                         aruco_min_interval_s=0.25)
     replay(sm, dv, fm, use_images=True)
-    out = {}
+    t_hs = int(truth.meta.get("t_handshake_ns", truth.t_ns[0]))
+    ft = (fm.t_ns - t_hs) * 1e-9
+    out = {"field std": float(np.median(np.sqrt(np.einsum("wnii->wni", fm.cov))[(ft > 10) & (ft < 27)]))}
     for name, e in (("online", sm.estimates()), ("batch", smooth(dv, cfg, hs, fm, use_images=True).estimates())):
         r = truth.interp_r(e.t_ns)
         m = (np.linalg.norm(r, axis=1) < 1.5) & e.valid
         out[name] = float(np.sqrt(np.mean(np.sum((e.position[m] - r[m]) ** 2, 1))))
-        t = (e.t_ns[m] - int(truth.meta.get("t_handshake_ns", truth.t_ns[0]))) * 1e-9
+        t = (e.t_ns[m] - t_hs) * 1e-9
         err = np.linalg.norm(e.position[m] - r[m], axis=1)
         out[name + " seg"] = {nm: rms(err[(t >= a) & (t < b)]) for nm, a, b in SEGMENTS}
+        std = np.sqrt(np.trace(e.cov[m][:, :3, :3], axis1=1, axis2=2))
+        out[name + " std"] = rms(std)  # the smoother's own sqrt(trace), RMS over time
+        out[name + " series"] = (t, err, std)
     return out
 
 
@@ -154,7 +160,11 @@ def validate(cfg: Config, s: Sensors) -> list[str]:
 
 
 # ---------------------------------------------------------------- benchmark
-def sensitivity(cfg: Config, path: TruthPath, s: Sensors) -> list[tuple[str, dict, dict]]:
+HUBER_W = 0.8214  # E[min(1, 1.345 / |e|)], |e| ~ chi(3): GTSAM's Robust weight on a 3-D factor
+
+
+def sensitivity(cfg: Config, path: TruthPath, s: Sensors, field_std: float | None = None
+                ) -> list[tuple[str, dict, dict]]:
     """(variant, causal summary, smoothing summary) for IMU / hold / range / sensor variants."""
     def acc(k):
         return dataclasses.replace(s, accel_nd=s.accel_nd / k, accel_rw=s.accel_rw / k, accel_b0=s.accel_b0 / k)
@@ -178,7 +188,14 @@ def sensitivity(cfg: Config, path: TruthPath, s: Sensors) -> list[tuple[str, dic
                 ("handshake + descent at 1.0 m (path x, y scaled 1/1.4)", scaled_horizontal(path, 1 / 1.4), s),
                 ("field noise / 2 (magnetometer 2x quieter)", path, dataclasses.replace(s, field_sigma=s.field_sigma / 2)),
                 ("no field windows (IMU + camera + depth)", path, s, frozenset({"cam", "depth", "dock0"})),
-                ("no depth", path, s, frozenset({"cam", "field", "dock0"}))]
+                ("no depth", path, s, frozenset({"cam", "field", "dock0"})),
+                ((f"field std as the front end reports it ({(field_std or s.field_sigma) * 1e7:.3f} mG)"
+                  " + the smoother's 1 % model floor"), path,
+                 dataclasses.replace(s, field_sigma=field_std or s.field_sigma, field_rel_floor=0.01)),
+                (("... and Huber k = 1.345 on each coil's 3-D whitened residual (mean weight "
+                 f"{HUBER_W:.3f} at Gaussian residuals)"), path,
+                 dataclasses.replace(s, field_sigma=(field_std or s.field_sigma) / math.sqrt(HUBER_W),
+                                     field_rel_floor=0.01 / math.sqrt(HUBER_W)))]
     out = []
     for name, p, si, *use in variants:
         res = run(p, si, cfg, use=use[0] if use else ALL)
@@ -198,6 +215,32 @@ def _q(xs) -> float:  # RMS over seeds of per-seed RMS values
 
 
 FINDINGS = ""  # filled in below the tables (see the end of this file)
+
+
+def _series(rows) -> list[str]:
+    """Bound and measured error against time (RMS over seeds) every 2 s to 44 s."""
+    if not rows[0][3]:
+        return []
+    L = ["", "## Against time (RMS over seeds; mm)", "",
+         "| t s | range m | causal bound | online |e| | online std | smoothing bound | batch |e| |",
+         "|---|---|---|---|---|---|---|"]
+    tb, cb_, sb = rows[0][1]["series"]
+    for tt in np.arange(0.0, 44.1, 2.0):
+        k = int(np.argmin(np.abs(tb - tt)))
+        cells = []
+        for name in ("online", "batch"):
+            vals, stds = [], []
+            for r in rows:
+                t, err, std = r[3][name + " series"]
+                if len(t) and np.min(np.abs(t - tt)) < 0.3:
+                    j = int(np.argmin(np.abs(t - tt)))
+                    vals.append(err[j])
+                    stds.append(std[j])
+            cells.append((_q(vals) if vals else float("nan"), _q(stds) if stds else float("nan")))
+        rng = np.linalg.norm(rows[0][1]["path_p"][k]) if "path_p" in rows[0][1] else float("nan")
+        L.append(f"| {tt:.0f} | {rng:.2f} | {mm(cb_[k])} | {mm(cells[0][0])} | {mm(cells[0][1])} | "
+                 f"{mm(sb[k])} | {mm(cells[1][0])} |")
+    return L
 
 
 def report(rows, heave, sens, val, s: Sensors, cfg: Config) -> str:
@@ -221,17 +264,24 @@ def report(rows, heave, sens, val, s: Sensors, cfg: Config) -> str:
          f"{', '.join(f'{math.degrees(x):.3f}' for x in sd[3:])} deg (full 6x6 covariance used); "
          f"velocity prior {s.vel0:g} m/s; position/attitude otherwise flat. Grid 0.05 s."), "",
          "## Calm water, fixed dock: bound vs measured (mm, within 1.5 m)", "",
-         "| seed | causal bound | online measured | online / bound | smoothing bound | batch measured | batch / bound |",
-         "|---|---|---|---|---|---|---|"]
+         ("| seed | causal bound | one optimal dive 5 / 50 / 95 % | online measured | online / bound | "
+          "online reported std | smoothing bound | batch measured | batch / bound | batch reported std |"),
+         "|---|---|---|---|---|---|---|---|---|---|"]
+    nan = float("nan")
     for seed, f, sm, meas, _ in rows:
-        on, ba = meas.get("online", float("nan")), meas.get("batch", float("nan"))
-        L.append(f"| {seed} | {mm(f['within 1.5 m'])} | {mm(on)} | {on / f['within 1.5 m']:.2f} | "
-                 f"{mm(sm['within 1.5 m'])} | {mm(ba)} | {ba / sm['within 1.5 m']:.2f} |")
+        on, ba = meas.get("online", nan), meas.get("batch", nan)
+        L.append(f"| {seed} | {mm(f['within 1.5 m'])} | {' / '.join(mm(x) for x in f['spread'])} | "
+                 f"{mm(on)} | {on / f['within 1.5 m']:.2f} | {mm(meas.get('online std', nan))} | "
+                 f"{mm(sm['within 1.5 m'])} | {mm(ba)} | {ba / sm['within 1.5 m']:.2f} | "
+                 f"{mm(meas.get('batch std', nan))} |")
     cf = _q([r[1]["within 1.5 m"] for r in rows])
     cs = _q([r[2]["within 1.5 m"] for r in rows])
-    on = _q([r[3].get("online", float("nan")) for r in rows])
-    ba = _q([r[3].get("batch", float("nan")) for r in rows])
-    L += [f"| RMS | {mm(cf)} | {mm(on)} | {on / cf:.2f} | {mm(cs)} | {mm(ba)} | {ba / cs:.2f} |", "",
+    on, ba, os_, bs = (_q([r[3].get(k, nan) for r in rows]) for k in ("online", "batch", "online std", "batch std"))
+    L += [f"| RMS | {mm(cf)} | | {mm(on)} | {on / cf:.2f} | {mm(os_)} | {mm(cs)} | {mm(ba)} | {ba / cs:.2f} | {mm(bs)} |",
+          "", ("'one optimal dive': quantiles of ONE dive's RMSE for an estimator attaining the causal "
+               "bound (its errors' cross-time covariance from the filter's error transitions; "
+               "errorstate.rmse_spread): the per-dive RMSE scatters because the descent error is slow. "
+               "'reported std': RMS over time of the smoother's own sqrt(trace) position covariance."), "",
           "## Per segment (RMS over seeds; mm)", "",
           "| segment | causal bound | online measured | smoothing bound | batch measured |", "|---|---|---|---|---|"]
     for name, _, _ in SEGMENTS:
@@ -239,6 +289,7 @@ def report(rows, heave, sens, val, s: Sensors, cfg: Config) -> str:
                  f"{mm(_q([r[3].get('online seg', {}).get(name, float('nan')) for r in rows]))} | "
                  f"{mm(_q([r[2][name] for r in rows]))} | "
                  f"{mm(_q([r[3].get('batch seg', {}).get(name, float('nan')) for r in rows]))} |")
+    L += _series(rows)
     ax = "axes 1.3-1.5 m (moving)"
     cx = [_q([r[1][ax][i] for r in rows]) for i in range(3)]
     sx = [_q([r[2][ax][i] for r in rows]) for i in range(3)]
@@ -287,10 +338,14 @@ def main(argv: list[str] | None = None) -> int:
         path = path_from_truth(truth, args.dt)
         res = run(path, s, cfg)
         f, sm = summary(path, res, s, "Pf"), summary(path, res, s, "Ps")
+        f["spread"] = rmse_spread(path, res, s, np.linalg.norm(path.p, axis=1) < 1.5)[1]
+        f["path_p"] = path.p
+        f["series"] = (path.t, np.linalg.norm(pos_std(path, res["Pf"], s), axis=1),
+                       np.linalg.norm(pos_std(path, res["Ps"], s), axis=1))
         meas = {} if args.no_measured else measured(seed, dv, truth, cfg)
         rows.append((seed, f, sm, meas, len(ct)))
         if first is None:
-            first = (path, s)
+            first = (path, s, meas.get("field std"))
         tw = dive(seed, cfg, waves=True)[1]
         m = tw.meta
         pw = path_from_truth(tw, args.dt)
@@ -299,7 +354,7 @@ def main(argv: list[str] | None = None) -> int:
         st = dataclasses.replace(sh, tilt=((a, 6.0), (a, 6.0 / 0.77)))  # trajectory.Waves periods
         heave.append((seed, *(summary(pw, run(pw, x, cfg), x, k) for x in (sh, st) for k in ("Pf", "Ps"))))
         print(f"seed {seed}: causal {mm(f['within 1.5 m'])} mm, smoothing {mm(sm['within 1.5 m'])} mm, "
-              f"measured {({k: mm(v) for k, v in meas.items() if 'seg' not in k})}", file=sys.stderr)
+              f"measured {({k: mm(v) for k, v in meas.items() if isinstance(v, float)})}", file=sys.stderr)
     sens = sensitivity(cfg, *first)
     val = validate(cfg, first[1])
     text = report(rows, heave, sens, val, first[1], cfg)

@@ -105,3 +105,32 @@ def test_rts_equals_batch_information_without_process_noise():
     np.testing.assert_allclose(np.sqrt(np.diag(res["Ps"][0])), np.sqrt(np.diag(want)), rtol=1e-5)
     # the smoother never knows less than the filter
     assert np.all(np.diag(res["Ps"][5]) <= np.diag(res["Pf"][5]) * (1 + 1e-9))
+
+
+def test_rmse_spread_matches_monte_carlo():
+    """One dive's RMSE for an estimator at the bound: e_k = A_k e_{k-1} + u_k, u_k independent
+    with Cov = Pf_k - A_k Pf_{k-1} A_k^T (PSD: A is the filter's own error transition)."""
+    s = sensors(cam_times=np.arange(0.0, 3.0, 0.3))
+    path = static(12.0, 0.1, r=(0.9, 0.4, -0.3))
+    res = es.run(path, s, CFG, smooth=False)
+    mask = np.ones(len(path.t), bool)
+    _, (q05, q50, q95), (m, v) = es.rmse_spread(path, res, s, mask, stride=1)
+    rng = np.random.default_rng(3)
+    Pf, A = res["Pf"], res["A"]
+    e = rng.multivariate_normal(np.zeros(len(Pf[0])), Pf[0], 4000)
+    sq = np.sum(e[:, :3] ** 2, 1)
+    for k in range(1, len(path.t)):
+        U = Pf[k] - A[k] @ Pf[k - 1] @ A[k].T
+        w, V = np.linalg.eigh(0.5 * (U + U.T))
+        assert w.min() > -1e-9 * w.max()
+        e = e @ A[k].T + (rng.standard_normal(e.shape) * np.sqrt(np.clip(w, 0, None))) @ V.T
+        sq += np.sum(e[:, :3] ** 2, 1)
+    mse = sq / len(path.t)
+    n = len(mse)
+    # exact moments against the Monte Carlo, 4 standard errors
+    assert abs(mse.mean() - m) < 4 * mse.std() / math.sqrt(n)
+    se_var = math.sqrt(np.mean((mse - mse.mean()) ** 4) - mse.var() ** 2) / math.sqrt(n)
+    assert abs(mse.var() - v) < 4 * se_var
+    # the two-moment chi-square quantiles are an approximation: they bracket the MC median
+    assert q05 < np.quantile(np.sqrt(mse), 0.5) < q95
+    assert q05 < q50 < q95

@@ -59,6 +59,7 @@ class Sensors:
     flat: float = 1.0  # prior std of position [m] / attitude [rad] / depth origin [m]: flat
     heave: tuple = ()  # ((amplitude m, period s), ...): damped oscillators, damping 0.02
     tilt: tuple = ()  # ((amplitude rad, period s) about W x, (.. about W y)): the same
+    field_rel_floor: float = 0.0  # extra field std per coil: floor * |B_i| (the smoother's model floor)
 
     @classmethod
     def from_config(cls, cfg: Config, cam_cov: np.ndarray, cam_times: np.ndarray) -> Sensors:
@@ -221,12 +222,13 @@ def initial_cov(s: Sensors) -> np.ndarray:
     return np.diag(d)
 
 
-def _update(Pm: np.ndarray, H: np.ndarray, Rn: np.ndarray) -> np.ndarray:
+def _update(Pm: np.ndarray, H: np.ndarray, Rn: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Joseph-form update; returns (P+, I - K H) (the error transition of the update)."""
     S = H @ Pm @ H.T + Rn
     K = np.linalg.solve(S, H @ Pm).T
     IKH = np.eye(len(Pm)) - K @ H
-    Pn = IKH @ Pm @ IKH.T + K @ Rn @ K.T  # Joseph form
-    return 0.5 * (Pn + Pn.T)
+    Pn = IKH @ Pm @ IKH.T + K @ Rn @ K.T
+    return 0.5 * (Pn + Pn.T), IKH
 
 
 def schedule(path: TruthPath, s: Sensors) -> dict[str, set]:
@@ -257,8 +259,9 @@ def measurements(path: TruthPath, s: Sensors, cfg: Config, k: int, kinds: set):
         H[0, 2], H[0, O] = -1.0, 1.0
         out.append((H, np.array([[s.depth_sigma**2]])))
     if "field" in kinds:  # b = R_WB^T R_WD B(r): through r and through phi
-        _, Hf = field_jacobian(path.p[k], path.R[k], cfg)
-        out.append((Hf[:, :3] @ Ar + Hf[:, 3:] @ Ath, s.field_sigma**2 * np.eye(len(Hf))))
+        b, Hf = field_jacobian(path.p[k], path.R[k], cfg)
+        var = s.field_sigma**2 + s.field_rel_floor**2 * np.repeat(np.sum(b.reshape(-1, 3) ** 2, 1), 3)
+        out.append((Hf[:, :3] @ Ar + Hf[:, 3:] @ Ath, np.diag(var)))
     return out
 
 
@@ -269,12 +272,14 @@ def run(path: TruthPath, s: Sensors, cfg: Config, use: frozenset = ALL, smooth: 
         P0: np.ndarray | None = None) -> dict:
     """Kalman filter (causal) and RTS (smoothing) covariances along the path.
 
-    Returns t (N,), Pf (N,n,n) filtered (data <= t), Ps (N,n,n) smoothed (all data) or None."""
+    Returns t (N,), Pf (N,n,n) filtered (data <= t), Ps (N,n,n) smoothed (all data) or None,
+    and A (N,n,n): the filter's error transition e_k = A_k e_{k-1} + noise (A_0 unused)."""
     N, n = len(path.t), state_size(s)
     dt = path.t[1] - path.t[0]
     Pf = np.empty((N, n, n))
     Pp = np.empty((N, n, n))
     Phis = np.empty((N, n, n))
+    A = np.empty((N, n, n))
     Pk = initial_cov(s) if P0 is None else P0
     sched = schedule(path, s)
     for k in range(N):
@@ -285,9 +290,11 @@ def run(path: TruthPath, s: Sensors, cfg: Config, use: frozenset = ALL, smooth: 
             Phis[k] = Phi
             Pk = Phi @ Pk @ Phi.T + Qd
         Pp[k] = Pk
+        A[k] = Phis[k] if k else np.eye(n)
         kinds = {u for u in use if k in sched[u]}
         for H, Rn in measurements(path, s, cfg, k, kinds):
-            Pk = _update(Pk, H, Rn)
+            Pk, IKH = _update(Pk, H, Rn)
+            A[k] = IKH @ A[k]
         Pf[k] = Pk
     Ps = None
     if smooth:
@@ -297,7 +304,35 @@ def run(path: TruthPath, s: Sensors, cfg: Config, use: frozenset = ALL, smooth: 
             C = np.linalg.solve(Pp[k + 1], Phis[k + 1] @ Pf[k]).T
             Pk = Pf[k] + C @ (Ps[k + 1] - Pp[k + 1]) @ C.T
             Ps[k] = 0.5 * (Pk + Pk.T)
-    return {"t": path.t, "Pf": Pf, "Ps": Ps}
+    return {"t": path.t, "Pf": Pf, "Ps": Ps, "A": A}
+
+
+def rmse_spread(path: TruthPath, res: dict, s: Sensors, mask: np.ndarray, stride: int = 5,
+                q: tuple[float, ...] = (0.05, 0.5, 0.95)) -> tuple[float, tuple[float, ...], tuple]:
+    """Spread of ONE dive's causal RMSE of r over the steps ``mask`` (every ``stride``-th) for an
+    estimator attaining the bound: the filter errors are Gaussian with cross-covariances
+    Cov(e_j, e_k) = A_j .. A_{k+1} P_k; the time-mean squared error is a quadratic form, mean
+    m = tr(S) / K and variance 2 |S|_F^2 / K^2 (S: their (3K, 3K) covariance), matched to a
+    scaled chi-square (the quantiles are that approximation; m and the variance are exact).
+    Returns (sqrt(m) [m], RMSE quantiles q [m], (m, variance) of the mean squared error)."""
+    from scipy.stats import chi2
+
+    idx = np.flatnonzero(mask)[::stride]
+    K = len(idx)
+    Ar = [rel_maps(s, path.p[k])[0] for k in idx]
+    X = np.zeros((res["Pf"].shape[-1], 3 * K))  # columns: Cov(e_j, r-error at step idx[c])
+    S = np.zeros((3 * K, 3 * K))
+    c = 0
+    for j in range(idx[0], idx[-1] + 1):
+        X[:, :3 * c] = res["A"][j] @ X[:, :3 * c]
+        if c < K and j == idx[c]:
+            X[:, 3 * c:3 * c + 3] = res["Pf"][j] @ Ar[c].T
+            S[3 * c:3 * c + 3, :3 * c + 3] = Ar[c] @ X[:, :3 * c + 3]
+            c += 1
+    S = np.tril(S) + np.tril(S, -1).T
+    m, v = np.trace(S) / K, 2.0 * np.sum(S * S) / K**2
+    nu, scale = 2.0 * m * m / v, v / (2.0 * m)
+    return math.sqrt(m), tuple(math.sqrt(scale * chi2.ppf(p, nu)) for p in q), (m, v)
 
 
 def _log(R: np.ndarray) -> np.ndarray:
