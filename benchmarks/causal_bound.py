@@ -40,21 +40,24 @@ from emfusion.geometry import so3_exp
 
 
 # ---------------------------------------------------------------- dives and measured RMSE
-def dive(seed: int, cfg: Config, waves: bool = False):
+def dive(seed: int, cfg: Config, waves: bool = False, speed_m_s: float = 0.1):
     from emfusion.simulation.simulate import SimOptions, simulate
     from emfusion.simulation.trajectory import NO_WAVES, ScenarioOptions
 
-    opts = SimOptions() if waves else SimOptions(scenario=ScenarioOptions(waves=NO_WAVES))
+    sc = ScenarioOptions(speed_m_s=speed_m_s) if waves else ScenarioOptions(waves=NO_WAVES, speed_m_s=speed_m_s)
+    opts = SimOptions(scenario=sc)
     return simulate("docking", cfg, seed=seed, options=opts)
 
 
 def camera_sightings(dv, truth, cfg: Config, min_interval_s: float = 0.25):
-    """Times [s after the handshake] and mean covariance of the sightings the online
-    smoother takes (frames >= min_interval_s apart, as aruco_min_interval_s)."""
+    """Times [s after the handshake], mean covariance and errors against the truth (N, 6: r [m],
+    rotation [rad] in D) of the sightings the online smoother takes (frames >= min_interval_s
+    apart, as aruco_min_interval_s)."""
+    from emfusion.geometry import quat_to_matrix
     from emfusion.smoother.feed import sight_markers
 
     t_hs = int(truth.meta.get("t_handshake_ns", truth.t_ns[0]))
-    times, covs, last = [], [], None
+    times, covs, errs, last = [], [], [], None
     for fr in dv.images:
         if last is not None and fr.t_ns - last < min_interval_s * 1e9:
             continue
@@ -64,7 +67,11 @@ def camera_sightings(dv, truth, cfg: Config, min_interval_s: float = 0.25):
         last = fr.t_ns
         times.append((int(fr.t_ns) - t_hs) * 1e-9)
         covs.append(b.cov)
-    return np.array(times), np.mean(covs, axis=0)
+        i = min(int(np.searchsorted(truth.t_ns, fr.t_ns)), len(truth.t_ns) - 1)
+        dR = b.R_DB @ quat_to_matrix(truth.q_DB[i]).T
+        w = 0.5 * np.array([dR[2, 1] - dR[1, 2], dR[0, 2] - dR[2, 0], dR[1, 0] - dR[0, 1]])
+        errs.append(np.r_[b.r_D - truth.interp_r(np.array([fr.t_ns]))[0], w])
+    return np.array(times), np.mean(covs, axis=0), np.array(errs)
 
 
 def measured(seed: int, dv, truth, cfg0: Config) -> dict:
@@ -163,8 +170,8 @@ def validate(cfg: Config, s: Sensors) -> list[str]:
 HUBER_W = 0.8214  # E[min(1, 1.345 / |e|)], |e| ~ chi(3): GTSAM's Robust weight on a 3-D factor
 
 
-def sensitivity(cfg: Config, path: TruthPath, s: Sensors, field_std: float | None = None
-                ) -> list[tuple[str, dict, dict]]:
+def sensitivity(cfg: Config, path: TruthPath, s: Sensors, field_std: float | None = None,
+                fast: TruthPath | None = None) -> list[tuple[str, dict, dict]]:
     """(variant, causal summary, smoothing summary) for IMU / hold / range / sensor variants."""
     def acc(k):
         return dataclasses.replace(s, accel_nd=s.accel_nd / k, accel_rw=s.accel_rw / k, accel_b0=s.accel_b0 / k)
@@ -181,10 +188,14 @@ def sensitivity(cfg: Config, path: TruthPath, s: Sensors, field_std: float | Non
                 ("accel noise + bias 10x better", path, acc(10)),
                 ("gyro noise + bias 3x better", path, gyr(3)),
                 ("gyro noise + bias 10x better", path, gyr(10)),
+                ("perfect accelerometer (no noise, no bias)", path, acc(1e6)),
+                ("perfect gyro (no noise, no bias)", path, gyr(1e6)),
                 ("accel and gyro 10x better", path, dataclasses.replace(acc(10), gyro_nd=s.gyro_nd / 10,
                                                                        gyro_rw=s.gyro_rw / 10, gyro_b0=s.gyro_b0 / 10)),
                 ("camera hold 20 s (10 s longer)", *hold(10.0)),
                 ("camera hold 30 s", *hold(20.0)),
+                *([("moves at 0.15 m/s (the speed limit) instead of 0.1 (simulated path)", fast, s)]
+                  if fast is not None else []),
                 ("handshake + descent at 1.0 m (path x, y scaled 1/1.4)", scaled_horizontal(path, 1 / 1.4), s),
                 ("field noise / 2 (magnetometer 2x quieter)", path, dataclasses.replace(s, field_sigma=s.field_sigma / 2)),
                 ("no field windows (IMU + camera + depth)", path, s, frozenset({"cam", "depth", "dock0"})),
@@ -214,7 +225,50 @@ def _q(xs) -> float:  # RMS over seeds of per-seed RMS values
     return rms(np.asarray(xs)) if xs else float("nan")
 
 
-FINDINGS = ""  # filled in below the tables (see the end of this file)
+FINDINGS = """
+(Written from the tables above; the computation is deterministic.)
+
+**15 mm online is not reachable reliably on this path with this IMU.** The causal bound is
+15.6 mm on every seed (the path is the same), and it is optimistic: linearised at the truth,
+misalignment, moment scales and dock pose known, camera sightings independent and unbiased.
+One dive of an estimator AT the bound scatters 9.4-20.4 mm (5-95 %, median 14.5 mm; the
+descent error is slow, so a dive has few independent looks): even an optimal causal estimator
+meets 15 mm on only about half of the dives. The smoothing bound is 5.4 mm.
+
+**Where:** the descent at 1.40-1.49 m (10-27 s): 28.2 mm RMS, peaking at 36 mm around
+20-22 s, horizontal (x/y 17.6/22.1 mm at 1.3-1.5 m; z 0.9 mm, the depth sensor pins it). One
+0.5 s window at 1.40 m fixes r to 66.6 mm sqrt(trace) (30/41/43 mm per axis; 154 mm with the
+yaw unknown); the hold costs 0.8 mm, the near field 1.7 mm.
+
+**The online smoother loses information, not only luck:** 21.2 mm RMS over the seeds (1.36x
+the bound; seeds 4 and 6 at 23.0 and 29.2 mm lie above the optimal dive's 95 % quantile), and
+its own reported std (21.8 mm RMS; 49-52 mm at 18-24 s against 34-36 mm) says it holds less
+information than the sensors carry: in the descent it matches a bound with the field variance
+doubled. Part is deliberate modelling: the front end's field std (0.301 vs 0.289 mG) with the
+1 % model floor gives a bound of 16.2 mm, adding GTSAM's Huber k = 1.345 on each coil's 3-D
+whitened residual (mean weight 0.82 at Gaussian residuals) 17.5 mm; 17.5 -> 21.2 mm is not
+explained by the bound's model (candidates: how windows attach to the 0.25 s keyframes,
+relinearisation / marginalisation in the fixed lag, the covariance reuse of cov_every). In
+absolute terms the loss is in the descent (37.3 vs 28.2 mm) and the approach 27-33 s (24.8 vs
+15.7 mm); relatively in the near field (3.7 vs 1.7 mm: there |B| ~ 8e-6 T makes the 1 % floor
+(0.08 uT) dominate the 0.03 uT noise) and in the hold (1.8 vs 0.8 mm; the sightings carry a
+systematic ~1 mm / 0.03 deg-yaw error, see the note above, that the bound cannot see). The
+batch smoother: 8.4 mm measured, 1.56x its 5.4 mm bound (reported std 6.7 mm).
+
+**What would make it reachable** (sensitivity table; a measured 15 mm with the smoother's
+present 1.36x loss needs a bound near 11 mm): the accelerometer alone is NOT the lever (3x /
+10x better in noise and bias: 14.9 / 14.7 mm; perfect: 14.5 mm), because the gyro's tilt
+drift acts as an acceleration error of the same size (g x tilt: 9.81 m/s^2 per rad, i.e.
+6e-4 m/s^2/rtHz from the gyro noise, and ~3e-4 m/s^2 from the ~3e-5 rad/s gyro bias left
+after the hold); the gyro matters more (3x / 10x: 13.9 / 12.8 mm; perfect: 11.5 mm); both
+10x (tactical grade): 8.6 mm. A longer camera hold (20 / 30 s: 14.4 / 13.4 mm) only
+dilutes the average with more hold time; the descent is unchanged (28.0 mm). Moving at the
+0.15 m/s speed limit: 13.8 mm. Twice the field SNR (a 2x quieter magnetometer or 2x coil
+moments, equivalent for the dipole): 9.1 mm. Handshake and descent at 1.0 m instead of 1.4 m:
+6.4 mm. So: bring the descent in to ~1.0-1.1 m, or double the field SNR, or fit a tactical IMU,
+and recover the smoother's own loss (1.36x). With the heaving dock the bound is 17-19 mm
+(smoothing 8-9 mm): further from 15 mm.
+"""
 
 
 def _series(rows) -> list[str]:
@@ -222,7 +276,7 @@ def _series(rows) -> list[str]:
     if not rows[0][3]:
         return []
     L = ["", "## Against time (RMS over seeds; mm)", "",
-         "| t s | range m | causal bound | online |e| | online std | smoothing bound | batch |e| |",
+         "| t s | range m | causal bound | online error | online std | smoothing bound | batch error |",
          "|---|---|---|---|---|---|---|"]
     tb, cb_, sb = rows[0][1]["series"]
     for tt in np.arange(0.0, 44.1, 2.0):
@@ -289,6 +343,13 @@ def report(rows, heave, sens, val, s: Sensors, cfg: Config) -> str:
                  f"{mm(_q([r[3].get('online seg', {}).get(name, float('nan')) for r in rows]))} | "
                  f"{mm(_q([r[2][name] for r in rows]))} | "
                  f"{mm(_q([r[3].get('batch seg', {}).get(name, float('nan')) for r in rows]))} |")
+    ce = np.vstack([r[4] for r in rows])
+    L += ["", (f"Camera sightings' actual errors ({len(ce)} sightings, all seeds): mean "
+               f"{', '.join(f'{x * 1e3:.2f}' for x in ce[:, :3].mean(0))} mm, "
+               f"{', '.join(f'{math.degrees(x):.4f}' for x in ce[:, 3:].mean(0))} deg; std "
+               f"{', '.join(f'{x * 1e3:.2f}' for x in ce[:, :3].std(0))} mm, "
+               f"{', '.join(f'{math.degrees(x):.4f}' for x in ce[:, 3:].std(0))} deg (the bound "
+               "takes them as independent and unbiased, with the reported covariance).")]
     L += _series(rows)
     ax = "axes 1.3-1.5 m (moving)"
     cx = [_q([r[1][ax][i] for r in rows]) for i in range(3)]
@@ -312,8 +373,9 @@ def report(rows, heave, sens, val, s: Sensors, cfg: Config) -> str:
         L.append(f"| {name} | {mm(f['within 1.5 m'])} | {mm(f['descent 10-27 s'])} | "
                  f"{' / '.join(mm(x) for x in f[ax])} | {mm(sm['within 1.5 m'])} |")
     L += ["", ("Hold variants: the hold is longer before the same path (segments on the original "
-          "clock, the extra hold counted in 'within 1.5 m'); IMU variants scale noise density, bias "
-          "random walk and turn-on bias together."), "", "## Validation of the model", "", *val, "",
+          "clock, the extra hold counted in 'within 1.5 m'); the 0.15 m/s path keeps the same "
+          "segment clock, but its descent ends at 17.6 s and its approach at 35.9 s; IMU variants "
+          "scale noise density, bias random walk and turn-on bias together."), "", "## Validation of the model", "", *val, "",
           "## Findings", "", FINDINGS.strip(), ""]
     return "\n".join(L)
 
@@ -333,7 +395,7 @@ def main(argv: list[str] | None = None) -> int:
     rows, heave, first = [], [], None
     for seed in args.seeds:
         dv, truth = dive(seed, cfg)
-        ct, cc = camera_sightings(dv, truth, cfg)
+        ct, cc, cam_err = camera_sightings(dv, truth, cfg)
         s = Sensors.from_config(cfg, cc, ct)
         path = path_from_truth(truth, args.dt)
         res = run(path, s, cfg)
@@ -343,9 +405,9 @@ def main(argv: list[str] | None = None) -> int:
         f["series"] = (path.t, np.linalg.norm(pos_std(path, res["Pf"], s), axis=1),
                        np.linalg.norm(pos_std(path, res["Ps"], s), axis=1))
         meas = {} if args.no_measured else measured(seed, dv, truth, cfg)
-        rows.append((seed, f, sm, meas, len(ct)))
+        rows.append((seed, f, sm, meas, cam_err))
         if first is None:
-            first = (path, s, meas.get("field std"))
+            first = (path, s, meas.get("field std"), path_from_truth(dive(seed, cfg, speed_m_s=0.15)[1], args.dt))
         tw = dive(seed, cfg, waves=True)[1]
         m = tw.meta
         pw = path_from_truth(tw, args.dt)
