@@ -74,34 +74,52 @@ def camera_sightings(dv, truth, cfg: Config, min_interval_s: float = 0.25):
     return np.array(times), np.mean(covs, axis=0), np.array(errs)
 
 
-def measured(seed: int, dv, truth, cfg0: Config) -> dict:
-    """The lead's measurement: online and batch smoother RMSE [m] within 1.5 m, fixed mount."""
+SMOOTHER_VARIANTS = {"no field model floor": {"field_rel_floor": 0.0}, "no robust kernel": {"robust": None},
+                     "neither": {"field_rel_floor": 0.0, "robust": None}}
+
+
+def _score(e, truth, t_hs: int) -> dict:
+    """RMSE, RMS reported std (sqrt trace) [m] within 1.5 m, per segment, and series."""
+    r = truth.interp_r(e.t_ns)
+    m = (np.linalg.norm(r, axis=1) < 1.5) & e.valid
+    t = (e.t_ns[m] - t_hs) * 1e-9
+    err = np.linalg.norm(e.position[m] - r[m], axis=1)
+    std = np.sqrt(np.trace(e.cov[m][:, :3, :3], axis1=1, axis2=2))
+    d = (t >= 10.0) & (t < 27.0)
+    return {"rmse": rms(err), "std": rms(std), "seg": {nm: rms(err[(t >= a) & (t < b)]) for nm, a, b in SEGMENTS},
+            "descent std": rms(std[d]), "series": (t, err, std)}
+
+
+def measured(seed: int, dv, truth, cfg0: Config, variants: bool = False) -> dict:
+    """The lead's measurement: online and batch smoother RMSE [m] within 1.5 m, fixed mount;
+    with ``variants`` also the online smoother under SMOOTHER_VARIANTS (SmootherParams)."""
     from emfusion.compare import _with_data
     from emfusion.frontend.handshake import find_handshake
     from emfusion.frontend.pipeline import smoother_measurements
     from emfusion.smoother.batch import replay, smooth
+    from emfusion.smoother.graph import SmootherParams
     from emfusion.smoother.online import OnlineSmoother
 
     cfg = cfg0.replace(dock=dataclasses.replace(cfg0.dock, mount="fixed"))
     hs = find_handshake(dv, cfg)
     fm = _with_data(smoother_measurements(dv, cfg, hs))
     grid = (int(fm.t_ns[0]), int(np.median(np.diff(fm.t_ns))))
-    sm = OnlineSmoother(cfg, hs, None, measurement_grid=grid, camera_info=dv.camera_info,
-                        aruco_min_interval_s=0.25)
-    replay(sm, dv, fm, use_images=True)
     t_hs = int(truth.meta.get("t_handshake_ns", truth.t_ns[0]))
+
+    def online(params=None):
+        sm = OnlineSmoother(cfg, hs, params, measurement_grid=grid, camera_info=dv.camera_info,
+                            aruco_min_interval_s=0.25)
+        replay(sm, dv, fm, use_images=True)
+        return _score(sm.estimates(), truth, t_hs)
+
     ft = (fm.t_ns - t_hs) * 1e-9
     out = {"field std": float(np.median(np.sqrt(np.einsum("wnii->wni", fm.cov))[(ft > 10) & (ft < 27)]))}
-    for name, e in (("online", sm.estimates()), ("batch", smooth(dv, cfg, hs, fm, use_images=True).estimates())):
-        r = truth.interp_r(e.t_ns)
-        m = (np.linalg.norm(r, axis=1) < 1.5) & e.valid
-        out[name] = float(np.sqrt(np.mean(np.sum((e.position[m] - r[m]) ** 2, 1))))
-        t = (e.t_ns[m] - t_hs) * 1e-9
-        err = np.linalg.norm(e.position[m] - r[m], axis=1)
-        out[name + " seg"] = {nm: rms(err[(t >= a) & (t < b)]) for nm, a, b in SEGMENTS}
-        std = np.sqrt(np.trace(e.cov[m][:, :3, :3], axis1=1, axis2=2))
-        out[name + " std"] = rms(std)  # the smoother's own sqrt(trace), RMS over time
-        out[name + " series"] = (t, err, std)
+    for name, sc in (("online", online()), ("batch", _score(smooth(dv, cfg, hs, fm, use_images=True).estimates(),
+                                                           truth, t_hs))):
+        out[name], out[name + " std"], out[name + " seg"] = sc["rmse"], sc["std"], sc["seg"]
+        out[name + " series"], out[name + " descent std"] = sc["series"], sc["descent std"]
+    if variants:
+        out["variants"] = {k: online(SmootherParams(**kw)) for k, kw in SMOOTHER_VARIANTS.items()}
     return out
 
 
@@ -254,6 +272,12 @@ absolute terms the loss is in the descent (37.3 vs 28.2 mm) and the approach 27-
 (0.08 uT) dominate the 0.03 uT noise) and in the hold (1.8 vs 0.8 mm; the sightings carry a
 systematic ~1 mm / 0.03 deg-yaw error, see the note above, that the bound cannot see). The
 batch smoother: 8.4 mm measured, 1.56x its 5.4 mm bound (reported std 6.7 mm).
+Measured check of that attribution (the variants table, seeds 1-3): with the Huber kernel off
+the online smoother's reported std drops 21.6 -> 19.8 mm (descent 38.4 -> 35.4 mm) and its
+RMSE 17.7 -> 16.9 mm, about the +8 % the bound predicts for the Huber weights; the 1 % floor
+changes nothing measurable within 1.5 m. With both off, the smoother's own descent std
+(35.3 mm) is still 1.2x the bound for the front-end field std (29.2 mm): that residual loss is
+inside the smoother.
 
 **What would make it reachable** (sensitivity table; a measured 15 mm with the smoother's
 present 1.36x loss needs a bound near 11 mm): the accelerometer alone is NOT the lever (3x /
@@ -294,6 +318,31 @@ def _series(rows) -> list[str]:
         rng = np.linalg.norm(rows[0][1]["path_p"][k]) if "path_p" in rows[0][1] else float("nan")
         L.append(f"| {tt:.0f} | {rng:.2f} | {mm(cb_[k])} | {mm(cells[0][0])} | {mm(cells[0][1])} | "
                  f"{mm(sb[k])} | {mm(cells[1][0])} |")
+    return L
+
+
+def _variants(rows, sens) -> list[str]:
+    """Measured online smoother with its field weighting switched off, beside the bounds."""
+    vr = [r for r in rows if "variants" in r[3]]
+    if not vr:
+        return []
+    base = {"rmse": "online", "std": "online std", "descent std": "online descent std"}
+    L = ["", (f"## Online smoother with its field weighting switched off (measured, seeds "
+              f"{', '.join(str(r[0]) for r in vr)}; RMS over them; mm)"), "",
+         "| SmootherParams | RMSE within 1.5 m | reported std within 1.5 m | reported std, descent 10-27 s |",
+         "|---|---|---|---|",
+         "| default (1 % floor, Huber 1.345) | " + " | ".join(mm(_q([r[3][base[k]] for r in vr]))
+                                                      for k in ("rmse", "std", "descent std")) + " |"]
+    for name in SMOOTHER_VARIANTS:
+        L.append(f"| {name} | " + " | ".join(mm(_q([r[3]["variants"][name][k] for r in vr]))
+                                             for k in ("rmse", "std", "descent std")) + " |")
+    b = {n: f for n, f, _ in sens}
+    base_b = b["as configured (VN-100 class)"]
+    fe = next(f for n, f in b.items() if n.startswith("... and Huber"))
+    L += ["", (f"Bounds for comparison (seed {rows[0][0]}): causal {mm(base_b['within 1.5 m'])} mm within "
+               f"1.5 m, {mm(base_b['descent 10-27 s'])} mm in the descent; with the smoother's field "
+               f"weighting (front-end std, 1 % floor, Huber weights) {mm(fe['within 1.5 m'])} / "
+               f"{mm(fe['descent 10-27 s'])} mm.")]
     return L
 
 
@@ -372,6 +421,7 @@ def report(rows, heave, sens, val, s: Sensors, cfg: Config) -> str:
     for name, f, sm in sens:
         L.append(f"| {name} | {mm(f['within 1.5 m'])} | {mm(f['descent 10-27 s'])} | "
                  f"{' / '.join(mm(x) for x in f[ax])} | {mm(sm['within 1.5 m'])} |")
+    L += _variants(rows, sens)
     L += ["", ("Hold variants: the hold is longer before the same path (segments on the original "
           "clock, the extra hold counted in 'within 1.5 m'); the 0.15 m/s path keeps the same "
           "segment clock, but its descent ends at 17.6 s and its approach at 35.9 s; IMU variants "
@@ -388,6 +438,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3, 4, 5, 6])
     ap.add_argument("--no-measured", action="store_true", help="skip the smoother runs")
+    ap.add_argument("--variant-seeds", type=int, nargs="*", default=[1, 2, 3],
+                    help="seeds on which to also run the online smoother variants (~40 s each)")
     ap.add_argument("--dt", type=float, default=0.05)
     ap.add_argument("--out", default=str(Path(__file__).with_suffix(".md")))
     args = ap.parse_args(argv)
@@ -404,7 +456,7 @@ def main(argv: list[str] | None = None) -> int:
         f["path_p"] = path.p
         f["series"] = (path.t, np.linalg.norm(pos_std(path, res["Pf"], s), axis=1),
                        np.linalg.norm(pos_std(path, res["Ps"], s), axis=1))
-        meas = {} if args.no_measured else measured(seed, dv, truth, cfg)
+        meas = {} if args.no_measured else measured(seed, dv, truth, cfg, seed in args.variant_seeds)
         rows.append((seed, f, sm, meas, cam_err))
         if first is None:
             first = (path, s, meas.get("field std"), path_from_truth(dive(seed, cfg, speed_m_s=0.15)[1], args.dt))
