@@ -214,7 +214,8 @@ def sensitivity(cfg: Config, path: TruthPath, s: Sensors, field_std: float | Non
                 ("camera hold 30 s", *hold(20.0)),
                 *([("moves at 0.15 m/s (the speed limit) instead of 0.1 (simulated path)", fast, s)]
                   if fast is not None else []),
-                ("handshake + descent at 1.0 m (path x, y scaled 1/1.4)", scaled_horizontal(path, 1 / 1.4), s),
+                *((f"handshake + descent at {d:.1f} m (path x, y scaled {d:.1f}/1.4)",
+                   scaled_horizontal(path, d / 1.4), s) for d in (1.2, 1.1, 1.0)),
                 ("field noise / 2 (magnetometer 2x quieter)", path, dataclasses.replace(s, field_sigma=s.field_sigma / 2)),
                 ("no field windows (IMU + camera + depth)", path, s, frozenset({"cam", "depth", "dock0"})),
                 ("no depth", path, s, frozenset({"cam", "field", "dock0"})),
@@ -261,8 +262,8 @@ yaw unknown); the hold costs 0.8 mm, the near field 1.7 mm.
 **The online smoother loses information, not only luck:** 21.2 mm RMS over the seeds (1.36x
 the bound; seeds 4 and 6 at 23.0 and 29.2 mm lie above the optimal dive's 95 % quantile), and
 its own reported std (21.8 mm RMS; 49-52 mm at 18-24 s against 34-36 mm) says it holds less
-information than the sensors carry: in the descent it matches a bound with the field variance
-doubled. Part is deliberate modelling: the front end's field std (0.301 vs 0.289 mG) with the
+information than the sensors carry: in the descent it is roughly what a bound with twice the
+field variance gives (47-49 mm at 20-24 s; a diagnostic run, not tabled). Part is deliberate modelling: the front end's field std (0.301 vs 0.289 mG) with the
 1 % model floor gives a bound of 16.2 mm, adding GTSAM's Huber k = 1.345 on each coil's 3-D
 whitened residual (mean weight 0.82 at Gaussian residuals) 17.5 mm; 17.5 -> 21.2 mm is not
 explained by the bound's model (candidates: how windows attach to the 0.25 s keyframes,
@@ -288,9 +289,9 @@ after the hold); the gyro matters more (3x / 10x: 13.9 / 12.8 mm; perfect: 11.5 
 10x (tactical grade): 8.6 mm. A longer camera hold (20 / 30 s: 14.4 / 13.4 mm) only
 dilutes the average with more hold time; the descent is unchanged (28.0 mm). Moving at the
 0.15 m/s speed limit: 13.8 mm. Twice the field SNR (a 2x quieter magnetometer or 2x coil
-moments, equivalent for the dipole): 9.1 mm. Handshake and descent at 1.0 m instead of 1.4 m:
-6.4 mm. So: bring the descent in to ~1.0-1.1 m, or double the field SNR, or fit a tactical IMU,
-and recover the smoother's own loss (1.36x). With the heaving dock the bound is 17-19 mm
+moments, equivalent for the dipole): 9.1 mm. Handshake and descent at 1.2 / 1.1 / 1.0 m instead
+of 1.4 m: 10.3 / 8.2 / 6.4 mm. So: bring the handshake and descent in to <= 1.2 m, or double the
+field SNR, or fit a tactical IMU (accel AND gyro), and recover the smoother's own loss (1.36x). With the heaving dock the bound is 17-19 mm
 (smoothing 8-9 mm): further from 15 mm.
 """
 
