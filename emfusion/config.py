@@ -165,6 +165,11 @@ class Frontend:
     tracker_time_s: float = 30.0  # memory of the carrier phase/frequency tracker
     ls_poly_order: int = 2  # background polynomial order of the windowed LS demodulator
     ls_amplitude_slope: bool = True  # fit a linear amplitude change per tone within a window
+    # a coil's window below the sign logic's SNR 3 still feeds the smoothers and the EKF
+    # from this debiased amplitude SNR (|a| / sigma) up, if the coil was strong within
+    # fusion_hold_s (the carrier phase that signs it is fresh)
+    fusion_min_snr: float = 1.0
+    fusion_hold_s: float = 2.0
 
 
 @dataclass(frozen=True)
@@ -222,7 +227,7 @@ _NON_NEGATIVE = {
     "noise_std_tesla", "noise_density_tesla_rthz", "gyro_noise_density", "accel_noise_density",
     "gyro_bias_random_walk", "accel_bias_random_walk", "gyro_bias_init", "accel_bias_init",
     "noise_std_pa", "atmospheric_pressure_pa", "pixel_noise", "blur_px", "activation_snr",
-    "cx", "cy", "id", "ls_poly_order", "moment_sigma",
+    "cx", "cy", "id", "ls_poly_order", "moment_sigma", "fusion_min_snr", "fusion_hold_s",
 }
 
 

@@ -212,7 +212,7 @@ class ErrorStateEKF:
         self.counts = {"predict": 0, "cov_steps": 0, "field_updates": 0, "field_rejected": 0, "coils_downweighted": 0,
                        "reacquired": 0, "reacquire_failed": 0, "field_inconsistent": 0,
                        "reacquire_unconfirmed": 0, "field_rejected_iterated": 0, "iekf_iterations": 0,
-                       "coast_steps": 0,
+                       "coast_steps": 0, "weak_coils_gated": 0,
                        "depth_updates": 0, "depth_rejected": 0, "speed_updates": 0,
                        "gravity_updates": 0}
         self.last_nis = float("nan")

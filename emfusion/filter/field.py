@@ -32,6 +32,7 @@ import numpy as np
 
 from emfusion.errors import EstimationError
 from emfusion.filter.ekf import DIM, P_, _chi2_gate
+from emfusion.frontend.measurements import split_coils
 
 
 def _stack(ekf, x, idx: list[int]) -> tuple[np.ndarray, np.ndarray]:
@@ -46,17 +47,36 @@ def floored_cov(b: np.ndarray, cov: np.ndarray, rel: float) -> np.ndarray:
     return np.asarray(cov, float) + f2[:, None, None] * np.eye(3)
 
 
+def _weak_consistent(ekf, b: np.ndarray, cov: np.ndarray, weak: np.ndarray) -> list[int]:
+    """The weak coils (indices) if their NIS at the prediction passes the gate, else []."""
+    idx = [int(i) for i in weak]
+    h, H = _stack(ekf, ekf.x, idx)
+    y = np.concatenate([b[i] for i in idx]) - h
+    S = H @ ekf.ekf.P @ H.T
+    for j, i in enumerate(idx):
+        S[3 * j:3 * j + 3, 3 * j:3 * j + 3] += cov[i]
+    try:
+        ok = float(y @ np.linalg.solve(S, y)) <= _chi2_gate(ekf.p.gate_prob, len(y))
+    except np.linalg.LinAlgError:
+        ok = False
+    if not ok:
+        ekf.counts["weak_coils_gated"] += 1
+    return idx if ok else []
+
+
 def field_update(ekf, b: np.ndarray, cov: np.ndarray, valid: np.ndarray) -> bool:
     """Apply one window to ``ekf`` (see the module docstring); True if it was used."""
     from emfusion.filter.reacquire import try_reacquire, window_fix
 
     p = ekf.p
-    idx = [i for i in range(len(valid)) if valid[i] and np.all(np.isfinite(b[i]))]
+    # decisions on the strong coils; a weak one joins where it agrees with the prediction
+    strong, weak = split_coils(b, cov, valid)
+    idx = [int(i) for i in np.flatnonzero(strong)]
     if not idx:
         return False
     ekf.flush()
     cov = floored_cov(b, cov, p.field_rel_floor)
-    fix = window_fix(ekf, b, cov, valid)  # None with fewer than 2 coils
+    fix = window_fix(ekf, b, cov, strong)  # None with fewer than 2 coils
     if fix is not None and not fix[2] <= p.reacquire_max_rms:
         ekf._rejected += 1  # no position fits the window: a gross error
         ekf.counts["field_inconsistent"] += 1
@@ -76,6 +96,8 @@ def field_update(ekf, b: np.ndarray, cov: np.ndarray, valid: np.ndarray) -> bool
         ekf.last_nis = float("nan")
         return True
     P = ekf.ekf.P
+    if weak.any():
+        idx += _weak_consistent(ekf, b, cov, np.flatnonzero(weak))
     m = 3 * len(idx)
     gate = _chi2_gate(p.gate_prob, m)
     z = np.concatenate([b[i] for i in idx])

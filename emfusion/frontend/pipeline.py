@@ -156,6 +156,9 @@ class FieldFrontend:
         self.demod = WindowedDemodulator(cfg, t0_ns=t0, regularise_stamps=self.regularise_stamps)
         sig = _window_sigma(cfg)
         self.tracker = CarrierSignTracker(cfg.beacon.moments, sig, WINDOW_TRACKER)
+        self._min_snr = cfg.frontend.fusion_min_snr
+        self._hold_ns = round(cfg.frontend.fusion_hold_s * 1e9)
+        self._strong_ns = np.full(self.n, int(hs.t_ns), np.int64)  # signed at the handshake
         self.tracker.handshake(hs.r_D, hs.t_ns)
         ok = usable_imu(imu_t, imu_g)
         imu_t, imu_g = imu_t[ok], imu_g[ok]
@@ -266,8 +269,18 @@ class FieldFrontend:
             c, sn = np.cos(phi)[None], np.sin(phi)[None]
             var = c * c * C[:, re, re] + 2.0 * c * sn * C[:, re, im] + sn * sn * C[:, im, im]
             cov[w][:, [0, 1, 2], [0, 1, 2]] = var.T  # (n, 3)
-            valid[w] = s.valid & bool(wM.valid[w] and wH.valid[w]) & (s.t_ns >= self.hs.t_ns)
+            ok = bool(wM.valid[w] and wH.valid[w]) & (s.t_ns >= self.hs.t_ns)
+            valid[w] = ok & (s.valid | self._weak_usable(s))
         return FieldMeasurements(wM.t_ns.copy(), b, cov, valid, wM.flags | wH.flags, "M", "windowed")
+
+    def _weak_usable(self, s) -> np.ndarray:
+        """Coils below the sign logic's SNR that still feed the fusion: SNR >= fusion_min_snr
+        and strong (valid) within the last fusion_hold_s, so the carrier phase that signs
+        them is fresh (a coil faded for longer, e.g. out of range, coasts and may slip)."""
+        if not self.tracker.handshook:
+            return np.zeros(self.n, bool)
+        self._strong_ns = np.where(s.valid, s.t_ns, self._strong_ns)
+        return (s.snr >= self._min_snr) & (s.t_ns - self._strong_ns <= self._hold_ns)
 
 
 def _window_sigma(cfg: Config) -> float:

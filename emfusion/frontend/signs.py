@@ -63,13 +63,15 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class SignedField:
-    """One sample: signed components (n_coils, 3) [T], variance [T^2], valid, sector."""
+    """One sample: signed components (n_coils, 3) [T], variance [T^2], valid, sector and
+    the amplitude SNR |a| / sigma per coil (debiased; 0 before the handshake)."""
 
     t_ns: int
     vectors: np.ndarray
     variance: np.ndarray
     valid: np.ndarray
     sector: int
+    snr: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -306,7 +308,8 @@ class PaperSignTracker(_SignTracker):
         # true); the theoretical lock-in noise is a floor.
         var = np.maximum(self.var, self.noise_std**2)
         sector = self._update_sector(v, var, valid)
-        return SignedField(t_ns, v, var, valid, sector)
+        snr = np.max(amp, axis=1) / np.sqrt(np.max(var, axis=1)) if self.handshook else np.zeros(self.n)
+        return SignedField(t_ns, v, var, valid, sector, snr)
 
 
 class CarrierSignTracker(_SignTracker):
@@ -383,7 +386,8 @@ class CarrierSignTracker(_SignTracker):
                 v = self._cross_check(v, valid, dt)
         var = self.var.copy()
         sector = self._update_sector(v, var, valid)
-        return SignedField(t_ns, v, var, valid, sector)
+        return SignedField(t_ns, v, var, valid, sector,
+                           np.sqrt(snr2) if self.handshook else np.zeros(self.n))
 
     def _cross_check(self, v: np.ndarray, valid: np.ndarray, dt: float) -> np.ndarray:
         """Off-axis pair consistency: sign(v_i[j] v_j[i] m_i m_j) must be +; undo one-coil slips."""

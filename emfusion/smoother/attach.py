@@ -13,6 +13,7 @@ import logging
 
 import numpy as np
 
+from emfusion.frontend.measurements import split_coils
 from emfusion.smoother import reacquire
 from emfusion.smoother.graph import D, X
 
@@ -48,9 +49,14 @@ def field(sm, item, k_new: int | None = None, v=None) -> None:
         x, d = sm._isam.calculateEstimatePose3(X(k)), sm._isam.calculateEstimatePose3(D(k))
     r = np.asarray(d.transformTo(x.translation()))
     if frame == "M":
-        r = reacquire.screen(sm, k, x, d, b, cov, valid, r, v if pred else None)
+        strong, weak = split_coils(b, cov, valid)
+        if not strong.any():  # weak coils never stand alone (a faded or failing signal)
+            sm.counts["window_weak_only"] += int(weak.any())
+            return
+        r = reacquire.screen(sm, k, x, d, b, cov, strong, r, v if pred else None)
         if r is None:
             return
+        valid = strong | (reacquire.weak_consistent(sm, k, x, d, b, cov, weak, r) if weak.any() else weak)
     fs = sm.builder.field_factors(k, b, cov, valid, r, frame)
     for f in fs:
         sm._pending.add(f)

@@ -215,7 +215,7 @@ class WindowGate:
         if log.isEnabledFor(logging.DEBUG):  # (its arguments cost more than the check)
             log.debug("window NIS %.1f (%d), fix %.1f cm off (d2 %.1f), std %.1f cm", nis, m,
                       100 * float(np.linalg.norm(r - r_pred)), d2, 100 * np.sqrt(np.trace(P_r)))
-        nis_ok = nis <= self._q.get(m, self._q[3] * m / 3)
+        nis_ok = nis <= self.threshold(m)
         if (d2 <= self._q[3] and (nis_ok or not after_gap)) if c is not None else nis_ok:
             self.rejected = 0
             return "accept", (r if c is not None else None), c
@@ -228,6 +228,10 @@ class WindowGate:
             self.rejected = 0
             return "reacquire", r, c
         return "reject", None, None
+
+    def threshold(self, m: int) -> float:
+        """Chi-square gate of an m-dimensional NIS at ``gate_prob``."""
+        return self._q.get(m, self._q[3] * m / 3)
 
     def confirm(self, x, d, r: np.ndarray, c: np.ndarray, counts) -> bool:
         """True if the previous fix (remembered by the last call), moved by the IMU's
@@ -272,12 +276,30 @@ def _prior_cov(sm, k: int) -> np.ndarray:
     return P_r + np.eye(3) * (sm.p.gap_accel_sigma**2 * max(dt, 0.0) ** 3 / 3.0)
 
 
+def _floored(sm, b, cov) -> np.ndarray:
+    return np.array([cov[i] + (sm.p.field_rel_floor**2 * float(b[i] @ b[i])) * np.eye(3)
+                     if np.isfinite(b[i]).all() else cov[i] for i in range(len(b))])
+
+
+def weak_consistent(sm, k: int, x, d, b, cov, weak: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """``weak`` (n,) if those coils' NIS at r (3,) [m, D] passes the gate (the position
+    covariance at keyframe k), else all False: a weak coil adds information only where it
+    agrees with what the strong coils and the IMU say."""
+    R_AD = x.rotation().matrix().T @ d.rotation().matrix()
+    if sm.builder.R_BM is not None:
+        R_AD = sm.builder.R_BM.matrix().T @ R_AD
+    nis, m = window_nis(b, _floored(sm, b, cov), weak, R_AD, r, _prior_cov(sm, k), sm.gate.beacon)
+    if nis <= sm.gate.threshold(m):
+        return weak
+    sm.counts["weak_coils_gated"] += 1
+    return np.zeros_like(weak)
+
+
 def screen(sm, k: int, x, d, b, cov, valid, r_pred: np.ndarray, v=None):
     """Screen one window (frame M) at keyframe k of the online smoother ``sm``: r (3,) [m, D]
     to attach its factors at, or None (gated out). ``v``: the new keyframe's values (not in
     iSAM2 yet; a re-fix moves X_k there). Gate, then (after a field gap) :func:`window_fix`."""
-    ci = np.array([cov[i] + (sm.p.field_rel_floor**2 * float(b[i] @ b[i])) * np.eye(3)
-                   if np.isfinite(b[i]).all() else cov[i] for i in range(len(b))])
+    ci = _floored(sm, b, cov)
     P_r = _prior_cov(sm, k)
     lt = sm._last_field_t
     gap = lt is not None and (sm.times[k] - lt) * 1e-9 > sm.p.reacquire_gap_s
