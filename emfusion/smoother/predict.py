@@ -210,10 +210,14 @@ class Predictor:
             else:  # zero-order hold of each sample (integrate_imu without a gap, inlined)
                 dts = (holds * 1e-9).tolist()
                 dts[0] = (int(ends[0]) - tp) * 1e-9
-                rows = range(lo, hi) if first else [lo, *range(lo, hi)]
+                # rows as Python lists: the binding converts them faster than array rows
+                acc, gyr = imu_a[lo:hi].tolist(), imu_g[lo:hi].tolist()
+                if not first:  # the sample in force at tp also holds back to tp
+                    acc.insert(0, imu_a[lo].tolist())
+                    gyr.insert(0, imu_g[lo].tolist())
                 integrate = self._pim.integrateMeasurement
-                for i, dt in zip(rows, dts, strict=True):
-                    integrate(imu_a[i], imu_g[i], dt)
+                for ak, gk, dt in zip(acc, gyr, dts, strict=True):
+                    integrate(ak, gk, dt)
             self._t_pim = t
         return self._pim
 

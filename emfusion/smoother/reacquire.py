@@ -15,9 +15,11 @@ from __future__ import annotations
 
 import logging
 import math
+from functools import lru_cache
 
 import gtsam
 import numpy as np
+from scipy.linalg.lapack import dgesv
 
 from emfusion.config import MU0, Beacon
 from emfusion.smoother.graph import D, X
@@ -28,11 +30,26 @@ log = logging.getLogger(__name__)
 _I3 = np.eye(3)
 
 
+@lru_cache(maxsize=8)
+def _moments(beacon: Beacon) -> np.ndarray:
+    """``beacon.moments`` (n, 3) [A m^2], built once per beacon (read-only)."""
+    m = beacon.moments
+    m.setflags(write=False)
+    return m
+
+
+def _solve(A: np.ndarray, y: np.ndarray) -> np.ndarray | None:
+    """A^-1 y by LAPACK's dgesv (LU with partial pivoting, as np.linalg.solve, without its
+    wrapper's overhead: these systems are 3x3 to 9x9); None if A is singular."""
+    x, info = dgesv(A, y)[2:]
+    return x if info == 0 else None
+
+
 def dipole_fields(r: np.ndarray, beacon: Beacon) -> tuple[np.ndarray, np.ndarray]:
     """(B (n, 3) [T], dB/dr (n, 3, 3) [T/m]) of every coil's dipole at one point r (3,) [m, D]:
     :func:`~emfusion.physics.beacon.coil_fields` and ``coil_field_jacobians`` (model
     "dipole") for a single point, in one pass."""
-    return _dipoles(np.asarray(r, dtype=float), beacon.moments, MU0 * beacon.mu_r / (4.0 * np.pi))
+    return _dipoles(np.asarray(r, dtype=float), _moments(beacon), MU0 * beacon.mu_r / (4.0 * np.pi))
 
 
 def _dipoles(r: np.ndarray, Mm: np.ndarray, k0: float) -> tuple[np.ndarray, np.ndarray]:
@@ -40,9 +57,12 @@ def _dipoles(r: np.ndarray, Mm: np.ndarray, k0: float) -> tuple[np.ndarray, np.n
     k = k0 * r2**-2.5
     mr = Mm @ r
     B = k * (3.0 * mr[:, None] * r - r2 * Mm)
-    J = 3.0 * (r[:, None] * Mm[:, None, :] + Mm[:, :, None] * r + mr[:, None, None] * _I3) \
-        - (15.0 / r2) * mr[:, None, None] * (r[:, None] * r)
-    return B, k * J
+    # J_i = k (3 (r m_i^T + m_i r^T + (m_i . r) I) - 15 / r2 (m_i . r) r r^T)
+    rm = r[:, None] * Mm[:, None, :]  # r m_i^T
+    J = rm + rm.transpose(0, 2, 1)
+    J *= 3.0 * k
+    J += (k * mr)[:, None, None] * (3.0 * _I3 - (15.0 / r2) * (r[:, None] * r))
+    return B, J
 
 
 def _whitened(b, cov, valid, R_AD):
@@ -64,19 +84,25 @@ def window_position(b: np.ndarray, cov: np.ndarray, valid: np.ndarray, R_AD: np.
     return _fit(b, cov, valid, R_AD, r0, beacon, max_iter)[:3]
 
 
-def _fit(b, cov, valid, R_AD, r0, beacon: Beacon, max_iter: int = 50):
+def _fit(b, cov, valid, R_AD, r0, beacon: Beacon, max_iter: int = 50, at_r0=None):
     """:func:`window_position`, also returning the whitened Jacobian (3 m, 3) at the returned
-    r and the number m of coils used (for :func:`_gn_cov`, without refitting)."""
+    r and the number m of coils used (for :func:`_gn_cov`, without refitting). ``at_r0``:
+    (idx, B, J) of :func:`_dipoles` at r0 for the coils idx, if already computed."""
     idx, W, zw = _whitened(b, cov, valid, R_AD)
     r = np.asarray(r0, dtype=float).copy()
-    Mm, k0 = beacon.moments[idx], MU0 * beacon.mu_r / (4.0 * np.pi)
+    Mm, k0 = _moments(beacon)[idx], MU0 * beacon.mu_r / (4.0 * np.pi)
+    # the per-coil whitening as one block-diagonal (3 m, 3 m) matrix: two products per step
+    m = len(idx)
+    Wb = np.zeros((m, 3, m, 3))
+    Wb[np.arange(m), :, np.arange(m), :] = W
+    Wb = Wb.reshape(3 * m, 3 * m)
+    zw = zw.ravel()
 
-    def evaluate(r):
-        B, J = _dipoles(r, Mm, k0)
-        e = (np.einsum("nij,nj->ni", W, B) - zw).ravel()
-        return e, np.einsum("nij,njk->nik", W, J).reshape(-1, 3)
+    def evaluate(r, BJ=None):
+        B, J = _dipoles(r, Mm, k0) if BJ is None else BJ
+        return Wb @ B.ravel() - zw, Wb @ J.reshape(-1, 3)
 
-    e, Jw = evaluate(r)
+    e, Jw = evaluate(r, None if at_r0 is None else at_r0[1:])
     cost = float(e @ e)
     rms0 = math.sqrt(cost / max(len(e), 1))
     lam = 0.0  # Gauss-Newton first (warm start); damped as Levenberg-Marquardt if a step fails
@@ -85,12 +111,13 @@ def _fit(b, cov, valid, R_AD, r0, beacon: Beacon, max_iter: int = 50):
             break
         A = Jw.T @ Jw
         g = Jw.T @ e
-        dA = np.diag(np.diag(A))
+        dA = A.diagonal().copy()
         while True:
-            try:
-                step = -np.linalg.solve(A + lam * dA, g)
-            except np.linalg.LinAlgError:
-                step = np.full(3, np.nan)
+            Al = A.copy()
+            if lam:
+                Al.flat[::4] += lam * dA  # A + lam diag(A)
+            step = _solve(Al, g)
+            step = -step if step is not None else np.full(3, np.nan)
             if np.isfinite(step).all():
                 en, Jn = evaluate(r + step)
                 cn = float(en @ en)
@@ -129,19 +156,22 @@ def window_nis(b: np.ndarray, cov: np.ndarray, valid: np.ndarray, R_AD: np.ndarr
                r: np.ndarray, P_r: np.ndarray, beacon: Beacon) -> tuple[float, int]:
     """(NIS, dof) of a window (b (n, 3) [T] in A, cov (n, 3, 3) [T^2] incl. the model floor)
     at the predicted r (3,) [m, D] with position covariance P_r (3, 3) [m^2, D]."""
-    idx = np.flatnonzero(np.asarray(valid) & np.all(np.isfinite(b), axis=1))
-    Bd, Jd = dipole_fields(r, beacon)
-    h = Bd[idx] @ R_AD.T
-    J = np.einsum("ij,njk->nik", R_AD, Jd[idx])
-    Jm = J.reshape(-1, 3)
-    y = (np.asarray(b, float)[idx] - h).ravel()
+    return _nis(b, cov, valid, R_AD, r, P_r, beacon)[:2]
+
+
+def _nis(b, cov, valid, R_AD, r, P_r, beacon: Beacon):
+    """:func:`window_nis`, also returning (idx, B, J): :func:`_dipoles` at r for the coils
+    idx used (the gate's fit starts there)."""
+    b = np.asarray(b, dtype=float)
+    idx = np.flatnonzero(np.asarray(valid) & np.isfinite(b).all(axis=1))
+    m = len(idx)
+    Bd, Jd = _dipoles(np.asarray(r, dtype=float), _moments(beacon)[idx], MU0 * beacon.mu_r / (4.0 * np.pi))
+    Jm = (R_AD @ Jd).reshape(-1, 3)
+    y = (b[idx] - Bd @ R_AD.T).ravel()
     S = Jm @ P_r @ Jm.T
-    for n, i in enumerate(idx):
-        S[3 * n:3 * n + 3, 3 * n:3 * n + 3] += cov[i]
-    try:
-        return float(y @ np.linalg.solve(S, y)), len(y)
-    except np.linalg.LinAlgError:
-        return float("inf"), len(y)
+    S.reshape(m, 3, m, 3)[np.arange(m), :, np.arange(m), :] += np.asarray(cov, dtype=float)[idx]
+    x = _solve(S, y)
+    return (float(y @ x) if x is not None else float("inf")), len(y), (idx, Bd, Jd)
 
 
 def fix_cov(b, cov, valid, R_AD, r, rms, beacon: Beacon) -> np.ndarray | None:
@@ -199,8 +229,8 @@ class WindowGate:
         R_AD = x.rotation().matrix().T @ d.rotation().matrix()
         if R_BM is not None:
             R_AD = R_BM.matrix().T @ R_AD
-        nis, m = window_nis(b, cov, valid, R_AD, r_pred, P_r, self.beacon)
-        r, rms, self.rms0, Jw, n = _fit(b, cov, valid, R_AD, r_pred, self.beacon)
+        nis, m, at_pred = _nis(b, cov, valid, R_AD, r_pred, P_r, self.beacon)
+        r, rms, self.rms0, Jw, n = _fit(b, cov, valid, R_AD, r_pred, self.beacon, at_r0=at_pred)
         # = fix_cov(b, cov, valid, R_AD, r, rms, beacon), from the fit's last Jacobian at r
         c = _gn_cov(Jw, n, rms) if n >= 2 and np.isfinite(r).all() else None
         if c is not None and not rms < self.p.reacquire_max_rms:
