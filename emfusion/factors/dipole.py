@@ -24,10 +24,11 @@ with J = dB_i/dr, b_B = R_BD B_i, and b_M = R_BM^T b_B.
 from __future__ import annotations
 
 import dataclasses
-from functools import partial
+from functools import lru_cache, partial
 
 import gtsam
 import numpy as np
+from scipy.linalg.lapack import dpotrf
 
 from emfusion.config import Beacon
 from emfusion.errors import EstimationError
@@ -45,10 +46,8 @@ def gaussian_noise(cov: np.ndarray, what: str) -> gtsam.noiseModel.Gaussian:
         raise EstimationError(f"{what}: covariance must be a finite square matrix, got shape {c.shape}")
     if not (np.abs(c - c.T) <= 1e-9 * np.abs(c.T)).all():  # np.allclose(rtol=1e-9, atol=0), faster
         raise EstimationError(f"{what}: covariance is not symmetric")
-    try:
-        np.linalg.cholesky(c)
-    except np.linalg.LinAlgError:
-        raise EstimationError(f"{what}: covariance is not positive definite") from None
+    if dpotrf(c)[1] != 0:  # Cholesky (LAPACK, as np.linalg.cholesky, without its wrapper)
+        raise EstimationError(f"{what}: covariance is not positive definite")
     # smart=False: the default "smart" constructor tests diagonality with an absolute
     # tolerance and silently drops correlations of covariances in T^2 (~1e-14).
     return gtsam.noiseModel.Gaussian.Covariance(0.5 * (c + c.T), False)
@@ -72,10 +71,15 @@ def coil_model(beacon: Beacon, coil_index: int, model: str | None = None):
 
     "dipole" uses the scalar fast path :func:`emfusion.physics.point.dipole_point`;
     other models call the vectorised :mod:`emfusion.physics.beacon` functions on r[None].
+    The functions are stateless: one per (beacon, coil, model), cached.
     """
+    return _coil_model(beacon, coil_index, model or beacon.model)
+
+
+@lru_cache(maxsize=64)
+def _coil_model(beacon: Beacon, coil_index: int, model: str):
     if not 0 <= coil_index < len(beacon.coils):
         raise EstimationError(f"coil_index {coil_index} out of range for {len(beacon.coils)} coils")
-    model = model or beacon.model
     if model not in MODELS:
         raise EstimationError(f"unknown field model {model!r}; use one of {MODELS}")
     coil = beacon.coils[coil_index]

@@ -30,7 +30,6 @@ import numpy as np
 
 from emfusion.config import Config
 from emfusion.errors import EstimationError
-from emfusion.factors.motion import pressure_to_depth
 from emfusion.frontend.measurements import FieldMeasurements
 from emfusion.smoother import attach, emit, reacquire, recovery
 from emfusion.smoother.depth import DepthBuffer
@@ -252,7 +251,8 @@ class OnlineSmoother:
         f = np.asarray(field, dtype=float).reshape(-1, 3)
         if len(t) != len(f):
             raise EstimationError(f"push_mag_batch: {len(t)} stamps, {len(f)} field rows")
-        sat = np.flatnonzero((np.abs(f) >= self._sat_level).any(axis=1))
+        sat = (np.flatnonzero((np.abs(f) >= self._sat_level).any(axis=1))
+               if len(f) and np.abs(f).max() >= self._sat_level else ())
         if len(sat):
             self._sat.extend(t[sat].tolist())
             self.counts["mag_saturated"] += len(sat)
@@ -262,7 +262,8 @@ class OnlineSmoother:
                 self._feed_frontend()
 
     def push_pressure(self, t_ns: int, pressure_pa: float) -> None:
-        d = float(pressure_to_depth(float(pressure_pa), self.cfg.depth))
+        dc = self.cfg.depth  # pressure_to_depth on a Python float
+        d = (float(pressure_pa) - dc.atmospheric_pressure_pa) / (dc.water_density * dc.gravity)
         if not math.isfinite(d):
             self.counts["pressure_nonfinite"] += 1
             return

@@ -69,7 +69,8 @@ def make_estimate(t_ns: int, x: gtsam.Pose3, d: gtsam.Pose3, vel: np.ndarray, h:
     q = rot.toQuaternion().coeffs()  # (x, y, z, w)
     q = (q if q[3] >= 0 else -q) / math.sqrt(q.dot(q))  # = np.linalg.norm(q), without its wrapper
     health = (IMU_ONLY if field_stale else 0) | (SATURATED if saturated else 0)
-    ok = bool(np.isfinite(r).all() and np.isfinite(cov).all())
+    # all finite iff the sum is (a NaN or inf propagates); exact check only if it is not
+    ok = math.isfinite(float(r.sum()) + float(cov.sum())) or bool(np.isfinite(r).all() and np.isfinite(cov).all())
     if not ok:
         health |= NONFINITE
     elif math.sqrt(max(max(cov[0, 0], cov[1, 1], cov[2, 2]), 0.0)) > valid_max_std_m:

@@ -52,6 +52,16 @@ def skew(w: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
+def skews(p: np.ndarray, v: np.ndarray, dt: float) -> np.ndarray:
+    """(3, 9): [p]x | [v]x | [v / dt]x (one array build for the three)."""
+    x, y, z = p.tolist()
+    a, b, c = v.tolist()
+    u, w, q = a / dt, b / dt, c / dt
+    return np.array([[0.0, -z, y, 0.0, -c, b, 0.0, -q, w],
+                     [z, 0.0, -x, c, 0.0, -a, q, 0.0, -u],
+                     [-y, x, 0.0, -b, a, 0.0, -w, u, 0.0]])
+
+
 @dataclass
 class Anchor:
     """A keyframe's estimate: t_ns, x (Pose3), v (3,), b (ConstantBias), d (Pose3), h (nh,)
@@ -128,22 +138,21 @@ class DockModel:
         block of F is expected to be the identity already)."""
         T, Qx, A, QW, rot = self.terms(dt_ns)
         if d is not self._d:  # constant per anchor: convert once
-            self._d, self._d_parts = d, (d.rotation(), d.rotation().matrix(), d.translation())
-        rot3, R, t = self._d_parts
-        x = np.concatenate(([t[2] - m], h))
+            R = d.rotation().matrix()
+            self._d, self._d_parts = d, (d.rotation(), R, d.translation().tolist(), R.T, R[2], R[2][:, None])
+        rot3, R, (tx, ty, tz), Rt, rz, rzc = self._d_parts  # rz = e_z^T R (d z_W / d dock body translation)
+        x = np.concatenate(([tz - m], h))
         x_new = T @ x
-        t_new = np.array([A[0, 0] * t[0], A[1, 1] * t[1], m + x_new[0]])
-        rz = R[2]  # e_z^T R (d z_W / d dock body translation)
-        Rt = R.T
+        t_new = np.array([A[0, 0] * tx, A[1, 1] * ty, m + x_new[0]])
         F[18:21, 18:21] = Rt @ A @ R
-        rzc = rz[:, None]  # outer products by broadcasting (= np.outer, without its wrapper)
+        # outer products by broadcasting (= np.outer, without its wrapper)
         F[18:21, H0:] = rzc * T[0, 1:]
         F[H0:, 18:21] = T[1:, 0, None] * rz
         F[H0:, H0:] = T[1:, 1:]
         Qn[15:18, 15:18] = rot
         Qn[18:21, 18:21] = Rt @ QW @ R
-        Qn[18:21, H0:] = rzc * Qx[0, 1:]
-        Qn[H0:, 18:21] = Qn[18:21, H0:].T
+        Qn[18:21, H0:] = q = rzc * Qx[0, 1:]
+        Qn[H0:, 18:21] = q.T
         Qn[H0:, H0:] = Qx[1:, 1:]
         return gtsam.Pose3(rot3, t_new), x_new[1:]
 
@@ -238,29 +247,30 @@ class Predictor:
         pim = self.preintegrated(t, imu_t, imu_g, imu_a)
         nav = pim.predict(self._nav_i, a.b if b is None else b)
         dt = pim.deltaTij()
-        dR = pim.deltaRij().matrix()
-        dp, dv = np.asarray(pim.deltaPij()), np.asarray(pim.deltaVij())
+        dRt = pim.deltaRij().matrix().T
         Ri = self._Ri
         x_j = nav.pose()
         Rj = x_j.rotation().matrix()
+        # [dp]x | [dv]x | [f]x (f = dv / dt, the mean specific force over the interval, frame
+        # i) side by side, each product with dR^T and R_i in one matmul
+        S = skews(pim.deltaPij(), pim.deltaVij(), dt)
+        dS, iS = dRt @ S, Ri @ S[:, 3:]
         F = self._F0.copy()  # identity blocks: V, B, D attitude
-        Qn = np.zeros((self.ns, self.ns))
-        dRt = dR.T
-        Sa = skew(dv / dt)  # mean specific force over the interval, frame i
         F[0:3, 0:3] = dRt
-        F[0:3, 12:15] = -dt * _I3
-        F[3:6, 0:3] = -dRt @ skew(dp)
+        F[0, 12] = F[1, 13] = F[2, 14] = -dt
+        F[3:6, 0:3] = -dS[:, 0:3]
         F[3:6, 3:6] = dRt
         F[3:6, 6:9] = dt * Rj.T
         F[3:6, 9:12] = (-0.5 * dt * dt) * dRt
-        F[3:6, 12:15] = (dt**3 / 6.0) * (dRt @ Sa)
-        F[6:9, 0:3] = -Ri @ skew(dv)
+        F[3:6, 12:15] = (dt**3 / 6.0) * dS[:, 6:9]
+        F[6:9, 0:3] = -iS[:, 0:3]
         F[6:9, 9:12] = -dt * Ri
-        F[6:9, 12:15] = (0.5 * dt * dt) * (Ri @ Sa)
+        F[6:9, 12:15] = (0.5 * dt * dt) * iS[:, 3:6]
         # preintegration noise (th, p, v, ba, bg in frame i) into (X rot, X trans, V, B)
         G = _G0.copy()
         G[3:6, 3:6] = dRt
         G[6:9, 6:9] = Ri
+        Qn = np.zeros((self.ns, self.ns))
         Qn[:15, :15] = G @ pim.preintMeasCov() @ G.T
         d_j, h_j = self.dock.predict(a.d, a.h, a.m, t - a.t_ns, F, Qn)
         P = F @ cov @ F.T + Qn

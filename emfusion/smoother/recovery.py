@@ -36,6 +36,11 @@ def fetch_state(isam, k: int) -> dict:
 
 def finite_state(st: dict) -> bool:
     """True if keyframe estimates ``st`` (x, d Pose3; v (3,); h; b bias) are all finite."""
+    x, d = st["x"].matrix(), st["d"].matrix()
+    # all finite iff the sum is (a NaN or inf propagates); the exact check only if it is not
+    if math.isfinite(float(x.sum()) + float(d.sum()) + float(np.sum(st["v"])) + st["h"]
+                     + float(st["b"].vector().sum())):
+        return True
     return bool(np.isfinite(st["x"].matrix()).all() and np.isfinite(st["d"].matrix()).all()
                 and np.isfinite(st["v"]).all() and math.isfinite(st["h"])
                 and np.isfinite(st["b"].vector()).all())
