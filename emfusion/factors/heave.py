@@ -169,8 +169,13 @@ def make_dock_anchor(key_dock: int, params: HeaveParams = HeaveParams()) -> gtsa
 def make_dock_level_prior(key_dock: int, params: HeaveParams = HeaveParams()) -> gtsam.PriorFactorPose3:
     """Tight prior of the dock's roll and pitch towards zero; yaw and position left free."""
     s = params.roll_pitch_sigma
-    sig = np.array([s, s, _FREE, _FREE, _FREE, _FREE])
-    return gtsam.PriorFactorPose3(key_dock, gtsam.Pose3(), gtsam.noiseModel.Diagonal.Sigmas(sig))
+    return gtsam.PriorFactorPose3(key_dock, gtsam.Pose3(), _diagonal((s, s, _FREE, _FREE, _FREE, _FREE)))
+
+
+@lru_cache(maxsize=256)
+def _diagonal(sigmas: tuple) -> gtsam.noiseModel.Diagonal:
+    """Diagonal noise model of ``sigmas`` (immutable, so shared by the factors that use it)."""
+    return gtsam.noiseModel.Diagonal.Sigmas(np.array(sigmas, dtype=float))
 
 
 def make_dock_between(key_d0: int, key_d1: int, dt: float, params: HeaveParams = HeaveParams()):
@@ -186,8 +191,7 @@ def make_dock_between(key_d0: int, key_d1: int, dt: float, params: HeaveParams =
     z = params.z_random_walk * sq if params.model == "random_walk" else _FREE
     xy = params.xy_random_walk * sq if params.xy_model == "random_walk" else _FREE
     rp, yaw = params.roll_pitch_random_walk * sq, params.yaw_random_walk * sq
-    sig = np.array([rp, rp, yaw, xy, xy, z])
-    return gtsam.BetweenFactorPose3(key_d0, key_d1, gtsam.Pose3(), gtsam.noiseModel.Diagonal.Sigmas(sig))
+    return gtsam.BetweenFactorPose3(key_d0, key_d1, gtsam.Pose3(), _diagonal((rp, rp, yaw, xy, xy, z)))
 
 
 @lru_cache(maxsize=256)
@@ -264,13 +268,20 @@ def make_heave_factor(key_d0: int, key_w0: int, key_d1: int, key_w1: int, dt: fl
     """
     if not dt > 0:
         raise EstimationError(f"heave factor needs dt > 0, got {dt}")
-    osc = params.oscillators
-    Phi, Q = sum_transition(osc, float(dt))
-    A = state_map(len(osc))
-    noise = gtsam.noiseModel.Gaussian.Covariance(np.array(Q), False)  # keep correlations
-    fn = partial(_heave_error, Phi @ A, np.array(A), key_d0, key_w0, key_d1, key_w1, key_mean)
+    PA, A, noise = _heave_parts(params.oscillators, float(dt))
+    fn = partial(_heave_error, PA, A, key_d0, key_w0, key_d1, key_w1, key_mean)
     keys = [key_d0, key_w0, key_d1, key_w1] + ([key_mean] if key_mean is not None else [])
     return gtsam.CustomFactor(noise, keys, fn)
+
+
+@lru_cache(maxsize=256)
+def _heave_parts(osc: tuple, dt: float) -> tuple:
+    """(Phi A, A (read-only), noise model of Q) of the heave factor over dt [s] (shared)."""
+    Phi, Q = sum_transition(osc, dt)
+    A = state_map(len(osc))
+    PA = Phi @ A
+    PA.setflags(write=False)
+    return PA, A, gtsam.noiseModel.Gaussian.Covariance(np.array(Q), False)  # keep correlations
 
 
 def make_mean_depth_prior(key_mean: int, params: HeaveParams = HeaveParams(), mean: float = 0.0,
@@ -301,8 +312,13 @@ def make_dock_xy_factor(key_d0: int, key_d1: int, dt: float, params: HeaveParams
         raise EstimationError(f"dock xy factor needs dt > 0, got {dt}")
     a = math.exp(-dt / params.xy_tau_s)
     sig = params.xy_sigma_m * math.sqrt(1.0 - a * a)
-    return gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(2, sig), [key_d0, key_d1],
-                              partial(_xy_error, a, key_d0, key_d1))
+    return gtsam.CustomFactor(_isotropic(2, sig), [key_d0, key_d1], partial(_xy_error, a, key_d0, key_d1))
+
+
+@lru_cache(maxsize=256)
+def _isotropic(n: int, sigma: float) -> gtsam.noiseModel.Isotropic:
+    """Isotropic noise model (immutable, so shared by the factors that use it)."""
+    return gtsam.noiseModel.Isotropic.Sigma(n, sigma)
 
 
 def make_heave_rate_prior(key_w: int, params: HeaveParams = HeaveParams(), rate: float = 0.0,

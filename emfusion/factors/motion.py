@@ -7,7 +7,7 @@ origin (the dock at the handshake), known or estimated as a Vector1 variable.
 
 from __future__ import annotations
 
-from functools import partial
+from functools import lru_cache, partial
 
 import gtsam
 import numpy as np
@@ -15,6 +15,12 @@ import numpy as np
 from emfusion.config import Depth
 from emfusion.errors import EstimationError
 from emfusion.factors.dipole import gaussian_noise, robustify
+
+
+@lru_cache(maxsize=256)
+def _isotropic(n: int, sigma: float) -> gtsam.noiseModel.Isotropic:
+    """Isotropic noise model (immutable, so shared by the factors that use it)."""
+    return gtsam.noiseModel.Isotropic.Sigma(n, sigma)
 
 
 def _speed_error(vmax, kv, this, values, jacobians):
@@ -37,8 +43,7 @@ def make_speed_limit_factor(key_vel: int, max_speed: float, sigma: float = 0.02)
     """
     if not max_speed > 0 or not sigma > 0:
         raise EstimationError(f"speed limit needs max_speed > 0 and sigma > 0, got {max_speed}, {sigma}")
-    noise = gtsam.noiseModel.Isotropic.Sigma(1, sigma)
-    return gtsam.CustomFactor(noise, [key_vel], partial(_speed_error, float(max_speed), key_vel))
+    return gtsam.CustomFactor(_isotropic(1, float(sigma)), [key_vel], partial(_speed_error, float(max_speed), key_vel))
 
 
 def pressure_to_depth(pressure_pa: np.ndarray | float, depth: Depth) -> np.ndarray:
@@ -73,7 +78,7 @@ def make_depth_factor(key_pose: int, depth_m: float, sigma_m: float,
     """
     if not np.isfinite(depth_m) or not sigma_m > 0:
         raise EstimationError(f"depth factor needs a finite depth and sigma > 0, got {depth_m}, {sigma_m}")
-    noise = gtsam.noiseModel.Isotropic.Sigma(1, sigma_m)
+    noise = _isotropic(1, float(sigma_m))
     keys = [key_pose] + ([key_origin_depth] if key_origin_depth is not None else [])
     fn = partial(_depth_error, float(depth_m), float(origin_depth_m), key_pose, key_origin_depth)
     return gtsam.CustomFactor(noise, keys, fn)

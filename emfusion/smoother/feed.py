@@ -9,6 +9,7 @@ magnetometer stream passes the handshake stamp, and returns the field windows it
 from __future__ import annotations
 
 import logging
+import math
 
 import numpy as np
 
@@ -16,6 +17,7 @@ from emfusion.errors import EstimationError
 from emfusion.frontend.demodulator import FLAG_FEW, FLAG_RESIDUAL, FLAG_SATURATED
 
 log = logging.getLogger(__name__)
+_INT64_MIN = int(np.iinfo(np.int64).min)
 _HARD = FLAG_FEW | FLAG_SATURATED  # window flags that no covariance inflation can repair
 
 
@@ -221,8 +223,9 @@ def imu_chunk(t_ns, gyro, accel, last: int | None, counts) -> tuple[np.ndarray, 
     g, a = np.asarray(gyro, dtype=float).reshape(-1, 3), np.asarray(accel, dtype=float).reshape(-1, 3)
     if len(t) != len(g) or len(t) != len(a):
         raise EstimationError(f"IMU chunk: {len(t)} stamps, {len(g)} gyro, {len(a)} accel rows")
-    lo = last if last is not None else np.iinfo(np.int64).min
-    if len(t) and np.isfinite(g.sum() + a.sum()) and t[0] > lo and (len(t) == 1 or np.diff(t).min() > 0):
+    lo = last if last is not None else _INT64_MIN
+    if len(t) and t[0] > lo and math.isfinite(float(g.sum()) + float(a.sum())) and (
+            len(t) == 1 or bool((t[1:] > t[:-1]).all())):
         return t, g, a  # the usual chunk: finite, in order
     ok = np.isfinite(g).all(axis=1) & np.isfinite(a).all(axis=1)
     counts["imu_bad"] += int((~ok).sum())

@@ -213,9 +213,11 @@ class OnlineSmoother:
         self._imu_last = int(t[-1])
         if self.feed is not None:
             self.feed.imu.extend(t, g)
-        keep = t >= self.t0 - 10**9
-        if keep.any():
-            self._imu.extend(t[keep], g[keep], a[keep])
+        if t[0] < self.t0 - 10**9:  # (stamps increase: only a leading part is dropped)
+            keep = t >= self.t0 - 10**9
+            t, g, a = t[keep], g[keep], a[keep]
+        if len(t):
+            self._imu.extend(t, g, a)
             if int(t[-1]) >= self._t_next:
                 self._feed_frontend()
                 self._advance(int(t[-1]))

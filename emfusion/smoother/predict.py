@@ -284,7 +284,12 @@ def anchor_cov(marginals, k: int) -> np.ndarray:
 
     keys = (X(k), V(k), B(k), D(k), H(k))
     jm = marginals.jointMarginalCovariance(gtsam.KeyVector(list(keys)))
-    nh = jm.at(keys[4], keys[4]).shape[0]
+    hh = jm.at(keys[4], keys[4])
+    nh = hh.shape[0]
+    full = jm.fullMatrix()  # blocks in the order of the keys asked for (checked: else by key)
+    if full.shape == (H0 + nh, H0 + nh) and np.array_equal(full[H0:, H0:], hh) \
+            and np.array_equal(full[9:15, 15:21], jm.at(keys[2], keys[3])):
+        return full
     sl = (slice(0, 6), VV, slice(9, 15), slice(15, H0), slice(H0, H0 + nh))
     out = np.empty((H0 + nh, H0 + nh))
     for i, ki in enumerate(keys):

@@ -306,8 +306,9 @@ def screen(sm, k: int, x, d, b, cov, valid, r_pred: np.ndarray, v=None):
     """Screen one window (frame M) at keyframe k of the online smoother ``sm``: r (3,) [m, D]
     to attach its factors at, or None (gated out). ``v``: the new keyframe's values (not in
     iSAM2 yet; a re-fix moves X_k there). Gate, then (after a field gap) :func:`window_fix`."""
-    ci = np.array([cov[i] + (sm.p.field_rel_floor**2 * float(b[i] @ b[i])) * np.eye(3)
-                   if np.isfinite(b[i]).all() else cov[i] for i in range(len(b))])
+    b, cov = np.asarray(b, dtype=float), np.asarray(cov, dtype=float)
+    floor = sm.p.field_rel_floor**2 * (b * b).sum(axis=1)  # model-error floor per coil
+    ci = cov + np.where(np.isfinite(b).all(axis=1), floor, 0.0)[:, None, None] * _I3
     P_r = _prior_cov(sm, k)
     lt = sm._last_field_t
     gap = lt is not None and (sm.times[k] - lt) * 1e-9 > sm.p.reacquire_gap_s
