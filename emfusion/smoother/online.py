@@ -395,7 +395,7 @@ class OnlineSmoother:
             else:
                 self._future_aruco.append(bid)
         r = self._depth.at(tk)
-        stamps = {key: self._stamp(tk) for key in keyframe_keys(k)}
+        stamps = dict.fromkeys(keyframe_keys(k), self._stamp(tk))
         self._update(g, v, stamps, new_k=k, depth=r)
         self._emit(k)
 

@@ -203,11 +203,11 @@ class Predictor:
             tp = self._t_pim
             lo = max(int(imu_t.searchsorted(tp, side="right")) - 1, 0)  # the sample in force
             hi = int(imu_t.searchsorted(t, side="left"))
-            ts = imu_t[lo:hi]
-            first = 1 if len(ts) and ts[0] <= tp else 0  # (else the first sample holds back to tp)
-            ends = np.concatenate((ts[first:], [t]))
-            holds = np.diff(np.concatenate(([ts[0] if first else tp], ends)))  # as imu_gap
-            if not self._coasting and holds.max() > self.gap_ns:
+            ts = imu_t[lo:hi].tolist()  # (Python ints: a few samples, no small-array overhead)
+            first = 1 if ts and ts[0] <= tp else 0  # (else the first sample holds back to tp)
+            ends = ts[first:] + [t]
+            holds = [e - s for e, s in zip(ends, [ts[0] if first else tp] + ends[:-1])]  # as imu_gap
+            if not self._coasting and max(holds) > self.gap_ns:
                 # an outage: the whole interval with the coast noise (as the keyframe factor)
                 self._pim, tp, self._coasting = make_preintegrated(self.coast_params, a.b), a.t_ns, True
                 lo = max(int(imu_t.searchsorted(tp, side="right")) - 1, 0)
@@ -217,8 +217,8 @@ class Predictor:
                 integrate_imu(self._pim, imu_t[lo:hi + 1], imu_g[lo:hi + 1], imu_a[lo:hi + 1],
                               tp, t, self.gap_ns, coast)
             else:  # zero-order hold of each sample (integrate_imu without a gap, inlined)
-                dts = (holds * 1e-9).tolist()
-                dts[0] = (int(ends[0]) - tp) * 1e-9
+                dts = [h * 1e-9 for h in holds]
+                dts[0] = (ends[0] - tp) * 1e-9
                 # rows as Python lists: the binding converts them faster than array rows
                 acc, gyr = imu_a[lo:hi].tolist(), imu_g[lo:hi].tolist()
                 if not first:  # the sample in force at tp also holds back to tp
