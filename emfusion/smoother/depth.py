@@ -6,6 +6,12 @@ import bisect
 import collections
 
 
+def depth_m(pressure_pa: float, depth) -> float:
+    """Depth below the surface [m] of one pressure [Pa] (:func:`emfusion.factors.motion.pressure_to_depth`
+    on a Python float, without NumPy's scalar overhead): (p - p_atm) / (rho g)."""
+    return (pressure_pa - depth.atmospheric_pressure_pa) / (depth.water_density * depth.gravity)
+
+
 class DepthBuffer:
     """The last ``maxlen`` (stamp ns, depth m) samples, in stamp order.
 

@@ -188,6 +188,15 @@ class ImuBuffer:
         self.a[self.n] = a
         self.n += 1
 
+    def extend_from(self, t_min: int, t: np.ndarray, g: np.ndarray, a: np.ndarray) -> bool:
+        """:meth:`extend` with the samples stamped >= t_min (t increasing); True if any."""
+        if len(t) and t[0] < t_min:
+            keep = t >= t_min
+            t, g, a = t[keep], g[keep], a[keep]
+        if len(t):
+            self.extend(t, g, a)
+        return bool(len(t))
+
     def extend(self, t: np.ndarray, g: np.ndarray, a: np.ndarray) -> None:
         m = len(t)
         self._reserve(m)
@@ -214,6 +223,11 @@ class ImuBuffer:
 
     def __len__(self) -> int:
         return self.n
+
+
+def saturated(f: np.ndarray, level: float) -> bool:
+    """True if some value of the samples f (n, 3) reaches +-level (one max, no mask)."""
+    return bool(len(f)) and float(np.abs(f).max()) >= level
 
 
 def imu_chunk(t_ns, gyro, accel, last: int | None, counts) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -32,12 +32,13 @@ from emfusion.config import Config
 from emfusion.errors import EstimationError
 from emfusion.frontend.measurements import FieldMeasurements
 from emfusion.smoother import attach, emit, reacquire, recovery
-from emfusion.smoother.depth import DepthBuffer
+from emfusion.smoother.depth import DepthBuffer, depth_m
 from emfusion.smoother.feed import (
     FrontendFeed,
     ImuBuffer,
     floats,
     imu_chunk,
+    saturated,
     sight_markers,
     window_valid,
 )
@@ -213,14 +214,9 @@ class OnlineSmoother:
         self._imu_last = int(t[-1])
         if self.feed is not None:
             self.feed.imu.extend(t, g)
-        if t[0] < self.t0 - 10**9:  # (stamps increase: only a leading part is dropped)
-            keep = t >= self.t0 - 10**9
-            t, g, a = t[keep], g[keep], a[keep]
-        if len(t):
-            self._imu.extend(t, g, a)
-            if int(t[-1]) >= self._t_next:
-                self._feed_frontend()
-                self._advance(int(t[-1]))
+        if self._imu.extend_from(self.t0 - 10**9, t, g, a) and int(t[-1]) >= self._t_next:
+            self._feed_frontend()
+            self._advance(int(t[-1]))
 
     def _advance(self, t: int) -> None:
         """Keyframes and estimates at every output stamp <= t, in order."""
@@ -253,8 +249,7 @@ class OnlineSmoother:
         f = np.asarray(field, dtype=float).reshape(-1, 3)
         if len(t) != len(f):
             raise EstimationError(f"push_mag_batch: {len(t)} stamps, {len(f)} field rows")
-        sat = (np.flatnonzero((np.abs(f) >= self._sat_level).any(axis=1))
-               if len(f) and np.abs(f).max() >= self._sat_level else ())
+        sat = np.flatnonzero((np.abs(f) >= self._sat_level).any(axis=1)) if saturated(f, self._sat_level) else ()
         if len(sat):
             self._sat.extend(t[sat].tolist())
             self.counts["mag_saturated"] += len(sat)
@@ -264,8 +259,7 @@ class OnlineSmoother:
                 self._feed_frontend()
 
     def push_pressure(self, t_ns: int, pressure_pa: float) -> None:
-        dc = self.cfg.depth  # pressure_to_depth on a Python float
-        d = (float(pressure_pa) - dc.atmospheric_pressure_pa) / (dc.water_density * dc.gravity)
+        d = depth_m(float(pressure_pa), self.cfg.depth)
         if not math.isfinite(d):
             self.counts["pressure_nonfinite"] += 1
             return
