@@ -171,6 +171,28 @@ while other jobs loaded both cores, which inflates CPU time too (the 10-minute b
 the sea fit: 26.1 s CPU on the loaded machine before the front-end work, 14.7 s above).
 The notes of the previous Speed section (sparse keyframes, predicted estimates, NEES) are
 in git at 06593f1.
+
+Later (branch speed, from 0056847): Python-side cuts, estimates bit-identical on the three
+dives (positions, covariances, velocities, validity: max difference 0). Window gate: the
+dipole evaluation at the prediction shared by its NIS and its fit, block-diagonal whitening,
+LAPACK dgesv for the 3x3-9x9 solves, moments built once (~560 -> ~380 us per window).
+Predictor: IMU rows passed to integrateMeasurement as Python lists (3.7 -> 2.5 us a sample),
+interval bookkeeping on Python ints, the three skews in one array and their products in two
+matmuls. Anchor marginal read as one fullMatrix (key order checked at run time); finite checks
+by a sum first; cached noise models and heave-factor constants; the bias of a new keyframe
+inserted by keyword (pybind overload resolution: 38 -> 16 us); saturation scan only when a
+chunk's max reaches the range. Side by side (speed.py --only online, the base and this tree
+alternating per process, 20 alternations, the other core busy with another job throughout,
+load 2-3.6): x real time by CPU, docking 1 / docking 3 / dynamic 1, median 52.1 / 50.3 / 53.2
+-> 59.1 / 55.7 / 58.7 (min 42.0 / 42.6 / 45.9 -> 47.9 / 47.2 / 48.3): ~10 % less CPU per dive
+(the 25 % aimed at is not reached; on this loaded machine neither tree makes 50x in every run). The floor (py-spy,
+docking 60 s): front end 22 %, iSAM2 update in C++ 18 % plus its Python factor callbacks 5 %,
+back-substitution at the first estimate read 5 %, joint marginals 4.5 %, integrateMeasurement
+5 %, predicted estimates (NumPy per-op overhead of ~40 small operations each) 13 %, gate 7 %,
+graph building 8 %, replay and buffers 9 %. Not taken (changes covariances): a fresh joint
+marginal only every ``cov_every`` keyframes instead of after every field keyframe cost ~8 %
+less CPU with RMSE unchanged (45.21 / 42.03 / 7.54 mm) but position NEES 2.06 / 1.57 / 0.96 ->
+1.42 / 1.13 / 0.53 (more conservative).
 """
 
 

@@ -73,7 +73,10 @@ def coil_model(beacon: Beacon, coil_index: int, model: str | None = None):
     other models call the vectorised :mod:`emfusion.physics.beacon` functions on r[None].
     The functions are stateless: one per (beacon, coil, model), cached.
     """
-    return _coil_model(beacon, coil_index, model or beacon.model)
+    try:
+        return _coil_model(beacon, coil_index, model or beacon.model)
+    except TypeError:  # an unhashable beacon (not a frozen config): build it uncached
+        return _coil_model.__wrapped__(beacon, coil_index, model or beacon.model)
 
 
 @lru_cache(maxsize=64)

@@ -30,9 +30,16 @@ log = logging.getLogger(__name__)
 _I3 = np.eye(3)
 
 
-@lru_cache(maxsize=8)
 def _moments(beacon: Beacon) -> np.ndarray:
-    """``beacon.moments`` (n, 3) [A m^2], built once per beacon (read-only)."""
+    """``beacon.moments`` (n, 3) [A m^2], built once per (hashable) beacon."""
+    try:
+        return _cached_moments(beacon)
+    except TypeError:  # an unhashable beacon (not a frozen config)
+        return beacon.moments
+
+
+@lru_cache(maxsize=8)
+def _cached_moments(beacon: Beacon) -> np.ndarray:
     m = beacon.moments
     m.setflags(write=False)
     return m
