@@ -30,15 +30,15 @@ import numpy as np
 
 from emfusion.config import Config
 from emfusion.errors import EstimationError
-from emfusion.factors.motion import pressure_to_depth
 from emfusion.frontend.measurements import FieldMeasurements
 from emfusion.smoother import attach, emit, reacquire, recovery
-from emfusion.smoother.depth import DepthBuffer
+from emfusion.smoother.depth import DepthBuffer, depth_m
 from emfusion.smoother.feed import (
     FrontendFeed,
     ImuBuffer,
     floats,
     imu_chunk,
+    saturated,
     sight_markers,
     window_valid,
 )
@@ -216,12 +216,9 @@ class OnlineSmoother:
         self._imu_last = int(t[-1])
         if self.feed is not None:
             self.feed.imu.extend(t, g)
-        keep = t >= self.t0 - 10**9
-        if keep.any():
-            self._imu.extend(t[keep], g[keep], a[keep])
-            if int(t[-1]) >= self._t_next:
-                self._feed_frontend()
-                self._advance(int(t[-1]))
+        if self._imu.extend_from(self.t0 - 10**9, t, g, a) and int(t[-1]) >= self._t_next:
+            self._feed_frontend()
+            self._advance(int(t[-1]))
 
     def _advance(self, t: int) -> None:
         """Keyframes and estimates at every output stamp <= t, in order."""
@@ -254,7 +251,7 @@ class OnlineSmoother:
         f = np.asarray(field, dtype=float).reshape(-1, 3)
         if len(t) != len(f):
             raise EstimationError(f"push_mag_batch: {len(t)} stamps, {len(f)} field rows")
-        sat = np.flatnonzero((np.abs(f) >= self._sat_level).any(axis=1))
+        sat = np.flatnonzero((np.abs(f) >= self._sat_level).any(axis=1)) if saturated(f, self._sat_level) else ()
         if len(sat):
             self._sat.extend(t[sat].tolist())
             self.counts["mag_saturated"] += len(sat)
@@ -264,7 +261,7 @@ class OnlineSmoother:
                 self._feed_frontend()
 
     def push_pressure(self, t_ns: int, pressure_pa: float) -> None:
-        d = float(pressure_to_depth(float(pressure_pa), self.cfg.depth))
+        d = depth_m(float(pressure_pa), self.cfg.depth)
         if not math.isfinite(d):
             self.counts["pressure_nonfinite"] += 1
             return
@@ -394,7 +391,7 @@ class OnlineSmoother:
             else:
                 self._future_aruco.append(bid)
         r = self._depth.at(tk)
-        stamps = {key: self._stamp(tk) for key in keyframe_keys(k)}
+        stamps = dict.fromkeys(keyframe_keys(k), self._stamp(tk))
         self._update(g, v, stamps, new_k=k, depth=r)
         self._emit(k)
 
