@@ -259,29 +259,28 @@ meets 15 mm on only about half of the dives. The smoothing bound is 5.4 mm.
 0.5 s window at 1.40 m fixes r to 66.6 mm sqrt(trace) (30/41/43 mm per axis; 154 mm with the
 yaw unknown); the hold costs 0.8 mm, the near field 1.7 mm.
 
-**The online smoother loses information, not only luck:** 21.2 mm RMS over the seeds (1.36x
-the bound; seeds 4 and 6 at 23.0 and 29.2 mm lie above the optimal dive's 95 % quantile), and
-its own reported std (21.8 mm RMS; 49-52 mm at 18-24 s against 34-36 mm) says it holds less
-information than the sensors carry: in the descent it is roughly what a bound with twice the
-field variance gives (47-49 mm at 20-24 s; a diagnostic run, not tabled). Part is deliberate modelling: the front end's field std (0.301 vs 0.289 mG) with the
-1 % model floor gives a bound of 16.2 mm, adding GTSAM's Huber k = 1.345 on each coil's 3-D
-whitened residual (mean weight 0.82 at Gaussian residuals) 17.5 mm; 17.5 -> 21.2 mm is not
-explained by the bound's model (candidates: how windows attach to the 0.25 s keyframes,
-relinearisation / marginalisation in the fixed lag, the covariance reuse of cov_every). In
-absolute terms the loss is in the descent (37.3 vs 28.2 mm) and the approach 27-33 s (24.8 vs
-15.7 mm); relatively in the near field (3.7 vs 1.7 mm: there |B| ~ 8e-6 T makes the 1 % floor
-(0.08 uT) dominate the 0.03 uT noise) and in the hold (1.8 vs 0.8 mm; the sightings carry a
-systematic ~1 mm / 0.03 deg-yaw error, see the note above, that the bound cannot see). The
-batch smoother: 8.4 mm measured, 1.56x its 5.4 mm bound (reported std 6.7 mm).
-Measured check of that attribution (the variants table, seeds 1-3): with the Huber kernel off
-the online smoother's reported std drops 21.6 -> 19.8 mm (descent 38.4 -> 35.4 mm) and its
-RMSE 17.7 -> 16.9 mm, about the +8 % the bound predicts for the Huber weights; the 1 % floor
-changes nothing measurable within 1.5 m. With both off, the smoother's own descent std
-(35.3 mm) is still 1.2x the bound for the front-end field std (29.2 mm): that residual loss is
-inside the smoother.
+**The online smoother holds less information than the sensors carry** (this run: after the
+weak coils, session 4): 19.7 mm RMS over the seeds, 1.26x the bound (it was 21.2 mm, 1.36x,
+while coil windows below the sign logic's SNR 3 were dropped: a fifth of them in the descent,
+correctly signed by the carrier phase; now fused under a consistency check); seeds 4 and 6
+(24.1, 26.4 mm) lie above the optimal dive's 95 % quantile. Its own reported std (20.3 mm
+RMS; 44-47 mm at 18-24 s against 34-36 mm) says the same. Part is deliberate modelling: the
+front end's field std (0.301 vs 0.289 mG) with the 1 % model floor gives a bound of 16.2 mm,
+adding GTSAM's Huber k = 1.345 on each coil's 3-D whitened residual (mean weight 0.82 at
+Gaussian residuals) 17.5 mm. Measured (the variants table, seeds 1-3): with the Huber kernel
+off the reported std drops 20.4 -> 18.7 mm (descent 36.2 -> 33.2 mm) at an unchanged RMSE
+(15.8 -> 15.6 mm); the floor changes nothing measurable. With both off, the descent std
+(33.1 mm) is still 1.13x the bound for the front-end field std (29.2 mm): a residual loss
+inside the smoother, not isolated (candidates: windows attached to the 0.25 s keyframes,
+relinearisation and marginalisation in the fixed lag). In absolute terms the loss is in the
+descent (34.5 vs 28.2 mm) and the approach 27-33 s (23.5 vs 15.7 mm); relatively in the near
+field (3.7 vs 1.7 mm: there |B| ~ 8e-6 T makes the 1 % floor (0.08 uT) dominate the 0.03 uT
+noise) and in the hold (1.8 vs 0.8 mm; the sightings carry a systematic ~1 mm / 0.03 deg-yaw
+error, see the note above, that the bound cannot see). The batch smoother: 7.1 mm measured
+(was 8.4), 1.31x its 5.4 mm bound (reported std 6.1 mm).
 
 **What would make it reachable** (sensitivity table; a measured 15 mm with the smoother's
-present 1.36x loss needs a bound near 11 mm): the accelerometer alone is NOT the lever (3x /
+present 1.26x loss needs a bound near 12 mm): the accelerometer alone is NOT the lever (3x /
 10x better in noise and bias: 14.9 / 14.7 mm; perfect: 14.5 mm), because the gyro's tilt
 drift acts as an acceleration error of the same size (g x tilt: 9.81 m/s^2 per rad, i.e.
 6e-4 m/s^2/rtHz from the gyro noise, and ~3e-4 m/s^2 from the ~3e-5 rad/s gyro bias left
@@ -291,8 +290,8 @@ dilutes the average with more hold time; the descent is unchanged (28.0 mm). Mov
 0.15 m/s speed limit: 13.8 mm. Twice the field SNR (a 2x quieter magnetometer or 2x coil
 moments, equivalent for the dipole): 9.1 mm. Handshake and descent at 1.2 / 1.1 / 1.0 m instead
 of 1.4 m: 10.3 / 8.2 / 6.4 mm. So: bring the handshake and descent in to <= 1.2 m, or double the
-field SNR, or fit a tactical IMU (accel AND gyro), and recover the smoother's own loss (1.36x). With the heaving dock the bound is 17-19 mm
-(smoothing 8-9 mm): further from 15 mm.
+field SNR, or fit a tactical IMU (accel AND gyro), and recover the smoother's own loss (1.26x).
+With the heaving dock the bound is 17-19 mm (smoothing 8-9 mm): further from 15 mm.
 """
 
 
