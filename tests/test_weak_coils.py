@@ -48,3 +48,31 @@ def test_weak_coils_of_the_descent_are_used_and_signed_like_the_model():
     # and what it measures is the model's field within its noise (whitened, per component)
     z = (fm.b - B_M)[added] / np.sqrt(np.einsum("wnii->wni", fm.cov))[added]
     assert np.sqrt(np.mean(z**2)) < 1.5
+
+
+def test_a_faded_signal_does_not_drag_the_estimators():
+    """Leave-range fault (dynamic seed 2, the signal at its 3 m level over [8, 12) s): the
+    faded windows' coils are weak; a window of weak coils only is skipped, a weak coil of an
+    accepted window must agree with the prediction. Without the split the first version
+    dragged this dive to 0.27 m (EKF) and 0.13 m (batch, never back)."""
+    from emfusion.filter.dive import run_filter
+    from emfusion.simulation import faults
+    from emfusion.smoother.batch import replay
+    from emfusion.smoother.online import OnlineSmoother
+
+    dive, truth = simulate("dynamic", CFG, seed=2, options=SimOptions(camera=False, duration_s=20.0))
+    dive, _ = faults.leave_range(dive, truth, 8.0, 4.0, cfg=CFG)
+    hs = truth_handshake(truth)
+    fm = smoother_measurements(dive, CFG, hs)
+    t_fm = (fm.t_ns - truth.t_ns[0]) * 1e-9
+    faded = (t_fm > 9.5) & (t_fm < 11.5)
+    weak = np.array([split_coils(fm.b[w], fm.cov[w], fm.valid[w])[1] for w in range(len(fm))])
+    assert weak[faded].any()  # the front end passes faded coils as weak
+    sm = OnlineSmoother(CFG, hs, measurement_grid=(int(fm.t_ns[0]), int(np.median(np.diff(fm.t_ns)))))
+    online = replay(sm, dive, fm).estimates()
+    assert sm.counts["window_weak_only"] > 0
+    for est in (online, run_filter(dive, CFG, hs, measurements=fm)):
+        e = np.linalg.norm(est.position - truth.interp_r(est.t_ns), axis=1)
+        t = (est.t_ns - truth.t_ns[0]) * 1e-9
+        assert e.max() < 0.10, e.max()  # measured 4.1 cm online, 5.4 cm EKF
+        assert e[t > 14.0].max() < 0.03  # measured 0.9 / 1.0 cm
