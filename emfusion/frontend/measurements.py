@@ -44,22 +44,23 @@ class FieldMeasurements:
                                  self.flags[idx], self.frame, self.source)
 
 
-STRONG_SNR = 3.0  # the sign logic's validity threshold (emfusion.frontend.signs)
+STRONG_SNR = 3.0  # on the window's own SNR (the sign tracker's SNR 3 is a window SNR of ~6)
 
 
 def split_coils(b: np.ndarray, cov: np.ndarray, valid: np.ndarray,
                 min_snr: float = STRONG_SNR) -> tuple[np.ndarray, np.ndarray]:
     """(strong, weak) coil masks (n,) of one window: b (n, 3) [T], cov (n, 3, 3) [T^2].
 
-    Strong: valid with a debiased amplitude SNR sqrt((|b|^2 - tr cov) / (tr cov / 3)) of at
-    least ``min_snr``; weak: the other valid coils (the front end passes coils down to
-    ``[frontend] fusion_min_snr``). The estimators decide on the strong coils (gate,
-    window-only fixes, re-acquisition) and add a weak coil only where it agrees with the
-    prediction: a faded signal (out of range, a failing coil) must not drag the state."""
+    Strong: valid with a debiased window SNR sqrt((|b|^2 - tr cov) / (tr cov / 3)) of at
+    least ``min_snr``; weak: the other valid coils (a faded signal: the front end passes
+    coils below its sign logic's SNR, ``[frontend] fusion_min_snr``). The estimators decide
+    on the strong coils (gate, window-only fixes, re-acquisition) and add a weak coil only
+    where it agrees with the prediction: a faded signal (out of range, a failing coil) must
+    not drag the state."""
     b = np.asarray(b, dtype=float)
     tr = np.trace(np.asarray(cov, dtype=float), axis1=1, axis2=2)
     ok = np.asarray(valid, bool) & np.all(np.isfinite(b), axis=1) & (tr > 0)
-    e = np.einsum("ni,ni->n", np.where(ok[:, None], b, 0.0), np.where(ok[:, None], b, 0.0))
-    snr2 = np.where(ok, (e - tr) / np.where(ok, tr / 3.0, 1.0), 0.0)
+    bo = np.where(ok[:, None], b, 0.0)
+    snr2 = np.where(ok, (np.einsum("ni,ni->n", bo, bo) - tr) / np.where(ok, tr / 3.0, 1.0), 0.0)
     strong = ok & (snr2 >= min_snr**2)
     return strong, ok & ~strong
