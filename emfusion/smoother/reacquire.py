@@ -144,15 +144,20 @@ def _fit(b, cov, valid, R_AD, r0, beacon: Beacon, max_iter: int = 50, at_r0=None
     return r, math.sqrt(cost / max(len(e), 1)), rms0, Jw, len(idx)
 
 
+def frame_from_dock(x, d, R_BM) -> np.ndarray:
+    """R_AD (3, 3): dock frame D -> the window's frame A (body B, or the magnetometer M with
+    ``R_BM``, gtsam.Rot3 or None) at poses x = T_WB, d = T_WD."""
+    R_AD = x.rotation().matrix().T @ d.rotation().matrix()
+    return R_AD if R_BM is None else R_BM.matrix().T @ R_AD
+
+
 def window_fix(x, d, b, cov, valid, r_pred: np.ndarray, beacon: Beacon, R_BM, params):
     """Window-only position r (3,) [m, D] at a keyframe with poses x = T_WB, d = T_WD
     (gtsam.Pose3, attitude held), or None when it should not be used: not finite, a poor
     fit (whitened RMS >= ``params.reacquire_max_rms``) or a prediction already consistent
     with the window (RMS at r_pred <= ``params.reacquire_min_rms``; far from the beacon one
     window is too coarse for a 1 cm prior). ``R_BM`` (gtsam.Rot3 or None) for frame M."""
-    R_AD = x.rotation().matrix().T @ d.rotation().matrix()
-    if R_BM is not None:
-        R_AD = R_BM.matrix().T @ R_AD
+    R_AD = frame_from_dock(x, d, R_BM)
     r, rms, rms0 = window_position(b, cov, valid, R_AD, r_pred, beacon)
     if not (np.isfinite(r).all() and rms < params.reacquire_max_rms and rms0 > params.reacquire_min_rms):
         return None
@@ -233,9 +238,7 @@ class WindowGate:
         (no field for ``reacquire_gap_s``): both, since a partly faded window on the
         returning ramp can pass the fix test alone. (The NIS ignores the attitude
         uncertainty, so it is too strict early in a dive: 2 deg is 3.5 % of the field.)"""
-        R_AD = x.rotation().matrix().T @ d.rotation().matrix()
-        if R_BM is not None:
-            R_AD = R_BM.matrix().T @ R_AD
+        R_AD = frame_from_dock(x, d, R_BM)
         nis, m, at_pred = _nis(b, cov, valid, R_AD, r_pred, P_r, self.beacon)
         r, rms, self.rms0, Jw, n = _fit(b, cov, valid, R_AD, r_pred, self.beacon, at_r0=at_pred)
         # = fix_cov(b, cov, valid, R_AD, r, rms, beacon), from the fit's last Jacobian at r
@@ -323,9 +326,7 @@ def weak_consistent(sm, k: int, x, d, b, cov, weak: np.ndarray, r: np.ndarray) -
     """``weak`` (n,) if those coils' NIS at r (3,) [m, D] passes the gate (the position
     covariance at keyframe k), else all False: a weak coil adds information only where it
     agrees with what the strong coils and the IMU say."""
-    R_AD = x.rotation().matrix().T @ d.rotation().matrix()
-    if sm.builder.R_BM is not None:
-        R_AD = sm.builder.R_BM.matrix().T @ R_AD
+    R_AD = frame_from_dock(x, d, sm.builder.R_BM)
     nis, m = window_nis(b, _floored(sm, b, cov), weak, R_AD, r, _prior_cov(sm, k), sm.gate.beacon)
     if nis <= sm.gate.threshold(m):
         return weak
