@@ -14,7 +14,7 @@ smoother/predict.py);
 ``batch_keyframe_dt_s``, to at most its default 0.25 s); the estimates stay at
 ``keyframe_dt_s`` = 0.1 s.
 
-Run: python benchmarks/speed.py [--keyframe-dt 0.25 0.5] [--only online|batch|long] [--json OUT] [--write]
+Run: python benchmarks/speed.py [--keyframe-dt 0.25 0.5] [--only online|batch|long] [--repeats 3] [--json OUT] [--write]
 (--write replaces the Speed section of benchmarks/smoother.md)
 (CPU time via time.process_time is the meaningful figure on a shared machine.)
 """
@@ -81,18 +81,24 @@ def frontend_only(dive, hs, chunk: int = 100) -> float:
     return time.process_time() - c
 
 
-def online(scenario, dur, seed, params: SmootherParams | None = None) -> dict:
+def online(scenario, dur, seed, params: SmootherParams | None = None, repeats: int = 3) -> dict:
+    """One dive replayed ``repeats`` times (identical estimates; CPU time differs run to run
+    on a shared VM): x real time of each run, the median run's CPU and wall time."""
     dive, truth = simulate(scenario, CFG, seed=seed, options=SimOptions(duration_s=dur, camera=False))
     hs = truth_handshake(truth, 0.0, np.random.default_rng(seed))
-    t, c = time.perf_counter(), time.process_time()
-    sm = OnlineSmoother(CFG, hs, params, frontend="auto")
-    replay(sm, dive)
-    wall, cpu = time.perf_counter() - t, time.process_time() - c
     span = (dive.imu.t_ns[-1] - hs.t_ns) * 1e-9
+    runs = []
+    for _ in range(max(repeats, 1)):
+        t, c = time.perf_counter(), time.process_time()
+        sm = OnlineSmoother(CFG, hs, params, frontend="auto")
+        replay(sm, dive)
+        runs.append((time.process_time() - c, time.perf_counter() - t))
+    cpu, wall = sorted(runs)[len(runs) // 2]
     est = sm.estimates()
     out_cpu = getattr(sm, "output_cpu_s", None) or [0.0]
     return {"case": f"{scenario} {dur:.0f} s seed {seed}", "span_s": span, "cpu_s": cpu,
             "wall_s": wall, "rtf_cpu": span / cpu, "rtf_wall": span / wall,
+            "rtf_cpu_runs": [span / r[0] for r in runs],
             "p99_cpu_ms": float(np.percentile(sm.cpu_s, 99) * 1e3),
             "p99_wall_ms": float(np.percentile(sm.latency_s, 99) * 1e3),
             "max_cpu_ms": float(np.max(sm.cpu_s) * 1e3),
@@ -193,11 +199,23 @@ graph building 8 %, replay and buffers 9 %. Not taken (changes covariances): a f
 marginal only every ``cov_every`` keyframes instead of after every field keyframe cost ~8 %
 less CPU with RMSE unchanged (45.21 / 42.03 / 7.54 mm) but position NEES 2.06 / 1.57 / 0.96 ->
 1.42 / 1.13 / 0.53 (more conservative).
+
+End of session 4, main with the weak coils and the speed merge, no other job on the machine:
+36 online runs of the three dives in four invocations within 40 min (3 replays per dive per
+invocation from the second on; the table above is the fourth). First, single runs
+alternating with the session's base 0056847 (docking 1 / docking 3 / dynamic 1): base 57.9,
+47.6, 50.1 / 62.2, 53.5, 47.7 / 64.9, 66.5, 47.9; main 50.6, 56.8, 48.6 / 62.4, 48.7, 58.3 /
+79.0, 53.1, 66.9. Then main alone: 65.6-82.3 / 76.3-83.0 / 69.8-79.5; 53.1-70.9 / 58.1-65.5 /
+55.1-61.0; 77.2-81.7 / 63.7-67.5 / 56.9-73.3. Over the 36 runs of main: 48.6-83.0x, median
+about 65x, two runs below 50x (48.6, 48.7, both in the first invocation): the same code's
+speed moves by 1.6x with the VM's state.
 """
 
 
 def _fmt_online(r) -> str:
-    return (f"| {r['kf']} | {r['case']} | {r['rtf_cpu']:.1f} / {r['rtf_wall']:.1f} | "
+    x = r.get("rtf_cpu_runs") or [r["rtf_cpu"]]
+    return (f"| {r['kf']} | {r['case']} | {r['rtf_cpu']:.1f} ({min(x):.1f}-{max(x):.1f}, {len(x)} runs) / "
+            f"{r['rtf_wall']:.1f} | "
             f"{r['p99_cpu_ms']:.1f} / {r['p99_wall_ms']:.1f} | {r.get('p99_output_cpu_ms', 0):.2f} | "
             f"{r.get('estimate_rate_hz', 0):.1f} | {r['frontend_cpu_s']:.2f} | {r['rmse_mm']:.1f} |")
 
@@ -218,7 +236,7 @@ def section(results: list[dict], cmd: str) -> str:
              "time.process_time is the meaningful figure; wall times include waiting for the other core)."), "",
              ("Online, `OnlineSmoother(cfg, hs, frontend=\"auto\")` fed the raw 200 Hz magnetometer and "
              "IMU samples by `replay` (what `emfusion run` does), front end included:"), "",
-             ("| graph keyframes s | dive | x real time CPU / wall | update p99 ms CPU / wall | "
+             ("| graph keyframes s | dive | x real time CPU, median (worst-best) / wall | update p99 ms CPU / wall | "
               "predicted estimate p99 ms CPU | estimates Hz | front end alone CPU s | RMSE mm |"),
              "|---|---|---|---|---|---|---|---|", *map(_fmt_online, on), "",
              ("Batch, `smooth(dive, cfg, hs)`: whole-dive front end + fixed-lag pass + Gauss-Newton + "
@@ -245,6 +263,7 @@ def main() -> None:
     ap.add_argument("--only", choices=("online", "batch", "long"))
     ap.add_argument("--keyframe-dt", type=float, nargs="+", default=[0.25],
                     help="graph keyframe spacings [s] (online and batch; estimates stay at 0.1 s)")
+    ap.add_argument("--repeats", type=int, default=3, help="online: replays per dive (median reported)")
     ap.add_argument("--json", help="write the results here")
     ap.add_argument("--write", action="store_true", help="replace the Speed section of smoother.md")
     ap.add_argument("--from-json", metavar="FILE", help="with --write: results of an earlier --json run")
@@ -261,7 +280,7 @@ def main() -> None:
         if args.only in (None, "online"):
             res["online"] = []
             for c in CASES:
-                res["online"].append(online(*c, params=p))
+                res["online"].append(online(*c, params=p, repeats=args.repeats))
                 print(json.dumps(res["online"][-1]), flush=True)
         if args.only in (None, "batch"):
             res["batch"] = []
