@@ -71,6 +71,13 @@ def so3_exp(w: np.ndarray) -> np.ndarray:
     return np.eye(3) + np.sin(th) / th * K + (1.0 - np.cos(th)) / th**2 * (K @ K)
 
 
+def so3_log(R: np.ndarray) -> np.ndarray:
+    """Rotation vector (3,) [rad] of a rotation matrix (the inverse of :func:`so3_exp`)."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_matrix(np.asarray(R, dtype=float)).as_rotvec()
+
+
 def matrix_to_quat(R: np.ndarray) -> np.ndarray:
     """Rotation matrix (3, 3) or (N, 3, 3) -> quaternion(s) (x, y, z, w), w >= 0."""
     R = np.asarray(R, dtype=float)

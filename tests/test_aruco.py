@@ -27,7 +27,7 @@ from emfusion.frontend.handshake import (
     manual_handshake,
     parse_position,
 )
-from emfusion.geometry import rot_z, rpy_to_matrix
+from emfusion.geometry import rot_z, rpy_to_matrix, so3_log
 from emfusion.simulation.camera import camera_info, render_frame, visible_markers
 
 CFG = load_config()
@@ -262,7 +262,7 @@ def test_find_handshake_vision_with_snr_gate():
     assert np.linalg.norm(hs.r_D - p_DB) < 0.01
     e = hs.r_D - p_DB
     assert e @ np.linalg.solve(hs.cov[:3, :3], e) < 16.3  # chi^2_3, 0.999
-    assert np.linalg.norm(A.so3_log(hs.R_DB @ R_DB.T)) < 3 * math.sqrt(np.trace(hs.cov[3:, 3:]))
+    assert np.linalg.norm(so3_log(hs.R_DB @ R_DB.T)) < 3 * math.sqrt(np.trace(hs.cov[3:, 3:]))
     assert abs(hs.yaw_rad - math.atan2(R_DB[1, 0], R_DB[0, 0])) < math.radians(1.0)
     # gtsam tangent (rotation first, body frame) is the same covariance rotated.
     G = hs.cov_gtsam()

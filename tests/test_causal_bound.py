@@ -12,7 +12,7 @@ import pytest
 from emfusion.calibration import errorstate as es
 from emfusion.calibration.crlb import fisher, position_bound
 from emfusion.config import load_config
-from emfusion.geometry import so3_exp
+from emfusion.geometry import so3_exp, so3_log
 
 CFG = load_config()
 ZERO = {"accel_nd": 0.0, "gyro_nd": 0.0, "accel_rw": 0.0, "gyro_rw": 0.0, "accel_b0": 0.0,
@@ -94,7 +94,7 @@ def test_rts_equals_batch_information_without_process_noise():
     Phi = np.eye(len(P0))
     for k in range(len(path.t)):
         if k:
-            Rm = path.R[k - 1] @ so3_exp(es._log(path.R[k - 1].T @ path.R[k]) / 2)
+            Rm = path.R[k - 1] @ so3_exp(so3_log(path.R[k - 1].T @ path.R[k]) / 2)
             F, Qc = es.continuous(Rm, 0.5 * (path.f[k - 1] + path.f[k]), s)
             Phi = es.discretise(F, Qc, path.t[1] - path.t[0])[0] @ Phi
         kinds = {u for u in es.ALL if k in sched[u]}

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -17,6 +18,7 @@ from emfusion.geometry import (
     rpy_to_matrix_batch,
     skew,
     so3_exp,
+    so3_log,
 )
 
 RNG = np.random.default_rng(11)
@@ -97,6 +99,16 @@ def test_skew_and_so3_exp():
     np.testing.assert_allclose(skew(a) @ b, np.cross(a, b), atol=1e-15)
     for w in list(RNG.normal(size=(20, 3))) + [np.array([1e-14, 0, 0]), np.zeros(3)]:
         np.testing.assert_allclose(so3_exp(w), Rotation.from_rotvec(w).as_matrix(), atol=1e-13)
+
+
+def test_so3_log_inverts_so3_exp():
+    # angles in [0, 3.1] rad and near zero; the cv2.Rodrigues it replaced agrees to 1e-12
+    axes = RNG.normal(size=(20, 3))
+    ws = axes / np.linalg.norm(axes, axis=1, keepdims=True) * RNG.uniform(0.0, 3.1, (20, 1))
+    for w in list(ws) + [np.array([1e-9, 0, 0]), np.zeros(3)]:
+        np.testing.assert_allclose(so3_log(so3_exp(w)), w, atol=1e-12)
+        if np.linalg.norm(w) > 1e-6:  # (cv2 returns 0 for a 1e-9 rad rotation)
+            np.testing.assert_allclose(so3_log(so3_exp(w)), cv2.Rodrigues(so3_exp(w))[0].ravel(), atol=1e-12)
 
 
 def test_matrix_to_rpy_at_exact_gimbal_lock():

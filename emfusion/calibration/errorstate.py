@@ -29,7 +29,7 @@ import numpy as np
 
 from emfusion.calibration.crlb import EpochNoise
 from emfusion.config import Config
-from emfusion.geometry import quat_to_matrix, skew, so3_exp
+from emfusion.geometry import quat_to_matrix, skew, so3_exp, so3_log
 from emfusion.physics.beacon import coil_field_jacobians, coil_fields
 
 G = 9.81
@@ -284,7 +284,7 @@ def run(path: TruthPath, s: Sensors, cfg: Config, use: frozenset = ALL, smooth: 
     sched = schedule(path, s)
     for k in range(N):
         if k:
-            Rm = path.R[k - 1] @ so3_exp(_log(path.R[k - 1].T @ path.R[k]) / 2)
+            Rm = path.R[k - 1] @ so3_exp(so3_log(path.R[k - 1].T @ path.R[k]) / 2)
             F, Qc = continuous(Rm, 0.5 * (path.f[k - 1] + path.f[k]), s)
             Phi, Qd = discretise(F, Qc, dt)
             Phis[k] = Phi
@@ -333,13 +333,6 @@ def rmse_spread(path: TruthPath, res: dict, s: Sensors, mask: np.ndarray, stride
     m, v = np.trace(S) / K, 2.0 * np.sum(S * S) / K**2
     nu, scale = 2.0 * m * m / v, v / (2.0 * m)
     return math.sqrt(m), tuple(math.sqrt(scale * chi2.ppf(p, nu)) for p in q), (m, v)
-
-
-def _log(R: np.ndarray) -> np.ndarray:
-    c = np.clip((np.trace(R) - 1) / 2, -1.0, 1.0)
-    a = math.acos(c)
-    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    return w / 2 if a < 1e-9 else w * a / (2 * math.sin(a))
 
 
 def pos_std(path: TruthPath, cov: np.ndarray, s: Sensors) -> np.ndarray:

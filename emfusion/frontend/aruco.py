@@ -363,11 +363,6 @@ def estimate_dock_pose(detections: dict[int, np.ndarray], cfg: Config, K: np.nda
 
 # ----------------------------------------------------------------------------- body pose
 
-def so3_log(R: np.ndarray) -> np.ndarray:
-    """Rotation vector (3,) of a rotation matrix, rad."""
-    return cv2.Rodrigues(np.asarray(R, dtype=float))[0].ravel()
-
-
 def camera_extrinsics(cfg: Config) -> tuple[np.ndarray, np.ndarray]:
     """R_BC (3, 3) and p_BC (3,) of the camera in the body frame."""
     return (rpy_to_matrix(*np.deg2rad(cfg.camera.rpy_deg)),

@@ -156,7 +156,7 @@ def _consistent(a, b, cfg: Config) -> bool:
     A gate against a wrong (mirrored) single-marker solution, not a test of stillness:
     the dock heaves, so consecutive poses legitimately differ by more than their noise.
     """
-    from emfusion.frontend.aruco import so3_log
+    from emfusion.geometry import so3_log
 
     dt = abs(a.t_ns - b.t_ns) * 1e-9
     dr = float(np.linalg.norm(a.r_D - b.r_D))
