@@ -359,7 +359,7 @@ def report(rows, heave, sens, val, s: Sensors, cfg: Config) -> str:
          "measured columns are the RMSE of the lead's online/batch smoother runs on the same dives)."),
          "",
          (f"Sensors: IMU accel {s.accel_nd:g} m/s^2/rtHz, bias walk {s.accel_rw:g}, init {s.accel_b0:g}; "
-         f"gyro {s.gyro_nd:g} rad/s/rtHz, walk {s.gyro_rw:g}, init {s.gyro_b0:g} (data/paper.toml); "
+         f"gyro {s.gyro_nd:g} rad/s/rtHz, walk {s.gyro_rw:g}, init {s.gyro_b0:g} (emfusion/data/paper.toml); "
          f"field windows every {s.window_s:g} s, {s.field_sigma * 1e7:.3f} mG per component; depth "
          f"{s.depth_sigma * 1e3:.2f} mm every {s.depth_dt:g} s (depth origin unknown, flat prior); "
          f"camera sightings (sight_markers on the dive's frames, >= 0.25 s apart: every 0.3 s in "

@@ -6,7 +6,7 @@ waypoints 0.35-1.2 m from the beacon at <= 0.1 m/s, 60 s, no waves; the estimato
 tuned on the ``dynamic`` line and ``docking``) with seeds 11-13 (the tuning used 0-5), for
 three hardware files written as TOML and loaded back (the user's path):
 
-- ``paper``: data/paper.toml (16 / 20 / 25 Hz, 200 Hz magnetometer and IMU);
+- ``paper``: emfusion/data/paper.toml (16 / 20 / 25 Hz, 200 Hz magnetometer and IMU);
 - ``high``: 30 / 36 / 43 Hz, 60 % of the paper's currents (moments 0.6x), band-pass
   28-46 Hz, 400 Hz magnetometer, 100 Hz IMU;
 - ``low``: 11 / 14 / 18 Hz, 2x the currents, band-pass 9-20 Hz, 100 Hz magnetometer and

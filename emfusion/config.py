@@ -12,6 +12,7 @@ import dataclasses
 import math
 import tomllib
 from dataclasses import dataclass, field
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -22,7 +23,10 @@ from emfusion.errors import ConfigError
 MU0 = 4e-7 * math.pi  # T m / A
 GAUSS = 1e-4  # T
 
-DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "data" / "paper.toml"
+# The paper's hardware, shipped inside the package (works from a wheel or a zip as well).
+DEFAULT_CONFIG = resources.files("emfusion").joinpath("data/paper.toml")
+# Foxglove Studio layout for a dive and its estimates (``emfusion config --foxglove-layout``).
+FOXGLOVE_LAYOUT = resources.files("emfusion").joinpath("data/foxglove_layout.json")
 
 
 @dataclass(frozen=True)
@@ -407,7 +411,7 @@ def _check_sea(dock: Dock, source: str) -> None:
 
 
 def load_config(path: str | Path | None = None) -> Config:
-    """Load and validate a hardware TOML file (default: the shipped ``data/paper.toml``)."""
+    """Load and validate a hardware TOML file (default: the packaged ``DEFAULT_CONFIG``)."""
     p = Path(path) if path is not None else DEFAULT_CONFIG
     try:
         text = p.read_text(encoding="utf-8")

@@ -2,7 +2,7 @@
 
 Poses: the body B (magnetometer) at a distance d from the beacon centre, facing it, with
 small random yaw/roll/pitch and lateral/vertical offsets; the camera is 0.3 m ahead of B
-(data/paper.toml), so at the paper's handshake (d = 1.4 m) it is 1.0 m from the marker.
+(emfusion/data/paper.toml), so at the paper's handshake (d = 1.4 m) it is 1.0 m from the marker.
 """
 
 from __future__ import annotations

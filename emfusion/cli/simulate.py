@@ -24,7 +24,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", choices=SCENARIOS, help="paper scenario to simulate")
     p.add_argument("-o", "--output", required=True, help="output directory")
     p.add_argument("--seed", type=int, default=0, help="random seed of the dive (default 0)")
-    p.add_argument("--config", help="hardware TOML (default: data/paper.toml)")
+    p.add_argument("--config", help="hardware TOML (default: the paper's; see emfusion config)")
     p.add_argument("--model", choices=("dipole", "loop"),
                    help="field model of the truth (default: the config's beacon.model)")
     p.add_argument("--duration", type=float, metavar="S",
@@ -108,7 +108,7 @@ def run(args: argparse.Namespace) -> int:
     t_sim = time.perf_counter() - t0
     options = {k: v for k, v in sorted(vars(args).items()) if k not in ("command", "verbose", "output")}
     out = write_simulation(args.output, dive, truth, cfg, progress=True, extra_meta={
-        "config": args.config or "default (data/paper.toml)", "cli_options": options})
+        "config": args.config or "default (emfusion/data/paper.toml)", "cli_options": options})
     log.info("wrote %s (%.1f s dive, %d frames): simulated in %.1f s, %.1f s in all", out,
              dive.duration_s, len(dive.images), t_sim, time.perf_counter() - t0)
     return 0
