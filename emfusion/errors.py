@@ -15,3 +15,7 @@ class DiveError(EmfusionError):
 
 class EstimationError(EmfusionError):
     """An estimator cannot run on the given input (e.g. no handshake possible)."""
+
+
+class OutputError(EmfusionError):
+    """An output path cannot be written (names the option and the path)."""

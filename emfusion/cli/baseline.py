@@ -19,7 +19,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     from emfusion.frontend.handshake import add_init_arguments
 
     p.add_argument("dive", help="dive MCAP file")
-    p.add_argument("--config", help="hardware TOML (default: data/paper.toml)")
+    p.add_argument("--config", help="hardware TOML (default: the paper's; see emfusion config)")
     p.add_argument("-o", "--output", required=True, help="output directory")
     p.add_argument("--truth", help="simulated truth (truth.npz) for an error summary")
     p.add_argument("--paper-threshold", action="store_true",

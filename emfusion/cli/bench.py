@@ -15,7 +15,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
     p.add_argument("-o", "--output", default="benchmarks/results.md", metavar="FILE",
                    help="Markdown table (default benchmarks/results.md)")
-    p.add_argument("--config", help="hardware TOML (default: data/paper.toml)")
+    p.add_argument("--config", help="hardware TOML (default: the paper's; see emfusion config)")
     p.add_argument("--scenario", default="docking", help="simulated scenario (default docking)")
     p.add_argument("--seed", type=int, default=1, help="simulation seed (default 1)")
     p.add_argument("--duration", type=float, metavar="S", help="dive length, s (default: natural)")

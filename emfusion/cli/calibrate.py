@@ -15,7 +15,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     from emfusion.frontend.handshake import add_init_arguments
 
     p.add_argument("dive", help="dive MCAP file")
-    p.add_argument("--config", help="hardware TOML to start from (default: data/paper.toml)")
+    p.add_argument("--config", help="hardware TOML to start from (default: the paper's)")
     p.add_argument("-o", "--output", required=True, metavar="TOML", help="calibrated config to write")
     p.add_argument("--scale-sigma", type=float, default=0.10,
                    help="prior std of each coil's moment scale (fraction, default 0.10)")

@@ -18,7 +18,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", choices=("static", "dynamic", "range", "docking"))
     p.add_argument("--runs", type=int, default=10, metavar="N", help="number of dives (default 10)")
     p.add_argument("-o", "--output", default="campaign", metavar="OUT", help="output directory")
-    p.add_argument("--config", help="hardware TOML (default: data/paper.toml)")
+    p.add_argument("--config", help="hardware TOML (default: the paper's; see emfusion config)")
     p.add_argument("--seed", type=int, default=0, help="seed of the first run (default 0)")
     p.add_argument("--vary", action="store_true",
                    help="draw heave, speed and impairments per run (else nominal)")

@@ -4,7 +4,8 @@ Runs the baseline (as printed and lag-compensated), the EKF peer, the online and
 smoother on the same dive with one shared front end and writes REPORT_DIR/report.md and
 report.html (error table per manoeuvre phase with --truth, else differences to the batch
 smoother and reported covariances), PNG plots, estimates.mcap (all estimators, plus
-/emfusion/truth/pose with --truth), one TUM file per estimator, truth.tum and summary.json.
+/emfusion/truth/pose with --truth), one TUM file per estimator, truth.tum, summary.json and
+foxglove_layout.json (the Foxglove Studio layout for the dive and these estimates).
 """
 
 from __future__ import annotations
@@ -46,6 +47,12 @@ def run(args: argparse.Namespace) -> int:
     res = compare_dive(dive, cfg, hs, truth, names, params, args.iterations,
                        use_images=not args.no_camera, progress=True)
     write_outputs(res, args.output, dive.t0_ns, plots=not args.no_plots)
+    from pathlib import Path
+
+    from emfusion.config import FOXGLOVE_LAYOUT
+
+    (Path(args.output) / "foxglove_layout.json").write_text(
+        FOXGLOVE_LAYOUT.read_text(encoding="utf-8"), encoding="utf-8")
     title, head, rows = tables(res)[0]
     print(title)
     print(" | ".join(head))

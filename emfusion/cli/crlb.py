@@ -32,7 +32,7 @@ def parse_ranges(text: str):
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", help="hardware TOML (default: data/paper.toml)")
+    p.add_argument("--config", help="hardware TOML (default: the paper's; see emfusion config)")
     p.add_argument("--ranges", default="0.3:1.5:0.1", help="ranges, m (default 0.3:1.5:0.1)")
     p.add_argument("--model", choices=("dipole", "loop"), help="field model (default: config's)")
     p.add_argument("--plot", metavar="PNG", help="write a plot of the bounds against range")

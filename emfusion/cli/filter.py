@@ -16,7 +16,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     from emfusion.frontend.handshake import add_init_arguments
 
     p.add_argument("dive", help="dive MCAP file")
-    p.add_argument("--config", help="hardware TOML (default: data/paper.toml)")
+    p.add_argument("--config", help="hardware TOML (default: the paper's; see emfusion config)")
     p.add_argument("-o", "--output", required=True, metavar="OUT", help="output directory")
     p.add_argument("--truth", metavar="TRUTH", help="truth.npz (or its directory) of a simulated dive")
     p.add_argument("--gate", type=float, default=0.9999, metavar="P",

@@ -14,7 +14,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     from emfusion.frontend.handshake import add_init_arguments
 
     p.add_argument("dive", help="dive MCAP file")
-    p.add_argument("--config", help="hardware TOML (default: data/paper.toml)")
+    p.add_argument("--config", help="hardware TOML (default: the paper's; see emfusion config)")
     p.add_argument("--frames", type=int, default=5, metavar="N",
                    help="average up to N consecutive good frames (default 5)")
     p.add_argument("-o", "--output", help="also write the JSON to this file")

@@ -24,7 +24,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     from emfusion.frontend.handshake import add_init_arguments
 
     p.add_argument("dive", help="dive MCAP file")
-    p.add_argument("--config", help="hardware TOML (default: data/paper.toml)")
+    p.add_argument("--config", help="hardware TOML (default: the paper's; see emfusion config)")
     p.add_argument("-o", "--output", required=True, help="output MCAP file")
     p.add_argument("--full-rate", action="store_true", help="write every magnetometer sample")
     p.add_argument("--no-track", action="store_true", help="no carrier-frequency tracking")
