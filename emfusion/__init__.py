@@ -1,7 +1,7 @@
 """emfusion: terminal-phase AUV docking navigation from an electromagnetic beacon.
 
-Frames and units follow SPEC.md: SI units (tesla, metre, second, radian); rotations are
-named ``R_AB`` = frame B expressed in frame A.
+Frames and units follow docs/data-contract.md: SI units (tesla, metre, second, radian);
+rotations are named ``R_AB`` = frame B expressed in frame A.
 """
 
 import logging

@@ -1,7 +1,7 @@
 """Errors of position estimates against simulated truth: RMSE and friends, per segment.
 
 Estimates are compared with the truth's magnetometer position r_D interpolated at the
-estimate stamps (an estimate stamped t describes the state at t, SPEC.md).
+estimate stamps (an estimate stamped t describes the state at t, docs/data-contract.md).
 """
 
 from __future__ import annotations

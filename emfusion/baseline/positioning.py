@@ -6,7 +6,7 @@ lock-in and its phase-sign logic) this runs, in order:
 1. activation: solve only when the beacon is heard. Default: the strongest component's
    signal-to-noise ratio |b| / sigma >= ``limits.activation_snr``; with ``paper_threshold``
    the printed rule "some |B'| > 0.03 G", which cannot fire at the 1.4 m handshake
-   (2-5 mG there, see SPEC.md);
+   (2-5 mG there, see docs/paper-corrections.md);
 2. LM over (r, psi) (:mod:`emfusion.baseline.lm`), warm-started from the previous solution,
    initialised from the handshake (r0, psi = 0: H is the dock frame at the handshake);
 3. outlier rejection: a solution further than v_max (t - t_acc) + 4 sigma_d from the last

@@ -1,6 +1,6 @@
 """``emfusion simulate SCENARIO -o DIR``: simulate a dive and its ground truth.
 
-Writes DIR/dive.mcap (ROS 2 messages of SPEC.md), DIR/truth.npz, DIR/truth.tum (r_D, q_DB),
+Writes DIR/dive.mcap (ROS 2, docs/data-contract.md), DIR/truth.npz, DIR/truth.tum (r_D, q_DB),
 DIR/truth_dock.tum and DIR/meta.json. Same seed and options, same dive.
 """
 

@@ -1,1 +1,1 @@
-"""GTSAM factors: dipole field, motion limits, dock heave, depth (see issue: GTSAM fusion)."""
+"""GTSAM factors: dipole field, motion limits, dock heave, depth (docs/method.md)."""

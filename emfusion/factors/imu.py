@@ -14,7 +14,7 @@ import numpy as np
 from emfusion.config import Imu
 from emfusion.errors import EstimationError
 
-GRAVITY = 9.81  # m/s^2, as in SPEC.md
+GRAVITY = 9.81  # m/s^2, as in docs/data-contract.md
 
 
 def imu_params(imu: Imu, combined: bool = True, gravity: float = GRAVITY,

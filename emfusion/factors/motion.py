@@ -1,6 +1,7 @@
 """Motion factors: speed limit on the world velocity, depth from pressure, ArUco pose prior.
 
-Frames per SPEC.md: X = T_WB (Pose3), V = world velocity of B (Vector3, m/s), D = T_WD.
+Frames per docs/data-contract.md: X = T_WB (Pose3), V = world velocity of B (Vector3, m/s),
+D = T_WD.
 W's z is up, so depth below the surface is d = d_W - z_WB, where d_W is the depth of W's
 origin (the dock at the handshake), known or estimated as a Vector1 variable.
 """

@@ -1,6 +1,6 @@
 """Error-state EKF on the smoother's inputs: the conventional-fusion peer of the smoother.
 
-Nominal state (SI, frames per SPEC.md, W = dock frame at the handshake): vehicle position
+Nominal state (SI, docs/data-contract.md frames, W = dock frame at the handshake): vehicle position
 p = p_WB and world velocity v = v_WB (m, m/s), attitude R = R_WB, accelerometer and gyro
 biases b_a (m/s^2), b_g (rad/s) in B, dock position p_WD (z is the heave, m), dock heave
 rate (m/s), dock yaw psi_D (rad; the dock's roll and pitch are taken as zero) and the

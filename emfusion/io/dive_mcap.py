@@ -1,6 +1,6 @@
 """Dive files: a :class:`~emfusion.dive.Dive` as ROS 2 messages in an MCAP file.
 
-Topics and types follow the input contract of SPEC.md ("Recorded dive"): MagneticField
+Topics and types follow the input contract of docs/data-contract.md: MagneticField
 (tesla, frame M, frame_id ``mag``), Imu (rad/s and m/s^2 specific force, frame B,
 frame_id ``base_link``; orientation used only when ``orientation_covariance[0] != -1``),
 CompressedImage (``jpeg``/``png``) or Image on the image topic, CameraInfo, and

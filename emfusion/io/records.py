@@ -1,6 +1,6 @@
 """Dive message records: decoded ROS 2 dive messages as small typed dataclasses.
 
-Stamps are header stamps in integer ns; values SI in the sensor frame (SPEC.md).
+Stamps are header stamps in integer ns; values SI in the sensor frame (docs/data-contract.md).
 :func:`to_record` converts one decoded message and raises :class:`BadMessage` with the
 reason when the message is unusable (NaN/inf values, invalid stamp, bad image layout).
 """

@@ -1,1 +1,1 @@
-"""Graph building, online iSAM2 fusion and batch smoothing (see issue: GTSAM fusion)."""
+"""Graph building, online iSAM2 fusion and batch smoothing (docs/method.md)."""

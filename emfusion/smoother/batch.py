@@ -5,7 +5,7 @@ has ended, i.e. when the front end could have produced it) into an :class:`Onlin
 in stamp order. :func:`smooth` runs that replay with ``record=True`` on a graph of
 ``batch_keyframe_dt_s`` keyframes (the fixed-lag pass gives every keyframe a good
 linearisation point), then polishes the full graph with a Gauss-Newton loop on
-Python-owned Values (GTSAM_NOTES pitfall 2: LM's internal Values would be copied into every
+Python-owned Values (docs/method.md: LM's internal Values would be copied into every
 CustomFactor callback) with step halving, takes the joint (X, D) marginal of every keyframe
 (:mod:`emfusion.smoother.marginals`, block-tridiagonal; if the graph is not a keyframe
 chain, ``gtsam.Marginals`` for every ``batch_cov_every``-th keyframe, reused in between), and
