@@ -260,7 +260,7 @@ meets 15 mm on only about half of the dives. The smoothing bound is 5.4 mm.
 yaw unknown); the hold costs 0.8 mm, the near field 1.7 mm.
 
 **The online smoother holds less information than the sensors carry** (this run: after the
-weak coils, session 4): 19.7 mm RMS over the seeds, 1.26x the bound (it was 21.2 mm, 1.36x,
+weak coils, 2026-12-14): 19.7 mm RMS over the seeds, 1.26x the bound (it was 21.2 mm, 1.36x,
 while coil windows below the sign logic's SNR 3 were dropped: a fifth of them in the descent,
 correctly signed by the carrier phase; now fused under a consistency check); seeds 4 and 6
 (24.1, 26.4 mm) lie above the optimal dive's 95 % quantile. Its own reported std (20.3 mm

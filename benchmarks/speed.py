@@ -162,7 +162,7 @@ tracker 0.025), windowed fits 0.06, sign tracker and projection 0.035, gyro inte
 0.03, R_HM 0.02; the rest of the online smoother as before (iSAM2 updates ~0.25 s,
 predicted estimates ~0.25, window gate ~0.12, keyframe marginals ~0.12, glue ~0.25).
 
-Then (same session, later): per-anchor constants in the predictor and leaner estimate and
+Then (2026-12-13, later): per-anchor constants in the predictor and leaner estimate and
 gate hot paths (bit-identical, ~45 ms CPU less per docking minute), and one BLAS thread:
 `emfusion`'s CLI (and this script) set OPENBLAS_NUM_THREADS=1 unless the environment sets
 it. OpenBLAS's worker threads spun beside the estimators, whose matrices are small, and
@@ -200,10 +200,10 @@ marginal only every ``cov_every`` keyframes instead of after every field keyfram
 less CPU with RMSE unchanged (45.21 / 42.03 / 7.54 mm) but position NEES 2.06 / 1.57 / 0.96 ->
 1.42 / 1.13 / 0.53 (more conservative).
 
-End of session 4, main with the weak coils and the speed merge, no other job on the machine:
+2026-12-14, main at 1f81c26 with the weak coils and the speed merge, no other job on the machine:
 36 online runs of the three dives in four invocations within 40 min (3 replays per dive per
 invocation from the second on; the table above is the fourth). First, single runs
-alternating with the session's base 0056847 (docking 1 / docking 3 / dynamic 1): base 57.9,
+alternating with the base 0056847 (docking 1 / docking 3 / dynamic 1): base 57.9,
 47.6, 50.1 / 62.2, 53.5, 47.7 / 64.9, 66.5, 47.9; main 50.6, 56.8, 48.6 / 62.4, 48.7, 58.3 /
 79.0, 53.1, 66.9. Then main alone: 65.6-82.3 / 76.3-83.0 / 69.8-79.5; 53.1-70.9 / 58.1-65.5 /
 55.1-61.0; 77.2-81.7 / 63.7-67.5 / 56.9-73.3. Over the 36 runs of main: 48.6-83.0x, median
