@@ -6,6 +6,6 @@ rotations are named ``R_AB`` = frame B expressed in frame A.
 
 import logging
 
-__version__ = "0.1.0"
+from emfusion._version import __version__
 
 logging.getLogger(__name__).addHandler(logging.NullHandler())
