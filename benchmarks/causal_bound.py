@@ -260,7 +260,7 @@ meets 15 mm on only about half of the dives. The smoothing bound is 5.4 mm.
 yaw unknown); the hold costs 0.8 mm, the near field 1.7 mm.
 
 **The online smoother holds less information than the sensors carry** (this run: after the
-weak coils, session 4): 19.7 mm RMS over the seeds, 1.26x the bound (it was 21.2 mm, 1.36x,
+weak coils, 2026-12-14): 19.7 mm RMS over the seeds, 1.26x the bound (it was 21.2 mm, 1.36x,
 while coil windows below the sign logic's SNR 3 were dropped: a fifth of them in the descent,
 correctly signed by the carrier phase; now fused under a consistency check); seeds 4 and 6
 (24.1, 26.4 mm) lie above the optimal dive's 95 % quantile. Its own reported std (20.3 mm
@@ -359,7 +359,7 @@ def report(rows, heave, sens, val, s: Sensors, cfg: Config) -> str:
          "measured columns are the RMSE of the lead's online/batch smoother runs on the same dives)."),
          "",
          (f"Sensors: IMU accel {s.accel_nd:g} m/s^2/rtHz, bias walk {s.accel_rw:g}, init {s.accel_b0:g}; "
-         f"gyro {s.gyro_nd:g} rad/s/rtHz, walk {s.gyro_rw:g}, init {s.gyro_b0:g} (data/paper.toml); "
+         f"gyro {s.gyro_nd:g} rad/s/rtHz, walk {s.gyro_rw:g}, init {s.gyro_b0:g} (emfusion/data/paper.toml); "
          f"field windows every {s.window_s:g} s, {s.field_sigma * 1e7:.3f} mG per component; depth "
          f"{s.depth_sigma * 1e3:.2f} mm every {s.depth_dt:g} s (depth origin unknown, flat prior); "
          f"camera sightings (sight_markers on the dive's frames, >= 0.25 s apart: every 0.3 s in "
