@@ -2,7 +2,8 @@
 
 Estimators (labels): ``baseline`` (the paper's Algorithm 2 as printed, stamped at the
 lock-in output), ``baseline_lagcomp`` (the same solutions shifted back by the lock-in
-group delay), ``filter`` (the conventional error-state EKF peer), ``online`` (the iSAM2
+group delay), ``baseline_tracked`` (the same LM on lock-in outputs signed by the smoothers'
+carrier-phase tracker, lag-compensated), ``filter`` (the conventional error-state EKF peer), ``online`` (the iSAM2
 fixed-lag smoother in arrival order) and ``batch`` (the whole-dive smoother). The front
 end runs once: the windowed measurements feed the filter and both smoothers, the lock-in
 chain feeds the baseline (and the lock-in plot).
@@ -31,8 +32,9 @@ from emfusion.io.estimates import PoseEstimates
 
 log = logging.getLogger(__name__)
 
-ESTIMATORS = ("baseline", "baseline_lagcomp", "filter", "online", "batch")
+ESTIMATORS = ("baseline", "baseline_lagcomp", "baseline_tracked", "filter", "online", "batch")
 TITLES = {"baseline": "baseline (as printed)", "baseline_lagcomp": "baseline (lag-compensated)",
+          "baseline_tracked": "baseline LM, carrier sign tracker (lag-compensated)",
           "filter": "EKF (conventional peer)", "online": "online smoother (iSAM2)",
           "batch": "batch smoother", "truth": "truth"}
 
@@ -110,6 +112,8 @@ def run_estimators(dive: Dive, cfg: Config, hs, estimators=ESTIMATORS, params=No
     steps = []
     if want & {"baseline", "baseline_lagcomp"}:
         steps += ["frontend_lockin", "baseline"]
+    if "baseline_tracked" in want:
+        steps.append("baseline_tracked")
     if want & {"filter", "online", "batch"}:
         steps.append("frontend_windowed")
     steps += [e for e in ("filter", "online", "batch") if e in want]
@@ -133,6 +137,10 @@ def run_estimators(dive: Dive, cfg: Config, hs, estimators=ESTIMATORS, params=No
             printed, lagcomp, _ = run_baseline_dive(dive, cfg, hs, measurements=bm)
             out.update({k: v for k, v in (("baseline", printed), ("baseline_lagcomp", lagcomp))
                         if k in want})
+        elif step == "baseline_tracked":
+            from emfusion.baseline.dive import run_tracked_baseline
+
+            out["baseline_tracked"] = run_tracked_baseline(dive, cfg, hs)[0]
         elif step == "frontend_windowed":
             fm = _with_data(smoother_measurements(dive, cfg, hs))
         elif step == "filter":

@@ -15,10 +15,11 @@ import numpy as np
 
 COLORS = {"printed": "tab:red", "lagcomp": "tab:blue", "truth": "black",
           "baseline": "tab:red", "baseline_lagcomp": "tab:blue", "filter": "tab:green",
+          "baseline_tracked": "tab:cyan",
           "online": "tab:orange", "batch": "tab:purple"}
 LABELS = {"printed": "baseline (as printed)", "lagcomp": "baseline (lag-compensated)",
           "baseline": "baseline (as printed)", "baseline_lagcomp": "baseline (lag-compensated)",
-          "filter": "EKF", "online": "online smoother", "batch": "batch smoother"}
+          "baseline_tracked": "baseline LM, carrier signs", "filter": "EKF", "online": "online smoother", "batch": "batch smoother"}
 
 
 def _plt():

@@ -79,3 +79,24 @@ def test_moving_average_and_activation(cfg):
     res = run_baseline(cfg, t, b, np.full_like(b, 2e-8), r0, BaselineOptions(window=50))
     assert res.n_inactive == 10 and len(res.t_ns) == 90
     np.testing.assert_allclose(res.r[-1], res.r_raw[res.accepted][-50:].mean(axis=0), atol=1e-12)
+
+
+def test_tracked_signs_keep_the_lm_off_the_mirror(cfg):
+    """The dynamic line crosses the plane x_D = 0, where four components change sign: the
+    paper's per-component sign logic confirms the flips late and its LM follows the mirror
+    solution for seconds; the same lock-in and LM signed by the carrier-phase tracker
+    (``baseline_tracked``) stays on the right solution through the crossing."""
+    from emfusion.baseline.dive import run_baseline_dive, run_tracked_baseline
+    from emfusion.campaign import truth_handshake
+    from emfusion.evaluation import error_stats, position_errors
+    from emfusion.simulation.simulate import SimOptions, simulate
+
+    dive, truth = simulate("dynamic", cfg, seed=4, options=SimOptions(camera=False))
+    hs = truth_handshake(truth, seed=4)
+    _, lagcomp, _ = run_baseline_dive(dive, cfg, hs)
+    tracked, res = run_tracked_baseline(dive, cfg, hs)
+    assert tracked.label == "baseline_tracked" and len(tracked.t_ns) == len(res.t_ns) > 1000
+    paper = error_stats(position_errors(lagcomp, truth))
+    ours = error_stats(position_errors(tracked, truth))
+    assert paper.max_m > 0.15  # the mirror excursion (measured 0.29 m)
+    assert ours.max_m < 0.06 and ours.rmse_m < 0.03  # measured 3.7 cm / 2.0 cm

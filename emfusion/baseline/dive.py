@@ -1,9 +1,10 @@
 """The baseline on a whole dive: the paper's front end, Algorithm 2, estimates for output.
 
-Two rows (issue "baseline"): ``baseline`` as printed, stamped at the lock-in output time
-(so it trails a moving vehicle by the low-pass group delay), and ``baseline_lagcomp``, the
-same solutions with stamps shifted back by that delay (1.04 s for the paper's filter), to
-separate lag from noise. Orientation R_DB = Rz(psi)^T R_HB with R_HB from the gyro.
+Three rows: ``baseline`` as printed, stamped at the lock-in output time (so it trails a
+moving vehicle by the low-pass group delay); ``baseline_lagcomp``, the same solutions with
+stamps shifted back by that delay (1.04 s for the paper's filter), to separate lag from
+noise; and ``baseline_tracked``, the same LM (lag-compensated) on outputs signed by this
+project's carrier-phase tracker, to separate the sign logic from the fusion. Orientation R_DB = Rz(psi)^T R_HB with R_HB from the gyro.
 """
 
 from __future__ import annotations
@@ -49,20 +50,41 @@ def to_estimates(res: BaselineResult, dive: Dive, hs: Handshake, label: str,
     return PoseEstimates(res.t_ns, res.r, q, cov, label=label)
 
 
+def _solve(dive: Dive, cfg: Config, hs: Handshake, fm: FieldMeasurements,
+           options: BaselineOptions | None, progress: bool) -> BaselineResult:
+    if len(fm) == 0:
+        raise EstimationError(f"{dive.source}: no magnetometer samples after the handshake")
+    b = np.where(fm.valid[:, :, None], fm.b, np.nan)  # invalid coil -> inactive output
+    return run_baseline(cfg, fm.t_ns, b, fm.sigma, hs.r_D, options or BaselineOptions(),
+                        progress=progress)
+
+
+def _lag_compensated(res: BaselineResult, dive: Dive, cfg: Config, hs: Handshake,
+                     label: str) -> PoseEstimates:
+    shift = round(lockin_delay_s(cfg) * 1e9)
+    return to_estimates(
+        BaselineResult(res.t_ns - shift, res.r, res.r_raw, res.yaw, res.cov, res.accepted,
+                       res.n_rejected, res.n_inactive), dive, hs, label, shift)
+
+
 def run_baseline_dive(dive: Dive, cfg: Config, hs: Handshake,
                       options: BaselineOptions | None = None,
                       measurements: FieldMeasurements | None = None,
                       progress: bool = False) -> tuple[PoseEstimates, PoseEstimates, BaselineResult]:
     """Both baseline rows on a dive: (as printed, lag-compensated, raw result)."""
     fm = measurements if measurements is not None else baseline_measurements(dive, cfg, hs)
-    if len(fm) == 0:
-        raise EstimationError(f"{dive.source}: no magnetometer samples after the handshake")
-    b = np.where(fm.valid[:, :, None], fm.b, np.nan)  # invalid coil -> inactive output
-    res = run_baseline(cfg, fm.t_ns, b, fm.sigma, hs.r_D, options or BaselineOptions(),
-                       progress=progress)
+    res = _solve(dive, cfg, hs, fm, options, progress)
     printed = to_estimates(res, dive, hs, "baseline")
-    shift = round(lockin_delay_s(cfg) * 1e9)
-    lagcomp = to_estimates(
-        BaselineResult(res.t_ns - shift, res.r, res.r_raw, res.yaw, res.cov, res.accepted,
-                       res.n_rejected, res.n_inactive), dive, hs, "baseline_lagcomp", shift)
-    return printed, lagcomp, res
+    return printed, _lag_compensated(res, dive, cfg, hs, "baseline_lagcomp"), res
+
+
+def run_tracked_baseline(dive: Dive, cfg: Config, hs: Handshake,
+                         options: BaselineOptions | None = None,
+                         progress: bool = False) -> tuple[PoseEstimates, BaselineResult]:
+    """The paper's LM fed by this project's sign logic (``baseline_tracked``): the same
+    lock-in with frequency tracking, signed by the carrier-phase tracker instead of the
+    paper's per-component phase logic, lag-compensated. Beside ``baseline_lagcomp`` it shows
+    what the paper's sign logic costs; beside the smoothers, what the fusion gains."""
+    fm = baseline_measurements(dive, cfg, hs, track=True, carrier_signs=True)
+    res = _solve(dive, cfg, hs, fm, options, progress)
+    return _lag_compensated(res, dive, cfg, hs, "baseline_tracked"), res

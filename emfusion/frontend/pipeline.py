@@ -335,13 +335,17 @@ def _concat(parts: list[FieldMeasurements]) -> FieldMeasurements:
 
 
 def baseline_measurements(dive: Dive, cfg: Config, hs: Handshake, track: bool = False,
-                          ) -> FieldMeasurements:
+                          carrier_signs: bool = False) -> FieldMeasurements:
     """The paper's chain: full-rate lock-in in H and the paper's phase-sign logic.
 
     Returns signed |Z| per component in frame "H" from the handshake on (the lock-in runs
     over the whole dive so its filters have settled at the handshake), stamped at the
     sample time (the ~1 s low-pass lag is *not* removed here; see the baseline's
-    ``delay_s``).
+    ``delay_s``). ``track`` follows each coil's frequency (as the smoothers' front end
+    does); ``carrier_signs`` signs the outputs with the smoothers' carrier-phase tracker
+    (:class:`CarrierSignTracker`, projection onto the tracked phase with the cross-coil
+    check) instead of the paper's per-component phase logic: the same lock-in and LM with
+    this project's sign logic, so a comparison separates what the sign logic costs.
     """
     mag, imu = dive.mag, dive.imu
     if len(imu.t_ns) < 2:
@@ -370,7 +374,7 @@ def baseline_measurements(dive: Dive, cfg: Config, hs: Handshake, track: bool = 
     settled = np.flatnonzero(lo.valid)
     if len(settled) == 0:
         raise EstimationError(f"{dive.source}: the lock-in never settles after the handshake")
-    tracker = PaperSignTracker.from_config(cfg)
+    tracker = (CarrierSignTracker if carrier_signs else PaperSignTracker).from_config(cfg)
     tracker.handshake(hs.r_D, int(lo.t_ns[settled[0]]))
     z = lo.z_tracked if track else lo.z
     s = track_batch(tracker, z, lo.t_ns)
