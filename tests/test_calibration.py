@@ -303,3 +303,19 @@ def test_misalignment_yaw_within_half_a_degree_when_the_vehicle_rolls_and_pitche
     err = np.degrees(matrix_to_rpy(cal.R_BM.T @ np.asarray(truth.meta["R_BM"])))
     assert np.all(np.abs(err) < 0.5), err
     assert np.all(np.abs(err) < 3 * cal.misalignment_std_deg), (err, cal.misalignment_std_deg)
+
+
+def test_calibrate_honours_the_configured_dock_mount():
+    """``[dock] mount = "fixed"`` gives calibration's first pass the rigid-dock model, as the
+    ``--fixed-dock`` flag does; a hanging dock keeps the configured oscillator."""
+    import dataclasses
+
+    from emfusion.calibration.calibrate import first_pass_params
+    from emfusion.factors.heave import FIXED_DOCK, heave_from_config
+
+    fixed = CFG.replace(dock=dataclasses.replace(CFG.dock, mount="fixed"))
+    assert first_pass_params(None, fixed).heave == FIXED_DOCK
+    assert first_pass_params(None, CFG, fixed_dock=True).heave == FIXED_DOCK
+    hanging = first_pass_params(None, CFG)
+    assert hanging.heave == heave_from_config(CFG.dock) != FIXED_DOCK
+    assert not hanging.calibrate

@@ -244,6 +244,17 @@ def with_frequencies(cfg: Config, freq: np.ndarray) -> Config:
     return cfg.replace(beacon=dataclasses.replace(cfg.beacon, coils=coils))
 
 
+def first_pass_params(params: SmootherParams | None, cfg: Config,
+                      fixed_dock: bool = False) -> SmootherParams:
+    """The nominal first pass's smoother parameters: no calibration variables, and the
+    rigid-dock model :data:`FIXED_DOCK` when ``fixed_dock`` or the config's ``[dock] mount``
+    is "fixed" (a ``params.heave`` given explicitly is kept otherwise)."""
+    p = dataclasses.replace(resolve(params, cfg), calibrate=False)
+    if fixed_dock or cfg.dock.mount == "fixed":
+        p = dataclasses.replace(p, heave=FIXED_DOCK)
+    return p
+
+
 def calibrate(dive, cfg: Config, handshake, measurements: FieldMeasurements | None = None,
               params: SmootherParams | None = None, priors: CalibrationPriors | None = None,
               max_iter: int = 15, use_images: bool = False, progress: bool = False,
@@ -252,8 +263,8 @@ def calibrate(dive, cfg: Config, handshake, measurements: FieldMeasurements | No
               refine_frequencies: bool = True) -> CalibrationResult:
     """Jointly estimate trajectory and hardware parameters over a whole dive (see module).
 
-    ``fixed_dock``: the beacon is rigidly mounted (tank calibration), so the dock model is
-    replaced by :data:`FIXED_DOCK`; then the IMU's displacements are displacements in D
+    ``fixed_dock``: the beacon is rigidly mounted (tank calibration; implied by the config's
+    ``[dock] mount = "fixed"``), so the dock model is replaced by :data:`FIXED_DOCK`; then the IMU's displacements are displacements in D
     and the handshake's absolute position holds through the dive (the dock's modelled
     sway, 1 cm x/y and 5 cm heave, otherwise absorbs the range scale after the handshake).
     ``rest``: zero-velocity priors at detected dwells (:class:`RestParams`; None = off).
@@ -264,9 +275,7 @@ def calibrate(dive, cfg: Config, handshake, measurements: FieldMeasurements | No
     from emfusion.smoother.batch import gauss_newton, replay
     from emfusion.smoother.online import OnlineSmoother
 
-    p = dataclasses.replace(resolve(params, cfg), calibrate=False)  # nominal first pass
-    if fixed_dock:
-        p = dataclasses.replace(p, heave=FIXED_DOCK)
+    p = first_pass_params(params, cfg, fixed_dock)
     pr = priors or CalibrationPriors()
     n = len(cfg.beacon.coils)
     freq, fstd = np.asarray(cfg.beacon.frequencies_hz, float), np.full(n, np.nan)

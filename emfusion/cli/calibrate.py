@@ -24,7 +24,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-frequencies", action="store_true", help="keep the configured frequencies")
     p.add_argument("--fixed-dock", action="store_true",
                    help="the beacon is rigidly mounted (tank calibration): no dock sway/heave, so "
-                        "the handshake position and IMU displacements pin the common moment scale")
+                        "the handshake position and IMU displacements pin the common moment "
+                        "scale (implied by the config's [dock] mount = \"fixed\")")
     p.add_argument("--init-std", type=float, metavar="M",
                    help="with --init-position: its std per axis, m (default 0.01). The common "
                         "moment scale is pinned to about 3 * std / range by it")
