@@ -170,6 +170,10 @@ class Frontend:
     # fusion_hold_s (the carrier phase that signs it is fresh)
     fusion_min_snr: float = 1.0
     fusion_hold_s: float = 2.0
+    # window-slope factors (emfusion.factors.field_slope): the fitted amplitude slope ties
+    # the window's end keyframe to its earlier one, so the newest keyframe gets a field
+    # constraint when the window completes (needs ls_amplitude_slope)
+    slope_factors: bool = False
 
 
 @dataclass(frozen=True)
@@ -382,6 +386,8 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> Config:
     if min(cfg.magnetometer.misalignment_sigma_deg) < 0:
         raise _err(source, "magnetometer.misalignment_sigma_deg", "values must be >= 0")
     fe = cfg.frontend
+    if fe.slope_factors and not fe.ls_amplitude_slope:
+        raise _err(source, "frontend.slope_factors", "needs frontend.ls_amplitude_slope = true")
     if fe.bandpass_low_hz >= fe.bandpass_high_hz:
         raise _err(source, "frontend.bandpass_low_hz", "must be below frontend.bandpass_high_hz")
     nyq = cfg.magnetometer.rate_hz / 2.0

@@ -50,6 +50,10 @@ class WindowedDemod:
     t_ns (W,) window centre stamps; z (W, nc, 3) complex amplitude per coil and axis [T];
     cov (W, 3, 2 nc, 2 nc) covariance of (Re z_1, Im z_1, Re z_2, ...) per axis [T^2];
     sigma (W, 3) residual std per axis [T]; n (W,) samples fitted; flags (W,) uint16.
+    With ``ls_amplitude_slope``: dz (W, nc, 3) complex amplitude slope Z' per coil and axis
+    [T per half window: Z(t_end) - Z(t_c) of the linear model], cov_dz (W, 3, 2 nc, 2 nc)
+    its covariance and cov_zdz (W, 3, 2 nc, 2 nc) the centre-slope cross-covariance
+    (rows: centre (Re, Im) per coil, columns: slope) [T^2]; else None.
     """
 
     t_ns: np.ndarray
@@ -58,6 +62,9 @@ class WindowedDemod:
     sigma: np.ndarray
     n: np.ndarray
     flags: np.ndarray
+    dz: np.ndarray | None = None
+    cov_dz: np.ndarray | None = None
+    cov_zdz: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.t_ns)
@@ -78,8 +85,10 @@ class WindowedDemod:
 
     @staticmethod
     def concatenate(parts: list[WindowedDemod]) -> WindowedDemod:
-        return WindowedDemod(*(np.concatenate([getattr(p, f) for p in parts]) for f in
-                               ("t_ns", "z", "cov", "sigma", "n", "flags")))
+        fields = ("t_ns", "z", "cov", "sigma", "n", "flags")
+        if all(p.dz is not None for p in parts):
+            fields += ("dz", "cov_dz", "cov_zdz")
+        return WindowedDemod(*(np.concatenate([getattr(p, f) for p in parts]) for f in fields))
 
 
 class WindowedDemodulator:
@@ -215,9 +224,11 @@ class WindowedDemodulator:
 
     def _empty(self) -> WindowedDemod:
         m = 2 * self.nc
+        sl = (np.zeros((0, self.nc, 3), complex), np.zeros((0, 3, m, m)),
+              np.zeros((0, 3, m, m))) if self.slope else ()
         return WindowedDemod(np.zeros(0, np.int64), np.zeros((0, self.nc, 3), complex),
                              np.zeros((0, 3, m, m)), np.zeros((0, 3)), np.zeros(0, int),
-                             np.zeros(0, np.uint16))
+                             np.zeros(0, np.uint16), *sl)
 
     def _solve(self) -> tuple[WindowedDemod, ...]:
         """Fit the buffered window; one result per frame (the buffer's columns in threes)."""
@@ -249,8 +260,10 @@ class WindowedDemodulator:
         if n < self.min_fill * self.expected or n <= k + 1:
             flags = [f | FLAG_FEW for f in flags]
             if n <= k + 1:
+                sl = (np.zeros((self.nc, 3), complex), np.zeros((3, m, m)),
+                      np.zeros((3, m, m))) if ms else ()
                 return tuple(_window(tc, np.zeros((self.nc, 3), complex), np.zeros((3, m, m)),
-                                     np.zeros(3), n, f) for f in flags)
+                                     np.zeros(3), n, f, *sl) for f in flags)
         tt, xx, pp = t[use], x[use], psi[use]
         trel = (tt - self.t0_ns).astype(float) * 1e-9
         if self.regularise:
@@ -267,7 +280,7 @@ class WindowedDemodulator:
         res = xx - A @ coef
         s2 = np.sum(res**2, axis=0) / (n - k)  # (3 nf,)
         spiky = self._outliers(res, np.ones(n, bool))  # (n, nf)
-        ata_inv = (rinv @ rinv.T)[:m, :m]  # (A^T A)^-1 of the tone columns
+        ata_inv = (rinv @ rinv.T)[:m + ms, :m + ms]  # (A^T A)^-1 of the tone (and slope) columns
         out = []
         for f, fl in enumerate(flags):
             c = slice(3 * f, 3 * f + 3)
@@ -283,24 +296,28 @@ class WindowedDemodulator:
                 fl |= FLAG_FEW
             coef2, rinv2 = _lstsq(A[keep], xx[keep, c])
             s2_2 = np.sum((xx[keep, c] - A[keep] @ coef2) ** 2, axis=0) / (nk - k)
-            out.append(self._stats(tc, coef2, s2_2, (rinv2 @ rinv2.T)[:m, :m], nk, fl))
+            out.append(self._stats(tc, coef2, s2_2, (rinv2 @ rinv2.T)[:m + ms, :m + ms], nk, fl))
         return tuple(out)
 
     def _stats(self, tc: int, coef: np.ndarray, s2: np.ndarray, ata_inv: np.ndarray, n: int,
                flags: int) -> WindowedDemod:
         """One frame's window from its coefficients (k, 3), residual variance per axis s2
-        (3,) [T^2] and (A^T A)^-1 restricted to the tone columns (m, m)."""
+        (3,) [T^2] and (A^T A)^-1 restricted to the tone (and amplitude-slope) columns."""
         m = 2 * self.nc
         sigma = np.sqrt(s2)
         var = s2 if self.noise_std is None else np.full(3, self.noise_std**2)
-        cov = var[:, None, None] * ata_inv[None]
+        cov = var[:, None, None] * ata_inv[None, :m, :m]
         z = (coef[0:m:2] + 1j * coef[1:m:2])  # (nc, 3)
+        sl = ()
+        if self.slope:  # the slope columns follow the tones in the same (Re, Im) order
+            sl = (coef[m:2 * m:2] + 1j * coef[m + 1:2 * m:2],
+                  var[:, None, None] * ata_inv[None, m:, m:], var[:, None, None] * ata_inv[None, :m, m:])
         smax = float(sigma.max())
         if smax > self.residual_factor * self.sigma_expected:
             flags |= FLAG_RESIDUAL
         if smax < self.stuck_factor * self.sigma_expected:  # (every axis)
             flags |= FLAG_STUCK
-        return _window(tc, z, cov, sigma, n, flags)
+        return _window(tc, z, cov, sigma, n, flags, *sl)
 
     def _regular(self, tt: np.ndarray, trel: np.ndarray) -> np.ndarray:
         """Dive-relative times [s] of one window's samples: the line through stamp vs.
@@ -388,10 +405,10 @@ def _median0(a: np.ndarray) -> np.ndarray:
 
 
 def _window(tc: int, z: np.ndarray, cov: np.ndarray, sigma: np.ndarray, n: int,
-            flags: int) -> WindowedDemod:
-    """A one-window :class:`WindowedDemod`."""
+            flags: int, *slope: np.ndarray) -> WindowedDemod:
+    """A one-window :class:`WindowedDemod`; ``slope``: (dz, cov_dz, cov_zdz) or nothing."""
     return WindowedDemod(np.array([tc]), z[None], cov[None], sigma[None], np.array([n]),
-                         np.array([flags], np.uint16))
+                         np.array([flags], np.uint16), *(a[None] for a in slope))
 
 
 def _join(parts: list[WindowedDemod]) -> WindowedDemod:

@@ -21,6 +21,9 @@ class FieldMeasurements:
     b (W, n, 3) signed peak field [T] in ``frame`` ("M": magnetometer, "H": handshake);
     cov (W, n, 3, 3) its covariance [T^2]; valid (W, n) bool; flags (W,) source flags;
     source: "windowed" | "lockin".
+    Windowed with the amplitude slope: slope (W, n, 3) the signed field's change from the
+    window centre to its end under the window's linear amplitude model [T], slope_cov
+    (W, n, 3, 3) its covariance [T^2]; else None.
     """
 
     t_ns: np.ndarray
@@ -30,6 +33,8 @@ class FieldMeasurements:
     flags: np.ndarray
     frame: str
     source: str
+    slope: np.ndarray | None = None
+    slope_cov: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.t_ns)
@@ -40,8 +45,9 @@ class FieldMeasurements:
         return np.sqrt(np.einsum("wnii->wni", self.cov))
 
     def select(self, idx: np.ndarray) -> FieldMeasurements:
+        sl = () if self.slope is None else (self.slope[idx], self.slope_cov[idx])
         return FieldMeasurements(self.t_ns[idx], self.b[idx], self.cov[idx], self.valid[idx],
-                                 self.flags[idx], self.frame, self.source)
+                                 self.flags[idx], self.frame, self.source, *sl)
 
 
 STRONG_SNR = 3.0  # on the window's own SNR (the sign tracker's SNR 3 is a window SNR of ~6)

@@ -252,6 +252,9 @@ class FieldFrontend:
         b = np.empty((W, self.n, 3))
         cov = np.zeros((W, self.n, 3, 3))
         valid = np.zeros((W, self.n), bool)
+        has_slope = wM.dz is not None
+        db = np.zeros((W, self.n, 3)) if has_slope else None
+        dcov = np.zeros((W, self.n, 3, 3)) if has_slope else None
         re, im = np.arange(0, 2 * self.n, 2), np.arange(1, 2 * self.n, 2)
         k_min = 2 * self.n + self.cfg.frontend.ls_poly_order + 2
         for w in range(W):
@@ -269,9 +272,15 @@ class FieldFrontend:
             c, sn = np.cos(phi)[None], np.sin(phi)[None]
             var = c * c * C[:, re, re] + 2.0 * c * sn * C[:, re, im] + sn * sn * C[:, im, im]
             cov[w][:, [0, 1, 2], [0, 1, 2]] = var.T  # (n, 3)
+            if has_slope:  # the amplitude slope, projected onto the same carrier phase
+                db[w] = np.real(wM.dz[w] * np.exp(-1j * phi)[:, None])
+                C = wM.cov_dz[w]
+                var = c * c * C[:, re, re] + 2.0 * c * sn * C[:, re, im] + sn * sn * C[:, im, im]
+                dcov[w][:, [0, 1, 2], [0, 1, 2]] = var.T
             ok = bool(wM.valid[w] and wH.valid[w]) & (s.t_ns >= self.hs.t_ns)
             valid[w] = ok & (s.valid | self._weak_usable(s))
-        return FieldMeasurements(wM.t_ns.copy(), b, cov, valid, wM.flags | wH.flags, "M", "windowed")
+        return FieldMeasurements(wM.t_ns.copy(), b, cov, valid, wM.flags | wH.flags, "M", "windowed",
+                                 db, dcov)
 
     def _weak_usable(self, s) -> np.ndarray:
         """Coils below the sign logic's SNR that still feed the fusion: SNR >= fusion_min_snr
@@ -329,9 +338,13 @@ def smoother_measurements(dive: Dive, cfg: Config, hs: Handshake, pre_s: float =
 
 
 def _concat(parts: list[FieldMeasurements]) -> FieldMeasurements:
+    parts = [p for p in parts if len(p)] or parts[:1]
     p0 = parts[0]
+    sl = (tuple(np.concatenate([getattr(p, f) for p in parts]) for f in ("slope", "slope_cov"))
+          if all(p.slope is not None for p in parts) else ())
     return FieldMeasurements(*(np.concatenate([getattr(p, f) for p in parts])
-                               for f in ("t_ns", "b", "cov", "valid", "flags")), p0.frame, p0.source)
+                               for f in ("t_ns", "b", "cov", "valid", "flags")), p0.frame, p0.source,
+                             *sl)
 
 
 def baseline_measurements(dive: Dive, cfg: Config, hs: Handshake, track: bool = False,

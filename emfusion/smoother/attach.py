@@ -3,7 +3,10 @@
 A window (or sighting) goes to the keyframe nearest its stamp (the schedule contains the
 window centres, so normally exactly there) if that keyframe is still inside the lag; a
 magnetometer-frame window is screened by the gate (:func:`emfusion.smoother.reacquire.screen`)
-first. Its factors wait in the smoother's pending graph for the next iSAM2 update.
+first. Its factors wait in the smoother's pending graph for the next iSAM2 update. With
+``[frontend] slope_factors``, a window whose centre factors were added also gets
+window-slope factors (:mod:`emfusion.factors.field_slope`) from its start (or centre)
+keyframe to its end keyframe, for the same coils, once the end keyframe exists.
 """
 
 from __future__ import annotations
@@ -29,10 +32,10 @@ def nearest(times: list[int], t: int) -> tuple[int, int]:
 
 
 def field(sm, item, k_new: int | None = None, v=None) -> None:
-    """Field factors of one window ``item`` = (t_ns, b, cov, valid, frame) on its keyframe of
-    the online smoother ``sm``; ``k_new``/``v``: the keyframe being created and its
-    predicted values (not in iSAM2 yet)."""
-    t, b, cov, valid, frame = item
+    """Field factors of one window ``item`` = (t_ns, b, cov, valid, frame, slope) on its
+    keyframe of the online smoother ``sm`` (slope: None or (slope (n, 3), cov (n, 3, 3)));
+    ``k_new``/``v``: the keyframe being created and its predicted values (not in iSAM2 yet)."""
+    t, b, cov, valid, frame, sl = item
     k, off = nearest(sm.times, t)
     pred = k_new is not None and k == k_new
     if not pred and not sm._alive(k):
@@ -62,6 +65,35 @@ def field(sm, item, k_new: int | None = None, v=None) -> None:
         sm._pending.add(f)
     if fs:
         _note(sm, t, len(fs))
+        if sl is not None:
+            item = (t, sl[0], sl[1], valid, r)
+            if t + sm._win_ns // 2 > sm.times[-1]:
+                sm._future_slopes.append(item)
+            else:
+                slope(sm, item, k_new)
+
+
+def slope(sm, item, k_new: int | None = None) -> None:
+    """Window-slope factors of ``item`` = (t_c, slope, cov, valid, r_hint) between the
+    window's start (``slope_from_start``) or centre keyframe and its end keyframe, which
+    exist (``k_new``: the keyframe being created); none if either is off the grid or
+    marginalised."""
+    t, dz, cov, valid, r = item
+    half = sm._win_ns // 2
+    tol = sm.p.attach_tol_s * 1e9
+    ends = []
+    for ta in ((t - half) if sm.p.slope_from_start else t, t + half):
+        k, off = nearest(sm.times, ta)
+        if abs(off) > tol or (k != k_new and not sm._alive(k)):
+            sm.counts["slope_no_keyframe"] += 1
+            return
+        ends.append(k)
+    fs = sm.builder.slope_factors(ends[0], ends[1], 2.0 if sm.p.slope_from_start else 1.0,
+                                  dz, cov, valid, r)
+    for f in fs:
+        sm._pending.add(f)
+    sm.counts["slope_factors"] += len(fs)
+    sm._fields_pending |= bool(fs)
 
 
 def _note(sm, t: int, n: int) -> None:

@@ -33,6 +33,7 @@ import numpy as np
 from emfusion.config import Config
 from emfusion.errors import EstimationError
 from emfusion.factors.dipole import choose_model, make_dipole_factor
+from emfusion.factors.field_slope import make_slope_factor
 from emfusion.factors.heave import (
     HeaveParams,
     heave_from_config,
@@ -129,6 +130,11 @@ class SmootherParams:
     marginalise_every_s: float = 5.0  # block: 1 s cost 33 ms each second, 2 s 10 ms, 5 s p99 8 ms
     wildfire_threshold: float = 1e-6
     field_rel_floor: float = 0.01  # model-error floor: cov += (rel |b_i|)^2 I per coil
+    # window-slope factors ([frontend] slope_factors): floor relative to the slope, cov +=
+    # (rel |X'_i|)^2 I (the field model's error is mostly common to the window's keyframes),
+    # and the keyframes tied: window start to end (True) or centre to end
+    slope_rel_floor: float = 0.02
+    slope_from_start: bool = True
     residual_windows: bool = True  # use windows flagged only for a high fit residual
     reacquire_gap_s: float = 1.0  # a field window after a longer gap gets extra iterations
     reacquire_iterations: int = 4
@@ -334,6 +340,25 @@ class GraphBuilder:
             out.append(make_dipole_factor(X(k), D(k), i, b[i], ci, beacon, model=model,
                                           robust=self.p.robust, k=self.p.robust_k,
                                           R_BM=self.R_BM, frame="W" if frame in ("W", "H") else "M"))
+        return out
+
+    def slope_factors(self, ka: int, kb: int, span: float, slope: np.ndarray, cov: np.ndarray,
+                      valid: np.ndarray, r_hint: np.ndarray) -> list:
+        """Window-slope factors (slope (n, 3) [T], cov (n, 3, 3) [T^2], valid (n,)) between
+        keyframes ka and kb, ``span`` half windows apart (frame M)."""
+        out = []
+        beacon = self.cfg.beacon
+        for i in range(len(beacon.coils)):
+            if not valid[i] or not np.isfinite(slope[i]).all():
+                continue
+            ci = np.asarray(cov[i], dtype=float)
+            if self.p.slope_rel_floor > 0:
+                ci = ci + (self.p.slope_rel_floor**2 * float(slope[i] @ slope[i])) * np.eye(3)
+            model = ("dipole" if beacon.model == "dipole"
+                     else choose_model(r_hint, beacon, ci, self.p.loop_ratio))
+            out.append(make_slope_factor(X(ka), D(ka), X(kb), D(kb), i, slope[i], ci, beacon,
+                                         span=span, model=model, robust=self.p.robust,
+                                         k=self.p.robust_k, R_BM=self.R_BM))
         return out
 
     def depth_factor(self, k: int, depth_m: float, sigma_m: float | None = None):

@@ -120,7 +120,9 @@ class OnlineSmoother:
         self.pred = Predictor(self.builder.pim_params, self.builder.coast_params, self.p.heave,
                               round(self.p.imu_gap_s * 1e9))
         self._pending = gtsam.NonlinearFactorGraph()
-        self._future_fields: list[tuple[int, np.ndarray, np.ndarray, np.ndarray, str]] = []
+        self._future_fields: list[tuple] = []  # windows (attach.field items) ahead of the keyframes
+        self._future_slopes: list[tuple] = []  # window slopes waiting for their end keyframe
+        self._slopes = cfg.frontend.slope_factors
         self._future_aruco: list = []
         self._await_depth: list[int] = []
         self._depth = DepthBuffer(3.0 / cfg.depth.rate_hz)
@@ -291,7 +293,9 @@ class OnlineSmoother:
             if self._saturated(t):
                 self.counts["window_saturated"] += 1
                 continue
-            item = (t, np.asarray(fm.b[w]), np.asarray(fm.cov[w]), valid, fm.frame)
+            sl = ((np.asarray(fm.slope[w]), np.asarray(fm.slope_cov[w]))
+                  if self._slopes and fm.slope is not None and fm.frame == "M" else None)
+            item = (t, np.asarray(fm.b[w]), np.asarray(fm.cov[w]), valid, fm.frame, sl)
             if t > self.times[-1]:
                 self._future_fields.append(item)
             else:
@@ -384,6 +388,12 @@ class OnlineSmoother:
             else:
                 still.append(item)
         self._future_fields = still
+        if self._future_slopes:
+            half = self._win_ns // 2
+            due = [it for it in self._future_slopes if it[0] + half <= tk]
+            self._future_slopes = [it for it in self._future_slopes if it[0] + half > tk]
+            for it in due:
+                attach.slope(self, it, k)
         fa, self._future_aruco = self._future_aruco, []
         for bid in fa:
             if bid.t_ns <= tk:

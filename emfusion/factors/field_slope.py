@@ -1,0 +1,90 @@
+"""Window-slope factor: one coil's field change across a window against the field model.
+
+The windowed demodulator fits each tone's amplitude as X + X' u over its window,
+u = (t - t_c) / (T / 2) in [-1, 1]; the slope X', projected onto the carrier phase as the
+centre value is, is the change of the signed field from the window centre to its end
+under that linear model [T]. With Legendre P0 and P1 (nearly orthogonal also when
+multiplied by the carrier) the slope is nearly uncorrelated with the centre value, so it
+is independent information: a factor on the keyframes at two stamps of the window,
+
+    e = [b_M(X_b, D_b) - b_M(X_a, D_a)] - span X'   [T, frame M]
+
+with b_M the dipole factor's prediction (:func:`emfusion.factors.dipole._error`: same field
+model, same Jacobians). (a, b) = (centre, end) has ``span`` 1; (start, end) ``span`` 2
+(the LS slope is the central difference of the field to third order in the window's
+change, while centre to end carries the field's curvature: at 0.45 m with 2 cm of range
+change per half window ~9 % of the slope against ~0.3 %). Either way the window's newest
+keyframe gets a field constraint when the window completes, without counting the centre
+value twice.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+
+import gtsam
+import numpy as np
+
+from emfusion.config import Beacon
+from emfusion.errors import EstimationError
+from emfusion.factors.dipole import _error, coil_model, gaussian_noise, robustify
+
+_ZERO = np.zeros(3)
+
+
+def _slope_error(field, dz, R_MB, keys, this, values, jacobians):
+    """CustomFactor callback: b(X_b, D_b) - b(X_a, D_a) - dz (3,), Jacobians w.r.t.
+    (X_a, D_a, X_b, D_b)."""
+    xa, da, xb, db = keys
+    ja = None if jacobians is None else [None, None]
+    jb = None if jacobians is None else [None, None]
+    ea = _error(field, _ZERO, R_MB, "M", xa, da, None, this, values, ja)
+    eb = _error(field, _ZERO, R_MB, "M", xb, db, None, this, values, jb)
+    if jacobians is not None:
+        jacobians[0] = -ja[0]
+        jacobians[1] = -ja[1]
+        jacobians[2] = jb[0]
+        jacobians[3] = jb[1]
+    return eb - ea - dz
+
+
+def make_slope_factor(
+    key_pose_a: int,
+    key_dock_a: int,
+    key_pose_b: int,
+    key_dock_b: int,
+    coil_index: int,
+    slope: np.ndarray,
+    cov: np.ndarray,
+    beacon: Beacon,
+    span: float = 1.0,
+    model: str | None = "dipole",
+    robust: str | None = "huber",
+    k: float | None = None,
+    R_BM: gtsam.Rot3 | None = None,
+) -> gtsam.CustomFactor:
+    """Window-slope factor of coil ``coil_index`` on (X_a, D_a, X_b, D_b), frame M.
+
+    Parameters
+    ----------
+    slope : (3,) the coil's signed field change from the window centre to its end [T, M].
+    cov : (3, 3) its covariance [T^2] (fit covariance plus any model-error floor).
+    span : b - a in half windows (1: centre to end, 2: start to end); the measurement is
+        span * slope with covariance span^2 cov.
+    model, robust, k, R_BM : as :func:`emfusion.factors.dipole.make_dipole_factor`.
+    """
+    dz = np.asarray(slope, dtype=float).reshape(-1)
+    if dz.shape != (3,) or not np.isfinite(dz).all():
+        raise EstimationError(f"coil {coil_index}: field slope must be 3 finite numbers, got {slope!r}")
+    if not span > 0:
+        raise EstimationError(f"coil {coil_index}: slope span must be > 0, got {span}")
+    c = span * span * np.asarray(cov, dtype=float)
+    noise = robustify(gaussian_noise(c, f"coil {coil_index} field slope"), robust, k)
+    R_MB = None
+    if R_BM is not None:
+        R = R_BM.matrix()
+        if not np.allclose(R, np.eye(3), rtol=0.0, atol=1e-15):
+            R_MB = np.ascontiguousarray(R.T)
+    field = coil_model(beacon, coil_index, model)
+    keys = (key_pose_a, key_dock_a, key_pose_b, key_dock_b)
+    return gtsam.CustomFactor(noise, list(keys), partial(_slope_error, field, span * dz, R_MB, keys))
