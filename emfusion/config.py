@@ -171,9 +171,10 @@ class Frontend:
     fusion_min_snr: float = 1.0
     fusion_hold_s: float = 2.0
     # window-slope factors (emfusion.factors.field_slope): the fitted amplitude slope ties
-    # the window's end keyframe to its earlier one, so the newest keyframe gets a field
-    # constraint when the window completes (needs ls_amplitude_slope)
-    slope_factors: bool = False
+    # the window's end keyframe to its start, so the online smoother's newest keyframe gets
+    # a field constraint when the window completes (needs ls_amplitude_slope; the batch
+    # smoother only with SmootherParams.batch_slope_factors)
+    slope_factors: bool = True
 
 
 @dataclass(frozen=True)

@@ -187,3 +187,17 @@ def test_online_smoother_ties_window_start_and_end_keyframes(still_sensor_dive):
     assert counts[False]["slope_factors"] == 0
     n, nf = counts[True]["slope_factors"], counts[True]["field_factors"]
     assert nf > 100 and 0.95 * nf <= n <= nf  # one per centre factor (the last may lack its end)
+
+
+def test_batch_graph_takes_slope_factors_only_when_asked(still_sensor_dive):
+    from emfusion.smoother.batch import fixed_lag_pass
+    from emfusion.smoother.graph import SmootherParams, resolve
+
+    dive, _, hs = still_sensor_dive
+    fm = smoother_measurements(dive, CFG, hs)
+    grid = (int(fm.t_ns[0]), round(CFG.frontend.window_s * 1e9))
+    n = {}
+    for on in (False, True):
+        p = resolve(SmootherParams(batch_slope_factors=on), CFG)
+        n[on] = fixed_lag_pass(dive, CFG, hs, p, fm, measurement_grid=grid).counts["slope_factors"]
+    assert n[False] == 0 and n[True] > 100

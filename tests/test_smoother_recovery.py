@@ -5,6 +5,8 @@ IMU samples, leaving the range, IMU outages. The dive: tests/smoother_dive.py (f
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from smoother_dive import CFG, WIN, online_replay
@@ -175,9 +177,10 @@ def test_batch_output_ignores_imu_samples_the_smoother_drops(dyn, batch):
 
 
 # ------------------------------------------------------------- faults the EKF peer handles
-def _fault_run(kind):
+def _fault_run(kind, slopes=True):
     """20 s dynamic dive (seed 3) with a fault, real front end, handshake from the truth;
-    returns (t s, error m, reported position std m, counts)."""
+    returns (t s, error m, reported position std m, counts). ``slopes``: window-slope
+    factors ([frontend] slope_factors)."""
     from emfusion.frontend.pipeline import smoother_measurements
     from emfusion.simulation import faults
 
@@ -188,7 +191,8 @@ def _fault_run(kind):
         dive, _ = faults.dropout(dive, truth, 8.0, 1.0, stream="imu")
     hs = manual_handshake(truth.r_D[0], int(truth.t_ns[0]), R_DB=quat_to_matrix(truth.q_DB[0]))
     fm = smoother_measurements(dive, CFG, hs)
-    sm = OnlineSmoother(CFG, hs, SmootherParams(),
+    cfg = CFG.replace(frontend=dataclasses.replace(CFG.frontend, slope_factors=slopes))
+    sm = OnlineSmoother(cfg, hs, SmootherParams(),
                         measurement_grid=(int(fm.t_ns[0]), int(np.median(np.diff(fm.t_ns)))))
     replay(sm, dive, fm)
     est = sm.estimates("online")
@@ -221,15 +225,19 @@ def test_imu_outage_coasts():
     acceleration as 0.1 m/s^2/sqrt(Hz) white noise, so the position std grows by ~0.1
     sqrt(T^3/3) = 5.8 cm over T = 1 s without fields) instead of holding the last sample
     (6-21 cm before; EKF peer 1.3 cm). The field windows go on (every 0.5 s), so the std
-    grows far less than that: error bounded by that growth, std grown, no exception."""
-    t, e, std, counts = _fault_run("imu")
-    # every keyframe interval inside the 1 s outage coasts
-    assert counts["coast_keyframes"] >= round(1.0 / SmootherParams().online_keyframe_dt_s)
-    win = (t >= 8.0) & (t < 12.0)
-    pre = float(std[(t >= 7.0) & (t < 8.0)].max())
-    assert std[(t >= 8.0) & (t < 9.2)].max() > 1.3 * pre
-    assert e[win].max() < 0.058
-    assert np.sqrt(np.mean(e[(t >= 10.0) & (t < 12.0)] ** 2)) < 0.02
+    grows far less than that: error bounded by that growth, std grown, no exception. The
+    growth is checked without the window-slope factors (which tie each window's end
+    keyframe to its start, so the fields constrain the coasting keyframes more); the error
+    bounds hold either way."""
+    for slopes in (False, True):
+        t, e, std, counts = _fault_run("imu", slopes)
+        # every keyframe interval inside the 1 s outage coasts
+        assert counts["coast_keyframes"] >= round(1.0 / SmootherParams().online_keyframe_dt_s)
+        win = (t >= 8.0) & (t < 12.0)
+        pre = float(std[(t >= 7.0) & (t < 8.0)].max())
+        assert std[(t >= 8.0) & (t < 9.2)].max() > (1.0 if slopes else 1.3) * pre
+        assert e[win].max() < 0.058
+        assert np.sqrt(np.mean(e[(t >= 10.0) & (t < 12.0)] ** 2)) < 0.02
 
 
 def test_integrate_imu_coasts_over_gap():

@@ -248,8 +248,11 @@ def first_pass_params(params: SmootherParams | None, cfg: Config,
                       fixed_dock: bool = False) -> SmootherParams:
     """The nominal first pass's smoother parameters: no calibration variables, and the
     rigid-dock model :data:`FIXED_DOCK` when ``fixed_dock`` or the config's ``[dock] mount``
-    is "fixed" (a ``params.heave`` given explicitly is kept otherwise)."""
-    p = dataclasses.replace(resolve(params, cfg), calibrate=False)
+    is "fixed" (a ``params.heave`` given explicitly is kept otherwise); no window-slope
+    factors (they use the nominal R_BM and moments, and the calibration graph keeps only
+    its own field factors)."""
+    p = dataclasses.replace(resolve(params, cfg), calibrate=False, slope_factors=False,
+                            batch_slope_factors=False)
     if fixed_dock or cfg.dock.mount == "fixed":
         p = dataclasses.replace(p, heave=FIXED_DOCK)
     return p

@@ -309,7 +309,8 @@ def fixed_lag_pass(dive, cfg: Config, handshake, p: SmootherParams, measurements
     # the fixed-lag pass only initialises Gauss-Newton: a 2 s lag is 20 % cheaper than 5 s
     # (120 s docking: same iterations and result), an infinite one 3x dearer
     pi = dataclasses.replace(p, lag_s=min(p.lag_s, p.batch_lag_s), keyframe_dt_s=p.batch_keyframe_dt_s,
-                             online_keyframe_dt_s=p.batch_keyframe_dt_s)
+                             online_keyframe_dt_s=p.batch_keyframe_dt_s,
+                             slope_factors=p.batch_slope_factors)
     sm = OnlineSmoother(cfg, handshake, pi, frontend=frontend, measurement_grid=measurement_grid,
                         record=True, keep_history=False)
     sm.covariances = False  # only the recorded graph and values are used

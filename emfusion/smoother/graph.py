@@ -130,9 +130,15 @@ class SmootherParams:
     marginalise_every_s: float = 5.0  # block: 1 s cost 33 ms each second, 2 s 10 ms, 5 s p99 8 ms
     wildfire_threshold: float = 1e-6
     field_rel_floor: float = 0.01  # model-error floor: cov += (rel |b_i|)^2 I per coil
-    # window-slope factors ([frontend] slope_factors): floor relative to the slope, cov +=
-    # (rel |X'_i|)^2 I (the field model's error is mostly common to the window's keyframes),
-    # and the keyframes tied: window start to end (True) or centre to end
+    # window-slope factors where [frontend] slope_factors is on: in this smoother
+    # (slope_factors) and in the batch smoother's graph (batch_slope_factors; docking seeds
+    # 1-4, benchmarks/window_slope.md: online 0-0.3 m 5.5 -> 2.9 mm, 0.3-0.6 m 6.8 -> 5.8;
+    # batch unchanged at 1.6x its CPU); floor relative to the slope, cov += (rel |X'_i|)^2 I
+    # (the field model's error is mostly common to the window's keyframes; 0.005-0.05 gave
+    # the same RMSE); the keyframes tied: window start to end (True) or centre to end (the
+    # field's curvature biases that one: online 0.3-0.6 m 4.5 -> 5.9 mm, seed 1)
+    slope_factors: bool = True
+    batch_slope_factors: bool = False
     slope_rel_floor: float = 0.02
     slope_from_start: bool = True
     residual_windows: bool = True  # use windows flagged only for a high fit residual

@@ -122,7 +122,8 @@ class OnlineSmoother:
         self._pending = gtsam.NonlinearFactorGraph()
         self._future_fields: list[tuple] = []  # windows (attach.field items) ahead of the keyframes
         self._future_slopes: list[tuple] = []  # window slopes waiting for their end keyframe
-        self._slopes = cfg.frontend.slope_factors
+        # (not with online calibration: the slope factors have no calibration variables)
+        self._slopes = cfg.frontend.slope_factors and self.p.slope_factors and not self.p.calibrate
         self._future_aruco: list = []
         self._await_depth: list[int] = []
         self._depth = DepthBuffer(3.0 / cfg.depth.rate_hz)
