@@ -14,7 +14,9 @@ heaving (default sea, ``[dock] mount = "hanging"``) and seeds 1-2 with a still d
 samples (what ``emfusion run`` does); batch: :func:`~emfusion.smoother.batch.smooth` on the
 whole-dive windows, "on" with ``SmootherParams(batch_slope_factors=True)`` (the batch graph
 leaves them out by default). RMSE of r per range bin after the 10 s hold (and the position NEES,
-expected 3), and process CPU of each run (online: median of 3 replays).
+expected 3), and process CPU of each run (online: median of 3 replays). For the heaving
+dives also the online RMSE at 0.3-0.6 m by the estimate's time since the last window end
+(the latency the slope factor addresses; estimates every 0.1 s and at window centres).
 
 Part 2 (whole dives, ``benchmarks/docking.py`` style): seeds 1-3 with rendered frames, the
 ArUco handshake and camera sightings; RMSE within 1.5 m and NEES, online and batch (on:
@@ -54,6 +56,7 @@ BINS = [(0.0, 0.3), (0.3, 0.6), (0.6, 1.0), (1.0, 1.5)]
 DIVES = [(s, "heave") for s in (1, 2, 3, 4)] + [(s, "still") for s in (1, 2)]
 WHOLE_SEEDS = (1, 2, 3)
 REPEATS = 3
+LATENCY_S = (0.05, 0.15, 0.25, 0.35, 0.45)  # since the last window end [s] (0.25: a centre)
 
 
 def with_slopes(cfg, on: bool):
@@ -74,6 +77,16 @@ def binned(e, truth, t_from_ns: int) -> list[tuple[float, float]]:
         nees = np.einsum("ni,nij,nj->n", d[m], np.linalg.inv(e.cov[m][:, :3, :3]), d[m])
         out.append((1e3 * float(np.sqrt(np.mean(np.sum(d[m] ** 2, axis=1)))), float(nees.mean())))
     return out
+
+
+def by_latency(e, truth, t_from_ns: int, grid0_ns: int, win_ns: int) -> list[float]:
+    """Online RMSE [mm] at 0.3-0.6 m per time since the last window end (LATENCY_S)."""
+    r = truth.interp_r(e.t_ns)
+    rng = np.linalg.norm(r, axis=1)
+    err2 = np.sum((e.position - r) ** 2, axis=1)
+    since = ((e.t_ns - grid0_ns) % win_ns) * 1e-9  # grid0: a window end
+    m = e.valid & (rng >= 0.3) & (rng < 0.6) & (e.t_ns > t_from_ns)
+    return [1e3 * float(np.sqrt(np.mean(err2[m & (np.abs(since - s) < 0.01)]))) for s in LATENCY_S]
 
 
 def online_run(cfg, hs, dive):
@@ -100,8 +113,10 @@ def part1(cfg0) -> list[dict]:
         for on in (False, True):
             c = with_slopes(cfg, on)
             e, cpu, n = online_run(c, hs, dive)
+            win = round(cfg.frontend.window_s * 1e9)
             rows.append({"seed": seed, "sea": sea, "slope": on, "est": "online", "cpu": cpu, "n": n,
-                         "bins": binned(e, truth, t_from)})
+                         "bins": binned(e, truth, t_from),
+                         "latency": by_latency(e, truth, t_from, int(fm.t_ns[0]) + win // 2, win)})
             t = time.process_time()
             e = smooth(dive, c, hs, fm, SmootherParams(batch_slope_factors=on)).estimates("batch")
             rows.append({"seed": seed, "sea": sea, "slope": on, "est": "batch",
@@ -167,6 +182,14 @@ def main() -> int:
                 cpu = float(np.mean([r["cpu"] for r in sel]))
                 lines.append(f"| {sea} | {est} | {'on' if on else 'off'} | "
                              + " | ".join(f"{m:.1f}" for m in mean) + f" | {cpu:.2f} |")
+    lines += ["", ("Online RMSE at 0.3-0.6 m by the time since the last window end, mean over "
+                   "the heaving dives, mm:"), "",
+              "| slope factors | " + " | ".join(f"{s:.2f} s" for s in LATENCY_S) + " |",
+              "|---|" + "---|" * len(LATENCY_S)]
+    for on in (False, True):
+        sel = [r for r in r1 if r["sea"] == "heave" and r["est"] == "online" and r["slope"] == on]
+        lat = np.mean([r["latency"] for r in sel], axis=0)
+        lines.append(f"| {'on' if on else 'off'} | " + " | ".join(f"{x:.1f}" for x in lat) + " |")
     lines += ["", "## Whole docking dives (vision handshake, camera sightings)", "",
               "RMSE within 1.5 m of the beacon, mm (mean position NEES).", "",
               "| seed | slope factors | online | batch | CPU s (online + batch) |", "|---|---|---|---|---|"]
