@@ -86,3 +86,48 @@ def phase_stats(est: PoseEstimates, truth: Truth) -> dict[str, ErrorStats]:
     out = {"all": error_stats(position_errors(est, truth))}
     out.update({k: error_stats(e) for k, e in phase_errors(est, truth).items()})
     return out
+
+
+RANGE_BINS_M = ((0.0, 0.3), (0.3, 0.6), (0.6, 1.0), (1.0, 1.5))
+"""Range bins [m] of the range-resolved tables: lo <= |r_true| < hi."""
+
+
+def _binned(est: PoseEstimates, truth: Truth, bins, exclude_phases: tuple[str, ...]):
+    """(error (N, 3) [m], position covariance (N, 3, 3), bin index (N,), -1 outside) at the
+    valid estimates inside the truth, leaving out the phases named in ``exclude_phases``."""
+    from emfusion.simulation.truth import PHASES
+
+    m = est.valid & (est.t_ns >= truth.t_ns[0]) & (est.t_ns <= truth.t_ns[-1])
+    if exclude_phases:
+        ph = np.asarray(truth.phase)[truth_index(truth, est.t_ns)]
+        m &= ~np.isin(ph, [PHASES.index(p) for p in exclude_phases])
+    r = truth.interp_r(est.t_ns[m])
+    rng = np.linalg.norm(r, axis=1)
+    idx = np.full(len(rng), -1)
+    for k, (lo, hi) in enumerate(bins):
+        idx[(rng >= lo) & (rng < hi)] = k
+    return est.position[m] - r, est.cov[m, :3, :3], idx
+
+
+def range_bin_stats(est: PoseEstimates, truth: Truth, bins=RANGE_BINS_M,
+                    exclude_phases: tuple[str, ...] = ()) -> dict[tuple[float, float], ErrorStats]:
+    """Error statistics per range bin (range = |r_true| at the estimate's stamp):
+    {(lo, hi): stats}."""
+    err, _, idx = _binned(est, truth, bins, exclude_phases)
+    return {b: error_stats(err[idx == k]) for k, b in enumerate(bins)}
+
+
+def range_bin_nees(est: PoseEstimates, truth: Truth, bins=RANGE_BINS_M,
+                   exclude_phases: tuple[str, ...] = ()) -> dict[tuple[float, float], float]:
+    """Mean position NEES e^T P^-1 e (3 for a consistent estimator) per range bin; nan where
+    a bin is empty or the reported covariances are not positive definite."""
+    err, cov, idx = _binned(est, truth, bins, exclude_phases)
+    out = {}
+    for k, b in enumerate(bins):
+        sel = idx == k
+        try:
+            e = np.linalg.solve(cov[sel], err[sel][:, :, None])[:, :, 0] if sel.any() else None
+        except np.linalg.LinAlgError:
+            e = None
+        out[b] = float(np.mean(np.sum(err[sel] * e, axis=1))) if e is not None else float("nan")
+    return out

@@ -9,13 +9,20 @@ Units SI (m, s, rad, T, Pa).
 Error state x (16, + dock states): dp (3, W), dv (3, W), dtheta (3, world-frame small angle,
 R_WB = Exp(dtheta) R_hat), dba (3, B, m/s^2), dbg (3, B, rad/s), O (1: depth of W's origin
 below the surface, m); with heave M (the dock's mean height in W) and (h, h') per heave
-oscillator (z_WD = M + sum h), then (a, a') per dock tilt oscillator about W x, y (rad).
+oscillator (z_WD = M + sum h), then (a, a') per dock tilt oscillator about W x, y (rad), then
+one state per first-order dock process (``Sensors.dock_gm``: sway x, y [m], roll, pitch, yaw
+[rad]; Gauss-Markov or random walk). :func:`dock_model` gives the dock model the estimators
+use (``[dock]``: heave oscillators, stationary sway, yaw walk, roll/pitch held level).
 Dynamics: dp' = dv, dv' = -[f_W]x dtheta - R_WB dba + w_a, dtheta' = -R_WB dbg + w_g, bias
-random walks, oscillators h'' = -w^2 h - 2 zeta w h' + noise (zeta 0.02); discretised
-exactly (Van Loan) on the path's grid with R_WB (mid-step) and f_W = a_W + 9.81 z.
+random walks, oscillators h'' = -w^2 h - 2 zeta w h' + noise (zeta 0.02 unless given),
+x' = -x / tau + noise; discretised exactly (Van Loan) on the path's grid with R_WB
+(mid-step) and f_W = a_W + 9.81 z.
 
 Measurements (:func:`measurements`): field windows every window_s (centres window_s / 2 +
 k window_s after the handshake), b_i = R_WB^T R_WD B_i(r) (9 numbers, std per component);
+per-axis saturation (``Sensors.range_tesla``): a magnetometer axis whose peak in the window,
+sum_i |b_ij| + |(R_WB^T B_E)_j|, reaches the range is clipped and carries nothing, the other
+axes still do;
 depth O - z_WB at the depth rate; camera sightings of the body pose in D (6x6 covariance in
 ROS order, rotation perturbation in D) at given times; W pinned to the dock at t = 0.
 """
@@ -57,18 +64,22 @@ class Sensors:
     cam_times: np.ndarray  # s after the handshake
     vel0: float = 0.01
     flat: float = 1.0  # prior std of position [m] / attitude [rad] / depth origin [m]: flat
-    heave: tuple = ()  # ((amplitude m, period s), ...): damped oscillators, damping 0.02
-    tilt: tuple = ()  # ((amplitude rad, period s) about W x, (.. about W y)): the same
+    heave: tuple = ()  # ((amplitude m, period s[, damping]), ...): damped oscillators (0.02)
+    tilt: tuple = ()  # ((amplitude rad, period s[, damping]) about W x, (.. about W y)): the same
     field_rel_floor: float = 0.0  # extra field std per coil: floor * |B_i| (the smoother's model floor)
+    dock_gm: tuple = ()  # ((dof, std, tau s), ...), dof x|y|roll|pitch|yaw; tau inf: walk, std/rt s
+    range_tesla: float = math.inf  # magnetometer range per axis (clipped axes carry nothing)
+    earth_W: tuple = (0.0, 0.0, 0.0)  # Earth field in W [T] (counts towards the clipping)
 
     @classmethod
     def from_config(cls, cfg: Config, cam_cov: np.ndarray, cam_times: np.ndarray) -> Sensors:
-        i, d = cfg.imu, cfg.depth
+        i, d, m = cfg.imu, cfg.depth, cfg.magnetometer
         return cls(i.accel_noise_density, i.gyro_noise_density, i.accel_bias_random_walk,
                    i.gyro_bias_random_walk, i.accel_bias_init, i.gyro_bias_init,
                    EpochNoise.from_config(cfg).window_sigma, cfg.frontend.window_s,
                    d.noise_std_pa / (d.water_density * d.gravity), 1.0 / d.rate_hz,
-                   np.asarray(cam_cov, float), np.asarray(cam_times, float))
+                   np.asarray(cam_cov, float), np.asarray(cam_times, float),
+                   range_tesla=m.range_tesla, earth_W=tuple(m.earth_field_tesla))
 
 
 @dataclass
@@ -108,19 +119,48 @@ def scaled_horizontal(path: TruthPath, k: float) -> TruthPath:
     return TruthPath(path.t, path.p * s, path.R, (path.f - [0, 0, G]) * s + [0, 0, G], path.meta)
 
 
-def oscillators(s: Sensors) -> list[tuple[int, float, float]]:
-    """(first state index, stationary std, period s) of every dock oscillator: heave (m) then
-    tilt about W x, y (rad); each has states (value, rate)."""
+_OSC_DAMPING = 0.02
+_DOFS = {"x": 0, "y": 1, "roll": 3, "pitch": 4, "yaw": 5}
+
+
+def oscillators(s: Sensors) -> list[tuple[int, float, float, float]]:
+    """(first state index, stationary std, period s, damping) of every dock oscillator: heave
+    (m) then tilt about W x, y (rad); each has states (value, rate)."""
     i = NB + (1 if s.heave else 0)
     out = []
-    for amp, period in (*s.heave, *s.tilt):
-        out.append((i, amp / math.sqrt(2.0), period))
+    for amp, period, *damping in (*s.heave, *s.tilt):
+        out.append((i, amp / math.sqrt(2.0), period, damping[0] if damping else _OSC_DAMPING))
         i += 2
     return out
 
 
+def gm_states(s: Sensors) -> list[tuple[int, int, float, float]]:
+    """(state index, dof code of _DOFS, std, tau s) of the first-order dock processes."""
+    i0 = NB + (1 if s.heave else 0) + 2 * (len(s.heave) + len(s.tilt))
+    return [(i0 + k, _DOFS[d], std, tau) for k, (d, std, tau) in enumerate(s.dock_gm)]
+
+
 def state_size(s: Sensors) -> int:
-    return NB + (1 if s.heave else 0) + 2 * (len(s.heave) + len(s.tilt))
+    return NB + (1 if s.heave else 0) + 2 * (len(s.heave) + len(s.tilt)) + len(s.dock_gm)
+
+
+def dock_model(dock) -> dict:
+    """Sensors fields (heave, dock_gm) of the estimators' dock model for a config's ``[dock]``
+    (:func:`emfusion.factors.heave.heave_from_config`): heave oscillators at their periods,
+    dampings and stds; sway x, y Gauss-Markov (xy_sigma_m, xy_tau_s); yaw a random walk;
+    roll and pitch held level (prior roll_pitch_sigma, walk roll_pitch_random_walk: a
+    Gauss-Markov process of that std and tau = 2 sigma^2 / walk^2). "fixed": no dock states."""
+    if dock.mount == "fixed":
+        return {"heave": (), "tilt": (), "dock_gm": ()}
+    from emfusion.factors.heave import heave_from_config
+
+    hp = heave_from_config(dock)
+    heave = tuple((std * math.sqrt(2.0), 2 * math.pi / w, z) for w, z, std in hp.oscillators)
+    rp_tau = 2.0 * hp.roll_pitch_sigma**2 / hp.roll_pitch_random_walk**2
+    gm = (("x", hp.xy_sigma_m, hp.xy_tau_s), ("y", hp.xy_sigma_m, hp.xy_tau_s),
+          ("roll", hp.roll_pitch_sigma, rp_tau), ("pitch", hp.roll_pitch_sigma, rp_tau),
+          ("yaw", hp.yaw_random_walk, math.inf))
+    return {"heave": heave, "tilt": (), "dock_gm": gm}
 
 
 def rel_maps(s: Sensors, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -134,11 +174,17 @@ def rel_maps(s: Sensors, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     osc = oscillators(s)
     if s.heave:
         Ar[2, NB] = -1.0
-        for i, _, _ in osc[:len(s.heave)]:
+        for i, *_ in osc[:len(s.heave)]:
             Ar[2, i] = -1.0
-    for ax, (i, _, _) in enumerate(osc[len(s.heave):]):
+    for ax, (i, *_) in enumerate(osc[len(s.heave):]):
         Ar[:, i] = skew(r)[:, ax]  # -alpha x r = r x alpha
         Ath[ax, i] = -1.0
+    for i, dof, _, _ in gm_states(s):
+        if dof < 3:  # dock position
+            Ar[dof, i] = -1.0
+        else:  # dock rotation about W axis dof - 3
+            Ar[:, i] = skew(r)[:, dof - 3]
+            Ath[dof - 3, i] = -1.0
     return Ar, Ath
 
 
@@ -155,12 +201,15 @@ def continuous(R: np.ndarray, f: np.ndarray, s: Sensors) -> tuple[np.ndarray, np
     Qc[TH, TH] = s.gyro_nd**2 * np.eye(3)
     Qc[BA, BA] = s.accel_rw**2 * np.eye(3)
     Qc[BG, BG] = s.gyro_rw**2 * np.eye(3)
-    for i, std, period in oscillators(s):
-        w, zeta = 2 * math.pi / period, 0.02
+    for i, std, period, zeta in oscillators(s):
+        w = 2 * math.pi / period
         F[i, i + 1] = 1.0
         F[i + 1, i] = -w * w
         F[i + 1, i + 1] = -2 * zeta * w
         Qc[i + 1, i + 1] = 4 * zeta * w**3 * std**2  # stationary var = std^2
+    for i, _, std, tau in gm_states(s):
+        F[i, i] = 0.0 if math.isinf(tau) else -1.0 / tau
+        Qc[i, i] = std**2 if math.isinf(tau) else 2.0 * std**2 / tau  # stationary var = std^2
     return F, Qc
 
 
@@ -217,8 +266,10 @@ def initial_cov(s: Sensors) -> np.ndarray:
     d[O] = s.flat**2
     if s.heave:
         d[NB] = s.flat**2
-    for i, std, period in oscillators(s):
+    for i, std, period, _ in oscillators(s):
         d[i], d[i + 1] = std**2, (2 * math.pi / period * std) ** 2
+    for i, _, std, tau in gm_states(s):
+        d[i] = s.flat**2 if math.isinf(tau) else std**2  # pinned at the handshake (dock0)
     return np.diag(d)
 
 
@@ -250,7 +301,8 @@ def measurements(path: TruthPath, s: Sensors, cfg: Config, k: int, kinds: set):
         rows = []
         if s.heave:
             rows.append(-Ar[2] + np.eye(n)[2])  # z_WD(0) = M + sum h(0) = 0
-        rows += [np.eye(n)[i] for i, _, _ in oscillators(s)[len(s.heave):]]  # alpha(0) = 0
+        rows += [np.eye(n)[i] for i, *_ in oscillators(s)[len(s.heave):]]  # alpha(0) = 0
+        rows += [np.eye(n)[i] for i, *_ in gm_states(s)]  # the dock at the handshake
         out.append((np.array(rows), 1e-14 * np.eye(len(rows))))
     if "cam" in kinds:  # body pose in D: [r; phi], ROS order
         out.append((np.vstack([Ar, Ath]), s.cam_cov))
@@ -261,8 +313,17 @@ def measurements(path: TruthPath, s: Sensors, cfg: Config, k: int, kinds: set):
     if "field" in kinds:  # b = R_WB^T R_WD B(r): through r and through phi
         b, Hf = field_jacobian(path.p[k], path.R[k], cfg)
         var = s.field_sigma**2 + s.field_rel_floor**2 * np.repeat(np.sum(b.reshape(-1, 3) ** 2, 1), 3)
-        out.append((Hf[:, :3] @ Ar + Hf[:, 3:] @ Ath, np.diag(var)))
+        keep = np.tile(~clipped_axes(b, path.R[k], s), len(b) // 3)
+        if keep.any():
+            out.append(((Hf[:, :3] @ Ar + Hf[:, 3:] @ Ath)[keep], np.diag(var[keep])))
     return out
+
+
+def clipped_axes(b: np.ndarray, R: np.ndarray, s: Sensors) -> np.ndarray:
+    """(3,) bool: magnetometer axes clipped in a window with coil fields b (9,, coil-major,
+    body frame) [T] at attitude R (R_WB): sum_i |b_ij| + |(R^T B_E)_j| >= range."""
+    peak = np.abs(b.reshape(-1, 3)).sum(axis=0) + np.abs(R.T @ np.asarray(s.earth_W, float))
+    return peak >= s.range_tesla
 
 
 ALL = frozenset({"cam", "depth", "field", "dock0"})
@@ -360,4 +421,19 @@ def summary(path: TruthPath, res: dict, s: Sensors, key: str = "Pf") -> dict:
         out[name] = rms(tr[sel])
     band = m & (rng > 1.3) & (path.t >= 10.0)
     out["axes 1.3-1.5 m (moving)"] = [rms(sd[band, i]) for i in range(3)]
+    return out
+
+
+def range_bin_bounds(path: TruthPath, res: dict, s: Sensors, bins, mask: np.ndarray | None = None,
+                     ) -> dict[tuple[float, float], tuple[float, float]]:
+    """{(lo, hi): (causal, smoothing)}: RMS over the path's steps with lo <= |r| < hi (and
+    ``mask``) of sqrt(trace P_r) [m] from the filter and the RTS covariances (nan if empty)."""
+    rng = np.linalg.norm(path.p, axis=1)
+    m = np.ones(len(rng), bool) if mask is None else np.asarray(mask, bool)
+    sf = np.linalg.norm(pos_std(path, res["Pf"], s), axis=1)
+    ss = np.linalg.norm(pos_std(path, res["Ps"], s), axis=1) if res["Ps"] is not None else sf * np.nan
+    out = {}
+    for lo, hi in bins:
+        sel = m & (rng >= lo) & (rng < hi)
+        out[(lo, hi)] = (rms(sf[sel]), rms(ss[sel]))
     return out
