@@ -56,25 +56,14 @@ def _label(b) -> str:
 
 
 def bounds(dive, truth, cfg, sc) -> dict:
-    """{bin label: [causal, smoothing]} [m] after the camera hold, and the clipped fraction."""
-    sys.path.insert(0, str(HERE))
-    from causal_bound import camera_sightings
+    """{bin label: [causal, smoothing]} [m] after the camera hold, for the TRUE coil moments
+    with the finite-loop field (the information the dive carries; the rest is nominal)."""
+    from emfusion.calibration.dive_bound import dive_bounds
 
-    from emfusion.calibration import errorstate as es
-    from emfusion.evaluation import RANGE_BINS_M
-
-    ct, cc, _ = camera_sightings(dive, truth, cfg)
     coils = tuple(dataclasses.replace(c, current_a=c.current_a * (1.0 + e))
                   for c, e in zip(cfg.beacon.coils, sc.moment_error))
     true_hw = cfg.replace(beacon=dataclasses.replace(cfg.beacon, coils=coils, model="loop"))
-    s = es.Sensors.from_config(true_hw, cc if len(ct) else np.eye(6), ct)
-    s = dataclasses.replace(s, **es.dock_model(cfg.dock))
-    use = es.ALL if sc.depth else es.ALL - {"depth"}
-    path = es.path_from_truth(truth, 0.05)
-    res = es.run(path, s, true_hw, use=use)
-    after = path.t >= sc.hold_s
-    b = es.range_bin_bounds(path, res, s, RANGE_BINS_M, after)
-    return {_label(k): list(v) for k, v in b.items()}
+    return {_label(k): list(v) for k, v in dive_bounds(dive, truth, true_hw).items()}
 
 
 def run_seed(seed: int, variant: str) -> dict:

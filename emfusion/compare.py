@@ -26,7 +26,7 @@ import numpy as np
 from emfusion.config import Config
 from emfusion.dive import Dive
 from emfusion.errors import EstimationError
-from emfusion.evaluation import ErrorStats, error_stats, phase_stats
+from emfusion.evaluation import ErrorStats, error_stats, phase_stats, range_bin_stats
 from emfusion.io.estimates import PoseEstimates
 
 log = logging.getLogger(__name__)
@@ -71,6 +71,8 @@ class CompareResult:
     files: list[Path] = field(default_factory=list)
     input_notes: list[str] = field(default_factory=list)  # what the reader found (stamps, skips)
     input_stamps: dict = field(default_factory=dict)  # kind -> StampReport.as_dict()
+    range_bins: dict = field(default_factory=dict)  # label -> {(lo, hi) m: stats}, after the hold
+    range_bounds: dict = field(default_factory=dict)  # (lo, hi) -> (causal, smoothing) bound, m
 
 
 def _online(dive, cfg, hs, fm, params, use_images: bool) -> PoseEstimates:
@@ -231,6 +233,12 @@ def compare_dive(dive: Dive, cfg: Config, hs, truth=None, estimators=ESTIMATORS,
     est, cpu, bm = run_estimators(dive, cfg, hs, estimators, params, iterations, use_images,
                                   progress)
     stats = {k: phase_stats(e, truth) for k, e in est.items()} if truth is not None else {}
+    bins, bounds = {}, {}
+    if truth is not None:  # range-resolved errors beside the Cramér-Rao bounds of each bin
+        from emfusion.calibration.dive_bound import dive_bounds
+
+        bins = {k: range_bin_stats(e, truth, exclude_phases=("handshake",)) for k, e in est.items()}
+        bounds = dive_bounds(dive, truth, cfg)
     reference = next((k for k in ("batch", "online", "filter") if k in est),
                      next(iter(est), None))
     mutual = mutual_stats(est, reference) if reference else {}
@@ -243,7 +251,8 @@ def compare_dive(dive: Dive, cfg: Config, hs, truth=None, estimators=ESTIMATORS,
         timings_s=cpu, dive_s=span, source=str(dive.source), handshake=hs.to_dict(dive.t0_ns),
         lockin=lockin_trace(bm, dive.t0_ns) if bm is not None and len(bm) else None,
         truth=truth, input_notes=input_notes(dive),
-        input_stamps={k: r.as_dict() for k, r in dive.stamps.items()})
+        input_stamps={k: r.as_dict() for k, r in dive.stamps.items()},
+        range_bins=bins, range_bounds=bounds)
 
 
 def input_summary(dive: Dive) -> dict:

@@ -45,6 +45,8 @@ def tables(res) -> list[tuple[str, list[str], list[list[str]]]]:
         rows = [[_title(k), p, str(st.n), _cm(st.rmse_m), _cm(st.median_m), _cm(st.p95_m),
                  _cm(st.max_m)] for k, s in res.stats.items() for p, st in s.items()]
         out.append(("Per phase [cm]", head, rows))
+    if res.range_bins:
+        out.append(range_table(res))
     if res.mutual:
         head = ["estimator", "n", "RMS difference", "median", "p95", "max", "reported σ"]
         rows = [[_title(k), str(st.n), _cm(st.rmse_m), _cm(st.median_m), _cm(st.p95_m),
@@ -62,6 +64,20 @@ def tables(res) -> list[tuple[str, list[str], list[list[str]]]]:
                  ", ".join(str(len(f)) for f in coil)] for i, coil in enumerate(res.lockin.flips)]
         out.append(("Lock-in (baseline front end)", head, rows))
     return out
+
+
+def range_table(res) -> tuple[str, list[str], list[list[str]]]:
+    """RMSE per range bin (|r_true|, after the handshake hold) and the bins' causal and
+    smoothing Cramér-Rao bounds (:mod:`emfusion.calibration.dive_bound`)."""
+    bins = list(next(iter(res.range_bins.values())))
+    head = ["estimator", *[f"{lo:.1f}-{hi:.1f} m" for lo, hi in bins]]
+    rows = [[_title(k), *[f"{_cm(s[b].rmse_m)} ({s[b].n})" for b in bins]]
+            for k, s in res.range_bins.items()]
+    for j, name in enumerate(("causal bound (Kalman)", "smoothing bound (RTS)")):
+        if res.range_bounds:
+            rows.append([name, *[_cm(res.range_bounds[b][j]) for b in bins]])
+    return ("RMSE per range bin after the handshake hold [cm] (n estimates), beside the bounds",
+            head, rows)
 
 
 def _md_table(head, rows) -> str:
@@ -145,5 +161,9 @@ def summary_dict(res) -> dict:
         "cpu_s": res.timings_s,
         "sign_flips": res.lockin.flip_counts() if res.lockin is not None else None,
         "phases": list(PHASES),
+        "range_bins": {k: {f"{lo:g}-{hi:g}": st.as_dict() for (lo, hi), st in v.items()}
+                       for k, v in res.range_bins.items()},
+        "range_bounds_m": {f"{lo:g}-{hi:g}": {"causal": c, "smoothing": sm}
+                           for (lo, hi), (c, sm) in res.range_bounds.items()},
         "input": {"notes": res.input_notes, "stamps": res.input_stamps},
     }

@@ -20,9 +20,12 @@ x' = -x / tau + noise; discretised exactly (Van Loan) on the path's grid with R_
 
 Measurements (:func:`measurements`): field windows every window_s (centres window_s / 2 +
 k window_s after the handshake), b_i = R_WB^T R_WD B_i(r) (9 numbers, std per component);
-per-axis saturation (``Sensors.range_tesla``): a magnetometer axis whose peak in the window,
-sum_i |b_ij| + |(R_WB^T B_E)_j|, reaches the range is clipped and carries nothing, the other
-axes still do;
+per-axis saturation (``Sensors.range_tesla``, :func:`field_weights`): a clipped axis carries
+nothing, the other axes still do. With the coils' true frequencies and phases
+(``Sensors.excitation``) clipping is judged per sample of the window (axis j of a sample clips
+where |sum_i b_ij sin(w_i t + phi_i) + (R_WB^T B_E)_j| reaches the range) and row (i, j) keeps
+the fraction sum_kept sin^2 / sum_all sin^2 of its information; without, a whole window's axis
+clips when its peak sum_i |b_ij| + |(R_WB^T B_E)_j| reaches the range;
 depth O - z_WB at the depth rate; camera sightings of the body pose in D (6x6 covariance in
 ROS order, rotation perturbation in D) at given times; W pinned to the dock at t = 0.
 """
@@ -70,6 +73,9 @@ class Sensors:
     dock_gm: tuple = ()  # ((dof, std, tau s), ...), dof x|y|roll|pitch|yaw; tau inf: walk, std/rt s
     range_tesla: float = math.inf  # magnetometer range per axis (clipped axes carry nothing)
     earth_W: tuple = (0.0, 0.0, 0.0)  # Earth field in W [T] (counts towards the clipping)
+    excitation: tuple = ()  # ((frequency Hz, phase rad), ...) per coil: clipping per sample
+    sample_rate_hz: float = 200.0  # magnetometer rate (per-sample clipping)
+    phase_t0_s: float = 0.0  # the handshake's time on the excitation's clock [s]
 
     @classmethod
     def from_config(cls, cfg: Config, cam_cov: np.ndarray, cam_times: np.ndarray) -> Sensors:
@@ -313,10 +319,27 @@ def measurements(path: TruthPath, s: Sensors, cfg: Config, k: int, kinds: set):
     if "field" in kinds:  # b = R_WB^T R_WD B(r): through r and through phi
         b, Hf = field_jacobian(path.p[k], path.R[k], cfg)
         var = s.field_sigma**2 + s.field_rel_floor**2 * np.repeat(np.sum(b.reshape(-1, 3) ** 2, 1), 3)
-        keep = np.tile(~clipped_axes(b, path.R[k], s), len(b) // 3)
+        w = field_weights(b, path.R[k], s, float(path.t[k]))
+        keep = w > 1e-9
         if keep.any():
-            out.append(((Hf[:, :3] @ Ar + Hf[:, 3:] @ Ath)[keep], np.diag(var[keep])))
+            out.append(((Hf[:, :3] @ Ar + Hf[:, 3:] @ Ath)[keep], np.diag(var[keep] / w[keep])))
     return out
+
+
+def field_weights(b: np.ndarray, R: np.ndarray, s: Sensors, t: float) -> np.ndarray:
+    """(3 n,) information fraction in [0, 1] of each field row (coil-major) of the window
+    centred at t [s after the handshake]: 1 unclipped, 0 clipped (module docstring)."""
+    n = len(b) // 3
+    if not s.excitation or not math.isfinite(s.range_tesla):
+        return np.tile(~clipped_axes(b, R, s), n).astype(float)
+    f, phi = np.asarray(s.excitation, float).T
+    ts = s.phase_t0_s + t + (np.arange(round(s.window_s * s.sample_rate_hz)) + 0.5
+                             - 0.5 * s.window_s * s.sample_rate_hz) / s.sample_rate_hz
+    sn = np.sin(2 * np.pi * ts[:, None] * f + phi)  # (m, n)
+    y = sn @ b.reshape(n, 3) + R.T @ np.asarray(s.earth_W, float)  # (m, 3) per axis
+    kept = np.abs(y) < s.range_tesla
+    w = (sn**2).T @ kept / np.sum(sn**2, axis=0)[:, None]  # (n, 3)
+    return w.reshape(-1)
 
 
 def clipped_axes(b: np.ndarray, R: np.ndarray, s: Sensors) -> np.ndarray:

@@ -277,6 +277,9 @@ def simulate_bench(sc: BenchScenario, base: Config | None = None,
     meta = dict(traj.meta, seed=sc.seed, field_model="magpylib finite coils", t0_ns=int(EPOCH_NS),
                 t_handshake_ns=int(EPOCH_NS), duration_s=round(float(duration), 9),
                 noise=True, coil_phases_rad=phases.tolist(), camera_frames=len(images),
+                nominal_frequencies_hz=cfg.beacon.frequencies_hz.tolist(),
+                true_frequencies_hz=(cfg.beacon.frequencies_hz
+                                     * (1.0 + np.asarray(sc.frequency_error))).tolist(),
                 saturated_samples=int(clipped.any(axis=1).sum()), phases=PHASES,
                 phase_intervals=traj.phase_intervals(), bench=sc.as_dict())
     truth = Truth(t_ns=mag_ns, p_WB=st.p, q_WB=_quat(st.R_WB), v_WB=st.v, p_WD=p_WD,
