@@ -9,9 +9,11 @@ baseline (as printed), the EKF, the online and the batch smoother (camera sighti
 
 Per seed and range bin (|r_true|; estimates after the camera hold): RMSE, mean NEES, and
 the causal (Kalman) and smoothing (RTS) bounds of :mod:`emfusion.calibration.errorstate`
-along the true path: the estimators' dock model (nominal ``[dock]``), per-axis saturation
-at the magnetometer's range, camera sightings as the online smoother takes them, the
-truth's coil moments with the finite-loop field ("loop"). The report gives per estimator
+along the true path (:func:`emfusion.calibration.dive_bound.dive_bounds`): the estimators'
+dock model (nominal ``[dock]``), per-axis saturation at the magnetometer's range judged per
+sample (a clipped axis of a sample carries nothing, the other axes and samples still do),
+camera sightings as the online smoother takes them, the depth sensor if fitted, the truth's
+coil moments with the finite-loop field ("loop"). The report gives per estimator
 and bin the median over seeds and the worst seed, each beside its bound (causal for the
 online smoother, EKF and baseline; smoothing for the batch smoother) and as a ratio.
 

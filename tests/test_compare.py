@@ -13,7 +13,7 @@ import pytest
 from emfusion.campaign import truth_handshake
 from emfusion.compare import ESTIMATORS, compare_dive, mutual_stats, write_outputs
 from emfusion.config import load_config
-from emfusion.evaluation import error_stats, phase_stats, position_errors
+from emfusion.evaluation import error_stats, phase_stats, position_errors, range_bin_stats
 from emfusion.io.estimates import list_estimate_topics, read_estimates
 from emfusion.io.tum import read_tum
 from emfusion.simulation.simulate import SimOptions, simulate
@@ -62,6 +62,28 @@ def test_table_equals_evaluation(run):
         assert sum(s.n for s in parts) == ph["all"].n
         mse = sum(s.n * s.rmse_m**2 for s in parts) / ph["all"].n
         assert np.sqrt(mse) == pytest.approx(ph["all"].rmse_m, rel=1e-9)
+
+
+def test_range_bins_beside_their_bounds(run):
+    """report.md / summary.json carry RMSE per range bin (evaluation.range_bin_stats) and each
+    bin's causal and smoothing bounds (smoothing <= causal: the RTS covariance never exceeds
+    the filter's)."""
+    _, truth, res, out = run
+    summary = json.loads((out / "summary.json").read_text())
+    md = (out / "report.md").read_text()
+    assert "RMSE per range bin" in md and "causal bound (Kalman)" in md
+    for k in ESTIMATORS:
+        ref = range_bin_stats(res.estimates[k], truth, exclude_phases=("handshake",))
+        for (lo, hi), st in ref.items():
+            got = summary["range_bins"][k][f"{lo:g}-{hi:g}"]
+            assert got["n"] == st.n
+            if st.n:
+                assert got["rmse_m"] == pytest.approx(st.rmse_m, rel=1e-12)
+    filled = [b for b, st in range_bin_stats(res.estimates["batch"], truth).items() if st.n]
+    assert filled
+    for lo, hi in filled:
+        b = summary["range_bounds_m"][f"{lo:g}-{hi:g}"]
+        assert 0 < b["smoothing"] <= b["causal"] * (1 + 1e-9)
 
 
 def _evo_rmse(*cmd: str) -> float:

@@ -86,6 +86,26 @@ def test_scenario_draw_ranges():
     assert max(sum(d.heave_amplitudes_m) for d in draws) > 0.095
 
 
+def test_variant_draw_ranges():
+    nominal = CFG.beacon.frequencies_hz
+    for seed in range(50):
+        assert ind.draw_scenario(seed, "plain").extras == ind.Extras()
+        g = np.asarray(ind.draw_scenario(seed, "gains").extras.mag_gain)
+        assert np.allclose(g, g.T) and np.abs(g - np.eye(3)).max() <= 0.03
+        d = np.abs(ind.draw_scenario(seed, "drift").extras.current_drift)
+        assert np.all((d >= 0.01) & (d <= 0.02))
+        th = ind.draw_scenario(seed, "thrusters").extras
+        off = np.min(np.abs(np.subtract.outer(th.lines_hz, nominal)), axis=1)
+        assert len(th.lines_hz) == 2 and np.all((off >= 0.5) & (off <= 2.0))
+        amp = np.linalg.norm(th.lines_tesla, axis=1) / CFG.magnetometer.noise_std_tesla
+        assert np.all((amp >= 1.0) & (amp <= 5.0))
+        # the variant draws its extras only: the dive itself is the plain one
+        assert dataclasses.replace(ind.draw_scenario(seed, "gains"), variant="plain",
+                                   extras=ind.Extras()) == ind.draw_scenario(seed)
+    with pytest.raises(Exception, match="unknown bench variant"):
+        ind.draw_scenario(1, "storm")
+
+
 @pytest.mark.parametrize("seed", [0, 3, 7, 11])
 def test_scenario_trajectory(seed):
     """Into 0.1-0.14 m, relative speed <= 0.25 m/s, the heave crosses the beacon's plane

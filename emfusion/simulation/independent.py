@@ -26,7 +26,8 @@ Draw (uniform unless stated; same seed and variant, same dive):
   sensor on or off (p = 0.5). The magnetometer clips at its range (+-2.5 G).
 - variants (reported without a target): ``gains`` per-axis magnetometer gains and soft
   iron up to 3 %; ``drift`` coil currents drifting up to 2 % over the dive; ``thrusters``
-  two interference lines 0.3-1.5 Hz from coil frequencies, 3-10 noise std each.
+  two interference lines 0.5-2 Hz from two of the paper's coil frequencies, fixed in the
+  magnetometer frame, 1-5 sample noise std (0.2-1 uT) each.
 """
 
 from __future__ import annotations
@@ -172,12 +173,12 @@ def _extras(variant: str, rng: np.random.Generator, freq_err) -> Extras:
     if variant == "thrusters":
         nominal = load_config().beacon.frequencies_hz
         coils = rng.choice(len(nominal), 2, replace=False)
-        f = [float(nominal[c] + rng.choice([-1.0, 1.0]) * rng.uniform(0.3, 1.5)) for c in coils]
+        f = [float(nominal[c] + rng.choice([-1.0, 1.0]) * rng.uniform(0.5, 2.0)) for c in coils]
         noise = load_config().magnetometer.noise_std_tesla
         amps = []
         for _ in f:
             d = rng.normal(size=3)
-            amps.append(tuple((d / np.linalg.norm(d) * rng.uniform(3, 10) * noise).tolist()))
+            amps.append(tuple((d / np.linalg.norm(d) * rng.uniform(1, 5) * noise).tolist()))
         return Extras(lines_hz=tuple(f), lines_tesla=tuple(amps))
     return Extras()
 
