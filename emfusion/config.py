@@ -165,6 +165,8 @@ class Frontend:
     tracker_time_s: float = 30.0  # memory of the carrier phase/frequency tracker
     ls_poly_order: int = 2  # background polynomial order of the windowed LS demodulator
     ls_amplitude_slope: bool = True  # fit a linear amplitude change per tone within a window
+    # refit a window whose residual flags it with a quadratic amplitude change per tone
+    ls_amplitude_curvature: bool = True
     # a coil's window below the sign logic's SNR 3 still feeds the smoothers and the EKF
     # from this debiased amplitude SNR (|a| / sigma) up, if the coil was strong within
     # fusion_hold_s (the carrier phase that signs it is fresh)

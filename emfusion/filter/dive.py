@@ -10,7 +10,8 @@ held for at most ``FilterParams.imu_gap_s``; over a longer IMU outage the state 
 (constant velocity and attitude, grown covariance), so no stale sample is integrated. Estimates are
 emitted on the smoother's keyframe schedule (10 Hz grid from the handshake plus the
 window centres), each from data that arrived by its stamp: the same causality as
-``emfusion run``. Windows touching a saturated magnetometer sample give no update.
+``emfusion run``. Windows touching a saturated magnetometer sample give no update unless
+they come from the windowed front end (which keeps the unclipped axes).
 """
 
 from __future__ import annotations
@@ -109,7 +110,7 @@ def filter_dive(dive: Dive, cfg: Config, hs: Handshake, measurements: FieldMeasu
             counts["windows_before_handshake"] += 1
         elif not fm.valid[w].any():
             counts["windows_invalid"] += 1
-        elif sat[w]:
+        elif sat[w] and fm.source != "windowed":  # (the windowed front end clips per axis)
             counts["windows_saturated"] += 1
         else:
             use[w] = True

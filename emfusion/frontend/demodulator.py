@@ -13,12 +13,24 @@ field rotated by vehicle motion, bias; order ``ls_poly_order``) and, with
 ``ls_amplitude_slope``, a linear change of each tone's amplitude across the window (the
 field of a vehicle moving at 0.1 m/s 0.5 m from the beacon changes by ~30 % in 0.5 s,
 which a constant amplitude cannot follow: the fit residual flags the window and the
-centre value is biased), by linear least squares
+centre value is biased), and, with ``ls_amplitude_curvature``, a u^2 term added to a
+window whose residual flags it (rising at 0.05 m/s through 0.15-0.25 m the field changes
+by 50-100 % in a window, far from linear: those windows were all RESIDUAL-flagged and the
+IMU coasted through the last 0.1 m), by linear least squares
 on the raw (optionally rotated into H) samples; no band-pass, so no gain correction. The
 output Z_i = X_i + i Y_i matches the lock-in's convention (b = A sin(theta + phi) gives
 Z = A e^{i phi}), stamped at the window centre (the time it represents). Covariance is
 sigma^2 (A^T A)^-1 with sigma^2 the residual variance per axis (or a given noise std);
 windows share no samples, so with white noise consecutive windows are independent.
+
+Saturation is per axis: a sample whose raw (M-frame) component reaches the sensor's range
+is clipped on that axis only. In the M frame each axis is fitted on its own unclipped
+samples (one design matrix per axis where the masks differ); an axis keeping fewer than
+``min_axis_fill`` of its window's samples carries nothing (``axes`` False) while the others
+keep their fit and their own covariance. In the H frame every axis mixes all raw axes,
+so a sample clipped on any axis is dropped there (the window is then FEW-flagged when too
+few remain). Near the beacon (inside ~0.15-0.2 m at +-2.5 G) the strongest axis clips and
+the other two still carry the estimate.
 """
 
 from __future__ import annotations
@@ -33,14 +45,14 @@ from emfusion.config import Config
 from emfusion.errors import DiveError
 
 FLAG_FEW = 1  # fewer than min_fill of the expected samples (gap, NaNs)
-FLAG_SATURATED = 2  # saturated samples in the window (dropped from the fit)
+FLAG_SATURATED = 2  # clipped samples in the window (dropped from their axis' fit; see axes)
 FLAG_RESIDUAL = 4  # residual std > residual_factor x the expected noise (model mismatch)
 FLAG_DROPPED = 8  # NaN or out-of-order samples were dropped (informational)
 FLAG_OUTLIERS = 16  # isolated spikes (> outlier_sigma x the expected noise) removed, refitted
 FLAG_STUCK = 32  # residual far below the sensor's noise: frozen / repeated values
 FLAGS = {"few": FLAG_FEW, "saturated": FLAG_SATURATED, "residual": FLAG_RESIDUAL,
          "dropped": FLAG_DROPPED, "outliers": FLAG_OUTLIERS, "stuck": FLAG_STUCK}
-INVALID = FLAG_FEW | FLAG_SATURATED | FLAG_RESIDUAL | FLAG_STUCK
+INVALID = FLAG_FEW | FLAG_RESIDUAL | FLAG_STUCK
 
 
 @dataclass
@@ -49,7 +61,9 @@ class WindowedDemod:
 
     t_ns (W,) window centre stamps; z (W, nc, 3) complex amplitude per coil and axis [T];
     cov (W, 3, 2 nc, 2 nc) covariance of (Re z_1, Im z_1, Re z_2, ...) per axis [T^2];
-    sigma (W, 3) residual std per axis [T]; n (W,) samples fitted; flags (W,) uint16.
+    sigma (W, 3) residual std per axis [T]; n (W,) samples fitted (the most of any usable
+    axis); flags (W,) uint16; axes (W, 3) bool: the axis was fitted (False: lost to
+    saturation; its z and cov are zero).
     """
 
     t_ns: np.ndarray
@@ -58,13 +72,14 @@ class WindowedDemod:
     sigma: np.ndarray
     n: np.ndarray
     flags: np.ndarray
+    axes: np.ndarray
 
     def __len__(self) -> int:
         return len(self.t_ns)
 
     @property
     def valid(self) -> np.ndarray:
-        return (self.flags & INVALID) == 0
+        return ((self.flags & INVALID) == 0) & self.axes.any(axis=1)
 
     @property
     def cov_coil(self) -> np.ndarray:
@@ -79,7 +94,7 @@ class WindowedDemod:
     @staticmethod
     def concatenate(parts: list[WindowedDemod]) -> WindowedDemod:
         return WindowedDemod(*(np.concatenate([getattr(p, f) for p in parts]) for f in
-                               ("t_ns", "z", "cov", "sigma", "n", "flags")))
+                               ("t_ns", "z", "cov", "sigma", "n", "flags", "axes")))
 
 
 class WindowedDemodulator:
@@ -97,6 +112,8 @@ class WindowedDemodulator:
         max(expected noise, the residuals' robust MAD scale) are dropped and the window
         refitted (a few passes, largest first), if they are at most ``max_outliers`` of it
         (isolated spikes); more leave the window as is (RESIDUAL-flagged if it misfits).
+    min_axis_fill : fraction of a window's samples an axis must keep unclipped to be fitted
+        (M frame; see the module docstring).
     stuck_factor : residual std below this times the expected noise on every axis flags
         the window STUCK (a frozen driver repeats one value; its zero residual would
         claim infinite precision).
@@ -114,7 +131,8 @@ class WindowedDemodulator:
                  frequencies_hz: np.ndarray | None = None, noise_std: float | None = None,
                  min_fill: float = 0.8, residual_factor: float = 2.0,
                  outlier_sigma: float = 8.0, max_outliers: float = 0.05,
-                 stuck_factor: float = 0.05, regularise_stamps: bool = False) -> None:
+                 stuck_factor: float = 0.05, regularise_stamps: bool = False,
+                 min_axis_fill: float = 0.5) -> None:
         fe, mag = cfg.frontend, cfg.magnetometer
         self.regularise = regularise_stamps
         self.T_ns = 1e9 / mag.rate_hz
@@ -125,9 +143,11 @@ class WindowedDemodulator:
         self.win_ns = round(fe.window_s * 1e9)
         self.order = fe.ls_poly_order
         self.slope = fe.ls_amplitude_slope
+        self.curvature = fe.ls_amplitude_slope and fe.ls_amplitude_curvature
         self.noise_std = noise_std
         self.expected = fe.window_s * mag.rate_hz
         self.min_fill = min_fill
+        self.min_axis_fill = min_axis_fill
         self.sigma_expected = float(np.hypot(mag.noise_std_tesla, mag.resolution_tesla / 12**0.5))
         self.residual_factor = residual_factor
         self.outlier_sigma = outlier_sigma
@@ -138,6 +158,7 @@ class WindowedDemodulator:
         self._t_max: int | None = None
         self._cur: int | None = None  # window id of the buffered samples
         self._nf: int | None = None  # frames per sample: 1 (push) or 2 (push_pair)
+        self._raw: tuple[bool, ...] = (True,)  # per frame: fitted on the raw M samples
 
     def push(self, t_ns: np.ndarray, field: np.ndarray, R_HM: np.ndarray | None = None,
              carrier_phase: np.ndarray | None = None) -> WindowedDemod:
@@ -184,6 +205,8 @@ class WindowedDemodulator:
             return (self._empty(),) * nf
         if self.t0_ns is None:
             self.t0_ns = int(t[0])
+        clip = np.abs(np.where(np.isfinite(x), x, 0.0)) >= self.sat_level  # (n, 3) raw axes
+        raw = (False, True) if pair else (R_HM is None,)  # per frame: the raw M samples
         if R_HM is not None:
             xH = np.einsum("nij,nj->ni", R_HM, x)
             x = np.concatenate([xH, x], axis=1) if pair else xH  # (n, 3 nf): H [, M]
@@ -201,12 +224,13 @@ class WindowedDemodulator:
         starts = np.nonzero(np.diff(wid) > 0)[0] + 1
         bounds = [0, *starts.tolist(), len(t)]
         outs = []
+        self._raw = raw  # (fixed per demodulator: push and push_pair do not mix)
         for a, b in itertools.pairwise(bounds):
             w = int(wid[a])
             if self._cur is not None and w != self._cur and self._buf:  # (empty after flush)
                 outs.append(self._solve())
             self._cur = w
-            self._buf.append((t[a:b], x[a:b], psi[a:b], acc[a:b]))
+            self._buf.append((t[a:b], x[a:b], psi[a:b], acc[a:b], clip[a:b]))
         return tuple(_join([o[f] for o in outs]) if outs else self._empty() for f in range(nf))
 
     def _flush(self, pair: bool) -> tuple[WindowedDemod, ...]:
@@ -217,40 +241,88 @@ class WindowedDemodulator:
         m = 2 * self.nc
         return WindowedDemod(np.zeros(0, np.int64), np.zeros((0, self.nc, 3), complex),
                              np.zeros((0, 3, m, m)), np.zeros((0, 3)), np.zeros(0, int),
-                             np.zeros(0, np.uint16))
+                             np.zeros(0, np.uint16), np.zeros((0, 3), bool))
 
     def _solve(self) -> tuple[WindowedDemod, ...]:
         """Fit the buffered window; one result per frame (the buffer's columns in threes)."""
-        t, x, psi, acc = (np.concatenate(c) for c in zip(*self._buf, strict=True))
+        t, x, psi, acc, clip = (np.concatenate(c) for c in zip(*self._buf, strict=True))
         self._buf = []
         w = self._cur
         tc = self.t0_ns + w * self.win_ns + self.win_ns // 2
         nf = x.shape[1] // 3
         finite = np.isfinite(x).reshape(-1, nf, 3).all(axis=2)  # (n, nf)
-        big = np.abs(np.where(np.isfinite(x), x, 0.0)) >= self.sat_level
-        sat = finite & big.reshape(-1, nf, 3).any(axis=2)
-        use = acc[:, None] & finite & ~sat
+        sat = finite & clip.any(axis=1)[:, None]  # (n, nf): some raw axis clipped
+        base = acc[:, None] & finite
         flags = [(FLAG_DROPPED if (~acc | ~finite[:, f]).any() else 0)
                  | (FLAG_SATURATED if sat[:, f].any() else 0) for f in range(nf)]
-        if nf == 1 or np.array_equal(use[:, 0], use[:, 1]):
-            return self._fit(t, x, psi, use[:, 0], tc, flags)
-        return tuple(self._fit(t, x[:, 3 * f:3 * f + 3], psi, use[:, f], tc, flags[f:f + 1])[0]
-                     for f in range(nf))
+        if not sat.any():
+            if nf == 1 or np.array_equal(base[:, 0], base[:, 1]):
+                return self._fit(t, x, psi, base[:, 0], tc, flags)
+            return tuple(self._fit(t, x[:, 3 * f:3 * f + 3], psi, base[:, f], tc, flags[f:f + 1])[0]
+                         for f in range(nf))
+        out = []
+        for f in range(nf):
+            c = slice(3 * f, 3 * f + 3)
+            if self._raw[f]:
+                out.append(self._fit_axes(t, x[:, c], psi, base[:, f], clip, tc, flags[f]))
+            else:
+                out.append(self._fit(t, x[:, c], psi, base[:, f] & ~sat[:, f], tc, flags[f:f + 1])[0])
+        return tuple(out)
+
+    def _fit_axes(self, t: np.ndarray, x: np.ndarray, psi: np.ndarray, base: np.ndarray,
+                  clip: np.ndarray, tc: int, flags: int) -> WindowedDemod:
+        """One raw (M-frame) window with clipped samples: each axis fitted on its own
+        unclipped samples among ``base`` (n,); clip (n, 3). An axis keeping fewer than
+        ``min_axis_fill`` of ``base`` is lost (axes False, z and cov zero)."""
+        m = 2 * self.nc
+        nb = int(base.sum())
+        if nb < self.min_fill * self.expected:
+            flags |= FLAG_FEW
+        z = np.zeros((self.nc, 3), complex)
+        cov = np.zeros((3, m, m))
+        sigma = np.zeros(3)
+        axes = np.zeros(3, bool)
+        n_max, stuck, fl = 0, True, flags
+        groups: dict[bytes, list[int]] = {}
+        for a in range(3):
+            use = base & ~clip[:, a]
+            if use.sum() >= self.min_axis_fill * max(nb, 1):
+                groups.setdefault(use.tobytes(), []).append(a)
+        for key, ax in groups.items():
+            use = np.frombuffer(key, dtype=bool)
+            cols = [ax[j % len(ax)] for j in range(3)]  # the group's axes, padded to three
+            wd = self._fit(t, x[:, cols], psi, use, tc, [flags], fill_ref=0.0)[0]
+            if wd.n[0] <= m + (m if self.slope else 0) + self.order + 2:
+                continue
+            for j, a in enumerate(ax):
+                z[:, a], cov[a], sigma[a], axes[a] = wd.z[0][:, j], wd.cov[0][j], wd.sigma[0][j], True
+            n_max = max(n_max, int(wd.n[0]))
+            fl |= int(wd.flags[0]) & ~FLAG_STUCK
+            stuck &= bool(wd.flags[0] & FLAG_STUCK)
+        if stuck and axes.any():
+            fl |= FLAG_STUCK
+        return WindowedDemod(np.array([tc]), z[None], cov[None], sigma[None], np.array([n_max]),
+                             np.array([fl], np.uint16), axes[None])
 
     def _fit(self, t: np.ndarray, x: np.ndarray, psi: np.ndarray, use: np.ndarray, tc: int,
-             flags: list[int]) -> tuple[WindowedDemod, ...]:
+             flags: list[int], fill_ref: float | None = None,
+             curved: bool = False) -> tuple[WindowedDemod, ...]:
         """LS fit of one window's samples ``use`` for the frames in x's columns (n, 3 nf) [T]
         sharing them: one design matrix A and one QR; per frame, its spike removal (which
-        refits that frame alone) and its residual statistics."""
+        refits that frame alone) and its residual statistics. ``fill_ref``: the sample count
+        the FEW flag is judged against (default ``min_fill`` x the expected count).
+        ``curved``: the tones' amplitudes also get a u^2 term (see ``ls_amplitude_curvature``;
+        a frame RESIDUAL-flagged without it is refitted so)."""
+        few = self.min_fill * self.expected if fill_ref is None else fill_ref
         m = 2 * self.nc
-        ms = m if self.slope else 0  # amplitude-slope columns
+        ms = (2 * m if curved else m) if self.slope else 0  # amplitude slope (and u^2) columns
         k = m + ms + self.order + 1
         n = int(use.sum())
-        if n < self.min_fill * self.expected or n <= k + 1:
+        if n < few or n <= k + 1:
             flags = [f | FLAG_FEW for f in flags]
             if n <= k + 1:
                 return tuple(_window(tc, np.zeros((self.nc, 3), complex), np.zeros((3, m, m)),
-                                     np.zeros(3), n, f) for f in flags)
+                                     np.zeros(3), n, f, fitted=False) for f in flags)
         tt, xx, pp = t[use], x[use], psi[use]
         trel = (tt - self.t0_ns).astype(float) * 1e-9
         if self.regularise:
@@ -261,7 +333,9 @@ class WindowedDemodulator:
         A[:, 0:m:2] = np.sin(theta)
         A[:, 1:m:2] = np.cos(theta)
         if ms:  # linearly varying amplitudes; the centre value (u = 0) stays coefficient 0..m
-            A[:, m:m + ms] = A[:, :m] * u[:, None]
+            A[:, m:2 * m] = A[:, :m] * u[:, None]
+            if curved:
+                A[:, 2 * m:3 * m] = A[:, :m] * (u * u)[:, None]
         _legendre_columns(u, A[:, m + ms:])
         coef, rinv = _lstsq(A, xx)  # (k, 3 nf), R^-1 (k, k)
         res = xx - A @ coef
@@ -279,11 +353,18 @@ class WindowedDemodulator:
             # isolated spikes: one LS fit spreads a spike over the window; drop and refit
             fl |= FLAG_OUTLIERS
             nk = int(keep.sum())
-            if nk < self.min_fill * self.expected:
+            if nk < few:
                 fl |= FLAG_FEW
             coef2, rinv2 = _lstsq(A[keep], xx[keep, c])
             s2_2 = np.sum((xx[keep, c] - A[keep] @ coef2) ** 2, axis=0) / (nk - k)
             out.append(self._stats(tc, coef2, s2_2, (rinv2 @ rinv2.T)[:m, :m], nk, fl))
+        if self.curvature and not curved and any(o.flags[0] & FLAG_RESIDUAL for o in out):
+            # the field changed faster than linearly (rising into the near field): refit
+            # with a u^2 amplitude term; the flagged frames take that fit (its own residual
+            # decides its flag)
+            redo = self._fit(t, x, psi, use, tc, flags, fill_ref, curved=True)
+            out = [r if o.flags[0] & FLAG_RESIDUAL and r.axes.all() else o
+                   for o, r in zip(out, redo, strict=True)]
         return tuple(out)
 
     def _stats(self, tc: int, coef: np.ndarray, s2: np.ndarray, ata_inv: np.ndarray, n: int,
@@ -388,10 +469,10 @@ def _median0(a: np.ndarray) -> np.ndarray:
 
 
 def _window(tc: int, z: np.ndarray, cov: np.ndarray, sigma: np.ndarray, n: int,
-            flags: int) -> WindowedDemod:
+            flags: int, fitted: bool = True) -> WindowedDemod:
     """A one-window :class:`WindowedDemod`."""
     return WindowedDemod(np.array([tc]), z[None], cov[None], sigma[None], np.array([n]),
-                         np.array([flags], np.uint16))
+                         np.array([flags], np.uint16), np.full((1, 3), fitted))
 
 
 def _join(parts: list[WindowedDemod]) -> WindowedDemod:

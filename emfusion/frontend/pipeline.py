@@ -37,10 +37,10 @@ from emfusion.frontend.attitude import (
     so3_exp_batch,
     usable_imu,
 )
-from emfusion.frontend.demodulator import WindowedDemod, WindowedDemodulator
+from emfusion.frontend.demodulator import FLAG_SATURATED, WindowedDemod, WindowedDemodulator
 from emfusion.frontend.handshake import Handshake
 from emfusion.frontend.lockin import LockIn, as_chunk, lockin_batch
-from emfusion.frontend.measurements import FieldMeasurements
+from emfusion.frontend.measurements import CLIPPED_VAR, FieldMeasurements
 from emfusion.frontend.signs import (
     CarrierSignConfig,
     CarrierSignTracker,
@@ -255,21 +255,34 @@ class FieldFrontend:
         re, im = np.arange(0, 2 * self.n, 2), np.arange(1, 2 * self.n, 2)
         k_min = 2 * self.n + self.cfg.frontend.ls_poly_order + 2
         for w in range(W):
-            if wH.n[w] <= k_min or wM.n[w] <= k_min or not wH.valid[w]:
+            clipped = not wH.valid[w] and wM.valid[w] and bool(wM.flags[w] & FLAG_SATURATED)
+            if wM.n[w] <= k_min or not (clipped or (wH.valid[w] and wH.n[w] > k_min)):
                 # nothing was fitted (a gap's edge), or the window is flagged (interference,
-                # frozen values, saturation, too few samples): the carrier tracker coasts and
-                # the output is an invalid zero
+                # frozen values, too few samples): the carrier tracker coasts and the
+                # output is an invalid zero
                 b[w] = 0.0
                 continue
-            s = self.tracker.update(wH.z[w], int(wH.t_ns[w]))
+            if clipped:
+                # the H fit lost its clipped samples: the carrier phase from the M axes that
+                # kept theirs (sum_j Z_j^2 and |Z|^2 are rotation invariant), without the
+                # cross-coil check (it needs the whole vector in a dock-aligned frame)
+                zM = np.where(wM.axes[w][None], wM.z[w], 0.0)
+                R = self._R_HM(np.array([wM.t_ns[w]]))[0]
+                s = self.tracker.update(zM @ R.T, int(wM.t_ns[w]), cross_check=False)
+            else:
+                s = self.tracker.update(wH.z[w], int(wH.t_ns[w]))
             phi = self.tracker.carrier_phase
             b[w] = np.real(wM.z[w] * np.exp(-1j * phi)[:, None])
             # var = u^T C u, u = (cos phi, sin phi), C the (Re, Im) covariance per coil and axis
             C = wM.cov[w]  # (3, 2n, 2n): (Re z_1, Im z_1, Re z_2, ...) per axis
             c, sn = np.cos(phi)[None], np.sin(phi)[None]
             var = c * c * C[:, re, re] + 2.0 * c * sn * C[:, re, im] + sn * sn * C[:, im, im]
+            lost = ~wM.axes[w]
+            if lost.any():  # an axis lost to saturation carries nothing (measurements.CLIPPED_VAR)
+                var[lost] = CLIPPED_VAR
+                b[w][:, lost] = 0.0
             cov[w][:, [0, 1, 2], [0, 1, 2]] = var.T  # (n, 3)
-            ok = bool(wM.valid[w] and wH.valid[w]) & (s.t_ns >= self.hs.t_ns)
+            ok = bool(wM.valid[w] and (wH.valid[w] or clipped)) & (s.t_ns >= self.hs.t_ns)
             valid[w] = ok & (s.valid | self._weak_usable(s))
         return FieldMeasurements(wM.t_ns.copy(), b, cov, valid, wM.flags | wH.flags, "M", "windowed")
 

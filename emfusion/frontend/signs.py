@@ -336,7 +336,9 @@ class CarrierSignTracker(_SignTracker):
         """phi_c (n_coils,) [rad], continuous, including the handshake sign."""
         return self.theta / 2.0 + np.pi * self.flip
 
-    def update(self, Z: np.ndarray, t_ns: int) -> SignedField:
+    def update(self, Z: np.ndarray, t_ns: int, cross_check: bool = True) -> SignedField:
+        """One sample Z (n_coils, 3) at t_ns; ``cross_check=False`` skips the cross-coil
+        check (Z not a whole vector in the handshake frame, e.g. axes lost to saturation)."""
         Z = self._check(Z)
         if not np.all(np.isfinite(Z)):  # no information: coast (the loop sees zero SNR)
             Z = np.where(np.isfinite(Z), Z, 0.0)
@@ -382,7 +384,7 @@ class CarrierSignTracker(_SignTracker):
         valid = np.zeros(self.n, dtype=bool)
         if self.handshook:
             valid = snr2 >= cfg.min_snr**2
-            if cfg.cross_check and self._msign is not None and dt > 0:
+            if cross_check and cfg.cross_check and self._msign is not None and dt > 0:
                 v = self._cross_check(v, valid, dt)
         var = self.var.copy()
         sector = self._update_sector(v, var, valid)

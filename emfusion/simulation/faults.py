@@ -138,6 +138,28 @@ def spikes(dive: Dive, truth, rate_hz: float = 2.0, amplitude_t: float = 1e-4, s
     return d, Fault("spikes", f"mag: {len(hit)} spikes of {amplitude_t:g} T", "mag", a, b)
 
 
+def isolated_spikes(dive: Dive, truth, amplitude_t: float, interval_s: float = 1.0, seed: int = 0,
+                    t0_s: float = 0.0) -> tuple[Dive, Fault]:
+    """One single-sample spike of +-``amplitude_t`` [T] (random sign, random axis) at a random
+    sample of every ``interval_s`` from ``t0_s`` [s, dive-relative]: isolated impulses at a
+    fixed rate, for judging spike rejection against size."""
+    d = _copy(dive, "isolated_spikes")
+    rng = np.random.default_rng(seed)
+    t = d.mag.t_ns
+    slot = np.floor((t - d.t0_ns) * 1e-9 / interval_s - t0_s / interval_s).astype(np.int64)
+    hit = []
+    for s in np.unique(slot[slot >= 0]):
+        idx = np.flatnonzero(slot == s)
+        hit.append(int(idx[rng.integers(len(idx))]))
+    hit = np.asarray(hit, dtype=np.int64)
+    axis = rng.integers(0, 3, len(hit))
+    d.mag.field[hit, axis] += amplitude_t * rng.choice([-1.0, 1.0], len(hit))
+    a = int(t[hit[0]]) if len(hit) else d.t0_ns
+    b = int(t[hit[-1]]) if len(hit) else d.t0_ns
+    return d, Fault("isolated_spikes", f"mag: {len(hit)} spikes of {amplitude_t:g} T, one per "
+                    f"{interval_s:g} s", "mag", a, b)
+
+
 def stuck(dive: Dive, truth, t0_s: float, dur_s: float) -> tuple[Dive, Fault]:
     """The magnetometer repeats its last value for [t0, t0 + dur) (a frozen driver)."""
     d = _copy(dive, "stuck")

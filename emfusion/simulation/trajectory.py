@@ -22,8 +22,9 @@ Scenarios (positions in W, metres; choices not fixed by the paper are ours):
   -15 deg, from the far end inward, ``dwell_s`` at each.
 - ``docking``: hold at the handshake (1.4 m from the beacon at azimuth ``azimuth_deg``, at the
   dock's depth, facing the markers) for ``handshake_s``; descend 0.5 m; approach
-  horizontally to 0.10 m horizontal offset (within the paper's 15 cm margin); rise on
-  buoyancy to 0.2 m below the beacon (contact with the housing), following the dock's
+  horizontally to 0.10 m horizontal offset (within the paper's 15 cm margin; ``contact_offset_m``);
+  rise on buoyancy to 0.2 m below the beacon (contact with the housing; ``contact_below_m``:
+  0.1 m rises through the magnetometer's saturation radius), following the dock's
   heave once in contact. A ``duration`` longer than the manoeuvre adds seeded loiter
   waypoints at 0.5 m below the dock (0.4-1.3 m off the axis) before the final approach.
 - ``wander``: a path nobody drew, for tests on unseen motion: seeded random waypoints
@@ -79,6 +80,9 @@ class ScenarioOptions:
     speed_m_s: float = 0.1  # peak speed of every move (paper: <= 0.1 m/s)
     handshake_s: float = 10.0
     azimuth_deg: float = 25.0  # docking: bearing of the handshake position from the dock
+    # docking: the rise ends this far below the beacon [m] at this horizontal offset [m]
+    contact_below_m: float = 0.2
+    contact_offset_m: float = 0.10
     waves: Waves | None = None  # None: scenario default (waves for docking only)
     attitude: Attitude = Attitude()
 
@@ -322,8 +326,8 @@ def build_trajectory(scenario: str, opts: ScenarioOptions, rng: np.random.Genera
         u = np.array([np.cos(az), np.sin(az), 0.0])
         hs = 1.4 * u
         below = hs + [0.0, 0.0, -0.5]
-        final = 0.10 * u + [0.0, 0.0, -0.5]
-        contact = 0.10 * u + [0.0, 0.0, -0.2]
+        final = opts.contact_offset_m * u + [0.0, 0.0, -0.5]
+        contact = opts.contact_offset_m * u + [0.0, 0.0, -opts.contact_below_m]
         b = _Builder(hs, v)
         b.hold(opts.handshake_s, "handshake")
         b.move(below, "descent")

@@ -14,11 +14,13 @@ import math
 import numpy as np
 
 from emfusion.errors import EstimationError
-from emfusion.frontend.demodulator import FLAG_FEW, FLAG_RESIDUAL, FLAG_SATURATED
+from emfusion.frontend.demodulator import FLAG_FEW, FLAG_RESIDUAL
 
 log = logging.getLogger(__name__)
 _INT64_MIN = int(np.iinfo(np.int64).min)
-_HARD = FLAG_FEW | FLAG_SATURATED  # window flags that no covariance inflation can repair
+# window flags that no covariance inflation can repair (clipped samples are not: the front
+# end drops them per axis, and a lost axis carries measurements.CLIPPED_VAR)
+_HARD = FLAG_FEW
 
 
 def floats(v, n: int | None = None) -> tuple:

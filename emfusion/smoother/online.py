@@ -13,8 +13,10 @@ front end, or pushed directly as :class:`FieldMeasurements`) attach to the keyfr
 their centre stamp, which already exists when the window completes. Memory is bounded by
 ``gtsam.IncrementalFixedLagSmoother`` (variables older than ``lag_s`` are marginalised;
 the global ones, origin depth and calibration (:mod:`emfusion.smoother.calibration`), are
-kept alive). Magnetometer samples at the sensor's range mark saturation: windows touching
-them give no factor and the IMU carries the estimate.
+kept alive). Magnetometer samples at the sensor's range mark saturation (the estimate's
+health flag); the windowed front end fits each axis on its unclipped samples, so its
+windows keep the unclipped axes; windows of other sources touching a clipped sample give
+no factor.
 """
 
 from __future__ import annotations
@@ -288,7 +290,8 @@ class OnlineSmoother:
             if not np.any(valid):
                 self.counts["window_invalid"] += 1
                 continue
-            if self._saturated(t):
+            if fm.source != "windowed" and self._saturated(t):
+                # (the windowed front end drops clipped samples per axis itself)
                 self.counts["window_saturated"] += 1
                 continue
             item = (t, np.asarray(fm.b[w]), np.asarray(fm.cov[w]), valid, fm.frame)

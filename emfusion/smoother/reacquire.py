@@ -22,6 +22,7 @@ import numpy as np
 from scipy.linalg.lapack import dgesv
 
 from emfusion.config import MU0, Beacon
+from emfusion.frontend.measurements import axis_mask
 from emfusion.smoother.graph import D, X
 from emfusion.smoother.output import make_estimate
 from emfusion.smoother.predict import XD
@@ -72,6 +73,21 @@ def _dipoles(r: np.ndarray, Mm: np.ndarray, k0: float) -> tuple[np.ndarray, np.n
     return B, J
 
 
+def _model_corrected(b: np.ndarray, R_AD: np.ndarray, r: np.ndarray, beacon: Beacon) -> np.ndarray:
+    """b (n, 3) [T, frame A] minus the configured model's departure from the dipole at r (3,)
+    [m, D], R_AD (B_model(r) - B_dipole(r)): the gate's and the window fit's analytic
+    dipoles then stand for the configured model near r. With ``model = "loop"`` next to the
+    beacon the difference is 10-30 % of the field at 0.1-0.15 m (far above the 1 % model
+    floor), so a dipole-only gate shut the near field out."""
+    if beacon.model == "dipole":
+        return b
+    from emfusion.physics.beacon import coil_fields
+
+    rr = np.asarray(r, dtype=float).reshape(1, 3)
+    diff = coil_fields(rr, beacon, beacon.model)[0] - coil_fields(rr, beacon, "dipole")[0]
+    return np.asarray(b, dtype=float) - diff @ R_AD.T
+
+
 def _whitened(b, cov, valid, R_AD):
     """(coil indices, whitened design W_i = L_i R_AD (m, 3, 3), whitened data L_i b_i (m, 3))."""
     idx = np.flatnonzero(np.asarray(valid) & np.all(np.isfinite(b), axis=1))
@@ -87,14 +103,16 @@ def window_position(b: np.ndarray, cov: np.ndarray, valid: np.ndarray, R_AD: np.
     Levenberg-Marquardt in NumPy with the analytic dipole Jacobians (warm-started at the
     prediction: 2-3 steps; from far off, damped steps as MINPACK's): stops when the step
     is below 1e-9 m (1e-6 of the window noise next to the beacon) or the cost stops
-    falling (relative 1e-14)."""
-    return _fit(b, cov, valid, R_AD, r0, beacon, max_iter)[:3]
+    falling (relative 1e-14). A configured model other than the dipole enters as its
+    departure from the dipole at r0 (:func:`_model_corrected`)."""
+    return _fit(_model_corrected(b, R_AD, r0, beacon), cov, valid, R_AD, r0, beacon, max_iter)[:3]
 
 
 def _fit(b, cov, valid, R_AD, r0, beacon: Beacon, max_iter: int = 50, at_r0=None):
-    """:func:`window_position`, also returning the whitened Jacobian (3 m, 3) at the returned
-    r and the number m of coils used (for :func:`_gn_cov`, without refitting). ``at_r0``:
-    (idx, B, J) of :func:`_dipoles` at r0 for the coils idx, if already computed."""
+    """:func:`window_position` (b already model-corrected), also returning the whitened
+    Jacobian (3 m, 3) at the returned r and the number m of coils used (for :func:`_gn_cov`,
+    without refitting). ``at_r0``: (idx, B, J) of :func:`_dipoles` at r0 for the coils idx,
+    if already computed."""
     idx, W, zw = _whitened(b, cov, valid, R_AD)
     r = np.asarray(r0, dtype=float).copy()
     Mm, k0 = _moments(beacon)[idx], MU0 * beacon.mu_r / (4.0 * np.pi)
@@ -167,13 +185,14 @@ def window_fix(x, d, b, cov, valid, r_pred: np.ndarray, beacon: Beacon, R_BM, pa
 def window_nis(b: np.ndarray, cov: np.ndarray, valid: np.ndarray, R_AD: np.ndarray,
                r: np.ndarray, P_r: np.ndarray, beacon: Beacon) -> tuple[float, int]:
     """(NIS, dof) of a window (b (n, 3) [T] in A, cov (n, 3, 3) [T^2] incl. the model floor)
-    at the predicted r (3,) [m, D] with position covariance P_r (3, 3) [m^2, D]."""
-    return _nis(b, cov, valid, R_AD, r, P_r, beacon)[:2]
+    at the predicted r (3,) [m, D] with position covariance P_r (3, 3) [m^2, D]; dof counts
+    the axes that carry information (:func:`~emfusion.frontend.measurements.axis_mask`)."""
+    return _nis(_model_corrected(b, R_AD, r, beacon), cov, valid, R_AD, r, P_r, beacon)[:2]
 
 
 def _nis(b, cov, valid, R_AD, r, P_r, beacon: Beacon):
-    """:func:`window_nis`, also returning (idx, B, J): :func:`_dipoles` at r for the coils
-    idx used (the gate's fit starts there)."""
+    """:func:`window_nis` (b already model-corrected), also returning (idx, B, J):
+    :func:`_dipoles` at r for the coils idx used (the gate's fit starts there)."""
     b = np.asarray(b, dtype=float)
     idx = np.flatnonzero(np.asarray(valid) & np.isfinite(b).all(axis=1))
     m = len(idx)
@@ -183,7 +202,8 @@ def _nis(b, cov, valid, R_AD, r, P_r, beacon: Beacon):
     S = Jm @ P_r @ Jm.T
     S.reshape(m, 3, m, 3)[np.arange(m), :, np.arange(m), :] += np.asarray(cov, dtype=float)[idx]
     x = _solve(S, y)
-    return (float(y @ x) if x is not None else float("inf")), len(y), (idx, Bd, Jd)
+    dof = int(axis_mask(np.asarray(cov, dtype=float)[idx]).sum())
+    return (float(y @ x) if x is not None else float("inf")), dof, (idx, Bd, Jd)
 
 
 def fix_cov(b, cov, valid, R_AD, r, rms, beacon: Beacon) -> np.ndarray | None:
@@ -239,6 +259,7 @@ class WindowGate:
         returning ramp can pass the fix test alone. (The NIS ignores the attitude
         uncertainty, so it is too strict early in a dive: 2 deg is 3.5 % of the field.)"""
         R_AD = frame_from_dock(x, d, R_BM)
+        b = _model_corrected(b, R_AD, r_pred, self.beacon)
         nis, m, at_pred = _nis(b, cov, valid, R_AD, r_pred, P_r, self.beacon)
         r, rms, self.rms0, Jw, n = _fit(b, cov, valid, R_AD, r_pred, self.beacon, at_r0=at_pred)
         # = fix_cov(b, cov, valid, R_AD, r, rms, beacon), from the fit's last Jacobian at r
@@ -270,8 +291,14 @@ class WindowGate:
         return "reject", None, None
 
     def threshold(self, m: int) -> float:
-        """Chi-square gate of an m-dimensional NIS at ``gate_prob``."""
-        return self._q.get(m, self._q[3] * m / 3)
+        """Chi-square gate of an m-dimensional NIS at ``gate_prob`` (m < 3 or not a multiple
+        of 3: axes lost to saturation)."""
+        q = self._q.get(m)
+        if q is None:
+            from scipy.stats import chi2
+
+            q = self._q[m] = float(chi2.ppf(self.p.gate_prob, max(m, 1)))
+        return q
 
     def confirm(self, x, d, r: np.ndarray, c: np.ndarray, counts) -> bool:
         """True if the previous fix (remembered by the last call), moved by the IMU's
