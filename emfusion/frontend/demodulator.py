@@ -41,7 +41,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import lapack
 
-from emfusion.config import Config
+from emfusion.config import Config, tone_inflation
 from emfusion.errors import DiveError
 
 FLAG_FEW = 1  # fewer than min_fill of the expected samples (gap, NaNs)
@@ -53,6 +53,7 @@ FLAG_STUCK = 32  # residual far below the sensor's noise: frozen / repeated valu
 FLAGS = {"few": FLAG_FEW, "saturated": FLAG_SATURATED, "residual": FLAG_RESIDUAL,
          "dropped": FLAG_DROPPED, "outliers": FLAG_OUTLIERS, "stuck": FLAG_STUCK}
 INVALID = FLAG_FEW | FLAG_RESIDUAL | FLAG_STUCK
+MAX_CURVED_INFLATION = 50.0  # tone variance inflation up to which the u^2 refit is used
 
 
 @dataclass
@@ -143,7 +144,10 @@ class WindowedDemodulator:
         self.win_ns = round(fe.window_s * 1e9)
         self.order = fe.ls_poly_order
         self.slope = fe.ls_amplitude_slope
-        self.curvature = fe.ls_amplitude_slope and fe.ls_amplitude_curvature
+        # the u^2 refit only where the window still separates the tones with it (0.5 s at
+        # 16/20/25 Hz: tone variance x12, taken only for windows lost otherwise)
+        self.curvature = fe.ls_amplitude_slope and fe.ls_amplitude_curvature and tone_inflation(
+            self.f, mag.rate_hz, fe.window_s, fe.ls_poly_order, True, True) <= MAX_CURVED_INFLATION
         self.noise_std = noise_std
         self.expected = fe.window_s * mag.rate_hz
         self.min_fill = min_fill
