@@ -167,6 +167,9 @@ class Frontend:
     ls_amplitude_slope: bool = True  # fit a linear amplitude change per tone within a window
     # refit a window whose residual flags it with a quadratic amplitude change per tone
     ls_amplitude_curvature: bool = True
+    # magnetometer impulses removed before the lock-in: residual to the tone model above
+    # this many robust (MAD) scales (frontend.impulses; 0: off)
+    impulse_k: float = 10.0
     # a coil's window below the sign logic's SNR 3 still feeds the smoothers and the EKF
     # from this debiased amplitude SNR (|a| / sigma) up, if the coil was strong within
     # fusion_hold_s (the carrier phase that signs it is fresh)
@@ -230,6 +233,7 @@ _NON_NEGATIVE = {
     "gyro_bias_random_walk", "accel_bias_random_walk", "gyro_bias_init", "accel_bias_init",
     "noise_std_pa", "atmospheric_pressure_pa", "pixel_noise", "blur_px", "activation_snr",
     "cx", "cy", "id", "ls_poly_order", "moment_sigma", "fusion_min_snr", "fusion_hold_s",
+    "impulse_k",
 }
 
 

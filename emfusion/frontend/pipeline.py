@@ -39,6 +39,7 @@ from emfusion.frontend.attitude import (
 )
 from emfusion.frontend.demodulator import FLAG_SATURATED, WindowedDemod, WindowedDemodulator
 from emfusion.frontend.handshake import Handshake
+from emfusion.frontend.impulses import ImpulseFilter
 from emfusion.frontend.lockin import LockIn, as_chunk, lockin_batch
 from emfusion.frontend.measurements import CLIPPED_VAR, FieldMeasurements
 from emfusion.frontend.signs import (
@@ -109,6 +110,7 @@ class FieldFrontend:
         self._hist_phi = np.zeros((0, 3))  # rotation vector [rad] from stamp k to k + 1 (B)
         self.lockin: LockIn | None = None
         self.demod: WindowedDemodulator | None = None  # fits in H and M (push_pair)
+        self.impulses: ImpulseFilter | None = None  # spikes removed before the lock-in
         self.tracker: CarrierSignTracker | None = None
         if handshake is not None:
             self.set_handshake(handshake)
@@ -154,6 +156,8 @@ class FieldFrontend:
         self.lockin = LockIn(cfg, t0_ns=t0, track=True)
         self._psi0 = None  # a new lock-in: its own first tracked phase
         self.demod = WindowedDemodulator(cfg, t0_ns=t0, regularise_stamps=self.regularise_stamps)
+        fe = cfg.frontend
+        self.impulses = ImpulseFilter(cfg, k=fe.impulse_k) if fe.impulse_k > 0 else None
         sig = _window_sigma(cfg)
         self.tracker = CarrierSignTracker(cfg.beacon.moments, sig, WINDOW_TRACKER)
         self._min_snr = cfg.frontend.fusion_min_snr
@@ -232,6 +236,8 @@ class FieldFrontend:
         return hR[k] @ so3_exp_batch(phi) @ self.R_BM
 
     def _process(self, t: np.ndarray, b: np.ndarray) -> FieldMeasurements:
+        if self.impulses is not None:
+            b = self.impulses.push(t, b)
         R_HM = self._R_HM(t)
         lo = self.lockin.push(t, b, R_HM)
         if self.captured is not None:
