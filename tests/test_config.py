@@ -293,3 +293,20 @@ def test_dock_section_sets_the_estimators_dock_model(tmp_path):
 
     assert FilterParams().heave is None
     assert ErrorStateEKF(fixed, manual_handshake([1.0, 0.0, 0.0], 0)).p.heave is FIXED_DOCK
+
+
+@pytest.mark.parametrize("window, slope, ok", [(0.25, "true", False), (0.1, "true", False),
+                                               (0.1, "false", False), (0.25, "false", True),
+                                               (0.4, "true", True)])
+def test_window_that_cannot_separate_the_tones_is_refused(tmp_path, window, slope, ok):
+    """0.25 s at 16/20/25 Hz with amplitude slopes inflates the tone variance ~50x (0.7 m
+    errors), 0.1 s is singular: refused with the key and the shortest window that works."""
+    p = write_variant(tmp_path, "window_s = 0.5", f"window_s = {window}")
+    p.write_text(p.read_text().replace("ls_amplitude_slope = true", f"ls_amplitude_slope = {slope}"))
+    if ok:
+        assert load_config(p).frontend.window_s == window
+        return
+    with pytest.raises(ConfigError, match=r"'frontend\.window_s'.*cannot separate the coil tones"
+                       r" 16, 20, 25 Hz.*use window_s >= 0\.(2|35)\b") as e:
+        load_config(p)
+    assert str(p) in str(e.value)

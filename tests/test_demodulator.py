@@ -91,7 +91,8 @@ def test_streaming_equals_batch_with_bad_samples():
     np.testing.assert_array_equal(s.flags, batch.flags)
     w = np.floor_divide(np.array([510, 900, 1990]) * 5_000_000, 500_000_000)
     assert batch.flags[w[0]] & D.FLAG_DROPPED and batch.flags[w[1]] & D.FLAG_SATURATED
-    assert not batch.valid[w[1]] and batch.flags[w[2]] & D.FLAG_DROPPED
+    # one clipped sample: dropped from its axes' fits, the window stays valid (per-axis saturation)
+    assert batch.valid[w[1]] and batch.axes[w[1]].all() and batch.flags[w[2]] & D.FLAG_DROPPED
     assert np.isfinite(batch.z).all()
 
 
@@ -168,8 +169,8 @@ def test_amplitude_slope_follows_a_vehicle_moving_near_the_beacon():
 
 def _pair_inputs(jitter_ns, seed=11):
     """A moving-vehicle-like stream: tones + Earth field, a slowly turning R_HM, a tracked
-    carrier phase psi, one spike per few windows, NaNs, and samples that saturate only once
-    rotated into H (M components at 0.8 of the range along a diagonal)."""
+    carrier phase psi, one spike per few windows, NaNs, and samples clipped on one raw axis
+    (the sensor clips in M: dropped from every H axis, only from that axis in M)."""
     rng = np.random.default_rng(seed)
     t_ns, b, _ = dive(6.0, seed=seed, jitter_ns=jitter_ns)
     t = (t_ns - T0) * 1e-9
@@ -178,7 +179,7 @@ def _pair_inputs(jitter_ns, seed=11):
     b[[130, 455, 777]] += np.array([4e-6, -3e-6, 5e-6])  # spikes (one axis each)
     b[610] = np.nan
     rng_m = CFG.magnetometer.range_tesla
-    b[905:908] = np.array([0.8, 0.8, 0.0]) * rng_m  # |H component| up to 1.13 x range
+    b[905:908, 0] = rng_m  # x clipped
     return t_ns, b, R, psi, rng
 
 
@@ -200,9 +201,11 @@ def test_pair_fit_equals_two_separate_fits(jitter_ns, regularise):
         k += m
     outs.append((*pair.flush_pair(), dH.flush(), dM.flush()))
     pH, pM, sH, sM = (D.WindowedDemod.concatenate(list(c)) for c in zip(*outs, strict=True))
-    # the saturated window differs between the frames (H only): fitted per frame
-    w_sat = int(np.searchsorted(pH.t_ns, T0 + (t_ns[906] - T0) // 500_000_000 * 500_000_000))
-    assert pH.flags[w_sat] & D.FLAG_SATURATED and not pM.flags[w_sat] & D.FLAG_SATURATED
+    # the clipped window differs between the frames (H drops the samples, M only their x):
+    # fitted per frame, and per axis in M
+    w_sat = int(np.searchsorted(pH.t_ns, T0 + (t_ns[906] - T0) // 500_000_000 * 500_000_000 + 250_000_000))
+    assert pH.flags[w_sat] & D.FLAG_SATURATED and pM.flags[w_sat] & D.FLAG_SATURATED
+    assert pH.n[w_sat] == pM.n[w_sat] - 3 and pM.axes[w_sat].all() and pM.valid[w_sat]
     assert np.count_nonzero(pM.flags & D.FLAG_OUTLIERS) >= 3
     for p, s in ((pH, sH), (pM, sM)):
         np.testing.assert_array_equal(p.t_ns, s.t_ns)
@@ -253,3 +256,50 @@ def test_fit_equals_textbook_least_squares(jitter_ns):
             z, cov = _reference_fit(t_ns, x, psi, tc, keep)
             np.testing.assert_allclose(out.z[w], z, rtol=0, atol=1e-9 * np.abs(z).max())
             np.testing.assert_allclose(out.cov[w], cov, rtol=0, atol=1e-9 * np.abs(cov).max())
+
+
+def test_clipped_axis_is_lost_and_the_others_keep_their_fit():
+    """Per-axis saturation: the z axis clipped over most of the window carries nothing, x and
+    y are fitted on their own samples with the same accuracy and covariance as unclipped."""
+    t_ns, b, ztrue = dive(10.0, seed=7)
+    level = CFG.magnetometer.range_tesla
+    # the vertical component beyond the range on every sample but a few: offset by the range
+    bz = b.copy()
+    bz[:, 2] = np.where(np.arange(len(b)) % 10 == 0, bz[:, 2], level)
+    ref = D.demodulate_windows(CFG, t_ns, b, t0_ns=T0)
+    d = D.demodulate_windows(CFG, t_ns, bz, t0_ns=T0)
+    assert ref.axes.all() and ref.valid.all()
+    assert (d.flags & D.FLAG_SATURATED).all() and d.valid.all()
+    np.testing.assert_array_equal(d.axes, np.tile([True, True, False], (len(d), 1)))
+    # x, y: the same fit as without the clipped z (each axis is its own least squares)
+    np.testing.assert_allclose(d.z[:, :, :2], ref.z[:, :, :2], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(d.cov[:, :2], ref.cov[:, :2], rtol=1e-9)
+    assert (d.z[:, :, 2] == 0).all() and (d.cov[:, 2] == 0).all()
+    # one axis clipped on a third of its samples keeps a fit from the rest, within its std
+    bp = b.copy()
+    bp[::3, 1] = level
+    dp = D.demodulate_windows(CFG, t_ns, bp, t0_ns=T0)
+    assert dp.axes.all() and dp.valid.all()
+    e = dp.z[:, :, 1] - ztrue[0][None, :, 1]
+    sd = np.sqrt(dp.cov_coil[:, :, 1, 0, 0])
+    assert np.all(np.abs(e.real) < 5 * sd)
+
+
+def test_curvature_refit_keeps_windows_of_a_fast_rise():
+    """Rising at 0.05 m/s from 0.25 to 0.12 m: the field grows ~x8; with the u^2 refit the
+    windows stay valid and their centre values match the field at the centre stamp."""
+    import dataclasses
+
+    def r_of_t(t):
+        return np.stack([0.05 + 0 * t, 0.03 + 0 * t, -0.25 + 0.05 * t / 2.6 * 2.6], axis=1)
+
+    t_ns, b, _ = dive(2.5, seed=8, r_of_t=r_of_t)
+    tc = (np.arange(5) + 0.5) * 0.5
+    Btc = coil_fields(r_of_t(tc), CFG.beacon) * np.exp(1j * PHASES)[None, :, None]
+    on = D.demodulate_windows(CFG, t_ns, b, t0_ns=T0)
+    off_cfg = CFG.replace(frontend=dataclasses.replace(CFG.frontend, ls_amplitude_curvature=False))
+    off = D.demodulate_windows(off_cfg, t_ns, b, t0_ns=T0)
+    assert on.valid.sum() > off.valid.sum()
+    v = on.valid
+    rel = np.abs(on.z[v] - Btc[v]).max() / np.abs(Btc[v]).max()
+    assert rel < 2e-3
