@@ -118,6 +118,43 @@ def test_dipole_factor_jacobians(model, frame):
 
 
 @pytest.mark.parametrize("model", ["dipole", "loop"])
+@pytest.mark.parametrize("lost", [(2,), (0, 1)])
+def test_dipole_factor_with_axes_lost_to_saturation(model, lost):
+    """Axes at CLIPPED_VAR are left out: a k-row error (the full factor's other rows, whitened
+    by the kept covariance block), k x 6 Jacobians against numerical derivatives."""
+    from emfusion.frontend.measurements import CLIPPED_VAR
+
+    rng = np.random.default_rng(5)
+    R_BM = gtsam.Rot3.Expmap([0.02, -0.03, 0.01])
+    cov = np.array([[4.0, 1.0, 0.5], [1.0, 3.0, 0.2], [0.5, 0.2, 2.0]]) * 1e-14
+    keep = np.setdiff1d(np.arange(3), lost)
+    cl = cov.copy()
+    cl[list(lost), :] = 0.0
+    cl[:, list(lost)] = 0.0
+    cl[list(lost), list(lost)] = CLIPPED_VAR
+    for trial in range(3):
+        X, D, _ = random_state(rng)
+        z = rng.normal(size=3) * 1e-6
+        full = make_dipole_factor(X_, D_, trial, z, cov, BEACON, model=model, robust=None, R_BM=R_BM)
+        f = make_dipole_factor(X_, D_, trial, z, cl, BEACON, model=model, robust=None, R_BM=R_BM)
+        assert f.dim() == len(keep)
+        v = values_of(x=X, d=D)
+        e_full = full.unwhitenedError(v)
+        np.testing.assert_allclose(f.unwhitenedError(v), e_full[keep], rtol=1e-12)
+        ek = e_full[keep]
+        np.testing.assert_allclose(f.error(v), 0.5 * ek @ np.linalg.solve(cov[np.ix_(keep, keep)], ek),
+                                   rtol=1e-9)
+        check_jacobians(f, [X, D], [numericalDerivative21, numericalDerivative22])
+        fs = make_dipole_factor(X_, D_, trial, z, cl, BEACON, model=model, robust=None,
+                                frame="M", key_scale=S_)
+        check_jacobians(fs, [X, D, np.array([1.07])],
+                        [numericalDerivative31, numericalDerivative32, numericalDerivative33])
+    every = np.eye(3) * CLIPPED_VAR
+    with pytest.raises(EstimationError, match="every axis"):
+        make_dipole_factor(X_, D_, 0, np.zeros(3), every, BEACON, model=model)
+
+
+@pytest.mark.parametrize("model", ["dipole", "loop"])
 def test_dipole_factor_zero_at_truth_and_whitened(model):
     rng = np.random.default_rng(3)
     X, D, r = random_state(rng)

@@ -145,16 +145,18 @@ def test_reader_says_what_happened_to_the_clock(clean, tmp_path, caplog, fault, 
 
 
 def test_spikes_are_removed_not_flagged(clean):
-    """100 uT single-sample spikes at 2/s (about one per 0.5 s window): each is dropped and
-    its window refitted, so as many windows stay valid as without spikes, the signs stay
-    right, and the filter's error stays within 2x the clean run's (before the iterative
-    removal, 70 % of these windows were flagged RESIDUAL and the EKF diverged to > 1 m)."""
-    from emfusion.frontend.demodulator import FLAG_OUTLIERS
+    """100 uT single-sample spikes at 2/s (about one per 0.5 s window): each is removed
+    before the lock-in (frontend.impulses: the window is DROPPED-flagged) or dropped by the
+    demodulator and its window refitted (OUTLIERS), so as many windows stay valid as without
+    spikes, the signs stay right, and the filter's error stays within 2x the clean run's
+    (before the iterative removal, 70 % of these windows were flagged RESIDUAL and the EKF
+    diverged to > 1 m)."""
+    from emfusion.frontend.demodulator import FLAG_DROPPED, FLAG_OUTLIERS
 
     dive, truth, hs, fm0 = clean
     d, _ = FAULTS["spikes"](dive, truth)
     fm = smoother_measurements(d, CFG, hs)
-    assert np.mean((fm.flags & FLAG_OUTLIERS) > 0) > 0.5
+    assert np.mean((fm.flags & (FLAG_OUTLIERS | FLAG_DROPPED)) > 0) > 0.5
     assert fm.valid.all(axis=1).mean() >= fm0.valid.all(axis=1).mean() - 0.03
     assert _signs_right(fm, truth, hs.t_ns) > 0.99
 

@@ -197,8 +197,9 @@ def test_saturated_window_gives_no_factor(dyn):
 
 
 def test_residual_flagged_windows_used_only_when_repairable(dyn):
-    """A window flagged only for a high fit residual is used (with the relative floor);
-    one flagged saturated or short is not."""
+    """A window flagged for a high fit residual is used (with the relative floor), also with
+    clipped samples (the front end drops them per axis: its covariance covers what is
+    left); one flagged short is not."""
     import dataclasses
 
     from emfusion.frontend.demodulator import FLAG_FEW, FLAG_RESIDUAL, FLAG_SATURATED
@@ -211,9 +212,9 @@ def test_residual_flagged_windows_used_only_when_repairable(dyn):
     for i in range(np.searchsorted(dive.imu.t_ns, int(fm.t_ns[3]) + WIN)):
         sm.push_imu(dive.imu.t_ns[i], dive.imu.gyro[i], dive.imu.accel[i])
     sm.push_field(bad)
-    assert sm.counts["window_residual_used"] == 1
-    assert sm.counts["window_invalid"] == 2
-    assert sm.counts["field_factors"] == 3
+    assert sm.counts["window_residual_used"] == 2
+    assert sm.counts["window_invalid"] == 1
+    assert sm.counts["field_factors"] == 6
     off = OnlineSmoother(CFG, hs, SmootherParams(residual_windows=False), measurement_grid=(int(fm.t_ns[0]), WIN))
     off.push_field(bad)
     assert off.counts["window_invalid"] == 3

@@ -12,7 +12,10 @@ finite coil), the prediction is
   handshake frame H = W with its own attitude (that attitude error is then unmodelled).
 
 The error is prediction - z [T], whitened by the front end's 3x3 covariance; a Huber or
-Cauchy loss on top replaces the baseline's outlier rejection. Jacobians are analytic in
+Cauchy loss on top replaces the baseline's outlier rejection. An axis lost to saturation
+(variance ``CLIPPED_VAR``, :func:`emfusion.frontend.measurements.axis_mask`) is left out:
+the error then has only the k < 3 informative components (k x 6 Jacobians, the k x k
+covariance block). Jacobians are analytic in
 GTSAM's Pose3 tangent order (rotation, translation; right perturbation T Exp(xi)):
 
     dr/dX = [0, R_DB],  dr/dD = [[r]x, -I]
@@ -32,6 +35,7 @@ from scipy.linalg.lapack import dpotrf
 
 from emfusion.config import Beacon
 from emfusion.errors import EstimationError
+from emfusion.frontend.measurements import axis_mask
 from emfusion.physics.beacon import MODELS, coil_field_jacobians, coil_fields
 from emfusion.physics.point import dipole_point
 
@@ -118,8 +122,9 @@ def _skew(v: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
-def _error(field, z, R_MB, frame, kx, kd, ks, this, values, jacobians):
-    """CustomFactor callback: prediction - z (3,), Jacobians w.r.t. (X, D[, s])."""
+def _error(field, z, R_MB, frame, kx, kd, ks, rows, this, values, jacobians):
+    """CustomFactor callback: prediction - z (3,), Jacobians w.r.t. (X, D[, s]); ``rows``:
+    the informative axes (None: all three), the error's and Jacobians' rows."""
     TX = values.atPose3(kx).matrix()
     TD = values.atPose3(kd).matrix()
     R_WB = TX[:3, :3]
@@ -155,11 +160,17 @@ def _error(field, z, R_MB, frame, kx, kd, ks, this, values, jacobians):
         HD = np.empty((3, 6))
         HD[:, :3] = JA @ _skew(r) - Sb @ R_AD  # R_AD [B]x = [R_AD B]x R_AD
         HD[:, 3:] = -JA
-        jacobians[0] = HX
-        jacobians[1] = HD
-        if ks is not None:
-            jacobians[2] = b_unit.reshape(3, 1)
-    return b - z
+        if rows is None:
+            jacobians[0] = HX
+            jacobians[1] = HD
+            if ks is not None:
+                jacobians[2] = b_unit.reshape(3, 1)
+        else:  # (2-D float64 arrays of the error's k rows: GTSAM_NOTES pitfall 3)
+            jacobians[0] = np.ascontiguousarray(HX[rows])
+            jacobians[1] = np.ascontiguousarray(HD[rows])
+            if ks is not None:
+                jacobians[2] = b_unit[rows].reshape(-1, 1)
+    return b - z if rows is None else (b - z)[rows]
 
 
 def make_dipole_factor(
@@ -181,7 +192,7 @@ def make_dipole_factor(
     Parameters
     ----------
     z : (3,) signed peak field of the coil [T], in frame M (``frame="M"``) or W ("W").
-    cov : (3, 3) its covariance [T^2] from the front end.
+    cov : (3, 3) its covariance [T^2] from the front end (an axis at ``CLIPPED_VAR``: left out).
     beacon, model : coil geometry and field model ("dipole", "loop"; None = beacon.model).
     robust, k : "huber" (k default 1.345), "cauchy" (2.3849) or None; k in sigmas.
     R_BM : fixed magnetometer misalignment (None = identity); only used for frame "M".
@@ -192,7 +203,14 @@ def make_dipole_factor(
         raise EstimationError(f"coil {coil_index}: field measurement must be 3 finite numbers, got {z!r}")
     if frame not in ("M", "W"):
         raise EstimationError(f"frame must be 'M' or 'W', got {frame!r}")
-    noise = robustify(gaussian_noise(cov, f"coil {coil_index} field"), robust, k)
+    c = np.asarray(cov, dtype=float)
+    ax = axis_mask(c) if c.shape == (3, 3) else np.ones(3, bool)
+    if not ax.any():
+        raise EstimationError(f"coil {coil_index}: every axis of the field measurement is lost to saturation")
+    rows = None if ax.all() else np.flatnonzero(ax)
+    if rows is not None:
+        c = c[np.ix_(rows, rows)]
+    noise = robustify(gaussian_noise(c, f"coil {coil_index} field"), robust, k)
     R_MB = None
     if R_BM is not None and frame == "M":
         R = R_BM.matrix()
@@ -200,4 +218,5 @@ def make_dipole_factor(
             R_MB = np.ascontiguousarray(R.T)
     field = coil_model(beacon, coil_index, model)
     keys = [key_pose, key_dock] + ([key_scale] if key_scale is not None else [])
-    return gtsam.CustomFactor(noise, keys, partial(_error, field, zz, R_MB, frame, key_pose, key_dock, key_scale))
+    return gtsam.CustomFactor(noise, keys, partial(_error, field, zz, R_MB, frame, key_pose, key_dock,
+                                                   key_scale, rows))

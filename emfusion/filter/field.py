@@ -1,7 +1,8 @@
 """The field-window update of the error-state EKF (:class:`emfusion.filter.ekf.ErrorStateEKF`).
 
 One window: the valid coils' fields b_i (3,) [T] in M with the front end's covariance
-cov_i [T^2], stacked. In order:
+cov_i [T^2], stacked; an axis lost to saturation (``CLIPPED_VAR``) is left out of the
+stack (a reduced-dimension update of the informative components). In order:
 
 1. model-error floor: cov_i += (``field_rel_floor`` |b_i|)^2 I (the smoother's
    ``field_rel_floor``: near the beacon the fields are ~1000x the noise, so 0.1 % model
@@ -32,12 +33,30 @@ import numpy as np
 
 from emfusion.errors import EstimationError
 from emfusion.filter.ekf import DIM, P_, _chi2_gate
-from emfusion.frontend.measurements import split_coils
+from emfusion.frontend.measurements import axis_mask, split_coils
 
 
-def _stack(ekf, x, idx: list[int]) -> tuple[np.ndarray, np.ndarray]:
+def _stack(ekf, x, idx: list[int], rows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Predicted fields and Jacobians of the coils idx, stacked (3 len(idx),), and rows
+    ``rows`` of them (the informative axes, :func:`_rows`) if given."""
     pred, Hall = ekf.field_model(x)
-    return np.concatenate([pred[i] for i in idx]), np.concatenate([Hall[i] for i in idx])
+    h, H = np.concatenate([pred[i] for i in idx]), np.concatenate([Hall[i] for i in idx])
+    return (h, H) if rows is None else (h[rows], H[rows])
+
+
+def _rows(cov: np.ndarray, idx: list[int]) -> np.ndarray:
+    """Indices into the stacked 3 len(idx) components of the axes that carry information
+    (an axis lost to saturation is left out: a reduced-dimension update)."""
+    return np.flatnonzero(np.concatenate([axis_mask(cov[i]) for i in idx]))
+
+
+def _block(cov: np.ndarray, idx: list[int]) -> np.ndarray:
+    """Block-diagonal (3 len(idx), 3 len(idx)) covariance of the coils idx [T^2]."""
+    m = 3 * len(idx)
+    R = np.zeros((m, m))
+    for j, i in enumerate(idx):
+        R[3 * j:3 * j + 3, 3 * j:3 * j + 3] = cov[i]
+    return R
 
 
 def floored_cov(b: np.ndarray, cov: np.ndarray, rel: float) -> np.ndarray:
@@ -50,11 +69,10 @@ def floored_cov(b: np.ndarray, cov: np.ndarray, rel: float) -> np.ndarray:
 def _weak_consistent(ekf, b: np.ndarray, cov: np.ndarray, weak: np.ndarray) -> list[int]:
     """The weak coils (indices) if their NIS at the prediction passes the gate, else []."""
     idx = [int(i) for i in weak]
-    h, H = _stack(ekf, ekf.x, idx)
-    y = np.concatenate([b[i] for i in idx]) - h
-    S = H @ ekf.ekf.P @ H.T
-    for j, i in enumerate(idx):
-        S[3 * j:3 * j + 3, 3 * j:3 * j + 3] += cov[i]
+    rows = _rows(cov, idx)
+    h, H = _stack(ekf, ekf.x, idx, rows)
+    y = np.concatenate([b[i] for i in idx])[rows] - h
+    S = H @ ekf.ekf.P @ H.T + _block(cov, idx)[np.ix_(rows, rows)]
     try:
         ok = float(y @ np.linalg.solve(S, y)) <= _chi2_gate(ekf.p.gate_prob, len(y))
     except np.linalg.LinAlgError:
@@ -98,13 +116,12 @@ def field_update(ekf, b: np.ndarray, cov: np.ndarray, valid: np.ndarray) -> bool
     P = ekf.ekf.P
     if weak.any():
         idx += _weak_consistent(ekf, b, cov, np.flatnonzero(weak))
-    m = 3 * len(idx)
+    rows = _rows(cov, idx)
+    m = len(rows)
     gate = _chi2_gate(p.gate_prob, m)
-    z = np.concatenate([b[i] for i in idx])
-    h, H = _stack(ekf, ekf.x, idx)
-    Rm = np.zeros((m, m))
-    for j, i in enumerate(idx):
-        Rm[3 * j:3 * j + 3, 3 * j:3 * j + 3] = cov[i]
+    z = np.concatenate([b[i] for i in idx])[rows]
+    h, H = _stack(ekf, ekf.x, idx, rows)
+    Rm = _block(cov, idx)[np.ix_(rows, rows)]
     y = z - h
     S = H @ P @ H.T + Rm
     try:
@@ -116,11 +133,15 @@ def field_update(ekf, b: np.ndarray, cov: np.ndarray, valid: np.ndarray) -> bool
         ekf._rejected += 1
         ekf.counts["field_rejected"] += 1
         return False
+    coil_of = np.repeat(np.arange(len(idx)), 3)[rows]
     for j in range(len(idx)):  # Huber: inflate R of coils with a large innovation
-        s = slice(3 * j, 3 * j + 3)
-        d = math.sqrt(max(float(y[s] @ np.linalg.solve(S[s, s], y[s])), 0.0))
+        s = np.flatnonzero(coil_of == j)
+        if not len(s):
+            continue
+        ss = np.ix_(s, s)
+        d = math.sqrt(max(float(y[s] @ np.linalg.solve(S[ss], y[s])), 0.0))
         if d > p.huber_k:
-            Rm[s, s] *= d / p.huber_k
+            Rm[ss] *= d / p.huber_k
             ekf.counts["coils_downweighted"] += 1
     # IEKF: dx = P H^T u, u = S^-1 (z - h + H dx_prev), relinearised at each iterate
     dx, prior_cost = np.zeros(DIM), 0.0
@@ -132,7 +153,7 @@ def field_update(ekf, b: np.ndarray, cov: np.ndarray, valid: np.ndarray) -> bool
         ekf.counts["iekf_iterations"] += 1
         step = float(np.linalg.norm(dx_new[P_] - dx[P_]))
         dx = dx_new
-        h, H = _stack(ekf, ekf.boxplus(ekf.x, dx), idx)
+        h, H = _stack(ekf, ekf.boxplus(ekf.x, dx), idx, rows)
         if step < 1e-5:  # 10 um: converged
             break
     if p.iterations > 1:

@@ -24,6 +24,8 @@ import logging
 
 import numpy as np
 
+from emfusion.frontend.measurements import axis_mask
+
 log = logging.getLogger(__name__)
 
 
@@ -50,8 +52,8 @@ def window_fix(ekf, b: np.ndarray, cov: np.ndarray, valid: np.ndarray):
     cov_r = fix_cov(b, cov, valid, R_MD, r, rms, ekf.beacon)
     if cov_r is None:
         return None
-    m = 3 * len(idx)
-    return r, cov_r, rms, max(1.0, rms**2 * m / (m - 3))
+    m = int(axis_mask(np.asarray(cov, dtype=float)[idx]).sum())  # informative components
+    return r, cov_r, rms, max(1.0, rms**2 * m / (m - 3)) if m > 3 else 1.0
 
 
 def reset_position(ekf, r: np.ndarray, cov_r: np.ndarray) -> None:

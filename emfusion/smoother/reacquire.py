@@ -129,7 +129,8 @@ def _fit(b, cov, valid, R_AD, r0, beacon: Beacon, max_iter: int = 50, at_r0=None
 
     e, Jw = evaluate(r, None if at_r0 is None else at_r0[1:])
     cost = float(e @ e)
-    rms0 = math.sqrt(cost / max(len(e), 1))
+    dof = max(int(axis_mask(np.asarray(cov, dtype=float)[idx]).sum()), 1)  # informative axes
+    rms0 = math.sqrt(cost / dof)
     lam = 0.0  # Gauss-Newton first (warm start); damped as Levenberg-Marquardt if a step fails
     for _ in range(max_iter):
         if not math.isfinite(cost):
@@ -159,7 +160,7 @@ def _fit(b, cov, valid, R_AD, r0, beacon: Beacon, max_iter: int = 50, at_r0=None
         r, e, Jw, cost = r + step, en, Jn, cn
         if small:
             break
-    return r, math.sqrt(cost / max(len(e), 1)), rms0, Jw, len(idx)
+    return r, math.sqrt(cost / dof), rms0, Jw, len(idx)
 
 
 def frame_from_dock(x, d, R_BM) -> np.ndarray:
@@ -214,17 +215,19 @@ def fix_cov(b, cov, valid, R_AD, r, rms, beacon: Beacon) -> np.ndarray | None:
         return None
     J = dipole_fields(r, beacon)[1][idx]
     _idx, W, _zw = _whitened(b, cov, valid, R_AD)
-    return _gn_cov(np.einsum("nij,njk->nik", W, J).reshape(-1, 3), len(idx), rms)
+    m = int(axis_mask(np.asarray(cov, dtype=float)[idx]).sum())
+    return _gn_cov(np.einsum("nij,njk->nik", W, J).reshape(-1, 3), len(idx), rms, m)
 
 
-def _gn_cov(Jw: np.ndarray, n: int, rms: float) -> np.ndarray | None:
-    """:func:`fix_cov` from the whitened Jacobian Jw (3 n, 3) of n coils at the fix."""
+def _gn_cov(Jw: np.ndarray, n: int, rms: float, m: int | None = None) -> np.ndarray | None:
+    """:func:`fix_cov` from the whitened Jacobian Jw (3 n, 3) of n coils at the fix; m:
+    the informative components (default 3 n; fewer with axes lost to saturation)."""
     try:
         c = np.linalg.inv(Jw.T @ Jw)
     except np.linalg.LinAlgError:
         return None
-    m = 3 * n
-    return 0.5 * (c + c.T) * max(1.0, rms**2 * m / (m - 3))
+    m = 3 * n if m is None else m
+    return 0.5 * (c + c.T) * (max(1.0, rms**2 * m / (m - 3)) if m > 3 else 1.0)
 
 
 class WindowGate:
@@ -263,7 +266,7 @@ class WindowGate:
         nis, m, at_pred = _nis(b, cov, valid, R_AD, r_pred, P_r, self.beacon)
         r, rms, self.rms0, Jw, n = _fit(b, cov, valid, R_AD, r_pred, self.beacon, at_r0=at_pred)
         # = fix_cov(b, cov, valid, R_AD, r, rms, beacon), from the fit's last Jacobian at r
-        c = _gn_cov(Jw, n, rms) if n >= 2 and np.isfinite(r).all() else None
+        c = _gn_cov(Jw, n, rms, m) if n >= 2 and np.isfinite(r).all() else None
         if c is not None and not rms < self.p.reacquire_max_rms:
             c = None
         d2 = 0.0
