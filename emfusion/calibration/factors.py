@@ -29,10 +29,10 @@ def _error(field, z, kx, kd, ks, kq, this, values, jacobians):
     """prediction - z (3,) in M; Jacobians w.r.t. (X, D[, s], Q)."""
     Q = values.atRot3(kq).matrix()
     if jacobians is None:
-        b_B = _body_error(field, _ZERO3, None, "M", kx, kd, ks, this, values, None)
+        b_B = _body_error(field, _ZERO3, None, "M", kx, kd, ks, None, this, values, None)
         return Q.T @ b_B - z
     hb = [None, None, None]
-    b_B = _body_error(field, _ZERO3, None, "M", kx, kd, ks, this, values, hb)
+    b_B = _body_error(field, _ZERO3, None, "M", kx, kd, ks, None, this, values, hb)
     QT = Q.T
     b_M = QT @ b_B
     jacobians[0] = QT @ hb[0]

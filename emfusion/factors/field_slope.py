@@ -28,24 +28,25 @@ import numpy as np
 from emfusion.config import Beacon
 from emfusion.errors import EstimationError
 from emfusion.factors.dipole import _error, coil_model, gaussian_noise, robustify
+from emfusion.frontend.measurements import axis_mask
 
 _ZERO = np.zeros(3)
 
 
-def _slope_error(field, dz, R_MB, keys, this, values, jacobians):
+def _slope_error(field, dz, R_MB, keys, rows, this, values, jacobians):
     """CustomFactor callback: b(X_b, D_b) - b(X_a, D_a) - dz (3,), Jacobians w.r.t.
-    (X_a, D_a, X_b, D_b)."""
+    (X_a, D_a, X_b, D_b); ``rows``: the informative axes (None: all three)."""
     xa, da, xb, db = keys
     ja = None if jacobians is None else [None, None]
     jb = None if jacobians is None else [None, None]
-    ea = _error(field, _ZERO, R_MB, "M", xa, da, None, this, values, ja)
-    eb = _error(field, _ZERO, R_MB, "M", xb, db, None, this, values, jb)
+    ea = _error(field, _ZERO, R_MB, "M", xa, da, None, rows, this, values, ja)
+    eb = _error(field, _ZERO, R_MB, "M", xb, db, None, rows, this, values, jb)
     if jacobians is not None:
         jacobians[0] = -ja[0]
         jacobians[1] = -ja[1]
         jacobians[2] = jb[0]
         jacobians[3] = jb[1]
-    return eb - ea - dz
+    return eb - ea - (dz if rows is None else dz[rows])
 
 
 def make_slope_factor(
@@ -68,7 +69,8 @@ def make_slope_factor(
     Parameters
     ----------
     slope : (3,) the coil's signed field change from the window centre to its end [T, M].
-    cov : (3, 3) its covariance [T^2] (fit covariance plus any model-error floor).
+    cov : (3, 3) its covariance [T^2] (fit covariance plus any model-error floor); an axis
+        at ``CLIPPED_VAR`` (lost to saturation) is left out, as in the dipole factor.
     span : b - a in half windows (1: centre to end, 2: start to end); the measurement is
         span * slope with covariance span^2 cov.
     model, robust, k, R_BM : as :func:`emfusion.factors.dipole.make_dipole_factor`.
@@ -78,7 +80,14 @@ def make_slope_factor(
         raise EstimationError(f"coil {coil_index}: field slope must be 3 finite numbers, got {slope!r}")
     if not span > 0:
         raise EstimationError(f"coil {coil_index}: slope span must be > 0, got {span}")
-    c = span * span * np.asarray(cov, dtype=float)
+    c = np.asarray(cov, dtype=float)
+    ax = axis_mask(c) if c.shape == (3, 3) else np.ones(3, bool)
+    if not ax.any():
+        raise EstimationError(f"coil {coil_index}: every axis of the field slope is lost to saturation")
+    rows = None if ax.all() else np.flatnonzero(ax)
+    if rows is not None:
+        c = c[np.ix_(rows, rows)]
+    c = span * span * c
     noise = robustify(gaussian_noise(c, f"coil {coil_index} field slope"), robust, k)
     R_MB = None
     if R_BM is not None:
@@ -87,4 +96,5 @@ def make_slope_factor(
             R_MB = np.ascontiguousarray(R.T)
     field = coil_model(beacon, coil_index, model)
     keys = (key_pose_a, key_dock_a, key_pose_b, key_dock_b)
-    return gtsam.CustomFactor(noise, list(keys), partial(_slope_error, field, span * dz, R_MB, keys))
+    return gtsam.CustomFactor(noise, list(keys), partial(_slope_error, field, span * dz, R_MB, keys,
+                                                                  rows))
