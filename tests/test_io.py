@@ -434,51 +434,35 @@ def test_tum_refuses_non_finite_rows(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("frame", ["", "mag", "base_link", "a_frame_of_13"])
-def test_fast_cdr_path_matches_generic_encoder_and_decoder(tmp_path: Path, frame: str) -> None:
+def test_fast_cdr_encoder_matches_generic_encoder(tmp_path: Path, frame: str) -> None:
     from mcap.reader import make_reader
-    from mcap_ros2.decoder import DecoderFactory
 
-    from emfusion.io.messages import _FLAT_TYPES, decode_flat, header_f64_messages
+    from emfusion.io.messages import header_f64_messages
 
     rng = np.random.default_rng(5)
-    vals = {"sensor_msgs/msg/MagneticField": rng.normal(size=12),
-            "sensor_msgs/msg/Imu": rng.normal(size=37),
-            "sensor_msgs/msg/FluidPressure": rng.normal(size=2)}
+    v = rng.normal(size=40)
 
-    def as_dict(msgtype: str, v: list[float]) -> dict:
-        ns = _FLAT_TYPES[msgtype][1](tuple(v))
-        return {k: (vars(x) if hasattr(x, "__dict__") else x) for k, x in ns.items()}
+    def v3(a):
+        return {"x": a[0], "y": a[1], "z": a[2]}
 
+    msgs = {"sensor_msgs/msg/MagneticField": (12, {
+                "magnetic_field": v3(v[0:3]), "magnetic_field_covariance": list(v[3:12])}),
+            "sensor_msgs/msg/Imu": (37, {
+                "orientation": {"x": v[0], "y": v[1], "z": v[2], "w": v[3]},
+                "orientation_covariance": list(v[4:13]), "angular_velocity": v3(v[13:16]),
+                "angular_velocity_covariance": list(v[16:25]),
+                "linear_acceleration": v3(v[25:28]),
+                "linear_acceleration_covariance": list(v[28:37])}),
+            "sensor_msgs/msg/FluidPressure": (2, {"fluid_pressure": v[0], "variance": v[1]})}
     path = tmp_path / "enc.mcap"
     with RosMcapWriter(path) as w:
-        for msgtype, v in vals.items():
-            w.write("/generic" + msgtype, msgtype,
-                    {"header": header(T0, frame), **as_dict(msgtype, v.tolist())}, T0)
-            w.write_cdr("/fast" + msgtype, msgtype, header_f64_messages([T0], frame, v[None])[0],
-                        T0)
+        for msgtype, (n, fields) in msgs.items():
+            w.write("/generic" + msgtype, msgtype, {"header": header(T0, frame), **fields}, T0)
+            w.write_cdr("/fast" + msgtype, msgtype,
+                        header_f64_messages([T0], frame, v[None, :n])[0], T0)
     raw: dict[str, bytes] = {}
-    schemas = {}
     with open(path, "rb") as f:
-        for schema, channel, message in make_reader(f).iter_messages():
+        for _, channel, message in make_reader(f).iter_messages():
             raw[channel.topic] = message.data
-            schemas[schema.name] = schema
-    factory = DecoderFactory()
-    for msgtype, v in vals.items():
-        data = raw["/fast" + msgtype]
-        assert data == raw["/generic" + msgtype]
-        fast = decode_flat(data, *_FLAT_TYPES[msgtype])
-        slow = factory.decoder_for("cdr", schemas[msgtype])(data)
-        assert fast.header.frame_id == slow.header.frame_id == frame
-        assert (fast.header.stamp.sec, fast.header.stamp.nanosec) == (
-            slow.header.stamp.sec, slow.header.stamp.nanosec)
-        for name, value in as_dict(msgtype, v.tolist()).items():
-            got, ref = getattr(fast, name), getattr(slow, name)
-            if isinstance(value, dict):
-                assert vars(got) == {k: getattr(ref, k) for k in value} == value
-            else:
-                assert got == list(ref) == value if isinstance(value, list) else got == ref
-    # anything but little-endian CDR of the exact size falls back to the generic decoder
-    data = raw["/fastsensor_msgs/msg/MagneticField"]
-    assert decode_flat(data[:-8], *_FLAT_TYPES["sensor_msgs/msg/MagneticField"]) is None
-    assert decode_flat(b"\x00\x00" + data[2:], *_FLAT_TYPES["sensor_msgs/msg/MagneticField"]) \
-        is None
+    for msgtype in msgs:
+        assert raw["/fast" + msgtype] == raw["/generic" + msgtype]

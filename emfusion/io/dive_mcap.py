@@ -15,263 +15,32 @@ reported as one line naming the file, topic, stamp and reason.
 
 from __future__ import annotations
 
-import heapq
 import logging
 import os
-from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from emfusion.config import Topics
-from emfusion.dive import CameraInfo, Dive, ImageFrame, ImuSamples, MagSamples, PressureSamples
+from emfusion.dive import CameraInfo, Dive, ImageFrame
 from emfusion.errors import DiveError
-from emfusion.io.messages import (
-    RawMessage,
-    RosMcapReader,
-    RosMcapWriter,
-    header,
-    header_f64_messages,
-    stamp_to_ns,
-)
+from emfusion.io.dive_reader import DiveIterator, iter_dive, read_dive
+from emfusion.io.messages import RosMcapWriter, header, header_f64_messages
 from emfusion.io.records import (
     COMPRESSED_FORMATS,
-    EXPECTED_TYPES,
     FRAME_IDS,
-    KINDS,
-    REQUIRED,
     WRITE_RANK,
-    BadMessage,
     ImuMsg,
     MagMsg,
     PressureMsg,
     Record,
-    same_record,
-    to_record,
 )
-from emfusion.io.stamps import check_stamps
 
 __all__ = ["DiveIterator", "ImuMsg", "MagMsg", "PressureMsg", "Record", "iter_dive",
            "read_dive", "write_dive"]
 
 logger = logging.getLogger(__name__)
-
-class _Converter:
-    """Shared by read_dive and iter_dive: topic -> kind, type checks, conversion, reports."""
-
-    def __init__(self, path: str | Path, topics: Topics, on_skip: Callable[[str], None] | None,
-                 progress: bool) -> None:
-        self.kinds: dict[str, str] = {}
-        for kind in KINDS:
-            topic = getattr(topics, kind)
-            if topic in self.kinds:
-                raise DiveError(f"topics.{kind} and topics.{self.kinds[topic]} are both {topic}")
-            self.kinds[topic] = kind
-        self.topics = topics
-        self.reader = RosMcapReader(path, self.kinds, on_issue=on_skip, progress=progress)
-        self.path = self.reader.path
-        self._checked: set[str] = set()
-        self._last: dict[str, int] = {}
-        self.counts = dict.fromkeys(KINDS, 0)
-
-    def __iter__(self) -> Iterator[tuple[str, Record]]:
-        for raw in self.reader:
-            kind = self.kinds[raw.topic]
-            if raw.topic not in self._checked:
-                if raw.msgtype not in EXPECTED_TYPES[kind]:
-                    raise DiveError(
-                        f"{self.path}: topic {raw.topic} carries {raw.msgtype}, expected "
-                        f"{' or '.join(EXPECTED_TYPES[kind])} (topics.{kind})")
-                self._checked.add(raw.topic)
-            try:
-                rec = to_record(kind, raw)
-            except BadMessage as exc:
-                self.reader.issue(f"topic {raw.topic}, stamp {_stamp_or_log(raw)}: "
-                                  f"{exc.args[0]}; dropped")
-                continue
-            except Exception as exc:  # noqa: BLE001 wrong field types from a foreign schema
-                self.reader.issue(f"topic {raw.topic}, stamp {_stamp_or_log(raw)}: "
-                                  f"unusable message ({exc!r}); dropped")
-                continue
-            last = self._last.get(kind)
-            if last is not None and rec.t_ns < last:
-                self.reader.issue(f"topic {raw.topic}, stamp {rec.t_ns} ns: arrived after "
-                                  f"stamp {last} ns (out of order); re-sorted, kept")
-            self._last[kind] = rec.t_ns if last is None else max(last, rec.t_ns)
-            self.counts[kind] += 1
-            yield kind, rec
-
-    def missing_error(self, kind: str) -> DiveError:
-        topic = getattr(self.topics, kind)
-        present = ", ".join(f"{t} ({ty})" for t, ty in sorted(self.reader.channels.items()))
-        what = ("all its messages were dropped" if topic in self.reader.channels
-                else "topic missing")
-        text = (f"{self.path}: no usable {kind} messages on topic {topic} ({what}); "
-                f"topics present: {present or 'none'}")
-        if self.reader.issues:
-            text += f"; {len(self.reader.issues)} problems, first: {self.reader.issues[0]}"
-        return DiveError(text)
-
-    def duplicate(self, kind: str, rec: Record, kept: Record) -> None:
-        how = "identical message" if same_record(rec, kept) else "different values"
-        self.reader.issue(f"topic {getattr(self.topics, kind)}, stamp {rec.t_ns} ns: duplicate "
-                          f"stamp ({how}); dropped, first kept")
-
-
-def _stamp_or_log(raw: RawMessage) -> str:
-    try:
-        return f"{stamp_to_ns(raw.msg.header.stamp)} ns"
-    except Exception:  # noqa: BLE001 no usable header
-        return f"log time {raw.log_time_ns} ns"
-
-
-# ------------------------------------------------------------------------- reading
-
-def read_dive(path: str | Path, topics: Topics | None = None, progress: bool = False) -> Dive:
-    """Read a dive MCAP into a :class:`Dive` (streams sorted by header stamp).
-
-    Exact duplicate stamps on a topic keep the first message; messages with NaN/inf
-    values, undecodable ones and the damage of a truncated file are reported in
-    ``Dive.skipped`` (and logged at warning). Raises DiveError when the file is not a
-    readable MCAP or lacks usable magnetometer or IMU messages.
-    """
-    conv = _Converter(path, topics or Topics(), None, progress)
-    recs: dict[str, list[Any]] = {k: [] for k in KINDS}
-    for kind, rec in conv:
-        recs[kind].append(rec)
-    stamps = {}
-    for kind in ("mag", "imu", "pressure"):  # before sorting: the clock as it arrived
-        if recs[kind]:
-            topic = getattr(conv.topics, kind)
-            stamps[kind] = rep = check_stamps([r.t_ns for r in recs[kind]], topic)
-            for msg in rep.messages(str(conv.path)):
-                logger.warning("%s", msg)
-    for kind in KINDS:
-        recs[kind].sort(key=lambda r: r.t_ns)  # stable: first in file order wins a tie
-        out: list[Any] = []
-        for rec in recs[kind]:
-            if out and rec.t_ns == out[-1].t_ns:
-                conv.duplicate(kind, rec, out[-1])
-            else:
-                out.append(rec)
-        recs[kind] = out
-    for kind in REQUIRED:
-        if not recs[kind]:
-            raise conv.missing_error(kind)
-    mag = MagSamples(np.array([r.t_ns for r in recs["mag"]], dtype=np.int64),
-                     np.array([r.field for r in recs["mag"]], dtype=np.float64))
-    imu_r = recs["imu"]
-    orient = None
-    have = [r.orientation is not None for r in imu_r]
-    if any(have):
-        if not all(have):
-            logger.warning("%s: orientation provided by %d of %d IMU messages; rows without "
-                           "it are NaN", conv.path, sum(have), len(have))
-        nan = np.full(4, np.nan)
-        orient = np.array([nan if r.orientation is None else r.orientation for r in imu_r])
-    imu = ImuSamples(np.array([r.t_ns for r in imu_r], dtype=np.int64),
-                     np.array([r.gyro for r in imu_r], dtype=np.float64),
-                     np.array([r.accel for r in imu_r], dtype=np.float64), orient)
-    pressure = None
-    if recs["pressure"]:
-        pressure = PressureSamples(
-            np.array([r.t_ns for r in recs["pressure"]], dtype=np.int64),
-            np.array([r.pressure_pa for r in recs["pressure"]], dtype=np.float64))
-    infos = recs["camera_info"]
-    if any(not (np.array_equal(c.K, infos[0].K) and np.array_equal(c.D, infos[0].D))
-           for c in infos[1:]):
-        logger.warning("%s: camera intrinsics change during the dive; using the first",
-                       conv.path)
-    return Dive(mag=mag, imu=imu, images=recs["image"], camera_info=infos[0] if infos else None,
-                pressure=pressure, source=str(conv.path), skipped=conv.reader.issues,
-                stamps=stamps)
-
-
-class DiveIterator:
-    """Records of a dive in global header-stamp order, for online replay.
-
-    Iterating yields ``(kind, record)`` with kind in ``KINDS``. The file is read once,
-    sequentially; a reorder buffer of ``reorder_window_ns`` of stamps absorbs messages
-    whose file (log-time) order differs from their header-stamp order, as in foreign
-    recordings where stamps lag reception. A message older than one already yielded
-    (later than the window) and duplicate stamps on a topic are dropped; all problems are
-    appended to ``skipped`` and passed to ``on_skip``. For well-formed files the records
-    equal those of :func:`read_dive`.
-    """
-
-    def __init__(self, path: str | Path, topics: Topics | None = None,
-                 on_skip: Callable[[str], None] | None = None,
-                 reorder_window_ns: int = 1_000_000_000, progress: bool = False) -> None:
-        self._conv = _Converter(path, topics or Topics(), on_skip, progress)
-        self.path = self._conv.path
-        self.skipped = self._conv.reader.issues
-        self.window_ns = int(reorder_window_ns)
-        _check_summary(self._conv)
-
-    def __iter__(self) -> Iterator[tuple[str, Record]]:
-        conv = self._conv
-        heap: list[tuple[int, int, str, Any]] = []
-        last_out: dict[str, Any] = {}
-        emitted = -(2**63)
-        newest = -(2**63)
-        seq = 0
-        for kind, rec in conv:
-            if rec.t_ns < emitted:
-                conv.reader.issue(f"topic {getattr(conv.topics, kind)}, stamp {rec.t_ns} ns: "
-                                  f"older than already replayed stamp {emitted} ns (beyond "
-                                  f"the {self.window_ns} ns reorder window); dropped")
-                continue
-            heapq.heappush(heap, (rec.t_ns, seq, kind, rec))
-            seq += 1
-            newest = max(newest, rec.t_ns)
-            while heap and heap[0][0] <= newest - self.window_ns:
-                emitted, out = self._pop(heap, last_out)
-                if out is not None:
-                    yield out
-        while heap:
-            emitted, out = self._pop(heap, last_out)
-            if out is not None:
-                yield out
-        for kind in REQUIRED:
-            if conv.counts[kind] == 0:
-                raise conv.missing_error(kind)
-
-    def _pop(self, heap: list, last_out: dict) -> tuple[int, tuple[str, Any] | None]:
-        t, _, kind, rec = heapq.heappop(heap)
-        prev = last_out.get(kind)
-        if prev is not None and prev.t_ns == t:
-            self._conv.duplicate(kind, rec, prev)
-            return t, None
-        last_out[kind] = rec
-        return t, (kind, rec)
-
-
-def _check_summary(conv: _Converter) -> None:
-    """Fail early when an intact file's summary shows a required topic is missing."""
-    from mcap.reader import make_reader
-
-    try:
-        with open(conv.path, "rb") as f:
-            summary = make_reader(f).get_summary()
-    except Exception:  # noqa: BLE001 no usable summary: the streaming pass reports damage
-        return
-    if summary is None:
-        return
-    present = {c.topic for c in summary.channels.values()}
-    for kind in REQUIRED:
-        if getattr(conv.topics, kind) not in present:
-            conv.reader.channels.update({c.topic: summary.schemas[c.schema_id].name
-                                         if c.schema_id in summary.schemas else ""
-                                         for c in summary.channels.values()})
-            raise conv.missing_error(kind)
-
-
-def iter_dive(path: str | Path, topics: Topics | None = None,
-              on_skip: Callable[[str], None] | None = None,
-              reorder_window_ns: int = 1_000_000_000) -> DiveIterator:
-    """Iterator of ``(kind, record)`` in header-stamp order; see :class:`DiveIterator`."""
-    return DiveIterator(path, topics, on_skip, reorder_window_ns)
 
 
 # ------------------------------------------------------------------------- writing

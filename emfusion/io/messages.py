@@ -18,7 +18,6 @@ import struct
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any, Self
 
 import numpy as np
@@ -182,6 +181,8 @@ class RosMcapWriter:
 
 _MAX_LOGGED = 20  # issues logged at warning per file; all are kept in ``issues``
 _MAX_CHUNK_BYTES = 2**31
+_RECORD = struct.Struct("<BQ")  # opcode, length
+_MESSAGE_HEAD = 22  # channel_id u16, sequence u32, log_time u64, publish_time u64
 
 
 @dataclass
@@ -202,56 +203,66 @@ def normalise_type(name: str) -> str:
     return name
 
 
-def _v3(v: tuple[float, ...]) -> SimpleNamespace:
-    return SimpleNamespace(x=v[0], y=v[1], z=v[2])
+@dataclass
+class Channel:
+    """How a topic's payloads are decoded: ``fast`` when its schema has the contract's
+    layout (:func:`emfusion.io.cdr.layout_matches`), else ``decode`` (payload bytes ->
+    message with attribute access; an Exception when the schema could not be parsed)."""
+
+    topic: str
+    msgtype: str  # normalised 'pkg/msg/Type'
+    fast: bool
+    decode: Any
+    ros1: bool = False
 
 
-# Header + float64-only types: number of float64s and how to name them
-_FLAT_TYPES: dict[str, tuple[int, Callable[[tuple[float, ...]], dict[str, Any]]]] = {
-    "sensor_msgs/msg/MagneticField": (12, lambda v: {
-        "magnetic_field": _v3(v[0:3]), "magnetic_field_covariance": list(v[3:12])}),
-    "sensor_msgs/msg/Imu": (37, lambda v: {
-        "orientation": SimpleNamespace(x=v[0], y=v[1], z=v[2], w=v[3]),
-        "orientation_covariance": list(v[4:13]), "angular_velocity": _v3(v[13:16]),
-        "angular_velocity_covariance": list(v[16:25]), "linear_acceleration": _v3(v[25:28]),
-        "linear_acceleration_covariance": list(v[28:37])}),
-    "sensor_msgs/msg/FluidPressure": (2, lambda v: {"fluid_pressure": v[0], "variance": v[1]}),
-}
+@dataclass
+class RawBatch:
+    """Payloads of one channel, consecutive in a part of the file (one MCAP chunk)."""
+
+    channel: Channel
+    buf: np.ndarray  # uint8 buffer holding the payloads
+    seq: np.ndarray  # (n,) int64 position of each message in the file's message order
+    log_time: np.ndarray  # (n,) int64 ns
+    off: np.ndarray  # (n,) int64 payload offsets into buf
+    size: np.ndarray  # (n,) int64 payload lengths
+
+    def __len__(self) -> int:
+        return len(self.seq)
+
+    def payload(self, i: int) -> bytes:
+        return self.buf[self.off[i]:self.off[i] + self.size[i]].tobytes()
 
 
-def _flat_layout(schema: Any) -> tuple[int, Callable] | None:
-    """Fast-path layout when the schema text is exactly our generated definition."""
-    name = normalise_type(schema.name)
-    if name not in _FLAT_TYPES:
+def decode_raw(reader: Any, batch: RawBatch, i: int) -> RawMessage | None:
+    """Message ``i`` of ``batch`` by the channel's generic decoder; None (reported to
+    ``reader.issue``) when it cannot be decoded."""
+    ch = batch.channel
+    where = f"topic {ch.topic}, log time {batch.log_time[i]} ns"
+    if isinstance(ch.decode, Exception) or ch.decode is None:
+        reader.issue(f"{where}: cannot parse schema {ch.msgtype!r} ({ch.decode!r}); skipped")
         return None
     try:
-        return _FLAT_TYPES[name] if schema.data.decode() == msgdef(name) else None
-    except (UnicodeDecodeError, DiveError):
+        msg = ch.decode(batch.payload(i))
+    except Exception as exc:  # noqa: BLE001 struct.error, UnicodeDecodeError.. (bad payload)
+        reader.issue(f"{where}: cannot decode {ch.msgtype} ({exc!r}); skipped")
         return None
+    return RawMessage(ch.topic, ch.msgtype, int(batch.log_time[i]), msg)
 
 
-def decode_flat(data: bytes, count: int, fields: Callable) -> SimpleNamespace | None:
-    """Decode little-endian CDR of a Header + ``count`` float64 message; None if not so.
+def raw_messages(reader: Any) -> Iterator[RawMessage]:
+    """Generic decoding of ``reader.batches()`` in file order."""
+    for batches in reader.batches():
+        order = sorted((int(s), b, i) for b, batch in enumerate(batches)
+                       for i, s in enumerate(batch.seq))
+        for _, b, i in order:
+            out = decode_raw(reader, batches[b], i)
+            if out is not None:
+                yield out
 
-    The inverse of :func:`header_f64_messages`; anything unexpected (other encapsulation,
-    wrong length) returns None so the caller falls back to the generic decoder.
-    """
-    if len(data) < 17 or data[:2] != _CDR_LE[:2]:
-        return None
-    sec, nanosec, n = struct.unpack_from("<iII", data, 4)
-    off = 16 + n
-    if n < 1 or off > len(data) or data[off - 1] != 0:
-        return None
-    off += (-(off - 4)) % 8
-    if len(data) != off + 8 * count:
-        return None
-    try:
-        frame = data[16 : 16 + n - 1].decode("utf-8")
-    except UnicodeDecodeError:
-        return None
-    vals = struct.unpack_from(f"<{count}d", data, off)
-    hdr = SimpleNamespace(stamp=SimpleNamespace(sec=sec, nanosec=nanosec), frame_id=frame)
-    return SimpleNamespace(header=hdr, **fields(vals))
+
+def _gather_u(buf: np.ndarray, pos: np.ndarray, dtype: str) -> np.ndarray:
+    return buf[pos[:, None] + np.arange(np.dtype(dtype).itemsize)].view(dtype).ravel()
 
 
 class _ClampedFile:
@@ -279,8 +290,9 @@ class RosMcapReader:
 
     Reads records sequentially (no summary or index needed), so the messages before a
     truncation or a corrupt region are still delivered. Chunks are CRC-checked; a corrupt
-    chunk is reported and skipped, and reading goes on with the next record. Messages
-    are yielded in file order (for files written here that is log-time order).
+    chunk is reported and skipped, and reading goes on with the next record.
+    :meth:`batches` gives each chunk's payloads per channel as arrays (for the fast
+    decoders); iterating gives generically decoded :class:`RawMessage` in file order.
 
     Every problem is appended to ``issues`` as one line naming the file and, where it is
     known, the topic and stamp; ``on_issue`` (if given) is called with the same line.
@@ -317,9 +329,13 @@ class RosMcapReader:
             self.on_issue(line)
 
     def __iter__(self) -> Iterator[RawMessage]:
+        return raw_messages(self)
+
+    def batches(self) -> Iterator[list[RawBatch]]:
+        """Per chunk (or top-level message) of the file: its messages, one batch per channel."""
         from mcap.exceptions import EndOfFile, InvalidMagic
-        from mcap.records import Channel, Chunk, Message, Schema
-        from mcap.stream_reader import StreamReader, breakup_chunk
+        from mcap.records import Channel as McapChannel
+        from mcap.records import Chunk, Message, Schema
 
         try:
             size = os.path.getsize(self.path)
@@ -329,9 +345,11 @@ class RosMcapReader:
         if size == 0:
             f.close()
             raise DiveError(f"{self.path}: file is empty, not an MCAP file")
-        schemas: dict[int, Any] = {}
-        chans: dict[int, Any] = {}
-        decoders: dict[int, Any] = {}
+        from mcap.stream_reader import StreamReader
+
+        self._schemas: dict[int, Any] = {}
+        self._chans: dict[int, Channel | None] = {}
+        self._seq = 0
         bar = None
         if self.progress:
             from tqdm import tqdm
@@ -375,73 +393,116 @@ class RosMcapReader:
                     bar.update(pos - last_pos)
                     last_pos = pos
                 if isinstance(record, Chunk):
-                    inner = self._open_chunk(record, breakup_chunk, f.tell())
+                    out = self._chunk(record, f.tell())
+                elif isinstance(record, Schema):
+                    self._schemas[record.id] = record
+                    continue
+                elif isinstance(record, McapChannel):
+                    self._channel(record)
+                    continue
+                elif isinstance(record, Message):
+                    buf = np.frombuffer(record.data, np.uint8)
+                    out = self._split(buf, np.array([record.channel_id]),
+                                      np.array([record.log_time], np.int64),
+                                      np.zeros(1, np.int64), np.array([len(buf)], np.int64))
                 else:
-                    inner = [record]
-                for rec in inner:
-                    if isinstance(rec, Schema):
-                        schemas[rec.id] = rec
-                    elif isinstance(rec, Channel):
-                        chans[rec.id] = rec
-                        sch = schemas.get(rec.schema_id)
-                        self.channels.setdefault(rec.topic, sch.name if sch else "")
-                    elif isinstance(rec, Message):
-                        out = self._decode(rec, schemas, chans, decoders)
-                        if out is not None:
-                            yield out
+                    continue
+                if out:
+                    yield out
         if bar is not None:
             bar.close()
 
-    def _open_chunk(self, chunk: Any, breakup: Any, pos: int) -> list[Any]:
+    def _channel(self, rec: Any) -> None:
+        from mcap_ros2.decoder import DecoderFactory
+
+        from emfusion.io.cdr import layout_matches
+
+        sch = self._schemas.get(rec.schema_id)
+        self.channels.setdefault(rec.topic, sch.name if sch else "")
+        if self.topics is not None and rec.topic not in self.topics:
+            self._chans[rec.id] = None
+            return
+        if sch is None or rec.message_encoding != "cdr":
+            self._chans[rec.id] = Channel(rec.topic, normalise_type(sch.name) if sch else "",
+                                          False, ValueError("no ROS 2 schema or not CDR-encoded"))
+            return
+        name = normalise_type(sch.name)
+        noise = io.StringIO()  # the vendored msg parser prints its complaints
+        try:
+            with contextlib.redirect_stdout(noise), contextlib.redirect_stderr(noise):
+                decoder = DecoderFactory().decoder_for("cdr", sch)
+        except Exception as exc:  # noqa: BLE001 malformed schema text
+            decoder = exc
+        if noise.getvalue():
+            logger.debug("%s: schema %s: %s", self.path, sch.name, noise.getvalue())
+        try:
+            text = sch.data.decode()
+        except UnicodeDecodeError:
+            text = ""
+        self._chans[rec.id] = Channel(rec.topic, name, layout_matches(name, text), decoder)
+
+    def _chunk(self, chunk: Any, pos: int) -> list[RawBatch]:
+        from mcap.records import Channel as McapChannel
+        from mcap.records import Schema
+        from mcap.stream_reader import get_chunk_data_stream
+
         where = (f"chunk ending at byte {pos} (log times {chunk.message_start_time}.."
                  f"{chunk.message_end_time} ns)")
         if chunk.uncompressed_size > _MAX_CHUNK_BYTES:
             self.issue(f"{where} claims {chunk.uncompressed_size} bytes: corrupt, skipped")
             return []
         try:
-            return breakup(chunk, validate_crc=True)
-        except Exception as exc:  # noqa: BLE001 CRC, decompression, inner record
+            stream, n = get_chunk_data_stream(chunk, validate_crc=True)
+            data = stream.read(n)
+        except Exception as exc:  # noqa: BLE001 CRC, decompression
             self.issue(f"{where} is corrupt ({exc!r}); its messages are lost")
             return []
-
-    def _decode(self, rec: Any, schemas: dict, chans: dict, decoders: dict[Any, Any]) -> RawMessage | None:
-        from mcap_ros2.decoder import DecoderFactory
-
-        chan = chans.get(rec.channel_id)
-        if chan is None:
-            self.issue(f"message at log time {rec.log_time} ns has unknown channel "
-                       f"{rec.channel_id}; skipped")
-            return None
-        if self.topics is not None and chan.topic not in self.topics:
-            return None
-        schema = schemas.get(chan.schema_id)
-        where = f"topic {chan.topic}, log time {rec.log_time} ns"
-        if schema is None or chan.message_encoding != "cdr":
-            self.issue(f"{where}: no ROS 2 schema or not CDR-encoded; skipped")
-            return None
-        decoder = decoders.get(schema.id)
-        if decoder is None:
-            noise = io.StringIO()  # the vendored msg parser prints its complaints
-            try:
-                with contextlib.redirect_stdout(noise), contextlib.redirect_stderr(noise):
-                    decoder = DecoderFactory().decoder_for("cdr", schema)
-            except Exception as exc:  # noqa: BLE001 malformed schema text
-                decoder = exc
-            if noise.getvalue():
-                logger.debug("%s: schema %s: %s", self.path, schema.name, noise.getvalue())
-            decoders[schema.id] = decoder
-            decoders[("flat", schema.id)] = _flat_layout(schema)
-        flat = decoders[("flat", schema.id)]
-        if flat is not None:
-            msg = decode_flat(rec.data, *flat)
-            if msg is not None:
-                return RawMessage(chan.topic, normalise_type(schema.name), int(rec.log_time), msg)
-        if isinstance(decoder, Exception) or decoder is None:
-            self.issue(f"{where}: cannot parse schema {schema.name!r} ({decoder!r}); skipped")
-            return None
+        starts = []
+        pos_ = 0
+        unpack = _RECORD.unpack_from
         try:
-            msg = decoder(rec.data)
-        except Exception as exc:  # noqa: BLE001 struct.error, UnicodeDecodeError.. (bad CDR)
-            self.issue(f"{where}: cannot decode {schema.name} ({exc!r}); skipped")
-            return None
-        return RawMessage(chan.topic, normalise_type(schema.name), int(rec.log_time), msg)
+            while pos_ < n:
+                op, ln = unpack(data, pos_)
+                body = pos_ + 9
+                if body + ln > n or (op == 5 and ln < _MESSAGE_HEAD):
+                    raise ValueError(f"record of {ln} bytes at offset {pos_} overruns the chunk")
+                if op == 5:
+                    starts.append(body)
+                elif op in (3, 4):
+                    from mcap.data_stream import ReadDataStream
+
+                    rs = ReadDataStream(io.BytesIO(data[body:body + ln]))
+                    if op == 3:
+                        s = Schema.read(rs)
+                        self._schemas[s.id] = s
+                    else:
+                        self._channel(McapChannel.read(rs))
+                pos_ = body + ln
+        except Exception as exc:  # noqa: BLE001 struct.error or a bad inner record
+            self.issue(f"{where} is corrupt ({exc!r}); its messages are lost")
+            return []
+        if not starts:
+            return []
+        buf = np.frombuffer(data, np.uint8)
+        st = np.array(starts, np.int64)
+        ln = _gather_u(buf, st - 8, "<u8").astype(np.int64)
+        cid = _gather_u(buf, st, "<u2")
+        log = _gather_u(buf, st + 6, "<u8").astype(np.int64)
+        return self._split(buf, cid, log, st + _MESSAGE_HEAD, ln - _MESSAGE_HEAD)
+
+    def _split(self, buf: np.ndarray, cid: np.ndarray, log: np.ndarray, off: np.ndarray,
+               size: np.ndarray) -> list[RawBatch]:
+        seq = self._seq + np.arange(len(cid), dtype=np.int64)
+        self._seq += len(cid)
+        out = []
+        for c in np.unique(cid).tolist():
+            m = cid == c
+            ch = self._chans.get(c, False)
+            if ch is False:
+                for t in log[m].tolist():
+                    self.issue(f"message at log time {t} ns has unknown channel {c}; skipped")
+                continue
+            if ch is None:
+                continue
+            out.append(RawBatch(ch, buf, seq[m], log[m], off[m], size[m]))
+        return out
