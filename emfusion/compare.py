@@ -248,15 +248,25 @@ def compare_dive(dive: Dive, cfg: Config, hs, truth=None, estimators=ESTIMATORS,
 
 def input_summary(dive: Dive) -> dict:
     """JSON-able reader findings: {"notes": input_notes, "stamps": kind -> StampReport dict}."""
-    return {"notes": input_notes(dive), "stamps": {k: r.as_dict() for k, r in dive.stamps.items()}}
+    return reader_summary(str(dive.source), dive.stamps, dive.skipped)
+
+
+def reader_summary(source: str, stamps: dict, skipped: list[str]) -> dict:
+    """:func:`input_summary` from the reader's stamp reports and skipped-message lines."""
+    return {"notes": reader_notes(source, stamps, skipped),
+            "stamps": {k: r.as_dict() for k, r in stamps.items()}}
 
 
 def input_notes(dive: Dive) -> list[str]:
     """The reader's findings on ``dive``: stamp anomalies and skipped messages (first 10)."""
-    notes = [m for r in dive.stamps.values() for m in r.messages(str(dive.source))]
-    if dive.skipped:
-        notes.append(f"{len(dive.skipped)} message(s) skipped: " + "; ".join(dive.skipped[:10])
-                     + (" ..." if len(dive.skipped) > 10 else ""))
+    return reader_notes(str(dive.source), dive.stamps, dive.skipped)
+
+
+def reader_notes(source: str, stamps: dict, skipped: list[str]) -> list[str]:
+    notes = [m for r in stamps.values() for m in r.messages(source)]
+    if skipped:
+        notes.append(f"{len(skipped)} message(s) skipped: " + "; ".join(skipped[:10])
+                     + (" ..." if len(skipped) > 10 else ""))
     return notes
 
 

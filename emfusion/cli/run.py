@@ -101,34 +101,120 @@ def write_outputs(out_dir, est, summary: dict) -> None:
     (d / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
 
 
+class _Early:
+    """The records of a dive before its handshake is known (a growing partial Dive)."""
+
+    def __init__(self, source: str) -> None:
+        import numpy as np
+
+        from emfusion.dive import Dive, ImuSamples, MagSamples
+
+        self.records: list = []
+        self.dive = Dive(MagSamples(np.zeros(0, np.int64), np.zeros((0, 3))),
+                         ImuSamples(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3))),
+                         source=source)
+        self.search_from: int | None = None  # frames before this stamp showed no markers
+
+    def add(self, kind: str, rec) -> None:
+        import numpy as np
+
+        self.records.append((kind, rec))
+        if kind == "image":
+            self.dive.images.append(rec)
+        elif kind == "camera_info" and self.dive.camera_info is None:
+            self.dive.camera_info = rec
+        elif kind == "mag" and not len(self.dive.mag.t_ns):
+            self.dive.mag.t_ns = np.array([rec.t_ns], np.int64)
+            self.dive.mag.field = rec.field[None]
+
+    def handshake(self, args, cfg, kind: str, final: bool = False, n_frames: int = 5,
+                  max_span_s: float = 1.0):
+        """The handshake if the records so far decide it (as on the whole dive), else None.
+
+        Manual: at the first magnetometer sample (the origin of --init-time). ArUco: after a
+        new frame, once the averaged run of frames is complete (``n_frames`` frames, or a
+        frame later than the run's span); ``final``: at the end of the file, or raise.
+        """
+        from emfusion.errors import EstimationError
+        from emfusion.frontend.handshake import find_handshake, handshake_from_args
+
+        if not len(self.dive.mag.t_ns):
+            return None
+        if final or getattr(args, "init_position", None) is not None \
+                or getattr(args, "init_yaw", None) is not None:  # (yaw alone: its error)
+            return handshake_from_args(args, self.dive, cfg, n_frames=n_frames)
+        if kind != "image":
+            return None
+        t_min = self._t_min(args)
+        if self.search_from is not None:
+            t_min = self.search_from if t_min is None else max(t_min, self.search_from)
+        try:
+            hs = find_handshake(self.dive, cfg, n_frames=n_frames, max_span_s=max_span_s,
+                                t_min_ns=t_min)
+        except EstimationError:
+            self.search_from = int(self.dive.images[-1].t_ns) + 1  # none of these frames
+            return None
+        if hs.n_frames >= n_frames or self.dive.images[-1].t_ns > hs.t_ns + max_span_s * 1e9:
+            return hs
+        return None
+
+    def _t_min(self, args) -> int | None:
+        t_rel = getattr(args, "init_time", None)
+        return None if t_rel is None else self.dive.t0_ns + round(float(t_rel) * 1e9)
+
+
+def replay_file(args, cfg, params):
+    """One causal pass over the file: records stream in header-stamp order; those before
+    the handshake is decided are held, then everything goes to the smoother as it arrives.
+
+    Returns (smoother, handshake, records pushed, the DiveIterator).
+    """
+    from emfusion.io.dive_reader import DiveIterator
+    from emfusion.smoother.online import OnlineSmoother
+
+    it = DiveIterator(args.dive, cfg.topics)
+    early = _Early(str(it.path))
+    sm = hs = None
+    n = 0
+
+    def push(kind, rec):
+        if kind == "image" and (args.no_camera or rec.t_ns <= hs.t_ns):
+            return 0
+        sm.push(kind, rec)
+        return 1
+
+    for kind, rec in it:
+        if sm is not None:
+            n += push(kind, rec)
+            continue
+        early.add(kind, rec)
+        hs = early.handshake(args, cfg, kind)
+        if hs is not None:
+            sm = OnlineSmoother(cfg, hs, params, frontend="auto",
+                                camera_info=early.dive.camera_info)
+            n += sum(push(k, r) for k, r in early.records)
+            early = None
+    if sm is None:
+        hs = early.handshake(args, cfg, "", final=True)
+        sm = OnlineSmoother(cfg, hs, params, frontend="auto", camera_info=early.dive.camera_info)
+        n += sum(push(k, r) for k, r in early.records)
+    sm.finish()
+    return sm, hs, n, it
+
+
 def run(args: argparse.Namespace) -> int:
     import json
     import time
 
     import numpy as np
 
+    from emfusion.compare import reader_summary
     from emfusion.config import load_config
-    from emfusion.frontend.handshake import handshake_from_args
-    from emfusion.io.dive_mcap import iter_dive, read_dive
-    from emfusion.smoother.online import OnlineSmoother
 
     cfg = load_config(args.config)
     params = params_from_args(args)
-    dive = read_dive(args.dive, cfg.topics)  # the handshake needs the camera frames
-    hs = handshake_from_args(args, dive, cfg)
-    sm = OnlineSmoother(cfg, hs, params, frontend="auto", camera_info=dive.camera_info)
-    from emfusion.compare import input_summary
-
-    found = input_summary(dive)
-    del dive
     wall = time.perf_counter()
-    n = 0
-    for kind, rec in iter_dive(args.dive, cfg.topics):
-        if kind == "image" and (args.no_camera or rec.t_ns <= hs.t_ns):
-            continue
-        sm.push(kind, rec)
-        n += 1
-    sm.finish()
+    sm, hs, n, it = replay_file(args, cfg, params)
     wall = time.perf_counter() - wall
     est = sm.estimates("online")
     lat = np.array(sm.latency_s)
@@ -145,7 +231,7 @@ def run(args: argparse.Namespace) -> int:
         cal = online_estimate(sm)
         extra["calibration"] = cal.summary(cfg)
         write_calibrated(args, cfg, cal)
-    extra["input"] = found
+    extra["input"] = reader_summary(str(it.path), it.stamps, it.skipped)
     summary = summarise(est, args.truth, extra)
     write_outputs(args.output, est, summary)
     print(json.dumps({k: v for k, v in summary.items() if k not in ("handshake", "counts")}, indent=2))
