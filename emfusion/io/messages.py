@@ -182,6 +182,8 @@ class RosMcapWriter:
 _MAX_LOGGED = 20  # issues logged at warning per file; all are kept in ``issues``
 _MAX_CHUNK_BYTES = 2**31
 _RECORD = struct.Struct("<BQ")  # opcode, length
+_MAGIC = b"\x89MCAP0\r\n"
+_SKIPPED = {1, 7, 8, 9, 10, 11, 12, 13, 14, 15}  # header, index, attachment, statistics, ...
 _MESSAGE_HEAD = 22  # channel_id u16, sequence u32, log_time u64, publish_time u64
 
 
@@ -332,8 +334,12 @@ class RosMcapReader:
         return raw_messages(self)
 
     def batches(self) -> Iterator[list[RawBatch]]:
-        """Per chunk (or top-level message) of the file: its messages, one batch per channel."""
-        from mcap.exceptions import EndOfFile, InvalidMagic
+        """Per chunk (or top-level message) of the file: its messages, one batch per channel.
+
+        The top-level records are walked here (index records skipped unread); chunk,
+        schema, channel and message records are parsed by the mcap library's record types.
+        """
+        from mcap.data_stream import ReadDataStream
         from mcap.records import Channel as McapChannel
         from mcap.records import Chunk, Message, Schema
 
@@ -345,8 +351,6 @@ class RosMcapReader:
         if size == 0:
             f.close()
             raise DiveError(f"{self.path}: file is empty, not an MCAP file")
-        from mcap.stream_reader import StreamReader
-
         self._schemas: dict[int, Any] = {}
         self._chans: dict[int, Channel | None] = {}
         self._seq = 0
@@ -356,31 +360,48 @@ class RosMcapReader:
 
             bar = tqdm(total=size, unit="B", unit_scale=True, desc=self.path.name, leave=False)
         with f:
-            stream = StreamReader(
-                _ClampedFile(f, size), emit_chunks=True, record_size_limit=size
-            )
-            records = stream.records
+            magic = f.read(8)
+            if len(magic) < 8:
+                raise DiveError(f"{self.path}: not an MCAP file (too short)")
+            if magic != _MAGIC:
+                raise DiveError(f"{self.path}: not an MCAP file (magic {magic!r})")
             first = True
-            last_pos = 0
             while True:
-                try:
-                    record = next(records)
-                except StopIteration:
-                    self.complete = True
-                    break
-                except InvalidMagic as exc:
+                start = f.tell()
+                head = f.read(9)
+                if len(head) == 9:
+                    op, ln = _RECORD.unpack(head)
+                if len(head) < 9 or ln > size - start - 9:
                     if first:
-                        raise DiveError(f"{self.path}: not an MCAP file ({exc})") from exc
-                    self.issue(f"bad end magic after the footer ({exc}); file may be damaged")
-                    break
-                except EndOfFile as exc:
-                    if first:
-                        raise DiveError(f"{self.path}: not an MCAP file (too short)") from exc
+                        raise DiveError(f"{self.path}: not an MCAP file (too short)")
                     self.truncated = True
-                    self.issue(f"file truncated at byte {f.tell()} of {size}; "
+                    self.issue(f"file truncated at byte {start} of {size}; "
                                "messages after that point are lost")
                     break
-                except Exception as exc:  # any corruption inside mcap's record parser
+                if op in _SKIPPED:
+                    f.seek(ln, 1)
+                    first = False
+                    continue
+                body = f.read(ln)
+                if bar is not None:
+                    bar.update(f.tell() - start)
+                out = []
+                try:
+                    rs = ReadDataStream(io.BytesIO(body))
+                    if op == 6:
+                        out = self._chunk(Chunk.read(rs), f.tell())
+                    elif op == 3:
+                        sch = Schema.read(rs)
+                        self._schemas[sch.id] = sch
+                    elif op == 4:
+                        self._channel(McapChannel.read(rs))
+                    elif op == 5:
+                        m = Message.read(rs, ln)
+                        buf = np.frombuffer(m.data, np.uint8)
+                        out = self._split(buf, np.array([m.channel_id]),
+                                          np.array([m.log_time], np.int64),
+                                          np.zeros(1, np.int64), np.array([len(buf)], np.int64))
+                except Exception as exc:  # any corruption inside a record
                     if first:
                         raise DiveError(f"{self.path}: not a readable MCAP file ({exc!r})") from exc
                     self.truncated = True
@@ -388,25 +409,14 @@ class RosMcapReader:
                                f"({exc!r}); reading stopped, later messages are lost")
                     break
                 first = False
-                if bar is not None:
-                    pos = f.tell()
-                    bar.update(pos - last_pos)
-                    last_pos = pos
-                if isinstance(record, Chunk):
-                    out = self._chunk(record, f.tell())
-                elif isinstance(record, Schema):
-                    self._schemas[record.id] = record
-                    continue
-                elif isinstance(record, McapChannel):
-                    self._channel(record)
-                    continue
-                elif isinstance(record, Message):
-                    buf = np.frombuffer(record.data, np.uint8)
-                    out = self._split(buf, np.array([record.channel_id]),
-                                      np.array([record.log_time], np.int64),
-                                      np.zeros(1, np.int64), np.array([len(buf)], np.int64))
-                else:
-                    continue
+                if op == 2:  # footer
+                    end = f.read(8)
+                    if end != _MAGIC:
+                        self.issue(f"bad end magic after the footer ({end!r}); file may be "
+                                   "damaged")
+                    else:
+                        self.complete = True
+                    break
                 if out:
                     yield out
         if bar is not None:
