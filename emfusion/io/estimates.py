@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from emfusion.errors import DiveError
-from emfusion.io.messages import RosMcapReader, RosMcapWriter, header, stamp_to_ns
+from emfusion.io.messages import RosMcapReader, RosMcapWriter, header_f64_messages, stamp_to_ns
 
 logger = logging.getLogger(__name__)
 
@@ -109,24 +109,34 @@ def write_estimates(path: str | Path, estimates: PoseEstimates | list[PoseEstima
             logger.warning("%s: %d valid %s estimates with non-finite pose not written", path,
                            int((~ok & e.valid).sum()), e.label)
     events.sort()
+    cdr = [_encoded(e) for e in sets]
     with RosMcapWriter(path) as w:
         for t, k, i in events:
-            e = sets[k]
-            p, q = e.position[i].tolist(), e.quat_DB[i].tolist()
-            w.write(e.topic(topic_prefix), POSE_TYPE, {
-                "header": header(t, "dock"),
-                "pose": {"pose": {"position": {"x": p[0], "y": p[1], "z": p[2]},
-                                  "orientation": {"x": q[0], "y": q[1], "z": q[2], "w": q[3]}},
-                         "covariance": e.cov[i].ravel().tolist()}}, t)
-            if e.dock_z is not None and np.isfinite(e.dock_z[i]):
-                w.write(e.topic(topic_prefix, "dock"), DOCK_TYPE, {
-                    "header": header(t, "world"),
-                    "point": {"x": 0.0, "y": 0.0, "z": float(e.dock_z[i])}}, t)
-            if e.velocity is not None and np.all(np.isfinite(e.velocity[i])):
-                v = e.velocity[i].tolist()
-                w.write(e.topic(topic_prefix, "velocity"), VEL_TYPE, {
-                    "header": header(t, e.velocity_frame),
-                    "vector": {"x": v[0], "y": v[1], "z": v[2]}}, t)
+            e, (pose, dock, vel) = sets[k], cdr[k]
+            w.write_cdr(e.topic(topic_prefix), POSE_TYPE, pose[i], t)
+            if dock is not None and dock[i] is not None:
+                w.write_cdr(e.topic(topic_prefix, "dock"), DOCK_TYPE, dock[i], t)
+            if vel is not None and vel[i] is not None:
+                w.write_cdr(e.topic(topic_prefix, "velocity"), VEL_TYPE, vel[i], t)
+
+
+def _encoded(e: PoseEstimates) -> tuple[list, list | None, list | None]:
+    """CDR bytes of every sample's pose, heave and velocity messages (None where not
+    finite); the rows that are not written get placeholders that are never used."""
+    n = len(e.t_ns)
+    t = np.where(e.valid, e.t_ns, 0)
+    vals = np.hstack([np.nan_to_num(e.position), np.nan_to_num(e.quat_DB), e.cov.reshape(n, 36)])
+    pose = header_f64_messages(t, "dock", vals)
+    dock = vel = None
+    if e.dock_z is not None:
+        z = np.column_stack([np.zeros((n, 2)), e.dock_z])
+        dock = [m if ok else None for m, ok in zip(
+            header_f64_messages(t, "world", np.nan_to_num(z)), np.isfinite(e.dock_z), strict=True)]
+    if e.velocity is not None:
+        ok = np.all(np.isfinite(e.velocity), axis=1)
+        vel = [m if g else None for m, g in zip(
+            header_f64_messages(t, e.velocity_frame, np.nan_to_num(e.velocity)), ok, strict=True)]
+    return pose, dock, vel
 
 
 def read_estimates(path: str | Path, topic: str) -> PoseEstimates:
