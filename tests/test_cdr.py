@@ -149,12 +149,17 @@ def test_truncated_payloads_name_the_field(msgtype: str) -> None:
                 decode_sequential(msgtype, c)
             assert err.value.args[0]
     for c in cuts[4:]:  # the reference fails too, or (a uint8 sequence) returns it cut short
-        try:
-            out = generic(c)
-        except Exception:  # noqa: BLE001 struct.error, IndexError, ...: its own errors
-            continue
-        assert msgtype.endswith("CompressedImage")
-        assert len(out.data) < len(generic(full).data)
+        out = _decoded_or_none(generic, c)
+        if out is not None:
+            assert msgtype.endswith("CompressedImage")
+            assert len(out.data) < len(generic(full).data)
+
+
+def _decoded_or_none(decoder, data: bytes):
+    try:
+        return decoder(data)
+    except Exception:  # noqa: BLE001 struct.error, IndexError, ...: the reference's own errors
+        return None
 
 
 def test_layout_check_follows_the_fields_not_the_text() -> None:

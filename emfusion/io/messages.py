@@ -287,7 +287,28 @@ class _ClampedFile:
         return self._f.tell()
 
 
-class RosMcapReader:
+class IssueLog:
+    """A reader's problem lines: each names the file; the first few are logged at warning,
+    all are kept in ``issues`` and passed to ``on_issue``. ``channels``: topic -> type."""
+
+    def __init__(self, path: str | Path, on_issue: Callable[[str], None] | None = None) -> None:
+        self.path = Path(path)
+        self.on_issue = on_issue
+        self.issues: list[str] = []
+        self.channels: dict[str, str] = {}
+
+    def issue(self, text: str) -> None:
+        line = f"{self.path}: {text}"
+        self.issues.append(line)
+        if len(self.issues) <= _MAX_LOGGED:
+            logger.warning("%s", line)
+        elif len(self.issues) == _MAX_LOGGED + 1:
+            logger.warning("%s: further problems are not logged (see Dive.skipped)", self.path)
+        if self.on_issue is not None:
+            self.on_issue(line)
+
+
+class RosMcapReader(IssueLog):
     """Robust single-pass reader of ROS 2 messages from an MCAP file.
 
     Reads records sequentially (no summary or index needed), so the messages before a
@@ -311,24 +332,11 @@ class RosMcapReader:
         on_issue: Callable[[str], None] | None = None,
         progress: bool = False,
     ) -> None:
-        self.path = Path(path)
+        super().__init__(path, on_issue)
         self.topics = None if topics is None else set(topics)
-        self.on_issue = on_issue
         self.progress = progress
-        self.issues: list[str] = []
-        self.channels: dict[str, str] = {}
         self.truncated = False
         self.complete = False
-
-    def issue(self, text: str) -> None:
-        line = f"{self.path}: {text}"
-        self.issues.append(line)
-        if len(self.issues) <= _MAX_LOGGED:
-            logger.warning("%s", line)
-        elif len(self.issues) == _MAX_LOGGED + 1:
-            logger.warning("%s: further problems are not logged (see Dive.skipped)", self.path)
-        if self.on_issue is not None:
-            self.on_issue(line)
 
     def __iter__(self) -> Iterator[RawMessage]:
         return raw_messages(self)

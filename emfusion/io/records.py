@@ -122,8 +122,9 @@ def to_record(kind: str, raw: RawMessage) -> Record:
         return PressureMsg(t, p)
     if kind == "image":
         return _image_record(t, msg, raw.msgtype)
-    K = np.array(msg.k, dtype=np.float64).reshape(3, 3)
-    D = np.array(msg.d, dtype=np.float64)
+    k, d = (msg.k, msg.d) if hasattr(msg, "k") else (msg.K, msg.D)  # ROS 1 names: K, D
+    K = np.array(k, dtype=np.float64).reshape(3, 3)
+    D = np.array(d, dtype=np.float64)
     _finite("camera matrix or distortion", K, D)
     if not np.any(K):
         raise BadMessage("uncalibrated camera (K is all zero)")
