@@ -16,6 +16,18 @@ smoother/predict.py);
 
 Run: python benchmarks/speed.py [--keyframe-dt 0.25 0.5] [--only online|batch|long] [--repeats 3] [--json OUT] [--write]
 (--write replaces the Speed section of benchmarks/smoother.md)
+
+Whole process (the headline, benchmarks/speed.md): ``--whole DIVE_DIR`` times ``emfusion
+run`` and ``emfusion smooth`` on DIVE_DIR/dive.mcap as a user runs them, each a fresh
+process (wall, CPU = user + system of the child, peak RSS; median of ``--repeats``),
+optionally side by side with an older tree (``--base DIR``: a checkout, e.g. from ``git
+archive``, alternating per repeat); then the stages in this process (CPU, median of the
+repeats): read (the mcap library's bare iteration for reference, read_dive, the streaming
+DiveIterator, and a rosbag2 .db3 / ROS 1 .bag copy of the dive), front end, online
+smoother (records already read), batch smoother, output; the peak RSS of ``emfusion run``
+on ``--short`` (a shorter dive of the same kind: bounded memory); and a cProfile of the
+online replay and the batch smoother by function. Make the dive first, e.g.
+``python -m emfusion simulate docking --duration 600 --seed 1 -o /tmp/dock600``.
 (CPU time via time.process_time is the meaningful figure on a shared machine.)
 """
 
@@ -257,8 +269,256 @@ def write_section(text: str) -> None:
     md.write_text(s[:a] + text + ("\n" + s[b + 1:] if b >= 0 else ""), encoding="utf-8")
 
 
+# ----------------------------------------------------------------- whole process
+
+def _child(cmd: list[str], pythonpath: str | None) -> dict:
+    """Run ``cmd``; its wall time, CPU (user + system) and peak RSS (MB)."""
+    import subprocess
+
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
+    if pythonpath:
+        env["PYTHONPATH"] = pythonpath
+    t = time.perf_counter()
+    p = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    _, status, ru = os.wait4(p.pid, 0)
+    wall = time.perf_counter() - t
+    err = p.stderr.read().decode(errors="replace")
+    p.stderr.close()
+    p.returncode = os.waitstatus_to_exitcode(status)
+    if p.returncode:
+        raise RuntimeError(f"{' '.join(cmd)} failed ({p.returncode}): {err[-2000:]}")
+    return {"wall_s": wall, "cpu_s": ru.ru_utime + ru.ru_stime, "rss_mb": ru.ru_maxrss / 1024}
+
+
+def _median(runs: list[dict]) -> dict:
+    out = {k: float(np.median([r[k] for r in runs])) for k in runs[0]}
+    out["runs"] = runs
+    return out
+
+
+def whole_process(dive: Path, repeats: int, base: str | None, out: Path) -> dict:
+    """``emfusion run`` / ``emfusion smooth`` on ``dive`` as fresh processes (this tree, and
+    ``base`` alternating with it when given)."""
+    import sys
+
+    trees = {"this": str(Path(__file__).resolve().parents[1])}
+    if base:
+        trees["base"] = str(Path(base).resolve())
+    res: dict = {}
+    for cmd in ("run", "smooth"):
+        runs: dict[str, list] = {k: [] for k in trees}
+        for r in range(repeats):
+            for name, tree in trees.items():
+                o = out / f"{cmd}_{name}_{r}"
+                runs[name].append(_child([sys.executable, "-m", "emfusion", cmd, str(dive),
+                                          "-o", str(o)], tree))
+                print(cmd, name, runs[name][-1], flush=True)
+        res[cmd] = {k: _median(v) for k, v in runs.items()}
+        if base:  # the trees' estimates side by side
+            a = (out / f"{cmd}_this_0" / "estimates.tum").read_text()
+            b = (out / f"{cmd}_base_0" / "estimates.tum").read_text()
+            res[cmd]["same_estimates"] = a == b
+    return res
+
+
+def _cpu_median(fn, repeats: int):
+    runs, out = [], None
+    for _ in range(repeats):
+        c = time.process_time()
+        out = fn()
+        runs.append(time.process_time() - c)
+    return float(np.median(runs)), out
+
+
+def stages(dive_path: Path, repeats: int, work: Path) -> dict:
+    """CPU of each stage in this process (median of ``repeats``)."""
+    from mcap.reader import make_reader
+
+    from emfusion.cli.run import write_outputs
+    from emfusion.frontend.handshake import find_handshake
+    from emfusion.frontend.pipeline import smoother_measurements
+    from emfusion.io.bags import convert_mcap
+    from emfusion.io.dive_reader import iter_dive, read_dive
+
+    def bare():
+        with open(dive_path, "rb") as f:
+            return sum(1 for _ in make_reader(f).iter_messages())
+
+    out: dict = {}
+    out["read_bare_mcap_s"], n_msgs = _cpu_median(bare, repeats)
+    out["messages"] = n_msgs
+    out["read_dive_s"], dive = _cpu_median(lambda: read_dive(dive_path, CFG.topics), repeats)
+    out["iter_dive_s"], recs = _cpu_median(lambda: list(iter_dive(dive_path, CFG.topics)), repeats)
+    for fmt, path in (("db3", work / "dive_db3"), ("bag", work / "dive.bag")):
+        if not path.exists():
+            convert_mcap(dive_path, path, ros1=fmt == "bag")
+        out[f"read_dive_{fmt}_s"], _ = _cpu_median(lambda p=path: read_dive(p, CFG.topics), repeats)
+    out["dive_s"] = dive.duration_s
+    hs = find_handshake(dive, CFG)
+    out["frontend_s"], fm = _cpu_median(lambda: smoother_measurements(dive, CFG, hs), repeats)
+
+    def online():
+        sm = OnlineSmoother(CFG, hs, SmootherParams(), frontend="auto",
+                            camera_info=dive.camera_info)
+        for kind, rec in recs:
+            if kind != "image" or rec.t_ns > hs.t_ns:
+                sm.push(kind, rec)
+        sm.finish()
+        return sm
+
+    out["online_s"], sm = _cpu_median(online, repeats)
+    out["update_p99_ms"] = float(np.percentile(sm.latency_s, 99) * 1e3)
+    est = sm.estimates("online")
+    out["batch_s"], _ = _cpu_median(lambda: smooth(dive, CFG, hs, fm, use_images=True), repeats)
+    out["output_s"], _ = _cpu_median(lambda: write_outputs(work / "out", est, {}), repeats)
+    out["_replay"] = (hs, dive, recs, fm)
+    return out
+
+
+def profile(hs, dive, recs, fm, top: int = 25) -> dict[str, list]:
+    """cProfile of the online replay (records read) and of the batch smoother: the
+    functions with the most own CPU time, as (function, own s, cumulative s, calls)."""
+    import cProfile
+    import pstats
+
+    def rows(pr) -> list:
+        st = pstats.Stats(pr)
+        total = sum(v[2] for v in st.stats.values())
+        items = sorted(st.stats.items(), key=lambda kv: -kv[1][2])[:top]
+        return [(f"{Path(f).name}:{ln}({fn})", tt, ct, nc, tt / total)
+                for (f, ln, fn), (_, nc, tt, ct, _) in items]
+
+    out = {}
+    pr = cProfile.Profile()
+    pr.enable()
+    sm = OnlineSmoother(CFG, hs, SmootherParams(), frontend="auto", camera_info=dive.camera_info)
+    for kind, rec in recs:
+        if kind != "image" or rec.t_ns > hs.t_ns:
+            sm.push(kind, rec)
+    sm.finish()
+    pr.disable()
+    out["online"] = rows(pr)
+    pr = cProfile.Profile()
+    pr.enable()
+    smooth(dive, CFG, hs, fm, use_images=True)
+    pr.disable()
+    out["batch"] = rows(pr)
+    return out
+
+
+def whole_section(res: dict, cmd: str, commit: str, base_commit: str | None) -> str:
+    """benchmarks/speed.md from the results of :func:`whole_process` and :func:`stages`."""
+    st, span = res["stages"], res["stages"]["dive_s"]
+    lines = ["# Whole-process speed", "",
+             (f"Generated by `{cmd}` on {time.strftime('%Y-%m-%d')} at commit {commit} "
+             f"({os.cpu_count()}-core VM shared with other jobs: CPU = user + system time of the "
+             "process, the meaningful figure; wall includes waiting for a core). Dive: "
+             f"{res['dive']} ({span:.0f} s, {st['messages']} messages, "
+             f"{res['dive_mb']:.1f} MB MCAP)."), "",
+             "## Whole process (file on disk to estimates on disk)", "",
+             ("| command | tree | wall s (median) | CPU s (median) | x real time by CPU | "
+             "peak RSS MB | runs: CPU s |"), "|---|---|---|---|---|---|---|"]
+    for c in ("run", "smooth"):
+        for tree, r in res["whole"][c].items():
+            if tree == "same_estimates":
+                continue
+            name = "this" if tree == "this" else f"base {base_commit}"
+            lines.append(f"| emfusion {c} | {name} | {r['wall_s']:.2f} | {r['cpu_s']:.2f} | "
+                         f"{span / r['cpu_s']:.0f} | {r['rss_mb']:.0f} | "
+                         + ", ".join(f"{x['cpu_s']:.2f}" for x in r["runs"]) + " |")
+    same = {c: res["whole"][c].get("same_estimates") for c in ("run", "smooth")}
+    if any(v is not None for v in same.values()):
+        lines += ["", "Estimates (estimates.tum) of this tree and the base: "
+                  + ", ".join(f"{c} {'identical' if v else 'DIFFERENT'}" for c, v in same.items())
+                  + "."]
+    lines += ["", ("Targets (issue 16): run >= 100x real time (<= 6 s), smooth <= 10 s, reading "
+              ">= 300x real time (<= 2 s), peak memory <= 1 GB, bounded for run."), "",
+              "## Stages (CPU s in one process, median)", "",
+              "| stage | CPU s | x real time |", "|---|---|---|"]
+    names = [("read: mcap library's bare iteration (reference)", "read_bare_mcap_s"),
+             ("read: read_dive (MCAP)", "read_dive_s"),
+             ("read: DiveIterator, every record (MCAP, as run)", "iter_dive_s"),
+             ("read: read_dive (rosbag2 sqlite3 .db3)", "read_dive_db3_s"),
+             ("read: read_dive (ROS 1 .bag)", "read_dive_bag_s"),
+             ("front end: smoother_measurements (smooth's)", "frontend_s"),
+             ("online smoother incl. its streaming front end (run's, records read)", "online_s"),
+             ("batch smoother: smooth(dive, fm) (smooth's)", "batch_s"),
+             ("output: estimates.mcap + .tum + summary (run's)", "output_s")]
+    for label, k in names:
+        lines.append(f"| {label} | {st[k]:.2f} | {span / st[k]:.0f} |")
+    lines += ["", f"Online update p99: {st['update_p99_ms']:.1f} ms (wall).", ""]
+    if "short" in res:
+        sh = res["short"]
+        lines += ["## Memory of `emfusion run`", "",
+                  (f"Peak RSS of `emfusion run`: {sh['rss_mb']:.0f} MB on a {sh['dive_s']:.0f} s "
+                  f"dive, {res['whole']['run']['this']['rss_mb']:.0f} MB on the {span:.0f} s "
+                  "dive (the reader holds one chunk and the reorder window; what grows is the "
+                  "estimate history and the stamp record of the reader's report, ~0.5 MB a "
+                  "minute)."), ""]
+    for what, title in (("online", "online replay (run's smoother, records read)"),
+                        ("batch", "batch smoother (smooth's, front end done)")):
+        lines += [f"## Profile: {title}", "", ("cProfile (its overhead inflates per-call costs "
+                  "of small Python functions), by own time:"), "",
+                  "| function | own s | cumulative s | calls | share of own time |",
+                  "|---|---|---|---|---|"]
+        for fn, tt, ct, nc, share in res["profile"][what]:
+            lines.append(f"| `{fn}` | {tt:.2f} | {ct:.2f} | {nc} | {100 * share:.1f} % |")
+        lines.append("")
+    lines += [NOTES_WHOLE.strip(), ""]
+    return "\n".join(lines)
+
+
+NOTES_WHOLE = """\
+## Notes
+
+See the report text above the tables of the previous commit for what changed; this file is
+regenerated by the command at its top.
+"""
+
+
+def main_whole(args) -> None:
+    import subprocess
+    import tempfile
+
+    dive = Path(args.whole) / "dive.mcap"
+    with tempfile.TemporaryDirectory(prefix="emfusion-speed-") as tmp:
+        work = Path(tmp)
+        res: dict = {"dive": str(dive), "dive_mb": dive.stat().st_size / 2**20}
+        res["whole"] = whole_process(dive, args.repeats, args.base, work)
+        if args.short:
+            import sys
+
+            from emfusion.io.dive_reader import read_dive
+
+            short = Path(args.short) / "dive.mcap"
+            r = _child([sys.executable, "-m", "emfusion", "run", str(short), "-o",
+                        str(work / "short")], None)
+            res["short"] = dict(r, dive_s=read_dive(short, CFG.topics).duration_s)
+        st = stages(dive, args.repeats, work)
+        hs, d, recs, fm = st.pop("_replay")
+        res["stages"] = st
+        res["profile"] = profile(hs, d, recs, fm)
+    here = Path(__file__).resolve().parents[1]
+    commit = subprocess.run(["git", "-C", str(here), "rev-parse", "--short", "HEAD"],
+                            check=True, capture_output=True, text=True).stdout.strip()
+    if args.json:
+        with open(args.json, "w", encoding="utf-8") as f:
+            json.dump(res, f, indent=1, default=float)
+    cmd = (f"python benchmarks/speed.py --whole {args.whole} --repeats {args.repeats}"
+           + (f" --base {args.base}" if args.base else "")
+           + (f" --short {args.short}" if args.short else ""))
+    text = whole_section(res, cmd, commit, args.base_commit)
+    Path(__file__).with_name("speed.md").write_text(text, encoding="utf-8")
+    print(text)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
+    ap.add_argument("--whole", metavar="DIVE_DIR",
+                    help="whole-process benchmark on DIVE_DIR/dive.mcap -> benchmarks/speed.md")
+    ap.add_argument("--base", metavar="DIR", help="with --whole: an older tree, side by side")
+    ap.add_argument("--base-commit", default=None, help="with --base: its commit (for the table)")
+    ap.add_argument("--short", metavar="DIVE_DIR", help="with --whole: a shorter dive (memory)")
     ap.add_argument("--long", type=float, default=600.0, help="long docking dive [s] (0: skip)")
     ap.add_argument("--only", choices=("online", "batch", "long"))
     ap.add_argument("--keyframe-dt", type=float, nargs="+", default=[0.25],
@@ -268,6 +528,9 @@ def main() -> None:
     ap.add_argument("--write", action="store_true", help="replace the Speed section of smoother.md")
     ap.add_argument("--from-json", metavar="FILE", help="with --write: results of an earlier --json run")
     args = ap.parse_args()
+    if args.whole:
+        main_whole(args)
+        return
     results = []
     if args.from_json:
         with open(args.from_json, encoding="utf-8") as f:

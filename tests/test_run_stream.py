@@ -1,0 +1,101 @@
+"""``emfusion run``'s one pass: the handshake decided from the records read so far equals
+the one from the whole dive, and the smoother gets the same records as before."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from emfusion.cli.run import _Early, replay_file
+from emfusion.config import load_config
+from emfusion.dive import ImageFrame
+from emfusion.errors import EstimationError
+from emfusion.frontend.handshake import handshake_from_args
+from emfusion.io.dive_mcap import iter_dive, read_dive, write_dive
+from emfusion.simulation.simulate import SimOptions, simulate
+from emfusion.smoother.graph import SmootherParams
+
+CFG = load_config()
+
+
+@pytest.fixture(scope="module")
+def sim():
+    return simulate("docking", CFG, seed=1, options=SimOptions(duration_s=6.0))[0]
+
+
+def _args(**kw) -> argparse.Namespace:
+    base = {"init_position": None, "init_yaw": None, "init_time": None, "no_camera": False}
+    return argparse.Namespace(**{**base, **kw})
+
+
+def _blank(dive, n: int):
+    """The dive with its first ``n`` frames replaced by a featureless image."""
+    img = cv2.imdecode(np.frombuffer(dive.images[0].data, np.uint8), cv2.IMREAD_GRAYSCALE)
+    gray = cv2.imencode(".jpg", np.full_like(img, 128))[1].tobytes()
+    return dataclasses.replace(dive, images=[ImageFrame(f.t_ns, "jpeg", gray) if i < n else f
+                                             for i, f in enumerate(dive.images)])
+
+
+def _streamed(path: Path, args):
+    """(handshake, records held when it was decided) as replay_file decides it."""
+    early = _Early(str(path))
+    for kind, rec in iter_dive(path, CFG.topics):
+        early.add(kind, rec)
+        hs = early.handshake(args, CFG, kind)
+        if hs is not None:
+            return hs, len(early.records)
+    return early.handshake(args, CFG, "", final=True), len(early.records)
+
+
+@pytest.mark.parametrize("case", ["aruco", "init_time", "late_markers", "manual"])
+def test_streamed_handshake_equals_the_whole_dive_one(sim, tmp_path: Path, case: str) -> None:
+    dive = _blank(sim, 12) if case == "late_markers" else sim
+    path = tmp_path / "dive.mcap"
+    write_dive(path, dive, CFG.topics)
+    args = {"aruco": _args(), "init_time": _args(init_time=1.5), "late_markers": _args(),
+            "manual": _args(init_position=(1.2, 0.5, 0.0), init_yaw=10.0)}[case]
+    whole = handshake_from_args(args, read_dive(path, CFG.topics), CFG)
+    hs, held = _streamed(path, args)
+    assert hs.to_dict() == whole.to_dict()
+    stamps = [r.t_ns for _, r in iter_dive(path, CFG.topics)]
+    # held: the records up to the handshake's frames plus at most the 1 s span and a window
+    assert held < len(stamps) and stamps[held - 1] <= whole.t_ns + 2_100_000_000
+
+
+def test_no_usable_frame_gives_the_whole_dive_error(sim, tmp_path: Path) -> None:
+    path = tmp_path / "blank.mcap"
+    write_dive(path, _blank(sim, len(sim.images)), CFG.topics)
+    with pytest.raises(EstimationError) as whole:
+        handshake_from_args(_args(), read_dive(path, CFG.topics), CFG)
+    with pytest.raises(EstimationError) as streamed:
+        _streamed(path, _args())
+    assert str(streamed.value) == str(whole.value)
+
+
+def test_one_pass_replay_gets_the_two_pass_estimates(sim, tmp_path: Path) -> None:
+    """replay_file == the handshake from read_dive, then every record of iter_dive pushed."""
+    from emfusion.smoother.online import OnlineSmoother
+
+    path = tmp_path / "dive.mcap"
+    write_dive(path, sim, CFG.topics)
+    args = _args(dive=str(path))
+    sm, hs, n, _ = replay_file(args, CFG, SmootherParams())
+    dive = read_dive(path, CFG.topics)
+    ref = OnlineSmoother(CFG, handshake_from_args(args, dive, CFG), SmootherParams(),
+                         frontend="auto", camera_info=dive.camera_info)
+    m = 0
+    for kind, rec in iter_dive(path, CFG.topics):
+        if kind != "image" or rec.t_ns > hs.t_ns:
+            ref.push(kind, rec)
+            m += 1
+    ref.finish()
+    a, b = sm.estimates(), ref.estimates()
+    assert n == m and len(a.t_ns) > 20
+    np.testing.assert_array_equal(a.t_ns, b.t_ns)
+    np.testing.assert_array_equal(a.position, b.position)
+    np.testing.assert_array_equal(a.cov, b.cov)
