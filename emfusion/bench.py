@@ -1,6 +1,9 @@
-"""Speed and memory of every pipeline stage, side by side in one run: ``bench(out_md)``.
+"""Speed and memory of the whole process and of every pipeline stage, side by side in one
+run: ``bench(out_md)``.
 
-Each stage runs in its own fresh interpreter (multiprocessing "spawn"), one after the
+The headline is the whole process as a user runs it: ``emfusion run`` and ``emfusion
+smooth`` on the simulated dive file, each a fresh process (wall, CPU = user + system time,
+peak RSS; median of ``BenchSpec.repeats``). Then each stage runs in its own fresh interpreter (multiprocessing "spawn"), one after the
 other, so its peak resident memory (``resource.getrusage(RUSAGE_SELF).ru_maxrss``) is its
 own: the table gives the process's peak RSS and the growth during the stage over what
 the untimed set-up (imports, reading the dive, the stage's inputs) already held. CPU is
@@ -24,8 +27,9 @@ from pathlib import Path
 
 log = logging.getLogger(__name__)
 
-STAGES = ("simulator", "frontend_windowed", "frontend_lockin", "baseline", "filter", "online",
-          "batch")
+STAGES = ("simulator", "read", "frontend_windowed", "frontend_lockin", "baseline", "filter",
+          "online", "batch", "output")
+COMMANDS = ("run", "smooth")  # whole-process rows
 
 
 @dataclass(frozen=True)
@@ -37,6 +41,7 @@ class BenchSpec:
     camera: bool = True
     truth_rate_hz: float | None = 50.0
     config: str | None = None
+    repeats: int = 3  # whole-process runs per command (median)
 
 
 @dataclass
@@ -72,6 +77,8 @@ def _inputs(stage: str, d: Path, spec: BenchSpec):
     span = (int(dive.imu.t_ns[-1]) - int(hs.t_ns)) * 1e-9
     from emfusion.frontend import pipeline
 
+    if stage == "read":
+        return lambda: read_dive(d / "dive.mcap", cfg.topics), span, "read_dive, MCAP"
     if stage == "frontend_windowed":
         return lambda: pipeline.smoother_measurements(dive, cfg, hs), span, ""
     if stage == "frontend_lockin":
@@ -97,6 +104,14 @@ def _inputs(stage: str, d: Path, spec: BenchSpec):
         from emfusion.smoother.batch import smooth
 
         return lambda: smooth(dive, cfg, hs, fm), span, "incl. its online pass + marginals"
+    if stage == "output":
+        from emfusion.cli.run import write_outputs
+        from emfusion.compare import _online
+        from emfusion.smoother.graph import SmootherParams
+
+        est = _online(dive, cfg, hs, fm, SmootherParams(), False)
+        out = d / "bench_output"
+        return lambda: write_outputs(out, est, {}), span, "estimates.mcap, .tum, summary"
     raise ValueError(f"unknown stage {stage!r}")
 
 
@@ -139,6 +154,53 @@ def _child(stage: str, d: str, spec: BenchSpec, q) -> None:
                           float("nan"), f"failed: {exc!r}"))
 
 
+@dataclass
+class WholeResult:
+    command: str
+    wall_s: float
+    cpu_s: float
+    peak_rss_mb: float
+    dive_s: float
+    runs_cpu_s: tuple[float, ...] = ()
+
+    @property
+    def x_real_time(self) -> float:
+        return self.dive_s / self.cpu_s if self.cpu_s > 0 else float("inf")
+
+
+def _command(args: list[str]) -> tuple[float, float, float]:
+    """(wall s, CPU s, peak RSS MB) of ``python -m emfusion ARGS`` in a fresh process."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
+    t = time.perf_counter()
+    p = subprocess.Popen([sys.executable, "-m", "emfusion", *args], env=env,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    _, status, ru = os.wait4(p.pid, 0)
+    wall = time.perf_counter() - t
+    p.returncode = os.waitstatus_to_exitcode(status)
+    if p.returncode:
+        raise RuntimeError(f"emfusion {' '.join(args)} exited with {p.returncode}")
+    return wall, ru.ru_utime + ru.ru_stime, ru.ru_maxrss / 1024.0
+
+
+def whole_process(d: Path, spec: BenchSpec, dive_s: float) -> list[WholeResult]:
+    """``emfusion run`` and ``emfusion smooth`` on d/dive.mcap: median of spec.repeats."""
+    import numpy as np
+
+    out = []
+    cfg = ["--config", spec.config] if spec.config else []
+    for cmd in COMMANDS:
+        runs = [_command([cmd, str(d / "dive.mcap"), "-o", str(d / f"whole_{cmd}"), *cfg])
+                for _ in range(max(spec.repeats, 1))]
+        wall, cpu = (float(np.median([r[i] for r in runs])) for i in range(2))
+        out.append(WholeResult(cmd, wall, cpu, max(r[2] for r in runs), dive_s,
+                               tuple(r[1] for r in runs)))
+    return out
+
+
 def bench(out_md: str | Path | None = "benchmarks/results.md", spec: BenchSpec | None = None,
           stages=STAGES, progress: bool = True, work_dir: str | Path | None = None,
           ) -> list[StageResult]:
@@ -153,7 +215,7 @@ def bench(out_md: str | Path | None = "benchmarks/results.md", spec: BenchSpec |
     order = ["simulator"] + [s for s in stages if s != "simulator"]
     if "simulator" not in stages and (d / "dive.mcap").exists():
         order = list(stages)
-    results = []
+    results: list = []
     it = order
     if progress:
         from tqdm import tqdm
@@ -169,28 +231,45 @@ def bench(out_md: str | Path | None = "benchmarks/results.md", spec: BenchSpec |
             if stage in stages:
                 results.append(res)
             log.info("%s: %.2f s CPU, peak %.0f MB", stage, res.cpu_s, res.peak_rss_mb)
+        sim = next((r for r in results if r.stage == "simulator"), None)
+        span = sim.dive_s if sim is not None else next((r.dive_s for r in results), float("nan"))
+        whole = whole_process(d, spec, span)
     finally:
         if tmp is not None:
             tmp.cleanup()
     if out_md is not None:
-        write_results(results, spec, out_md)
-    return results
+        write_results(results, spec, out_md, whole)
+    return whole + results
 
 
-def write_results(results: list[StageResult], spec: BenchSpec, path: str | Path) -> Path:
+def write_results(results: list[StageResult], spec: BenchSpec, path: str | Path,
+                  whole: list[WholeResult] = ()) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     import os
 
     lines = ["# Stage benchmark", "",
              (f"Generated by `emfusion bench` ({platform.machine()}, {os.cpu_count()} cores, "
-             f"Python {platform.python_version()}; shared machine, timings vary). One dive: "
-             f"{spec.scenario}, seed {spec.seed}, handshake hold {spec.handshake_s} s "
-             "(the sample dive's settings). Each stage in a fresh process; CPU = process "
-             "time of the stage alone; x real time = dive s / CPU s; peak RSS of the "
-             "process, and its growth during the stage."), "",
-             "| stage | dive s | CPU s | wall s | x real time | peak RSS MB | stage RSS MB | note |",
-             "|---|---|---|---|---|---|---|---|"]
+              f"Python {platform.python_version()}; shared machine, timings vary). One dive: "
+              f"{spec.scenario}, seed {spec.seed}, handshake hold {spec.handshake_s} s "
+              "(the sample dive's settings)."), ""]
+    if whole:
+        lines += ["## Whole process", "",
+                  (f"`emfusion run` / `emfusion smooth` on the dive file, each a fresh process, "
+                   f"median of {spec.repeats}: wall, CPU (user + system), x real time = dive s "
+                   "/ CPU s, peak RSS."), "",
+                  "| command | dive s | wall s | CPU s | x real time | peak RSS MB | runs CPU s |",
+                  "|---|---|---|---|---|---|---|"]
+        for w in whole:
+            lines.append(f"| emfusion {w.command} | {w.dive_s:.1f} | {w.wall_s:.2f} | "
+                         f"{w.cpu_s:.2f} | {w.x_real_time:.1f} | {w.peak_rss_mb:.0f} | "
+                         + ", ".join(f"{c:.2f}" for c in w.runs_cpu_s) + " |")
+        lines += ["", "## Stages", ""]
+    lines += [("Each stage in a fresh process; CPU = process time of the stage alone; x real "
+              "time = dive s / CPU s; peak RSS of the process, and its growth during the stage."),
+              "",
+              "| stage | dive s | CPU s | wall s | x real time | peak RSS MB | stage RSS MB | note |",
+              "|---|---|---|---|---|---|---|---|"]
     for r in results:
         lines.append(f"| {r.stage} | {r.dive_s:.1f} | {r.cpu_s:.2f} | {r.wall_s:.2f} | "
                      f"{r.x_real_time:.1f} | {r.peak_rss_mb:.0f} | {r.stage_rss_mb:.0f} | {r.note} |")

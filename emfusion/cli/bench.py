@@ -1,8 +1,10 @@
-"""``emfusion bench``: CPU time and peak memory of every stage, as multiples of real time.
+"""``emfusion bench``: the whole process and every stage: CPU time, peak memory, x real time.
 
-Simulates one dive (default: the sample dive's docking settings), then runs the
-simulator, both front ends, the baseline, the EKF, the online and the batch smoother,
-each in a fresh process, and writes the table to benchmarks/results.md (``-o``).
+Simulates one dive (default: the sample dive's docking settings), times ``emfusion run``
+and ``emfusion smooth`` on its file as fresh processes (median of 3), then runs the
+simulator, the reader, both front ends, the baseline, the EKF, the online and the batch
+smoother and the output, each in a fresh process, and writes the tables to
+benchmarks/results.md (``-o``).
 """
 
 from __future__ import annotations
@@ -35,6 +37,10 @@ def run(args: argparse.Namespace) -> int:
                      config=args.config)
     res = bench(args.output, spec, stages)
     for r in res:
+        if not hasattr(r, "stage"):  # whole process
+            print(f"emfusion {r.command:9s} wall {r.wall_s:6.2f} s  CPU {r.cpu_s:6.2f} s  "
+                  f"x{r.x_real_time:7.1f} real time  peak {r.peak_rss_mb:6.0f} MB")
+            continue
         print(f"{r.stage:18s} CPU {r.cpu_s:7.2f} s  x{r.x_real_time:7.1f} real time  "
               f"peak {r.peak_rss_mb:6.0f} MB (+{r.stage_rss_mb:.0f})  {r.note}")
     print(f"-> {args.output}")
