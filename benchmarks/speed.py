@@ -389,7 +389,7 @@ def profile(hs, dive, recs, fm, top: int = 25) -> dict[str, list]:
                 for (f, ln, fn), (_, nc, tt, ct, _) in items]
 
     out = {}
-    pr = cProfile.Profile()
+    pr = cProfile.Profile(time.process_time)  # CPU, not wall: the VM is shared
     pr.enable()
     sm = OnlineSmoother(CFG, hs, SmootherParams(), frontend="auto", camera_info=dive.camera_info)
     for kind, rec in recs:
@@ -398,7 +398,7 @@ def profile(hs, dive, recs, fm, top: int = 25) -> dict[str, list]:
     sm.finish()
     pr.disable()
     out["online"] = rows(pr)
-    pr = cProfile.Profile()
+    pr = cProfile.Profile(time.process_time)
     pr.enable()
     smooth(dive, CFG, hs, fm, use_images=True)
     pr.disable()
@@ -481,6 +481,14 @@ def main_whole(args) -> None:
     import tempfile
 
     dive = Path(args.whole) / "dive.mcap"
+    if args.from_json:
+        with open(args.from_json, encoding="utf-8") as f:
+            res = json.load(f)
+        cmd, commit = res["cmd"], res["commit"]
+        text = whole_section(res, cmd, commit, args.base_commit)
+        Path(__file__).with_name("speed.md").write_text(text, encoding="utf-8")
+        print(text)
+        return
     with tempfile.TemporaryDirectory(prefix="emfusion-speed-") as tmp:
         work = Path(tmp)
         res: dict = {"dive": str(dive), "dive_mb": dive.stat().st_size / 2**20}
@@ -501,12 +509,13 @@ def main_whole(args) -> None:
     here = Path(__file__).resolve().parents[1]
     commit = subprocess.run(["git", "-C", str(here), "rev-parse", "--short", "HEAD"],
                             check=True, capture_output=True, text=True).stdout.strip()
-    if args.json:
-        with open(args.json, "w", encoding="utf-8") as f:
-            json.dump(res, f, indent=1, default=float)
     cmd = (f"python benchmarks/speed.py --whole {args.whole} --repeats {args.repeats}"
            + (f" --base {args.base}" if args.base else "")
            + (f" --short {args.short}" if args.short else ""))
+    res["cmd"], res["commit"] = cmd, commit
+    if args.json:
+        with open(args.json, "w", encoding="utf-8") as f:
+            json.dump(res, f, indent=1, default=float)
     text = whole_section(res, cmd, commit, args.base_commit)
     Path(__file__).with_name("speed.md").write_text(text, encoding="utf-8")
     print(text)
@@ -519,6 +528,8 @@ def main() -> None:
     ap.add_argument("--base", metavar="DIR", help="with --whole: an older tree, side by side")
     ap.add_argument("--base-commit", default=None, help="with --base: its commit (for the table)")
     ap.add_argument("--short", metavar="DIVE_DIR", help="with --whole: a shorter dive (memory)")
+    ap.add_argument("--from-json", metavar="FILE",
+                    help="with --write or --whole: results of an earlier --json run")
     ap.add_argument("--long", type=float, default=600.0, help="long docking dive [s] (0: skip)")
     ap.add_argument("--only", choices=("online", "batch", "long"))
     ap.add_argument("--keyframe-dt", type=float, nargs="+", default=[0.25],
@@ -526,7 +537,6 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3, help="online: replays per dive (median reported)")
     ap.add_argument("--json", help="write the results here")
     ap.add_argument("--write", action="store_true", help="replace the Speed section of smoother.md")
-    ap.add_argument("--from-json", metavar="FILE", help="with --write: results of an earlier --json run")
     args = ap.parse_args()
     if args.whole:
         main_whole(args)
