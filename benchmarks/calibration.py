@@ -200,7 +200,7 @@ def online_lines(mc: int) -> list[str]:
                 f"{r[(True, 'cpu')][0]:.0f} / {r[(True, 'cpu')][1]:.0f} |")
             print(lines[-1], flush=True)
     # calibrate once (batch, on a calibration dive with the same hardware), then fly
-    from emfusion.calibration.calibrate import calibrated_config
+    from emfusion.calibration.result import calibrated_config
 
     d2, t2 = simulate("dynamic", CFG_, 2, Impairments(moment_error=0.10, seed=3), SimOptions(camera=False))
     k = int(np.searchsorted(t2.t_ns, t2.t_ns[0] + round(HANDSHAKE_S * 1e9)))

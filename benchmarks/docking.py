@@ -44,7 +44,8 @@ def run_one(seed: int) -> dict:
     est, _, _ = run_estimators(dive, cfg, hs, EST, use_images=True)
     row = {"seed": seed, "cpu_s": time.process_time() - c,
            "hs_mm": 1e3 * float(np.linalg.norm(hs.r_D - truth.interp_r(np.array([hs.t_ns]))[0]))}
-    from emfusion.calibration.sea import fit_dive_sea, sea_dock
+    from emfusion.calibration.sea import sea_dock
+    from emfusion.smoother.batch import fit_dive_sea
 
     prev, _ = simulate("docking", cfg, seed=seed - 1)
     cal = cfg.replace(dock=sea_dock(cfg.dock, fit_dive_sea(prev, cfg, find_handshake(prev, cfg))))

@@ -26,15 +26,12 @@ import numpy as np
 from emfusion.config import Config
 from emfusion.dive import Dive
 from emfusion.errors import EstimationError
-from emfusion.evaluation import ErrorStats, error_stats, phase_stats
+from emfusion.evaluation import ErrorStats, error_stats, interp_positions, phase_stats
 from emfusion.io.estimates import PoseEstimates
 
 log = logging.getLogger(__name__)
 
 ESTIMATORS = ("baseline", "baseline_lagcomp", "filter", "online", "batch")
-TITLES = {"baseline": "baseline (as printed)", "baseline_lagcomp": "baseline (lag-compensated)",
-          "filter": "EKF (conventional peer)", "online": "online smoother (iSAM2)",
-          "batch": "batch smoother", "truth": "truth"}
 
 
 @dataclass
@@ -173,13 +170,6 @@ def lockin_trace(bm, t0_ns: int) -> LockInTrace:
     return LockInTrace(t_s, b, bm.valid, flips)
 
 
-def _interp_positions(ref: PoseEstimates, t_ns: np.ndarray) -> np.ndarray:
-    m = ref.valid
-    tr = (ref.t_ns[m] - ref.t_ns[0]).astype(float)
-    tq = (t_ns - ref.t_ns[0]).astype(float)
-    return np.column_stack([np.interp(tq, tr, ref.position[m, k]) for k in range(3)])
-
-
 def mutual_stats(estimates: dict[str, PoseEstimates], reference: str) -> dict[str, ErrorStats]:
     """Stats of each estimator's position minus the reference's (interpolated), inside the
     reference's valid span."""
@@ -190,7 +180,7 @@ def mutual_stats(estimates: dict[str, PoseEstimates], reference: str) -> dict[st
         if k == reference or len(rt) < 2:
             continue
         m = e.valid & (e.t_ns >= rt[0]) & (e.t_ns <= rt[-1])
-        out[k] = error_stats(e.position[m] - _interp_positions(ref, e.t_ns[m]))
+        out[k] = error_stats(e.position[m] - interp_positions(ref, e.t_ns[m]))
     return out
 
 

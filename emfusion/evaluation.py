@@ -86,3 +86,11 @@ def phase_stats(est: PoseEstimates, truth: Truth) -> dict[str, ErrorStats]:
     out = {"all": error_stats(position_errors(est, truth))}
     out.update({k: error_stats(e) for k, e in phase_errors(est, truth).items()})
     return out
+
+
+def interp_positions(ref: PoseEstimates, t_ns: np.ndarray) -> np.ndarray:
+    """(N, 3) [m]: the valid positions of ``ref`` linearly interpolated at t_ns (N,) [ns]."""
+    m = ref.valid
+    tr = (ref.t_ns[m] - ref.t_ns[0]).astype(float)
+    tq = (t_ns - ref.t_ns[0]).astype(float)
+    return np.column_stack([np.interp(tq, tr, ref.position[m, k]) for k in range(3)])

@@ -199,13 +199,13 @@ def compare_figures(res, out_dir: str | Path, t0_ns: int) -> list[Path]:
             err = e.position[m] - rt
             rng[k] = _range_bins(rt, err)
         elif k != res.reference:
-            from emfusion.compare import _interp_positions
+            from emfusion.evaluation import interp_positions
 
             ref = est[res.reference]
             rv = ref.t_ns[ref.valid]
             m = m & (e.t_ns >= rv[0]) & (e.t_ns <= rv[-1])
-            err = e.position[m] - _interp_positions(ref, e.t_ns[m])
-            rng[k] = _range_bins(_interp_positions(ref, e.t_ns[m]), err)
+            err = e.position[m] - interp_positions(ref, e.t_ns[m])
+            rng[k] = _range_bins(interp_positions(ref, e.t_ns[m]), err)
         else:
             continue
         series[k] = (_rel_s(e.t_ns[m], t0_ns), np.linalg.norm(err, axis=1))

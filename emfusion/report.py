@@ -13,6 +13,10 @@ from pathlib import Path
 
 from emfusion.simulation.truth import PHASES
 
+# display titles of the estimators (emfusion.compare.ESTIMATORS) and the truth
+TITLES = {"baseline": "baseline (as printed)", "baseline_lagcomp": "baseline (lag-compensated)",
+          "filter": "EKF (conventional peer)", "online": "online smoother (iSAM2)",
+          "batch": "batch smoother", "truth": "truth"}
 PHASE_COLUMNS = ("handshake", "descent", "approach", "rise", "transit")
 
 
@@ -21,8 +25,6 @@ def _cm(x: float | None) -> str:
 
 
 def _title(label: str) -> str:
-    from emfusion.compare import TITLES
-
     return TITLES.get(label, label)
 
 

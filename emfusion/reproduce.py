@@ -1,12 +1,13 @@
 """Reproduce the paper's simulation table and range test with the LM baseline.
 
-``reproduce(cfg, out_dir, quick=False, seed=0) -> ReproductionResult`` simulates the six
+``run_reproduction(cfg, quick=False, seed=0) -> ReproductionResult`` simulates the six
 cases of Table "Summery of the simulation results" (static, static with 10 % moment error,
 static with 5 deg misalignment, dynamic at 0.1 m/s, and the two impaired dynamic cases),
 one extra diagnostic case (static with the configured VN-100 gyro bias, which a gyro-only
 attitude integrates into a roll/pitch drift the paper's simulation did not have) and the
 range test (13 points, 1.5 m down to 0.3 m), runs both baseline rows (as printed,
-lag-compensated) on each and writes OUT/reproduction.md, OUT/reproduction.csv and PNG plots.
+lag-compensated) on each; :func:`emfusion.reproduce_report.reproduce` also writes
+OUT/reproduction.md, OUT/reproduction.csv and PNG plots.
 
 Definitions (positions are the magnetometer's r in the dock frame D, metres):
 
@@ -31,7 +32,6 @@ the paper's cases, an IMU without gyro bias (the paper simulated a known attitud
 from __future__ import annotations
 
 import dataclasses
-import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,8 +40,6 @@ import numpy as np
 
 from emfusion.config import Config, load_config
 from emfusion.simulation.impairments import Impairments
-
-log = logging.getLogger(__name__)
 
 HANDSHAKE_S = 4.5  # s after the first sample (inside the first dwell / the initial hold)
 SETTLE_S = 4.5  # s after a dwell starts before its solutions count
@@ -304,12 +302,11 @@ def geometry_summary() -> dict:
             "range_azimuth_elevation_deg": list(RANGE_AZ_EL_DEG)}
 
 
-def reproduce(cfg: Config | None = None, out_dir: str | Path = "reproduction", quick: bool = False,
-              seed: int = 0, progress: bool = True, jobs: int = 1) -> ReproductionResult:
-    """Run every case (``quick``: shortened dives), write the table, CSV and plots to out_dir."""
+def run_reproduction(cfg: Config | None = None, quick: bool = False, seed: int = 0,
+                     progress: bool = True, jobs: int = 1) -> ReproductionResult:
+    """Run every case (``quick``: shortened dives; ``jobs`` processes); no files written
+    (:func:`emfusion.reproduce_report.reproduce` writes the table, CSV and plots)."""
     cfg = cfg or load_config()
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     wall = time.perf_counter()
     jobs_args = [(c, cfg, seed, quick, False) for c in CASES]
     if jobs > 1:
@@ -323,15 +320,6 @@ def reproduce(cfg: Config | None = None, out_dir: str | Path = "reproduction", q
                                 [r for run in runs for r in run.range_rows], runs,
                                 geometry_summary(), 0.0, quick, [], seed, jobs)
     result.seconds = time.perf_counter() - wall
-    from emfusion import plots
-    from emfusion.reproduce_report import write_csv, write_markdown
-
-    result.files = [write_csv(result, out / "reproduction.csv"),
-                    plots.static_figure(runs, out / "static.png"),
-                    plots.dynamic_figure(runs, out / "dynamic.png"),
-                    plots.range_figure(result.range_rows, RANGE_LIMITS, out / "range.png")]
-    result.files.insert(0, write_markdown(result, out / "reproduction.md"))
-    log.info("reproduction: %d rows in %.1f s -> %s", len(result.rows), result.seconds, out)
     return result
 
 

@@ -1,4 +1,5 @@
-"""Report of :func:`emfusion.reproduce.reproduce`: the CSV, and the Markdown table with analysis.
+"""Report of :func:`emfusion.reproduce.run_reproduction`: the CSV, and the Markdown table with
+analysis; :func:`reproduce` runs and writes it.
 
 The analysis paragraphs are generated from the run's numbers (so the quick run's report is
 consistent with itself), plus sensitivity figures computed here: the noise-free LM error of
@@ -15,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from emfusion.reproduce import CASES, RANGE_LIMITS, ROWS, ReproductionResult
+from emfusion.reproduce import CASES, RANGE_LIMITS, ROWS, ReproductionResult, run_reproduction
 
 
 def _cm(x: float | None, nd: int = 2) -> str:
@@ -214,3 +215,25 @@ def _analysis(res: ReproductionResult, sens: dict) -> list[str]:
          "6.3 nT against 18.5 nT), so its variance is floored at the theoretical lock-in noise; "
          "the reported covariance then matches the bound and the 4-sigma gate is 4 sigma."),
     ]
+
+
+def reproduce(cfg=None, out_dir: str | Path = "reproduction", quick: bool = False,
+              seed: int = 0, progress: bool = True, jobs: int = 1) -> ReproductionResult:
+    """Run every case (:func:`~emfusion.reproduce.run_reproduction`), write the table, CSV
+    and plots to out_dir."""
+    import logging
+
+    from emfusion import plots
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    result = run_reproduction(cfg, quick, seed, progress, jobs)
+    runs = result.runs
+    result.files = [write_csv(result, out / "reproduction.csv"),
+                    plots.static_figure(runs, out / "static.png"),
+                    plots.dynamic_figure(runs, out / "dynamic.png"),
+                    plots.range_figure(result.range_rows, RANGE_LIMITS, out / "range.png")]
+    result.files.insert(0, write_markdown(result, out / "reproduction.md"))
+    logging.getLogger(__name__).info("reproduction: %d rows in %.1f s -> %s", len(result.rows),
+                                     result.seconds, out)
+    return result

@@ -130,7 +130,7 @@ def test_observability_degeneracies():
 
 
 def test_calibrated_toml_round_trips(tmp_path):
-    from emfusion.calibration.calibrate import CalibrationResult, calibrated_config, calibrated_toml
+    from emfusion.calibration.result import CalibrationResult, calibrated_config, calibrated_toml
 
     res = CalibrationResult(np.array([1.1, 0.9, 0.95]), np.eye(3) * 1e-4, np.eye(3),
                             np.array([1.0, -2.0, 0.5]), np.eye(3) * 1e-6,

@@ -237,7 +237,8 @@ def test_frequency_errors_tracked_calibrated_and_flown():
     frequencies, and its config meets the dynamic target (the nominal references fly at
     ~17 mm since the front end's carrier phase is continuous at the tracker's start; before,
     every coil's sign flipped within 6 s: 913 / 883 mm online / batch)."""
-    from emfusion.calibration.calibrate import calibrate, calibrated_config, with_frequencies
+    from emfusion.calibration.calibrate import calibrate, with_frequencies
+    from emfusion.calibration.result import calibrated_config
     from emfusion.frontend.pipeline import smoother_measurements
 
     d, truth = simulate("dynamic", CFG, 1, Impairments(frequency_error=0.006, seed=1),

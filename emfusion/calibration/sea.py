@@ -211,26 +211,6 @@ def with_sea(hp, fit: SeaFit):
                                components=c)
 
 
-def fit_dive_sea(dive, cfg, handshake, measurements=None, use_images: bool = True) -> SeaFit:
-    """The sea of a recorded dive: one fixed-lag smoothing pass with the configured dock
-    model (:func:`emfusion.smoother.batch.fixed_lag_pass`), then :func:`fit_sea` on its dock
-    depths. Raises EstimationError if the record is too short."""
-    from emfusion.smoother.batch import fixed_lag_pass, pass_dock_depths
-    from emfusion.smoother.graph import resolve
-
-    if measurements is None:
-        from emfusion.frontend.pipeline import smoother_measurements
-
-        measurements = smoother_measurements(dive, cfg, handshake)
-    grid = None
-    if len(measurements) > 1:
-        grid = (int(measurements.t_ns[0]), int(np.median(np.diff(measurements.t_ns))))
-    p = resolve(None, cfg)
-    sm = fixed_lag_pass(dive, cfg, handshake, p, measurements, measurement_grid=grid,
-                        use_images=use_images)
-    return fit_sea(*pass_dock_depths(sm), reference=p.heave.oscillators)
-
-
 def sea_dock(dock, fit: SeaFit):
     """The config's ``[dock]`` (:class:`emfusion.config.Dock`) with the fitted oscillators
     (``wave_periods_s``, ``heave_stds_m``, ``heave_dampings``; one: the single-oscillator

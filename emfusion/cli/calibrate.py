@@ -41,7 +41,8 @@ def run(args: argparse.Namespace) -> int:
     import json
     from pathlib import Path
 
-    from emfusion.calibration.calibrate import CalibrationPriors, calibrate, calibrated_toml
+    from emfusion.calibration.calibrate import CalibrationPriors, calibrate
+    from emfusion.calibration.result import calibrated_toml
     from emfusion.config import load_config
     from emfusion.errors import ConfigError
     from emfusion.frontend.handshake import handshake_from_args
@@ -84,9 +85,10 @@ def _with_sea(text: str, dive, cfg, hs) -> str:
     import logging
     import tomllib
 
-    from emfusion.calibration.sea import fit_dive_sea, sea_dock
+    from emfusion.calibration.sea import sea_dock
     from emfusion.config import config_from_dict, config_to_toml
     from emfusion.errors import EstimationError
+    from emfusion.smoother.batch import fit_dive_sea
 
     try:
         fit = fit_dive_sea(dive, cfg, hs)

@@ -20,7 +20,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from emfusion.config import load_config
     from emfusion.errors import ConfigError
-    from emfusion.reproduce import reproduce
+    from emfusion.reproduce_report import reproduce
 
     if args.jobs < 1:
         raise ConfigError(f"--jobs must be >= 1, got {args.jobs}")

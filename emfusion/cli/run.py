@@ -78,7 +78,7 @@ def write_calibrated(args, cfg, cal) -> None:
         return
     from pathlib import Path
 
-    from emfusion.calibration.calibrate import calibrated_toml
+    from emfusion.calibration.result import calibrated_toml
 
     dive = args.dive if isinstance(args.dive, str) else args.dive[0]
     tool = f"emfusion {'smooth' if isinstance(args.dive, list) else 'run'} --calibrate"

@@ -29,28 +29,22 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, replace
-from functools import lru_cache
 
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
-from scipy.stats import chi2
 
 from emfusion.config import Config
 from emfusion.errors import EstimationError
 from emfusion.factors.heave import HeaveParams, heave_from_config, oscillator_transition
 from emfusion.factors.imu import GRAVITY
 from emfusion.factors.motion import depth_sigma
+from emfusion.filter.field import field_update
+from emfusion.filter.state import BA, BG, DH, DIM, DO, DP, DY, DZ, EZ, P_, TH, V_, chi2_gate
 from emfusion.geometry import matrix_to_quat, rot_z, skew, so3_exp
 from emfusion.physics.beacon import coil_field_jacobians, coil_fields
 
 log = logging.getLogger(__name__)
 
-# error-state layout
-P_, V_, TH, BA, BG, DP = (slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12),
-                          slice(12, 15), slice(15, 18))
-DZ, DH, DY, DO = 17, 18, 19, 20
-DIM = 21
-EZ = np.array([0.0, 0.0, 1.0])
 G_W = np.array([0.0, 0.0, -GRAVITY])
 
 
@@ -66,11 +60,6 @@ def _exp_small(v: np.ndarray) -> np.ndarray:
     return np.array([[1.0 - b * (y * y + z * z), b * x * y - a * z, b * x * z + a * y],
                      [b * x * y + a * z, 1.0 - b * (x * x + z * z), b * y * z - a * x],
                      [b * x * z - a * y, b * y * z + a * x, 1.0 - b * (x * x + y * y)]])
-
-
-@lru_cache(maxsize=64)
-def _chi2_gate(prob: float, dof: int) -> float:
-    return float(chi2.ppf(prob, dof))
 
 
 @dataclass(frozen=True)
@@ -367,8 +356,6 @@ class ErrorStateEKF:
     def update_field(self, b: np.ndarray, cov: np.ndarray, valid: np.ndarray) -> bool:
         """One window: b (n, 3) [T] in M, cov (n, 3, 3) [T^2], valid (n,). True if used
         (applied as an update or as a re-acquisition); see :mod:`emfusion.filter.field`."""
-        from emfusion.filter.field import field_update
-
         return field_update(self, b, cov, valid)
 
     def update_depth(self, depth_m: float) -> bool:
@@ -387,7 +374,7 @@ class ErrorStateEKF:
         Rm = np.array([[self.depth_sigma**2]])
         y = float(depth_m) - h[0]
         s = float((H @ self.ekf.P @ H.T)[0, 0]) + Rm[0, 0]
-        if y * y / s > _chi2_gate(self.p.depth_gate_prob, 1):
+        if y * y / s > chi2_gate(self.p.depth_gate_prob, 1):
             self.counts["depth_rejected"] += 1
             return False
         self._update(np.array([float(depth_m)]), h, H, Rm)

@@ -31,7 +31,8 @@ import math
 import numpy as np
 
 from emfusion.errors import EstimationError
-from emfusion.filter.ekf import DIM, P_, _chi2_gate
+from emfusion.filter.reacquire import try_reacquire, window_fix
+from emfusion.filter.state import DIM, P_, chi2_gate
 from emfusion.frontend.measurements import split_coils
 
 
@@ -56,7 +57,7 @@ def _weak_consistent(ekf, b: np.ndarray, cov: np.ndarray, weak: np.ndarray) -> l
     for j, i in enumerate(idx):
         S[3 * j:3 * j + 3, 3 * j:3 * j + 3] += cov[i]
     try:
-        ok = float(y @ np.linalg.solve(S, y)) <= _chi2_gate(ekf.p.gate_prob, len(y))
+        ok = float(y @ np.linalg.solve(S, y)) <= chi2_gate(ekf.p.gate_prob, len(y))
     except np.linalg.LinAlgError:
         ok = False
     if not ok:
@@ -66,8 +67,6 @@ def _weak_consistent(ekf, b: np.ndarray, cov: np.ndarray, weak: np.ndarray) -> l
 
 def field_update(ekf, b: np.ndarray, cov: np.ndarray, valid: np.ndarray) -> bool:
     """Apply one window to ``ekf`` (see the module docstring); True if it was used."""
-    from emfusion.filter.reacquire import try_reacquire, window_fix
-
     p = ekf.p
     # decisions on the strong coils; a weak one joins where it agrees with the prediction
     strong, weak = split_coils(b, cov, valid)
@@ -99,7 +98,7 @@ def field_update(ekf, b: np.ndarray, cov: np.ndarray, valid: np.ndarray) -> bool
     if weak.any():
         idx += _weak_consistent(ekf, b, cov, np.flatnonzero(weak))
     m = 3 * len(idx)
-    gate = _chi2_gate(p.gate_prob, m)
+    gate = chi2_gate(p.gate_prob, m)
     z = np.concatenate([b[i] for i in idx])
     h, H = _stack(ekf, ekf.x, idx)
     Rm = np.zeros((m, m))

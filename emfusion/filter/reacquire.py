@@ -24,6 +24,8 @@ import logging
 
 import numpy as np
 
+from emfusion.filter.state import DIM, DP, DY, EZ, P_, V_
+
 log = logging.getLogger(__name__)
 
 
@@ -56,8 +58,6 @@ def window_fix(ekf, b: np.ndarray, cov: np.ndarray, valid: np.ndarray):
 
 def reset_position(ekf, r: np.ndarray, cov_r: np.ndarray) -> None:
     """Forget position and velocity of ``ekf`` and take the fix r (3,) [m, D], cov_r [m^2]."""
-    from emfusion.filter.ekf import DIM, DP, DY, EZ, P_, V_
-
     ekf.flush()
     P = ekf.ekf.P
     for sl in (P_, V_):

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
+from emfusion.calibration.sea import SeaFit, fit_sea, with_sea
 from emfusion.config import Config
 from emfusion.errors import EstimationError
 from emfusion.frontend.measurements import FieldMeasurements
@@ -193,7 +194,7 @@ class BatchResult:
     fallback: str | None = None  # why Gauss-Newton failed (rows are then the online estimates)
     graph: gtsam.NonlinearFactorGraph | None = None  # the polished graph and its solution
     values: gtsam.Values | None = None
-    sea: object | None = None  # the SeaFit used (emfusion.calibration.sea), if fitted
+    sea: SeaFit | None = None  # the sea fit used, if fitted
 
     def estimates(self, label: str = "batch"):
         return to_pose_estimates(self.rows, label)
@@ -324,11 +325,26 @@ def pass_dock_depths(sm: OnlineSmoother) -> tuple[np.ndarray, np.ndarray]:
     return t, np.array([vals.atPose3(D(k)).translation()[2] for k in range(len(sm.times))])
 
 
+def fit_dive_sea(dive, cfg, handshake, measurements=None, use_images: bool = True) -> SeaFit:
+    """The sea of a recorded dive: one fixed-lag smoothing pass with the configured dock
+    model (:func:`fixed_lag_pass`), then :func:`emfusion.calibration.sea.fit_sea` on its dock
+    depths. Raises EstimationError if the record is too short."""
+    if measurements is None:
+        from emfusion.frontend.pipeline import smoother_measurements
+
+        measurements = smoother_measurements(dive, cfg, handshake)
+    grid = None
+    if len(measurements) > 1:
+        grid = (int(measurements.t_ns[0]), int(np.median(np.diff(measurements.t_ns))))
+    p = resolve(None, cfg)
+    sm = fixed_lag_pass(dive, cfg, handshake, p, measurements, measurement_grid=grid,
+                        use_images=use_images)
+    return fit_sea(*pass_dock_depths(sm), reference=p.heave.oscillators)
+
+
 def _fit_sea(sm: OnlineSmoother, p: SmootherParams):
     """(SeaFit, params with the fitted heave) from a pass's dock depths, or (None, p) if the
     fit failed or did not beat the configured model (BIC)."""
-    from emfusion.calibration.sea import fit_sea, with_sea
-
     try:
         fit = fit_sea(*pass_dock_depths(sm), reference=p.heave.oscillators)
     except EstimationError as exc:

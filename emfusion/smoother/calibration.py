@@ -28,6 +28,7 @@ import logging
 import gtsam
 import numpy as np
 
+from emfusion.calibration.result import CalibrationResult
 from emfusion.config import Config
 from emfusion.errors import EstimationError
 from emfusion.geometry import matrix_to_rpy, rpy_to_matrix
@@ -193,10 +194,8 @@ class OnlineCalibrationEstimate:
     has_q: bool
 
     def result(self, cfg: Config):
-        """As a :class:`~emfusion.calibration.calibrate.CalibrationResult` (configured
+        """As a :class:`~emfusion.calibration.result.CalibrationResult` (configured
         frequencies): its summary, common/relative scales and calibrated TOML."""
-        from emfusion.calibration.calibrate import CalibrationResult
-
         n = len(self.scales)
         return CalibrationResult(self.scales.copy(), self.scale_cov.copy(), self.R_BM.copy(),
                                  np.degrees(matrix_to_rpy(self.R_BM)), self.misalignment_cov_rad.copy(),
