@@ -83,7 +83,8 @@ class FilterParams:
     its innovation covariance) above which that coil's R is inflated by (d / k); 3.37 is
     the 99 % point of a 3-dof chi; speed_limit: soft |v| <= v_max pseudo-measurement
     (std ``speed_sigma``) at every output stamp; valid_max_std_m: outputs with a larger
-    position std are flagged not valid; cov_step_s: longest covariance step; level_s:
+    position std are flagged not valid; field_timeout_s: no field update for this long ->
+    health flag IMU_ONLY (as the smoother's); cov_step_s: longest covariance step; level_s:
     the mean specific force over the first ``level_s`` after the handshake (the vehicle
     hovers there) levels roll and pitch (std ``level_sigma`` m/s^2); 0 switches it off.
     """
@@ -109,13 +110,14 @@ class FilterParams:
     origin_depth_sigma: float = 1.0
     depth_gate_prob: float = 0.9999
     valid_max_std_m: float = 0.1
+    field_timeout_s: float = 2.0
     cov_step_s: float = 0.05
     heave: HeaveParams | None = None  # dock model; None: from the config's [dock] section
 
     def __post_init__(self) -> None:
         for name in ("keyframe_dt_s", "huber_k", "speed_sigma", "origin_depth_sigma",
                      "valid_max_std_m", "cov_step_s", "reacquire_max_rms", "reacquire_std_m",
-                     "imu_gap_s", "gap_accel_sigma", "gap_gyro_sigma"):
+                     "imu_gap_s", "gap_accel_sigma", "gap_gyro_sigma", "field_timeout_s"):
             if not getattr(self, name) > 0:
                 raise EstimationError(f"FilterParams.{name} must be > 0, got {getattr(self, name)}")
         for name in ("gate_prob", "depth_gate_prob"):

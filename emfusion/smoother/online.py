@@ -55,6 +55,7 @@ from emfusion.smoother.graph import (
 from emfusion.smoother.output import Estimate, EstimateLog
 from emfusion.smoother.predict import Predictor
 from emfusion.smoother.record import Recorder
+from emfusion.types import RecordKind
 
 log = logging.getLogger(__name__)
 
@@ -169,20 +170,20 @@ class OnlineSmoother:
         return recovery.fetch_state(self._isam, k)
 
     # ------------------------------------------------------------------ input
-    def push(self, kind: str, record) -> None:
-        """Dispatch an :func:`~emfusion.io.dive_mcap.iter_dive` record by kind."""
-        if kind == "imu":
+    def push(self, kind: RecordKind | str, record) -> None:
+        """Dispatch an :func:`~emfusion.io.dive_mcap.iter_dive` record by kind
+        (:class:`~emfusion.types.RecordKind`; ValueError for an unknown kind)."""
+        kind = RecordKind(kind)
+        if kind is RecordKind.IMU:
             self.push_imu(record.t_ns, record.gyro, record.accel)
-        elif kind == "mag":
+        elif kind is RecordKind.MAG:
             self.push_mag(record.t_ns, record.field)
-        elif kind == "pressure":
+        elif kind is RecordKind.PRESSURE:
             self.push_pressure(record.t_ns, record.pressure_pa)
-        elif kind == "image":
+        elif kind is RecordKind.IMAGE:
             self.push_image(record)
-        elif kind == "camera_info":
-            self._camera_info = record
         else:
-            raise EstimationError(f"unknown record kind {kind!r}")
+            self._camera_info = record
 
     def push_imu(self, t_ns: int, gyro, accel) -> None:
         """One IMU sample (rad/s, m/s^2 specific force, frame B); may create keyframes."""
@@ -209,7 +210,7 @@ class OnlineSmoother:
         """IMU samples (N,) int64 ns, (N, 3) rad/s and m/s^2 in B, in arrival order: the same
         as N :meth:`push_imu` calls when no other sample arrives in between (estimates and
         keyframes due at the last sample are made after all of them are buffered; each uses
-        only the samples up to its own stamp)."""
+        only the samples up to its own stamp). Raises ValueError if the lengths differ."""
         t, g, a = imu_chunk(t_ns, gyro, accel, self._imu_last, self.counts)
         if not len(t):
             return
@@ -246,11 +247,12 @@ class OnlineSmoother:
                 self._feed_frontend()
 
     def push_mag_batch(self, t_ns: np.ndarray, field: np.ndarray) -> None:
-        """Magnetometer samples (N,) int64 ns, (N, 3) T in M (as N :meth:`push_mag` calls)."""
+        """Magnetometer samples (N,) int64 ns, (N, 3) T in M (as N :meth:`push_mag` calls).
+        Raises ValueError if the lengths differ."""
         t = np.asarray(t_ns, dtype=np.int64)
         f = np.asarray(field, dtype=float).reshape(-1, 3)
         if len(t) != len(f):
-            raise EstimationError(f"push_mag_batch: {len(t)} stamps, {len(f)} field rows")
+            raise ValueError(f"push_mag_batch: {len(t)} stamps, {len(f)} field rows")
         sat = np.flatnonzero((np.abs(f) >= self._sat_level).any(axis=1)) if saturated(f, self._sat_level) else ()
         if len(sat):
             self._sat.extend(t[sat].tolist())

@@ -4,9 +4,9 @@ velocity, health) and their conversion to :class:`~emfusion.io.estimates.PoseEst
 Relative pose T_DB = T_WD^-1 T_WB: position r (m, in D), attitude R_DB, covariance in ROS
 order (x, y, z, rot x, rot y, rot z) read in the dock frame. Velocity is the vehicle's
 world velocity V (m/s, frame W: the controller's frame; W = dock frame at the handshake).
-Health bits: IMU_ONLY (no field factor for ``field_timeout_s``), SATURATED (magnetometer
-saturated within the last second), LARGE_COV (position std > ``valid_max_std_m``,
-also clears ``valid``), NONFINITE.
+Health bits (:class:`emfusion.types.Health`): IMU_ONLY (no field factor for
+``field_timeout_s``), SATURATED (magnetometer saturated within the last second), LARGE_COV
+(position std > ``valid_max_std_m``, also clears ``valid``), NONFINITE.
 """
 
 from __future__ import annotations
@@ -18,12 +18,12 @@ import gtsam
 import numpy as np
 
 from emfusion.io.estimates import PoseEstimates
+from emfusion.types import Health
 
 _I6 = np.eye(6)
 
-IMU_ONLY, SATURATED, LARGE_COV, NONFINITE = 1, 2, 4, 8
-HEALTH_BITS = {"imu_only": IMU_ONLY, "saturated": SATURATED, "large_cov": LARGE_COV,
-               "nonfinite": NONFINITE}
+IMU_ONLY, SATURATED, LARGE_COV, NONFINITE = (int(Health.IMU_ONLY), int(Health.SATURATED),
+                                             int(Health.LARGE_COV), int(Health.NONFINITE))
 
 
 @dataclass
@@ -38,14 +38,15 @@ class Estimate:
     dock_z: float
     heave_rate: float
     valid: bool
-    health: int
+    health: Health
 
     @property
     def position_std(self) -> np.ndarray:
         return np.sqrt(np.clip(np.diag(self.cov)[:3], 0.0, None))
 
     def health_names(self) -> list[str]:
-        return [n for n, b in HEALTH_BITS.items() if self.health & b]
+        """The names of the health bits set, lower case (e.g. ["imu_only"])."""
+        return [b.name.lower() for b in Health if self.health & b]
 
 
 def make_estimate(t_ns: int, x: gtsam.Pose3, d: gtsam.Pose3, vel: np.ndarray, h: float,
@@ -77,7 +78,7 @@ def make_estimate(t_ns: int, x: gtsam.Pose3, d: gtsam.Pose3, vel: np.ndarray, h:
         health |= LARGE_COV
         ok = False
     return Estimate(int(t_ns), r, q, cov, np.asarray(vel, dtype=float).copy(),
-                    float(d.translation()[2]), float(h), ok, health)
+                    float(d.translation()[2]), float(h), ok, Health(health))
 
 
 class EstimateLog:
