@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from filter_reference import reference_filter_dive
 
 from emfusion.config import load_config
 from emfusion.filter.dive import filter_dive, measurement_grid
@@ -14,7 +15,6 @@ from emfusion.frontend.handshake import truth_handshake
 from emfusion.simulation.simulate import SimOptions, simulate
 from emfusion.smoother.synthetic import synthetic_measurements
 from emfusion.types import RecordKind
-from filter_reference import reference_filter_dive
 
 CFG = load_config()
 
@@ -79,7 +79,7 @@ def test_pushed_sample_by_sample_with_polling(dive):
 
 
 def test_bad_arguments_raise_value_error(dive):
-    d, _, fm, hs = dive
+    hs = dive[3]
     flt = OnlineFilter(CFG, hs)
     with pytest.raises(ValueError, match="unknown|not a valid"):
         flt.push("sonar", None)
