@@ -25,7 +25,7 @@ from emfusion.geometry import quat_to_matrix
 from emfusion.simulation.impairments import Impairments
 from emfusion.simulation.simulate import SimOptions, simulate
 from emfusion.smoother.batch import smooth
-from emfusion.smoother.graph import SmootherParams
+from emfusion.smoother.params import SmootherParams
 
 HANDSHAKE_S = 4.0  # inside the first hold; the front end's 6 s pre-buffer has settled by then
 PARAMS = SmootherParams(velocity_prior_sigma=0.02)  # the vehicle hovers at the handshake

@@ -97,8 +97,8 @@ def measured(seed: int, dv, truth, cfg0: Config, variants: bool = False) -> dict
     from emfusion.frontend.handshake import find_handshake
     from emfusion.frontend.pipeline import smoother_measurements
     from emfusion.smoother.batch import replay, smooth
-    from emfusion.smoother.graph import SmootherParams
     from emfusion.smoother.online import OnlineSmoother
+    from emfusion.smoother.params import SmootherParams
 
     cfg = cfg0.replace(dock=dataclasses.replace(cfg0.dock, mount="fixed"))
     hs = find_handshake(dv, cfg)

@@ -37,8 +37,8 @@ from emfusion.frontend.handshake import truth_handshake
 from emfusion.frontend.pipeline import FieldFrontend
 from emfusion.simulation.simulate import SimOptions, simulate
 from emfusion.smoother.batch import replay, smooth
-from emfusion.smoother.graph import SmootherParams
 from emfusion.smoother.online import OnlineSmoother
+from emfusion.smoother.params import SmootherParams
 
 CFG = load_config()
 CASES = (("docking", 60.0, 1), ("docking", 60.0, 3), ("dynamic", 40.0, 1))

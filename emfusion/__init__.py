@@ -44,7 +44,7 @@ _EXPORTS = {
     "FieldMeasurements": "emfusion.frontend.measurements",
     "OnlineEstimator": "emfusion.estimator",
     "OnlineSmoother": "emfusion.smoother.online",
-    "SmootherParams": "emfusion.smoother.graph",
+    "SmootherParams": "emfusion.smoother.params",
     "smooth": "emfusion.smoother.batch",
     "BatchResult": "emfusion.smoother.batch",
     "ErrorStateEKF": "emfusion.filter.ekf",

@@ -90,7 +90,7 @@ def _inputs(stage: str, d: Path, spec: BenchSpec):
         return lambda: run_filter(dive, cfg, hs, measurements=fm), span, ""
     if stage == "online":
         from emfusion.compare import _online
-        from emfusion.smoother.graph import SmootherParams
+        from emfusion.smoother.params import SmootherParams
 
         return lambda: _online(dive, cfg, hs, fm, SmootherParams(), False), span, "0.1 s keyframes"
     if stage == "batch":

@@ -97,7 +97,7 @@ def run_estimators(dive: Dive, cfg: Config, hs, estimators=ESTIMATORS, params=No
     Returns (label -> estimates, stage -> CPU seconds, baseline FieldMeasurements or None).
     """
     from emfusion.frontend.pipeline import baseline_measurements, smoother_measurements
-    from emfusion.smoother.graph import SmootherParams
+    from emfusion.smoother.params import SmootherParams
 
     unknown = [e for e in estimators if e not in ESTIMATORS]
     if unknown:

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from emfusion.errors import ConfigError
+from emfusion.types import DockMount, FieldModel
 
 MU0 = 4e-7 * math.pi  # T m / A
 GAUSS = 1e-4  # T
@@ -52,7 +53,7 @@ class Coil:
 @dataclass(frozen=True)
 class Beacon:
     coils: tuple[Coil, ...]
-    model: str = "dipole"  # "dipole" or "loop" (finite circular loop, elliptic integrals)
+    model: FieldModel = FieldModel.DIPOLE  # or LOOP (finite circular loop, elliptic integrals)
     mu_r: float = 1.0
 
     @property
@@ -180,7 +181,7 @@ class Dock:
     at the wave period with this stationary std, horizontal sway as a Gauss-Markov process,
     slow yaw) or "fixed" (rigidly mounted, e.g. a tank: the dock does not move)."""
 
-    mount: str = "hanging"
+    mount: DockMount = DockMount.HANGING
     wave_period_s: float = 6.0
     heave_std_m: float = 0.05  # stationary std of the heave about its mean
     heave_damping: float = 0.15  # damping ratio of the heave oscillator
@@ -235,6 +236,9 @@ def _err(src: str, key: str, msg: str) -> ConfigError:
     return ConfigError(f"{src}: key '{key}': {msg}")
 
 
+_ENUMS = {"FieldModel": FieldModel, "DockMount": DockMount}  # annotation -> enum
+
+
 def _coerce(src: str, key: str, value: Any, ftype: Any) -> Any:
     """Check and convert one TOML value to the dataclass field's annotated type."""
     t = str(ftype)
@@ -263,6 +267,11 @@ def _coerce(src: str, key: str, value: Any, ftype: Any) -> Any:
         if not isinstance(value, str):
             raise _err(src, key, f"expected a string, got {value!r}")
         return value
+    if t in _ENUMS:  # a fixed choice: the TOML string, parsed to its enum
+        choices = _ENUMS[t]
+        if not isinstance(value, str) or value not in {c.value for c in choices}:
+            raise _err(src, key, f"must be {' or '.join(repr(str(c)) for c in choices)}, got {value!r}")
+        return choices(value)
     if t.startswith("tuple[float"):
         if not isinstance(value, list) or not all(
             isinstance(x, (int, float)) and not isinstance(x, bool) for x in value
@@ -334,9 +343,7 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> Config:
     extra = set(rest) - {"model", "mu_r"}
     if extra:
         raise _err(source, f"beacon.{min(extra, key=str)}", "unknown key (valid: coils, model, mu_r)")
-    model = rest.get("model", "dipole")
-    if model not in ("dipole", "loop"):
-        raise _err(source, "beacon.model", f"must be 'dipole' or 'loop', got {model!r}")
+    model = _coerce(source, "beacon.model", rest.get("model", "dipole"), "FieldModel")
     mu_r = _coerce(source, "beacon.mu_r", rest.get("mu_r", 1.0), "float")
     if mu_r <= 0:
         raise _err(source, "beacon.mu_r", f"must be > 0, got {mu_r}")
@@ -376,8 +383,6 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> Config:
         if name in data:
             sections[name] = _build(cls, data[name], source, name)
     cfg = Config(beacon=beacon, markers=markers, source=source, **sections)
-    if cfg.dock.mount not in ("hanging", "fixed"):
-        raise _err(source, "dock.mount", f"must be 'hanging' or 'fixed', got {cfg.dock.mount!r}")
     _check_sea(cfg.dock, source)
     if min(cfg.magnetometer.misalignment_sigma_deg) < 0:
         raise _err(source, "magnetometer.misalignment_sigma_deg", "values must be >= 0")

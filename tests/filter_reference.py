@@ -26,7 +26,7 @@ _ARRIVE, _CKPT, _IMU, _PRESS, _GRAV, _OUT = 0, 1, 2, 3, 4, 5
 def output_stamps(cfg: Config, hs: Handshake, fm: FieldMeasurements, t_end_ns: int,
                   keyframe_dt_s: float) -> np.ndarray:
     """The smoother's keyframe stamps: regular grid from the handshake + window centres."""
-    from emfusion.smoother.graph import Schedule
+    from emfusion.smoother.schedule import Schedule
 
     dt_ns = round(keyframe_dt_s * 1e9)
     t0 = int(hs.t_ns)

@@ -11,8 +11,8 @@ from emfusion.config import load_config
 from emfusion.frontend.handshake import truth_handshake
 from emfusion.simulation.simulate import SimOptions, simulate
 from emfusion.smoother.batch import replay
-from emfusion.smoother.graph import SmootherParams
 from emfusion.smoother.online import OnlineSmoother
+from emfusion.smoother.params import SmootherParams
 from emfusion.smoother.synthetic import synthetic_measurements
 
 CFG = load_config()

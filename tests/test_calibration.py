@@ -290,7 +290,7 @@ def test_misalignment_yaw_within_half_a_degree_when_the_vehicle_rolls_and_pitche
     from emfusion.simulation.impairments import Impairments
     from emfusion.simulation.simulate import SimOptions, simulate
     from emfusion.simulation.trajectory import Attitude, ScenarioOptions
-    from emfusion.smoother.graph import SmootherParams
+    from emfusion.smoother.params import SmootherParams
 
     opt = SimOptions(camera=False, duration_s=40.0, scenario=ScenarioOptions(
         attitude=Attitude(amplitudes_deg=(15.0, 10.0, 30.0), periods_s=(7.0, 9.0, 30.0))))

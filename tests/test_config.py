@@ -277,7 +277,7 @@ def test_dock_section_sets_the_estimators_dock_model(tmp_path):
     from emfusion.config import Dock
     from emfusion.factors.heave import FIXED_DOCK, heave_from_config
     from emfusion.filter.ekf import FilterParams
-    from emfusion.smoother.graph import SmootherParams, resolve
+    from emfusion.smoother.params import SmootherParams, resolve
 
     p = write_variant(tmp_path, "wave_period_s = 6.0", "wave_period_s = 9.5")
     cfg = load_config(p)

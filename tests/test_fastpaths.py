@@ -14,7 +14,7 @@ from emfusion.physics.beacon import coil_field_jacobians, coil_fields
 from emfusion.smoother import reacquire
 from emfusion.smoother.depth import depth_m
 from emfusion.smoother.feed import ImuBuffer, saturated
-from emfusion.smoother.graph import B, D, H, V, X
+from emfusion.smoother.keys import B, D, H, V, X
 from emfusion.smoother.predict import anchor_cov
 
 CFG = load_config()

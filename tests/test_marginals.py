@@ -10,9 +10,10 @@ from emfusion.config import load_config
 from emfusion.frontend.handshake import truth_handshake
 from emfusion.simulation.simulate import SimOptions, simulate
 from emfusion.smoother.batch import gauss_newton, replay
-from emfusion.smoother.graph import D, SmootherParams, X, joint_xd
-from emfusion.smoother.marginals import joint_xd_blocks, keyframe_marginals
+from emfusion.smoother.keys import D, X
+from emfusion.smoother.marginals import joint_xd, joint_xd_blocks, keyframe_marginals
 from emfusion.smoother.online import OnlineSmoother
+from emfusion.smoother.params import SmootherParams
 from emfusion.smoother.synthetic import synthetic_measurements
 
 CFG = load_config()

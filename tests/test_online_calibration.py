@@ -30,8 +30,8 @@ from emfusion.simulation.impairments import Impairments
 from emfusion.simulation.simulate import SimOptions, simulate
 from emfusion.smoother.batch import replay, smooth
 from emfusion.smoother.calibration import Q_KEY, S, batch_estimate, online_estimate
-from emfusion.smoother.graph import SmootherParams
 from emfusion.smoother.online import OnlineSmoother
+from emfusion.smoother.params import SmootherParams
 from emfusion.smoother.synthetic import synthetic_measurements
 
 CFG = load_config()

@@ -16,8 +16,9 @@ from emfusion.geometry import quat_to_matrix
 from emfusion.physics.beacon import coil_field_jacobians
 from emfusion.simulation.simulate import SimOptions, simulate
 from emfusion.smoother.batch import replay, smooth
-from emfusion.smoother.graph import Schedule, SmootherParams
 from emfusion.smoother.online import OnlineSmoother
+from emfusion.smoother.params import SmootherParams
+from emfusion.smoother.schedule import Schedule
 from emfusion.smoother.synthetic import default_sigma, synthetic_measurements
 
 
@@ -138,7 +139,7 @@ def test_online_equals_batch_with_full_lag(dyn, batch):
     measured ~0.25 sigma) -- that is the online engine's approximation, not a bug."""
     import gtsam
 
-    from emfusion.smoother.graph import D, X
+    from emfusion.smoother.keys import D, X
 
     # the online graph on the batch graph's keyframes (the batch outputs in between are
     # IMU predictions; compare at the last keyframe)

@@ -13,8 +13,8 @@ from emfusion.frontend.handshake import manual_handshake, truth_handshake
 from emfusion.geometry import quat_to_matrix
 from emfusion.simulation.simulate import SimOptions, simulate
 from emfusion.smoother.batch import replay, smooth
-from emfusion.smoother.graph import SmootherParams
 from emfusion.smoother.online import OnlineSmoother
+from emfusion.smoother.params import SmootherParams
 
 
 class _Flaky:
@@ -108,7 +108,7 @@ def test_reset_path_recovers(dyn, fault):
 def test_reset_from_nonfinite_prediction_uses_last_good_state(dyn):
     import gtsam
 
-    from emfusion.smoother.graph import B, D, H, V, X
+    from emfusion.smoother.keys import B, D, H, V, X
 
     _dive, truth, _fm, _hs = dyn
     sm = online_replay(dyn, t_end=int(truth.t_ns[0]) + 10_000_000_000)

@@ -41,8 +41,11 @@ from emfusion.factors.heave import FIXED_DOCK
 from emfusion.frontend.measurements import FieldMeasurements
 from emfusion.geometry import matrix_to_rpy, rpy_to_matrix
 from emfusion.smoother.calibration import Q_KEY, S
-from emfusion.smoother.graph import D, GraphBuilder, H, SmootherParams, V, X, joint_xd, resolve
+from emfusion.smoother.graph import GraphBuilder
+from emfusion.smoother.keys import D, H, V, X
+from emfusion.smoother.marginals import joint_xd
 from emfusion.smoother.output import make_estimate
+from emfusion.smoother.params import SmootherParams, resolve
 
 log = logging.getLogger(__name__)
 

@@ -40,7 +40,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def params_from_args(args):
     from emfusion.errors import EstimationError
-    from emfusion.smoother.graph import SmootherParams
+    from emfusion.smoother.params import SmootherParams
 
     if getattr(args, "calibrated_config", None) and not getattr(args, "calibrate", False):
         raise EstimationError("--calibrated-config needs --calibrate")

@@ -64,7 +64,7 @@ def _exp_small(v: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class FilterParams:
-    """Filter tuning (SI). Defaults mirror :class:`emfusion.smoother.graph.SmootherParams`.
+    """Filter tuning (SI). Defaults mirror :class:`emfusion.smoother.params.SmootherParams`.
 
     gate_prob: a window whose NIS (and, with ``iterations`` > 1, whose iterated cost)
     exceeds the chi-square quantile at this probability (dof = 3 x valid coils) is

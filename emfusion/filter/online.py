@@ -36,8 +36,8 @@ from emfusion.filter.ekf import ErrorStateEKF, FilterParams
 from emfusion.frontend.measurements import FieldMeasurements
 from emfusion.io.estimates import PoseEstimates
 from emfusion.smoother.feed import FrontendFeed
-from emfusion.smoother.graph import Schedule
 from emfusion.smoother.output import Estimate, EstimateLog
+from emfusion.smoother.schedule import Schedule
 from emfusion.types import Frame, Health, RecordKind
 
 # event order on equal stamps: field arrival, checkpoint, imu, pressure, levelling, output

@@ -15,7 +15,7 @@ import numpy as np
 
 from emfusion.frontend.measurements import split_coils
 from emfusion.smoother import reacquire
-from emfusion.smoother.graph import D, X
+from emfusion.smoother.keys import D, X
 
 log = logging.getLogger(__name__)
 

@@ -29,12 +29,14 @@ from emfusion.calibration.sea import SeaFit, fit_sea, with_sea
 from emfusion.config import Config
 from emfusion.errors import EstimationError
 from emfusion.frontend.measurements import FieldMeasurements
-from emfusion.smoother.graph import D, H, Schedule, SmootherParams, V, X, resolve
 from emfusion.smoother.interpolate import output_rows
+from emfusion.smoother.keys import D, H, V, X
 from emfusion.smoother.marginals import XD_INDEX, keyframe_marginals
 from emfusion.smoother.online import OnlineSmoother
 from emfusion.smoother.output import Estimate, make_estimate, to_pose_estimates
+from emfusion.smoother.params import SmootherParams, resolve
 from emfusion.smoother.predict import Predictor, anchor_cov
+from emfusion.smoother.schedule import Schedule
 
 log = logging.getLogger(__name__)
 

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import bisect
 import collections
+import math
+from dataclasses import dataclass
+from enum import Enum
 
 
 def depth_m(pressure_pa: float, depth) -> float:
@@ -12,11 +15,31 @@ def depth_m(pressure_pa: float, depth) -> float:
     return (pressure_pa - depth.atmospheric_pressure_pa) / (depth.water_density * depth.gravity)
 
 
+class DepthStatus(Enum):
+    """Outcome of a depth look-up (:meth:`DepthBuffer.at`)."""
+
+    FOUND = "found"  # interpolated between two samples (or a sample at the stamp)
+    LATER = "later"  # the stamp is not bracketed yet: ask again after the next sample
+    NONE = "none"  # before the first sample or across a gap: no depth there
+
+
+@dataclass(frozen=True, slots=True)
+class DepthAt:
+    """A depth look-up: its status and, when FOUND, the depth below the surface [m]."""
+
+    status: DepthStatus
+    depth_m: float = math.nan
+
+
+_LATER, _NONE = DepthAt(DepthStatus.LATER), DepthAt(DepthStatus.NONE)
+
+
 class DepthBuffer:
     """The last ``maxlen`` (stamp ns, depth m) samples, in stamp order.
 
-    :meth:`at` linearly interpolates the depth at a keyframe stamp: "later" if the stamp is
-    not bracketed yet, None across a gap longer than ``max_gap_s`` or before the first sample.
+    :meth:`at` linearly interpolates the depth at a keyframe stamp (:class:`DepthAt`):
+    LATER if the stamp is not bracketed yet, NONE across a gap longer than ``max_gap_s``
+    or before the first sample.
     """
 
     def __init__(self, max_gap_s: float, maxlen: int = 64) -> None:
@@ -30,18 +53,19 @@ class DepthBuffer:
         self.samples.append((int(t_ns), float(depth_m)))
         return True
 
-    def at(self, tk: int):
+    def at(self, tk: int) -> DepthAt:
+        """The depth at stamp ``tk`` [ns] (see the class docstring)."""
         ps = self.samples
         if not ps or ps[-1][0] < tk:
-            return "later"
+            return _LATER
         ts = [p[0] for p in ps]
         i = bisect.bisect_left(ts, tk)
         if ts[i] == tk:
-            return ps[i][1]
+            return DepthAt(DepthStatus.FOUND, ps[i][1])
         if i == 0:
-            return None
+            return _NONE
         (ta, da), (tb, db) = ps[i - 1], ps[i]
         if tb - ta > self.max_gap_ns:
-            return None  # gap: no depth here
+            return _NONE  # gap: no depth here
         w = (tk - ta) / (tb - ta)
-        return (1.0 - w) * da + w * db
+        return DepthAt(DepthStatus.FOUND, (1.0 - w) * da + w * db)

@@ -18,7 +18,8 @@ import time
 import numpy as np
 
 from emfusion.smoother import recovery
-from emfusion.smoother.graph import M_KEY, heave_value
+from emfusion.smoother.graph import heave_value
+from emfusion.smoother.keys import M_KEY
 from emfusion.smoother.output import make_estimate
 from emfusion.smoother.predict import Anchor, anchor_cov
 

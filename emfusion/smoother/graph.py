@@ -1,4 +1,6 @@
-"""Factor-graph assembly shared by the online (iSAM2) and batch smoothers.
+"""Factor-graph assembly shared by the online (iSAM2) and batch smoothers: :class:`GraphBuilder`
+(keys: :mod:`emfusion.smoother.keys`; tuning: :mod:`emfusion.smoother.params`; keyframe
+stamps: :mod:`emfusion.smoother.schedule`).
 
 Variables per keyframe k (stamp t_k, int64 ns): X_k = T_WB (Pose3), V_k world velocity of
 B (Vector3, m/s), B_k IMU bias (ConstantBias), D_k = T_WD (Pose3) and H_k the dock's heave
@@ -25,17 +27,14 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-from dataclasses import dataclass
 
 import gtsam
 import numpy as np
 
 from emfusion.config import Config
-from emfusion.errors import EstimationError
 from emfusion.factors.dipole import choose_model, make_dipole_factor
 from emfusion.factors.heave import (
     HeaveParams,
-    heave_from_config,
     make_dock_anchor,
     make_dock_between,
     make_dock_level_prior,
@@ -55,163 +54,14 @@ from emfusion.factors.sighting import make_sighting_factor
 from emfusion.geometry import rpy_to_matrix
 from emfusion.io.estimates import ros_cov_to_gtsam
 from emfusion.smoother.calibration import OnlineCalibration
+from emfusion.smoother.keys import M_KEY, O_KEY, B, D, H, V, X
+from emfusion.smoother.params import SmootherParams, resolve
 
 log = logging.getLogger(__name__)
 
-O_KEY = gtsam.symbol("o", 0)
-M_KEY = gtsam.symbol("m", 0)  # the dock's mean depth in W (heave oscillator about it)
 ARUCO_HUBER_K = 10.0  # Huber threshold of marker sightings, whitened norm of the 6-D error
 SIGHTING_ACCEL = 0.5  # m/s^2: acceleration left out when a sighting is moved to its keyframe
 SIGHTING_RATE = 0.1  # rad/s: turn rate left out likewise
-
-
-def X(k: int) -> int:
-    return gtsam.symbol("x", k)
-
-
-def V(k: int) -> int:
-    return gtsam.symbol("v", k)
-
-
-def B(k: int) -> int:
-    return gtsam.symbol("b", k)
-
-
-def D(k: int) -> int:
-    return gtsam.symbol("d", k)
-
-
-def H(k: int) -> int:
-    return gtsam.symbol("h", k)
-
-
-def keyframe_keys(k: int) -> tuple[int, ...]:
-    return X(k), V(k), B(k), D(k), H(k)
-
-
-@dataclass(frozen=True)
-class SmootherParams:
-    """Smoother tuning (SI). Defaults are the ones the benchmarks use.
-
-    keyframe_dt_s: spacing of the estimates (field-window centres are added to it);
-    online_keyframe_dt_s / batch_keyframe_dt_s: keyframe spacing of the online / batch graph;
-    lag_s: fixed lag of the online smoother (variables older are marginalised; inf =
-    never); robust/robust_k: loss on field factors; loop_ratio: :func:`choose_model`
-    threshold; attach_tol_s: a measurement further than this from every keyframe is
-    attached to the nearest one with a warning; field_timeout_s: no field factor for this
-    long -> health flag IMU_ONLY; valid_max_std_m: position std above this -> not valid.
-    The batch smoother's initialisation pass uses min(lag_s, batch_lag_s).
-    ``heave`` (the dock model) None: :func:`resolve` takes it from the config's ``[dock]``.
-    """
-
-    keyframe_dt_s: float = 0.1
-    # keyframe spacing of the online graph (plus the window centres); its estimates keep
-    # keyframe_dt_s by IMU prediction from the newest keyframe (smoother.predict). 0.25 s:
-    # the window centres and ends, so a window's factors join the update of the keyframe at
-    # its end (0.5 s, centres only, needs an extra update per window: about the same CPU,
-    # docking seeds 1 / 3 RMSE 45.0 / 43.1 mm vs 45.2 / 42.0; 0.1 s: 1.6x the CPU, 45.1 / 42.0)
-    online_keyframe_dt_s: float = 0.25
-    lag_s: float = 5.0
-    robust: str | None = "huber"
-    robust_k: float | None = None
-    loop_ratio: float = 0.1
-    # std of the speed-limit hinge [m/s]; 0.02 was so stiff that a velocity knocked off by an
-    # IMU outage at 1.4 m could not be pulled back through the hinge's kink (docking, online:
-    # never recovered, 24 cm RMSE -> back in 5 s, 12 cm); no effect on clean dives (inactive)
-    speed_sigma: float = 0.1
-    velocity_prior_sigma: float | None = None  # None: the configured speed limit
-    origin_depth_sigma: float = 1.0
-    attach_tol_s: float = 0.002
-    field_timeout_s: float = 2.0
-    valid_max_std_m: float = 0.1
-    relinearize_threshold: float = 0.05
-    relinearize_skip: int = 1
-    marginalise_every_s: float = 5.0  # block: 1 s cost 33 ms each second, 2 s 10 ms, 5 s p99 8 ms
-    wildfire_threshold: float = 1e-6
-    field_rel_floor: float = 0.01  # model-error floor: cov += (rel |b_i|)^2 I per coil
-    residual_windows: bool = True  # use windows flagged only for a high fit residual
-    reacquire_gap_s: float = 1.0  # a field window after a longer gap gets extra iterations
-    reacquire_iterations: int = 4
-    reacquire_sigma_m: float = 0.01  # std of the re-acquisition position prior
-    reacquire_min_rms: float = 10.0  # ... only if the prediction is this far off (whitened RMS)
-    reacquire_max_rms: float = 30.0  # whitened RMS for accepting a window-only re-fix
-    gate_prob: float = 1 - 1e-6  # online: chi-square gate on each window's NIS at the prediction
-    max_rejections: int = 2  # ... after this many in a row, confirmed window-only re-fixes
-    reacquire_confirm_m: float = 0.1  # two consecutive fixes agree within 3 sigma + this
-    imu_gap_s: float = 0.05  # an IMU sample is held at most this long; beyond: coasting
-    gap_accel_sigma: float = 0.1  # coasting: vehicle acceleration as white noise [m/s^2/sqrt(Hz)]
-    gap_gyro_sigma: float = 0.1  # coasting: roll/pitch rate as white noise [rad/s/sqrt(Hz)]
-    gap_yaw_sigma: float = 0.01  # coasting: yaw rate (body z) as white noise [rad/s/sqrt(Hz)]
-    diverge_speed_factor: float = 5.0  # online: |V| above this x the speed limit -> reset
-    hover_s: float = 1.0  # keyframes this close to the handshake get a hover velocity prior
-    hover_sigma: float = 0.01  # m/s, std of that prior (levels roll/pitch via gravity)
-    cov_every: int = 5  # online: joint (X, D) marginal every n keyframes (and after fields)
-    batch_lag_s: float = 2.0  # lag of the batch smoother's fixed-lag initialisation pass
-    # keyframe spacing of the batch graph; its output keeps keyframe_dt_s by IMU prediction
-    # (smoother.interpolate): 10-minute docking 37.9 -> 20.8 s CPU, RMSE equal (11.1 mm)
-    batch_keyframe_dt_s: float = 0.25
-    batch_cov_every: int = 5  # batch: joint marginal every n keyframes (reused in between;
-    # 10-min dive: marginals 23.5 -> 11.9 s, dynamic batch NEES 0.61 -> 0.57)
-    heave: HeaveParams | None = None  # dock model; None: from the config's [dock] section
-    calibrate: bool = False  # moment scales + R_BM as global variables (smoother.calibration)
-
-    def __post_init__(self) -> None:
-        for name in ("cov_every", "batch_cov_every", "max_rejections"):
-            n = getattr(self, name)
-            if not (isinstance(n, int) and n >= 1):
-                raise EstimationError(f"SmootherParams.{name} must be an int >= 1, got {n}")
-        for name in ("keyframe_dt_s", "online_keyframe_dt_s", "lag_s", "speed_sigma", "origin_depth_sigma",
-                     "attach_tol_s", "field_timeout_s", "valid_max_std_m", "marginalise_every_s",
-                     "batch_lag_s", "batch_keyframe_dt_s"):
-            if not getattr(self, name) > 0:
-                raise EstimationError(f"SmootherParams.{name} must be > 0, got {getattr(self, name)}")
-
-
-def resolve(params: SmootherParams | None, cfg: Config) -> SmootherParams:
-    """``params`` (default: SmootherParams()) with the dock model from ``cfg.dock`` if unset."""
-    p = params or SmootherParams()
-    return p if p.heave is not None else dataclasses.replace(p, heave=heave_from_config(cfg.dock))
-
-
-class Schedule:
-    """Keyframe stamps: t_start, then the union of a regular grid and measurement grids.
-
-    Grids are (origin_ns, period_ns); ``after(t)`` returns the first scheduled stamp > t.
-    Deterministic, so the online engine knows in advance where windows will be centred.
-    """
-
-    def __init__(self, t_start_ns: int, grids: list[tuple[int, int]]) -> None:
-        self.t_start = int(t_start_ns)
-        self.grids = [(int(o), int(p)) for o, p in grids if p > 0]
-        if not self.grids:
-            raise EstimationError("keyframe schedule needs at least one grid with period > 0")
-
-    @classmethod
-    def keyframes(cls, t0_ns: int, dt_ns: int, measurement_grid: tuple[int, int] | None) -> Schedule:
-        """Keyframes every dt_ns from t0 plus the window centres (origin_ns, period_ns)
-        (one grid when the centres lie on the regular one)."""
-        if measurement_grid is None:
-            return cls(t0_ns, [(t0_ns, dt_ns)])
-        if int(measurement_grid[1]) % dt_ns == 0:  # window centres lie on the regular grid
-            return cls(t0_ns, [(int(measurement_grid[0]), dt_ns)])
-        return cls(t0_ns, [(t0_ns, dt_ns), (int(measurement_grid[0]), int(measurement_grid[1]))])
-
-    def after(self, t_ns: int) -> int:
-        best = None
-        for o, p in self.grids:
-            n = (int(t_ns) - o) // p + 1
-            c = o + n * p
-            best = c if best is None or c < best else best
-        return int(best)
-
-    def times(self, t_end_ns: int) -> np.ndarray:
-        out = [self.t_start]
-        while True:
-            t = self.after(out[-1])
-            if t > t_end_ns:
-                break
-            out.append(t)
-        return np.array(out, dtype=np.int64)
 
 
 def pose_prior_gtsam(r_D: np.ndarray, R_DB: np.ndarray, cov_ros: np.ndarray) -> tuple[gtsam.Pose3, np.ndarray]:
@@ -373,42 +223,3 @@ def heave_value(hp: HeaveParams, st: dict) -> np.ndarray:
     out = np.zeros(hp.state_dim)
     out[0] = st["h"]
     return out
-
-
-def relative_pose(x: gtsam.Pose3, d: gtsam.Pose3) -> gtsam.Pose3:
-    """T_DB = T_WD^-1 T_WB."""
-    return d.between(x)
-
-
-def relative_cov(x: gtsam.Pose3, d: gtsam.Pose3, joint: np.ndarray) -> np.ndarray:
-    """Covariance of T_DB = D^-1 X (GTSAM tangent) from the joint (12, 12) of (X, D).
-
-    xi_T = xi_X - Ad(T^-1) xi_D (right perturbations).
-    """
-    T = d.between(x)
-    J = np.hstack([np.eye(6), -T.inverse().AdjointMap()])
-    c = J @ joint @ J.T
-    return 0.5 * (c + c.T)
-
-
-def joint_xd(marginals, kx: int, kd: int) -> np.ndarray:
-    """(12, 12) joint covariance of (X, D) in that order from an iSAM2 / Marginals object.
-
-    JointMarginal.fullMatrix() orders blocks by its own key order, so read blocks by key.
-    """
-    jm = marginals.jointMarginalCovariance(gtsam.KeyVector([kx, kd]))
-    out = np.empty((12, 12))
-    out[:6, :6] = jm.at(kx, kx)
-    out[:6, 6:] = jm.at(kx, kd)
-    out[6:, :6] = out[:6, 6:].T
-    out[6:, 6:] = jm.at(kd, kd)
-    return out
-
-
-def is_finite_pose(p: gtsam.Pose3) -> bool:
-    return bool(np.isfinite(p.matrix()).all())
-
-
-def angle_deg(R: np.ndarray) -> float:
-    c = (np.trace(R) - 1.0) / 2.0
-    return math.degrees(math.acos(max(-1.0, min(1.0, c))))

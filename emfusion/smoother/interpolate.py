@@ -24,9 +24,10 @@ import bisect
 import gtsam
 import numpy as np
 
-from emfusion.smoother.graph import M_KEY, B, D, H, Schedule, V, X
+from emfusion.smoother.keys import M_KEY, B, D, H, V, X
 from emfusion.smoother.output import Estimate, make_estimate
 from emfusion.smoother.predict import XD, Anchor, Predictor
+from emfusion.smoother.schedule import Schedule
 
 
 def output_rows(times: list[int], vals: gtsam.Values, covs: list[np.ndarray], imu,

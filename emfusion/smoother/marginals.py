@@ -141,3 +141,17 @@ def keyframe_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, 
 def joint_xd_blocks(sig: np.ndarray) -> np.ndarray:
     """(n, 12, 12) joint (X, D) covariances (that order) from :func:`keyframe_marginals`."""
     return sig[:, XD_INDEX][:, :, XD_INDEX]
+
+
+def joint_xd(marginals, kx: int, kd: int) -> np.ndarray:
+    """(12, 12) joint covariance of (X, D) in that order from an iSAM2 / Marginals object.
+
+    JointMarginal.fullMatrix() orders blocks by its own key order, so read blocks by key.
+    """
+    jm = marginals.jointMarginalCovariance(gtsam.KeyVector([kx, kd]))
+    out = np.empty((12, 12))
+    out[:6, :6] = jm.at(kx, kx)
+    out[:6, 6:] = jm.at(kx, kd)
+    out[6:, :6] = out[:6, 6:].T
+    out[6:, 6:] = jm.at(kd, kd)
+    return out

@@ -32,7 +32,7 @@ from emfusion.config import Config
 from emfusion.errors import EstimationError
 from emfusion.frontend.measurements import FieldMeasurements
 from emfusion.smoother import attach, emit, reacquire, recovery
-from emfusion.smoother.depth import DepthBuffer, depth_m
+from emfusion.smoother.depth import DepthAt, DepthBuffer, DepthStatus, depth_m
 from emfusion.smoother.feed import (
     FrontendFeed,
     ImuBuffer,
@@ -42,19 +42,13 @@ from emfusion.smoother.feed import (
     sight_markers,
     window_valid,
 )
-from emfusion.smoother.graph import (
-    M_KEY,
-    O_KEY,
-    GraphBuilder,
-    Schedule,
-    SmootherParams,
-    X,
-    keyframe_keys,
-    resolve,
-)
+from emfusion.smoother.graph import GraphBuilder
+from emfusion.smoother.keys import M_KEY, O_KEY, X, keyframe_keys
 from emfusion.smoother.output import Estimate, EstimateLog
+from emfusion.smoother.params import SmootherParams, resolve
 from emfusion.smoother.predict import Predictor
 from emfusion.smoother.record import Recorder
+from emfusion.smoother.schedule import Schedule
 from emfusion.types import RecordKind
 
 log = logging.getLogger(__name__)
@@ -273,11 +267,11 @@ class OnlineSmoother:
         keep = []
         for k in self._await_depth:
             r = self._depth.at(self.times[k])
-            if r == "later":
+            if r.status is DepthStatus.LATER:
                 keep.append(k)
-            elif r is not None and self._alive(k):
+            elif r.status is DepthStatus.FOUND and self._alive(k):
                 z = self._isam.calculateEstimatePose3(X(k)).translation()[2] if k else self.cur["x"].translation()[2]
-                self._depth_factors(self._pending, k, r, float(z))
+                self._depth_factors(self._pending, k, r.depth_m, float(z))
         self._await_depth = keep
 
     def push_field(self, fm: FieldMeasurements) -> None:
@@ -407,16 +401,17 @@ class OnlineSmoother:
         q = max(round(b * 1e9), 1) if math.isfinite(b) else 10**18
         return float((int(t_ns) - self.t0) // q * q) * 1e-9
 
-    def _update(self, g, v, stamps: dict, new_k: int | None = None, depth=None) -> None:
+    def _update(self, g, v, stamps: dict, new_k: int | None = None,
+                depth: DepthAt | None = None) -> None:
         start, cpu = time.perf_counter(), time.process_time()
         g.push_back(self._pending)
         self._pending = gtsam.NonlinearFactorGraph()
         self._fields_pending = False
-        if new_k is not None and depth is not None:
-            if depth == "later":
+        if new_k is not None and depth is not None and depth.status is not DepthStatus.NONE:
+            if depth.status is DepthStatus.LATER:
                 self._await_depth.append(new_k)
             else:
-                self._depth_factors(g, new_k, depth, float(v.atPose3(X(new_k)).translation()[2]))
+                self._depth_factors(g, new_k, depth.depth_m, float(v.atPose3(X(new_k)).translation()[2]))
         latest = max(stamps.values(), default=self._stamp(self.times[-1]))
         if self._has_origin:
             if not self._isam.valueExists(O_KEY) and not v.exists(O_KEY):

@@ -56,7 +56,7 @@ def make_estimate(t_ns: int, x: gtsam.Pose3, d: gtsam.Pose3, vel: np.ndarray, h:
     T = d.between(x)
     rot = T.rotation()
     R = rot.matrix()
-    # relative_cov and gtsam_cov_to_ros inlined (hot path: every emitted estimate)
+    # the covariance of T_DB (xi_T = xi_X - Ad(T^-1) xi_D) in ROS order, inlined (hot path)
     J = np.empty((6, 12))
     J[:, :6] = _I6
     np.negative(T.inverse().AdjointMap(), out=J[:, 6:])

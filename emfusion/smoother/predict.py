@@ -280,7 +280,7 @@ class Predictor:
 def anchor_cov(marginals, k: int) -> np.ndarray:
     """(21 + nh, 21 + nh) joint covariance of keyframe k's (X, V, B, D, H) in the module
     layout from an iSAM2 / Marginals object (JointMarginal blocks read by key)."""
-    from emfusion.smoother.graph import B, D, H, V, X
+    from emfusion.smoother.keys import B, D, H, V, X
 
     keys = (X(k), V(k), B(k), D(k), H(k))
     jm = marginals.jointMarginalCovariance(gtsam.KeyVector(list(keys)))

@@ -22,7 +22,7 @@ import numpy as np
 from scipy.linalg.lapack import dgesv
 
 from emfusion.config import MU0, Beacon
-from emfusion.smoother.graph import D, X
+from emfusion.smoother.keys import D, X
 from emfusion.smoother.output import make_estimate
 from emfusion.smoother.predict import XD
 

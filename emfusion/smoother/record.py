@@ -12,7 +12,7 @@ import math
 import gtsam
 import numpy as np
 
-from emfusion.smoother.graph import M_KEY, O_KEY, B, D, H, V, X
+from emfusion.smoother.keys import M_KEY, O_KEY, B, D, H, V, X
 
 
 class Recorder:

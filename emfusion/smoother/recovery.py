@@ -20,7 +20,8 @@ import numpy as np
 
 from emfusion.factors.heave import make_heave_rate_prior, make_mean_depth_prior
 from emfusion.factors.imu import bias_prior
-from emfusion.smoother.graph import M_KEY, O_KEY, B, D, H, V, X, heave_value, keyframe_keys
+from emfusion.smoother.graph import heave_value
+from emfusion.smoother.keys import M_KEY, O_KEY, B, D, H, V, X, keyframe_keys
 
 log = logging.getLogger(__name__)
 

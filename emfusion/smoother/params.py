@@ -1,0 +1,94 @@
+"""Tuning of the online and batch smoothers (:class:`SmootherParams`, SI units)."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+from emfusion.config import Config
+from emfusion.errors import EstimationError
+from emfusion.factors.heave import HeaveParams, heave_from_config
+
+
+@dataclass(frozen=True)
+class SmootherParams:
+    """Smoother tuning (SI). Defaults are the ones the benchmarks use.
+
+    keyframe_dt_s: spacing of the estimates (field-window centres are added to it);
+    online_keyframe_dt_s / batch_keyframe_dt_s: keyframe spacing of the online / batch graph;
+    lag_s: fixed lag of the online smoother (variables older are marginalised; inf =
+    never); robust/robust_k: loss on field factors; loop_ratio: :func:`choose_model`
+    threshold; attach_tol_s: a measurement further than this from every keyframe is
+    attached to the nearest one with a warning; field_timeout_s: no field factor for this
+    long -> health flag IMU_ONLY; valid_max_std_m: position std above this -> not valid.
+    The batch smoother's initialisation pass uses min(lag_s, batch_lag_s).
+    ``heave`` (the dock model) None: :func:`resolve` takes it from the config's ``[dock]``.
+    """
+
+    keyframe_dt_s: float = 0.1
+    # keyframe spacing of the online graph (plus the window centres); its estimates keep
+    # keyframe_dt_s by IMU prediction from the newest keyframe (smoother.predict). 0.25 s:
+    # the window centres and ends, so a window's factors join the update of the keyframe at
+    # its end (0.5 s, centres only, needs an extra update per window: about the same CPU,
+    # docking seeds 1 / 3 RMSE 45.0 / 43.1 mm vs 45.2 / 42.0; 0.1 s: 1.6x the CPU, 45.1 / 42.0)
+    online_keyframe_dt_s: float = 0.25
+    lag_s: float = 5.0
+    robust: str | None = "huber"
+    robust_k: float | None = None
+    loop_ratio: float = 0.1
+    # std of the speed-limit hinge [m/s]; 0.02 was so stiff that a velocity knocked off by an
+    # IMU outage at 1.4 m could not be pulled back through the hinge's kink (docking, online:
+    # never recovered, 24 cm RMSE -> back in 5 s, 12 cm); no effect on clean dives (inactive)
+    speed_sigma: float = 0.1
+    velocity_prior_sigma: float | None = None  # None: the configured speed limit
+    origin_depth_sigma: float = 1.0
+    attach_tol_s: float = 0.002
+    field_timeout_s: float = 2.0
+    valid_max_std_m: float = 0.1
+    relinearize_threshold: float = 0.05
+    relinearize_skip: int = 1
+    marginalise_every_s: float = 5.0  # block: 1 s cost 33 ms each second, 2 s 10 ms, 5 s p99 8 ms
+    wildfire_threshold: float = 1e-6
+    field_rel_floor: float = 0.01  # model-error floor: cov += (rel |b_i|)^2 I per coil
+    residual_windows: bool = True  # use windows flagged only for a high fit residual
+    reacquire_gap_s: float = 1.0  # a field window after a longer gap gets extra iterations
+    reacquire_iterations: int = 4
+    reacquire_sigma_m: float = 0.01  # std of the re-acquisition position prior
+    reacquire_min_rms: float = 10.0  # ... only if the prediction is this far off (whitened RMS)
+    reacquire_max_rms: float = 30.0  # whitened RMS for accepting a window-only re-fix
+    gate_prob: float = 1 - 1e-6  # online: chi-square gate on each window's NIS at the prediction
+    max_rejections: int = 2  # ... after this many in a row, confirmed window-only re-fixes
+    reacquire_confirm_m: float = 0.1  # two consecutive fixes agree within 3 sigma + this
+    imu_gap_s: float = 0.05  # an IMU sample is held at most this long; beyond: coasting
+    gap_accel_sigma: float = 0.1  # coasting: vehicle acceleration as white noise [m/s^2/sqrt(Hz)]
+    gap_gyro_sigma: float = 0.1  # coasting: roll/pitch rate as white noise [rad/s/sqrt(Hz)]
+    gap_yaw_sigma: float = 0.01  # coasting: yaw rate (body z) as white noise [rad/s/sqrt(Hz)]
+    diverge_speed_factor: float = 5.0  # online: |V| above this x the speed limit -> reset
+    hover_s: float = 1.0  # keyframes this close to the handshake get a hover velocity prior
+    hover_sigma: float = 0.01  # m/s, std of that prior (levels roll/pitch via gravity)
+    cov_every: int = 5  # online: joint (X, D) marginal every n keyframes (and after fields)
+    batch_lag_s: float = 2.0  # lag of the batch smoother's fixed-lag initialisation pass
+    # keyframe spacing of the batch graph; its output keeps keyframe_dt_s by IMU prediction
+    # (smoother.interpolate): 10-minute docking 37.9 -> 20.8 s CPU, RMSE equal (11.1 mm)
+    batch_keyframe_dt_s: float = 0.25
+    batch_cov_every: int = 5  # batch: joint marginal every n keyframes (reused in between;
+    # 10-min dive: marginals 23.5 -> 11.9 s, dynamic batch NEES 0.61 -> 0.57)
+    heave: HeaveParams | None = None  # dock model; None: from the config's [dock] section
+    calibrate: bool = False  # moment scales + R_BM as global variables (smoother.calibration)
+
+    def __post_init__(self) -> None:
+        for name in ("cov_every", "batch_cov_every", "max_rejections"):
+            n = getattr(self, name)
+            if not (isinstance(n, int) and n >= 1):
+                raise EstimationError(f"SmootherParams.{name} must be an int >= 1, got {n}")
+        for name in ("keyframe_dt_s", "online_keyframe_dt_s", "lag_s", "speed_sigma", "origin_depth_sigma",
+                     "attach_tol_s", "field_timeout_s", "valid_max_std_m", "marginalise_every_s",
+                     "batch_lag_s", "batch_keyframe_dt_s"):
+            if not getattr(self, name) > 0:
+                raise EstimationError(f"SmootherParams.{name} must be > 0, got {getattr(self, name)}")
+
+
+def resolve(params: SmootherParams | None, cfg: Config) -> SmootherParams:
+    """``params`` (default: SmootherParams()) with the dock model from ``cfg.dock`` if unset."""
+    p = params or SmootherParams()
+    return p if p.heave is not None else dataclasses.replace(p, heave=heave_from_config(cfg.dock))
