@@ -21,9 +21,9 @@ variants take arrays). A recorded dive: :func:`read_dive` (MCAP), then :func:`sm
 (batch smoother) or :func:`filter_dive` (EKF). Runnable walk-throughs: examples/.
 
 The names below are imported on first use, so ``import emfusion`` (and ``emfusion --help``)
-stays fast. Bad arguments raise ValueError; known run-time failures raise
-:class:`EmfusionError` subclasses (:class:`ConfigError`, :class:`DiveError`,
-:class:`EstimationError`).
+stays fast. Bad arguments raise :class:`ArgumentError` (a ValueError); bad files and known
+run-time failures raise the other :class:`EmfusionError` subclasses (:class:`ConfigError`,
+:class:`DiveError`, :class:`EstimationError`).
 """
 
 import importlib
@@ -63,6 +63,7 @@ _EXPORTS = {
     "FieldModel": "emfusion.types",
     "DockMount": "emfusion.types",
     "Health": "emfusion.types",
+    "ArgumentError": "emfusion.errors",
     "EmfusionError": "emfusion.errors",
     "ConfigError": "emfusion.errors",
     "DiveError": "emfusion.errors",
@@ -70,6 +71,7 @@ _EXPORTS = {
 }
 
 __all__ = [
+    "ArgumentError",
     "BatchResult",
     "Config",
     "ConfigError",

@@ -1,4 +1,8 @@
-"""Exception hierarchy: the CLI turns any EmfusionError into a one-line message."""
+"""Exception hierarchy: the CLI turns any EmfusionError into a one-line message.
+
+Bad arguments to a library call raise :class:`ArgumentError` (a ValueError); known
+run-time failures of an estimator on its input raise :class:`EstimationError`.
+"""
 
 
 class EmfusionError(Exception):
@@ -14,4 +18,10 @@ class DiveError(EmfusionError):
 
 
 class EstimationError(EmfusionError):
-    """An estimator cannot run on the given input (e.g. no handshake possible)."""
+    """An estimator cannot run on the given input (e.g. no handshake possible, a failed
+    optimisation, too short a record)."""
+
+
+class ArgumentError(EmfusionError, ValueError):
+    """A bad argument to a library call (a parameter out of range, mismatched array
+    lengths, a wrong frame): a ValueError that names the argument."""

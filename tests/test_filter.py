@@ -146,9 +146,8 @@ def test_causal_no_future_windows(dyn):
 def test_frontend_measurements_default_and_bad_frame(dyn):
     dive, _, fm, hs, _ = dyn
     wrong = FieldMeasurements(fm.t_ns, fm.b, fm.cov, fm.valid, fm.flags, "H", fm.source)
-    from emfusion.errors import EstimationError
 
-    with pytest.raises(EstimationError, match="frame M"):
+    with pytest.raises(ValueError, match="frame M"):
         run_filter(dive, CFG, hs, wrong)
 
 

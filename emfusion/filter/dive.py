@@ -19,7 +19,7 @@ import numpy as np
 
 from emfusion.config import Config
 from emfusion.dive import Dive
-from emfusion.errors import EstimationError
+from emfusion.errors import ArgumentError, EstimationError
 from emfusion.filter.ekf import FilterParams
 from emfusion.filter.online import OnlineFilter
 from emfusion.frontend.handshake import Handshake
@@ -94,8 +94,8 @@ def filter_dive(dive: Dive, cfg: Config, hs: Handshake, measurements: FieldMeasu
     """Run the filter over ``dive`` from the handshake; estimates, counts and CPU time.
 
     ``measurements`` default: :func:`~emfusion.frontend.pipeline.smoother_measurements`
-    (its CPU time is not counted in ``cpu_s``). Raises EstimationError for measurements
-    not in frame M or a dive with fewer than two IMU samples.
+    (its CPU time is not counted in ``cpu_s``). Raises ArgumentError (a ValueError) for
+    measurements not in frame M, EstimationError for a dive with fewer than two IMU samples.
     """
     if measurements is None:
         from emfusion.frontend.pipeline import smoother_measurements
@@ -103,7 +103,7 @@ def filter_dive(dive: Dive, cfg: Config, hs: Handshake, measurements: FieldMeasu
         measurements = smoother_measurements(dive, cfg, hs)
     fm = measurements
     if fm.frame != "M":
-        raise EstimationError(f"the filter needs field measurements in frame M, got {fm.frame!r}")
+        raise ArgumentError(f"the filter needs field measurements in frame M, got {fm.frame!r}")
     if len(dive.imu.t_ns) < 2:
         raise EstimationError(f"{dive.source}: need IMU samples for the filter")
     cpu = time.process_time()

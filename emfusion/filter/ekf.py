@@ -34,7 +34,7 @@ import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
 from emfusion.config import Config
-from emfusion.errors import EstimationError
+from emfusion.errors import ArgumentError
 from emfusion.factors.heave import HeaveParams, heave_from_config, oscillator_transition
 from emfusion.factors.imu import GRAVITY
 from emfusion.factors.motion import depth_sigma
@@ -87,6 +87,7 @@ class FilterParams:
     health flag IMU_ONLY (as the smoother's); cov_step_s: longest covariance step; level_s:
     the mean specific force over the first ``level_s`` after the handshake (the vehicle
     hovers there) levels roll and pitch (std ``level_sigma`` m/s^2); 0 switches it off.
+    Raises :class:`~emfusion.errors.ArgumentError` (a ValueError) for a value out of range.
     """
 
     keyframe_dt_s: float = 0.1
@@ -119,13 +120,13 @@ class FilterParams:
                      "valid_max_std_m", "cov_step_s", "reacquire_max_rms", "reacquire_std_m",
                      "imu_gap_s", "gap_accel_sigma", "gap_gyro_sigma", "field_timeout_s"):
             if not getattr(self, name) > 0:
-                raise EstimationError(f"FilterParams.{name} must be > 0, got {getattr(self, name)}")
+                raise ArgumentError(f"FilterParams.{name} must be > 0, got {getattr(self, name)}")
         for name in ("gate_prob", "depth_gate_prob"):
             if not 0.0 < getattr(self, name) < 1.0:
-                raise EstimationError(f"FilterParams.{name} must be in (0, 1), got {getattr(self, name)}")
+                raise ArgumentError(f"FilterParams.{name} must be in (0, 1), got {getattr(self, name)}")
         if (self.iterations < 1 or self.max_rejections < 1 or self.field_rel_floor < 0
                 or self.variance_factor_windows < 0):
-            raise EstimationError("FilterParams: iterations and max_rejections must be >= 1, "
+            raise ArgumentError("FilterParams: iterations and max_rejections must be >= 1, "
                                   "field_rel_floor and variance_factor_windows >= 0")
 
 

@@ -31,6 +31,7 @@ import math
 import numpy as np
 
 from emfusion.config import Config
+from emfusion.errors import ArgumentError
 from emfusion.factors.motion import pressure_to_depth
 from emfusion.filter.ekf import ErrorStateEKF, FilterParams
 from emfusion.frontend.measurements import FieldMeasurements
@@ -72,7 +73,7 @@ class OnlineFilter:
         from emfusion.frontend.pipeline import config_R_BM
 
         if not field_delay_s >= 0:
-            raise ValueError(f"OnlineFilter: field_delay_s must be >= 0, got {field_delay_s}")
+            raise ArgumentError(f"OnlineFilter: field_delay_s must be >= 0, got {field_delay_s}")
         self.cfg = cfg
         self.hs = handshake
         self.ekf = ErrorStateEKF(cfg, handshake, params, config_R_BM(cfg) if R_BM is None else R_BM)
@@ -158,7 +159,7 @@ class OnlineFilter:
         g = np.asarray(gyro, dtype=float).reshape(-1, 3)
         a = np.asarray(accel, dtype=float).reshape(-1, 3)
         if not len(t) == len(g) == len(a):
-            raise ValueError(f"push_imu_batch: {len(t)} stamps, {len(g)} gyro, {len(a)} accel rows")
+            raise ArgumentError(f"push_imu_batch: {len(t)} stamps, {len(g)} gyro, {len(a)} accel rows")
         for i in range(len(t)):
             self.push_imu(int(t[i]), g[i], a[i])
 
@@ -172,7 +173,7 @@ class OnlineFilter:
         t = np.asarray(t_ns, dtype=np.int64)
         f = np.asarray(field, dtype=float).reshape(-1, 3)
         if len(t) != len(f):
-            raise ValueError(f"push_mag_batch: {len(t)} stamps, {len(f)} field rows")
+            raise ArgumentError(f"push_mag_batch: {len(t)} stamps, {len(f)} field rows")
         sat = t[np.any(np.abs(f) >= self._sat_level, axis=1)]
         for s in sat.tolist():
             if self._sat and s < self._sat[-1]:
@@ -201,7 +202,7 @@ class OnlineFilter:
         stamps; each is applied once the data reaches its end. Raises ValueError for
         windows in another frame."""
         if Frame(fm.frame) is not Frame.M:
-            raise ValueError(f"the filter needs field measurements in frame M, got {fm.frame!r}")
+            raise ArgumentError(f"the filter needs field measurements in frame M, got {fm.frame!r}")
         for w in range(len(fm)):
             t_c = int(fm.t_ns[w])
             if t_c < self.t0:

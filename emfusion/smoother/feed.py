@@ -13,6 +13,7 @@ import math
 
 import numpy as np
 
+from emfusion.errors import ArgumentError
 from emfusion.frontend.demodulator import FLAG_FEW, FLAG_RESIDUAL, FLAG_SATURATED
 
 log = logging.getLogger(__name__)
@@ -235,7 +236,7 @@ def imu_chunk(t_ns, gyro, accel, last: int | None, counts) -> tuple[np.ndarray, 
     t = np.asarray(t_ns, dtype=np.int64).reshape(-1)
     g, a = np.asarray(gyro, dtype=float).reshape(-1, 3), np.asarray(accel, dtype=float).reshape(-1, 3)
     if len(t) != len(g) or len(t) != len(a):
-        raise ValueError(f"IMU chunk: {len(t)} stamps, {len(g)} gyro, {len(a)} accel rows")
+        raise ArgumentError(f"IMU chunk: {len(t)} stamps, {len(g)} gyro, {len(a)} accel rows")
     lo = last if last is not None else _INT64_MIN
     if len(t) and t[0] > lo and math.isfinite(float(g.sum()) + float(a.sum())) and (
             len(t) == 1 or bool((t[1:] > t[:-1]).all())):

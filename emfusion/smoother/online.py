@@ -29,7 +29,7 @@ import gtsam
 import numpy as np
 
 from emfusion.config import Config
-from emfusion.errors import EstimationError
+from emfusion.errors import ArgumentError, EstimationError
 from emfusion.frontend.measurements import FieldMeasurements
 from emfusion.smoother import attach, emit, reacquire, recovery
 from emfusion.smoother.depth import DepthAt, DepthBuffer, DepthStatus, depth_m
@@ -246,7 +246,7 @@ class OnlineSmoother:
         t = np.asarray(t_ns, dtype=np.int64)
         f = np.asarray(field, dtype=float).reshape(-1, 3)
         if len(t) != len(f):
-            raise ValueError(f"push_mag_batch: {len(t)} stamps, {len(f)} field rows")
+            raise ArgumentError(f"push_mag_batch: {len(t)} stamps, {len(f)} field rows")
         sat = np.flatnonzero((np.abs(f) >= self._sat_level).any(axis=1)) if saturated(f, self._sat_level) else ()
         if len(sat):
             self._sat.extend(t[sat].tolist())

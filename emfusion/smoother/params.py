@@ -6,7 +6,7 @@ import dataclasses
 from dataclasses import dataclass
 
 from emfusion.config import Config
-from emfusion.errors import EstimationError
+from emfusion.errors import ArgumentError
 from emfusion.factors.heave import HeaveParams, heave_from_config
 
 
@@ -23,6 +23,7 @@ class SmootherParams:
     long -> health flag IMU_ONLY; valid_max_std_m: position std above this -> not valid.
     The batch smoother's initialisation pass uses min(lag_s, batch_lag_s).
     ``heave`` (the dock model) None: :func:`resolve` takes it from the config's ``[dock]``.
+    Raises :class:`~emfusion.errors.ArgumentError` (a ValueError) for a value out of range.
     """
 
     keyframe_dt_s: float = 0.1
@@ -80,12 +81,12 @@ class SmootherParams:
         for name in ("cov_every", "batch_cov_every", "max_rejections"):
             n = getattr(self, name)
             if not (isinstance(n, int) and n >= 1):
-                raise EstimationError(f"SmootherParams.{name} must be an int >= 1, got {n}")
+                raise ArgumentError(f"SmootherParams.{name} must be an int >= 1, got {n}")
         for name in ("keyframe_dt_s", "online_keyframe_dt_s", "lag_s", "speed_sigma", "origin_depth_sigma",
                      "attach_tol_s", "field_timeout_s", "valid_max_std_m", "marginalise_every_s",
                      "batch_lag_s", "batch_keyframe_dt_s"):
             if not getattr(self, name) > 0:
-                raise EstimationError(f"SmootherParams.{name} must be > 0, got {getattr(self, name)}")
+                raise ArgumentError(f"SmootherParams.{name} must be > 0, got {getattr(self, name)}")
 
 
 def resolve(params: SmootherParams | None, cfg: Config) -> SmootherParams:
