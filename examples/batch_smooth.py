@@ -49,7 +49,8 @@ def main(argv: list[str] | None = None) -> int:
           f"error {res.error_initial:.4g} -> {res.error_final:.4g}"
           + (f" (fell back to the online estimates: {res.fallback})" if res.fallback else ""))
     sig = np.sqrt(np.max(np.diagonal(batch.cov, axis1=1, axis2=2)[:, :3], axis=1))
-    print(f"batch RMS error {rms_cm(batch, truth):.2f} cm, median sigma {100 * np.median(sig):.2f} cm")
+    print(f"batch RMS error {rms_cm(batch, truth):.2f} cm, "
+          f"median sigma {100 * np.median(sig):.2f} cm")
     return 0
 
 

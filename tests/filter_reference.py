@@ -50,7 +50,8 @@ def _saturated_windows(dive: Dive, cfg: Config, fm: FieldMeasurements) -> np.nda
     return hi > lo
 
 
-def reference_filter_dive(dive: Dive, cfg: Config, hs: Handshake, measurements: FieldMeasurements | None = None,
+def reference_filter_dive(dive: Dive, cfg: Config, hs: Handshake,
+                          measurements: FieldMeasurements | None = None,
                 params: FilterParams | None = None, label: str = "filter",
                 progress: bool = False) -> FilterResult:
     """Run the filter over ``dive`` from the handshake; estimates, counts and CPU time.

@@ -91,8 +91,8 @@ def calibrated_config(cfg: Config, res: CalibrationResult, frequencies: bool = T
         coils.append(dataclasses.replace(c, **ch))
     beacon = dataclasses.replace(cfg.beacon, coils=tuple(coils))
     mag = dataclasses.replace(cfg.magnetometer,
-                              misalignment_rpy_deg=tuple(float(a) for a in res.misalignment_rpy_deg),
-                              misalignment_sigma_deg=tuple(float(a) for a in res.misalignment_std_deg))
+                              misalignment_rpy_deg=tuple(map(float, res.misalignment_rpy_deg)),
+                              misalignment_sigma_deg=tuple(map(float, res.misalignment_std_deg)))
     return cfg.replace(beacon=beacon, magnetometer=mag)
 
 
@@ -108,7 +108,8 @@ def calibrated_toml(cfg: Config, res: CalibrationResult, source: str = "", frequ
         fs = res.frequency_std_hz[i]
         fpart = (f"; frequency {c.frequency_hz:.5f} +- {fs:.5f} Hz" if np.isfinite(fs)
                  else "; frequency: configured value (not tracked)")
-        head.append(f"#   coil {i + 1}: moment_am2 {c.moment_am2:.5g} +- {c.moment_am2 / res.scales[i] * res.scale_std[i]:.2g}"
+        sd = c.moment_am2 / res.scales[i] * res.scale_std[i]
+        head.append(f"#   coil {i + 1}: moment_am2 {c.moment_am2:.5g} +- {sd:.2g}"
                     f" (scale {res.scales[i]:.4f} +- {res.scale_std[i]:.4f}; relative "
                     f"{rel[i]:.4f} +- {rs[i]:.4f}){fpart}")
     head.append(f"#   common moment scale {g:.4f} +- {gs:.4f} (pinned only by absolute distances)")

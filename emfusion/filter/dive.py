@@ -88,7 +88,8 @@ def replay_filter(flt: OnlineFilter, dive: Dive, fm: FieldMeasurements, t_end_ns
     return flt
 
 
-def filter_dive(dive: Dive, cfg: Config, hs: Handshake, measurements: FieldMeasurements | None = None,
+def filter_dive(dive: Dive, cfg: Config, hs: Handshake,
+                measurements: FieldMeasurements | None = None,
                 params: FilterParams | None = None, label: str = "filter",
                 progress: bool = False) -> FilterResult:
     """Run the filter over ``dive`` from the handshake; estimates, counts and CPU time.
@@ -117,12 +118,13 @@ def filter_dive(dive: Dive, cfg: Config, hs: Handshake, measurements: FieldMeasu
     vf = np.median(ekf.variance_factors) if ekf.variance_factors else float("nan")
     counts["variance_factor_median"] = float(vf)
     log.info("filter: %d estimates, %d field updates (%d rejected, %d re-acquisitions), "
-             "median window variance factor %.2f, %.2f s CPU", len(est.t_ns), counts["field_updates"],
-             counts["field_rejected"], counts["reacquired"], vf, cpu)
+             "median window variance factor %.2f, %.2f s CPU", len(est.t_ns),
+             counts["field_updates"], counts["field_rejected"], counts["reacquired"], vf, cpu)
     return FilterResult(est, counts, cpu, np.array(flt.nis), np.array(ekf.variance_factors))
 
 
-def run_filter(dive: Dive, cfg: Config, hs: Handshake, measurements: FieldMeasurements | None = None,
+def run_filter(dive: Dive, cfg: Config, hs: Handshake,
+               measurements: FieldMeasurements | None = None,
                params: FilterParams | None = None, label: str = "filter") -> PoseEstimates:
     """The filter's estimates of ``dive`` (see :func:`filter_dive`)."""
     return filter_dive(dive, cfg, hs, measurements, params, label).estimates

@@ -123,7 +123,8 @@ class FilterParams:
                 raise ArgumentError(f"FilterParams.{name} must be > 0, got {getattr(self, name)}")
         for name in ("gate_prob", "depth_gate_prob"):
             if not 0.0 < getattr(self, name) < 1.0:
-                raise ArgumentError(f"FilterParams.{name} must be in (0, 1), got {getattr(self, name)}")
+                raise ArgumentError(f"FilterParams.{name} must be in (0, 1), "
+                                    f"got {getattr(self, name)}")
         if (self.iterations < 1 or self.max_rejections < 1 or self.field_rel_floor < 0
                 or self.variance_factor_windows < 0):
             raise ArgumentError("FilterParams: iterations and max_rejections must be >= 1, "
@@ -146,7 +147,8 @@ class Nominal:
 
     def copy(self) -> Nominal:
         return Nominal(self.p.copy(), self.v.copy(), self.R.copy(), self.ba.copy(),
-                       self.bg.copy(), self.pD.copy(), self.heave_rate, self.yaw_D, self.origin_depth)
+                       self.bg.copy(), self.pD.copy(), self.heave_rate, self.yaw_D,
+                       self.origin_depth)
 
     @property
     def R_WD(self) -> np.ndarray:
@@ -189,7 +191,8 @@ class ErrorStateEKF:
         T[:3, :3] = np.eye(3)
         T[3:, 3:] = R_DB.T  # dtheta_B = R_BD dphi_D
         c = T @ cov @ T.T
-        P[0:3, 0:3], P[0:3, 6:9], P[6:9, 0:3], P[6:9, 6:9] = c[:3, :3], c[:3, 3:], c[3:, :3], c[3:, 3:]
+        P[0:3, 0:3], P[0:3, 6:9] = c[:3, :3], c[:3, 3:]
+        P[6:9, 0:3], P[6:9, 6:9] = c[3:, :3], c[3:, 3:]
         sv = self.p.velocity_prior_sigma or self.vmax
         P[V_, V_] = np.eye(3) * sv**2
         P[BA, BA] = np.eye(3) * imu.accel_bias_init**2
@@ -201,9 +204,10 @@ class ErrorStateEKF:
         self.ekf.P = P
         self.ekf.x = np.zeros(DIM)
         self._blk = self._new_block()
-        self.counts = {"predict": 0, "cov_steps": 0, "field_updates": 0, "field_rejected": 0, "coils_downweighted": 0,
-                       "reacquired": 0, "reacquire_failed": 0, "field_inconsistent": 0,
-                       "reacquire_unconfirmed": 0, "field_rejected_iterated": 0, "iekf_iterations": 0,
+        self.counts = {"predict": 0, "cov_steps": 0, "field_updates": 0, "field_rejected": 0,
+                       "coils_downweighted": 0, "reacquired": 0, "reacquire_failed": 0,
+                       "field_inconsistent": 0, "reacquire_unconfirmed": 0,
+                       "field_rejected_iterated": 0, "iekf_iterations": 0,
                        "coast_steps": 0, "weak_coils_gated": 0,
                        "depth_updates": 0, "depth_rejected": 0, "speed_updates": 0,
                        "gravity_updates": 0}

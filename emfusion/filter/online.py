@@ -159,7 +159,8 @@ class OnlineFilter:
         g = np.asarray(gyro, dtype=float).reshape(-1, 3)
         a = np.asarray(accel, dtype=float).reshape(-1, 3)
         if not len(t) == len(g) == len(a):
-            raise ArgumentError(f"push_imu_batch: {len(t)} stamps, {len(g)} gyro, {len(a)} accel rows")
+            raise ArgumentError(f"push_imu_batch: {len(t)} stamps, {len(g)} gyro, "
+                                f"{len(a)} accel rows")
         for i in range(len(t)):
             self.push_imu(int(t[i]), g[i], a[i])
 

@@ -14,7 +14,8 @@ two or more coils its variance factor (:mod:`emfusion.filter.field` scales R by 
 s of the last windows, and rejects a window that no position fits, rms >
 ``reacquire_max_rms``: a gross error).
 The reset forgets the position and velocity (their IMU-only values are wrong together) and
-applies the (confirmed, see :func:`try_reacquire`) fix as a measurement of r_D = R_DW (p_WB - p_WD): correlations with the dock
+applies the (confirmed, see :func:`try_reacquire`) fix as a measurement of
+r_D = R_DW (p_WB - p_WD): correlations with the dock
 state and the dock yaw are kept.
 """
 

@@ -10,7 +10,8 @@ from enum import Enum
 
 
 def depth_m(pressure_pa: float, depth) -> float:
-    """Depth below the surface [m] of one pressure [Pa] (:func:`emfusion.factors.motion.pressure_to_depth`
+    """Depth below the surface [m] of one pressure [Pa]
+    (:func:`emfusion.factors.motion.pressure_to_depth`
     on a Python float, without NumPy's scalar overhead): (p - p_atm) / (rho g)."""
     return (pressure_pa - depth.atmospheric_pressure_pa) / (depth.water_density * depth.gravity)
 

@@ -64,7 +64,8 @@ SIGHTING_ACCEL = 0.5  # m/s^2: acceleration left out when a sighting is moved to
 SIGHTING_RATE = 0.1  # rad/s: turn rate left out likewise
 
 
-def pose_prior_gtsam(r_D: np.ndarray, R_DB: np.ndarray, cov_ros: np.ndarray) -> tuple[gtsam.Pose3, np.ndarray]:
+def pose_prior_gtsam(r_D: np.ndarray, R_DB: np.ndarray,
+                     cov_ros: np.ndarray) -> tuple[gtsam.Pose3, np.ndarray]:
     """(T_DB, covariance in GTSAM's tangent (rotation, translation; body frame))."""
     R = np.asarray(R_DB, dtype=float)
     T = gtsam.Pose3(gtsam.Rot3(R), np.asarray(r_D, dtype=float))
@@ -84,10 +85,12 @@ class GraphBuilder:
         # vehicle holds and which the fields at 1.4 m barely see (with the heading as free as
         # roll, a 1 s outage let the batch optimum slip 10 deg in yaw there: 3.5 -> 9.8 cm)
         self.coast_params = imu_params(dataclasses.replace(
-            cfg.imu, accel_noise_density=math.hypot(cfg.imu.accel_noise_density, params.gap_accel_sigma)))
+            cfg.imu,
+            accel_noise_density=math.hypot(cfg.imu.accel_noise_density, params.gap_accel_sigma)))
         g2 = cfg.imu.gyro_noise_density**2
         self.coast_params.setGyroscopeCovariance(np.diag(
-            [g2 + params.gap_gyro_sigma**2, g2 + params.gap_gyro_sigma**2, g2 + params.gap_yaw_sigma**2]))
+            [g2 + params.gap_gyro_sigma**2, g2 + params.gap_gyro_sigma**2,
+             g2 + params.gap_yaw_sigma**2]))
         R_BM = rpy_to_matrix(*np.deg2rad(cfg.magnetometer.misalignment_rpy_deg))
         self.R_BM = None if np.allclose(R_BM, np.eye(3)) else gtsam.Rot3(R_BM)
         self.depth_sigma = depth_sigma(cfg.depth)
@@ -109,7 +112,8 @@ class GraphBuilder:
             g.add(make_mean_depth_prior(M_KEY, hp))
             v.insert(M_KEY, np.zeros(1))
         g.add(make_aruco_factor(D(0), X(0), T_DB, cov))
-        sv = self.p.velocity_prior_sigma or (self.p.hover_sigma if self.p.hover_s > 0 else self.vmax)
+        sv = self.p.velocity_prior_sigma or (
+            self.p.hover_sigma if self.p.hover_s > 0 else self.vmax)
         g.add(gtsam.PriorFactorVector(V(0), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, sv)))
         g.add(bias_prior(B(0), self.cfg.imu))
         g.add(make_speed_limit_factor(V(0), self.vmax, self.p.speed_sigma))
@@ -153,7 +157,8 @@ class GraphBuilder:
         nav = pim.predict(gtsam.NavState(prev["x"], prev["v"]), prev["b"])
         vals.insert(X(k), nav.pose())
         vals.insert(V(k), np.asarray(nav.velocity()))
-        vals.insert(j=B(k), constant_bias=prev["b"])  # by keyword: pybind finds the overload 3x faster
+        # by keyword: pybind finds the overload 3x faster
+        vals.insert(j=B(k), constant_bias=prev["b"])
         vals.insert(D(k), prev["d"])
         vals.insert(H(k), heave_value(hp, prev))
         return g, vals
@@ -161,7 +166,8 @@ class GraphBuilder:
     # ------------------------------------------------------------- measurements
     def field_factors(self, k: int, b: np.ndarray, cov: np.ndarray, valid: np.ndarray,
                       r_hint: np.ndarray, frame: str = "M") -> list:
-        """Dipole-field factors of one window (b (n, 3), cov (n, 3, 3), valid (n,)) on keyframe k."""
+        """Dipole-field factors of one window (b (n, 3), cov (n, 3, 3), valid (n,)) on
+        keyframe k."""
         out = []
         beacon = self.cfg.beacon
         for i in range(len(beacon.coils)):
@@ -183,16 +189,18 @@ class GraphBuilder:
                 continue
             out.append(make_dipole_factor(X(k), D(k), i, b[i], ci, beacon, model=model,
                                           robust=self.p.robust, k=self.p.robust_k,
-                                          R_BM=self.R_BM, frame="W" if frame in ("W", "H") else "M"))
+                                          R_BM=self.R_BM,
+                                          frame="W" if frame in ("W", "H") else "M"))
         return out
 
     def depth_factor(self, k: int, depth_m: float, sigma_m: float | None = None):
-        return make_depth_factor(X(k), float(depth_m), sigma_m or self.depth_sigma, key_origin_depth=O_KEY)
+        return make_depth_factor(X(k), float(depth_m), sigma_m or self.depth_sigma,
+                                 key_origin_depth=O_KEY)
 
     def origin_prior(self, depth_m: float, z_WB: float):
         """Weak prior on O: the first depth plus the vehicle's height in W at that keyframe."""
-        return gtsam.PriorFactorVector(O_KEY, np.array([depth_m + z_WB]),
-                                       gtsam.noiseModel.Isotropic.Sigma(1, self.p.origin_depth_sigma))
+        noise = gtsam.noiseModel.Isotropic.Sigma(1, self.p.origin_depth_sigma)
+        return gtsam.PriorFactorVector(O_KEY, np.array([depth_m + z_WB]), noise)
 
     def aruco_factor(self, k: int, r_D: np.ndarray, R_DB: np.ndarray, cov_ros: np.ndarray,
                      offset_s: float = 0.0):

@@ -82,7 +82,8 @@ class SmootherParams:
             n = getattr(self, name)
             if not (isinstance(n, int) and n >= 1):
                 raise ArgumentError(f"SmootherParams.{name} must be an int >= 1, got {n}")
-        for name in ("keyframe_dt_s", "online_keyframe_dt_s", "lag_s", "speed_sigma", "origin_depth_sigma",
+        for name in ("keyframe_dt_s", "online_keyframe_dt_s", "lag_s", "speed_sigma",
+                     "origin_depth_sigma",
                      "attach_tol_s", "field_timeout_s", "valid_max_std_m", "marginalise_every_s",
                      "batch_lag_s", "batch_keyframe_dt_s"):
             if not getattr(self, name) > 0:

@@ -21,7 +21,8 @@ class Schedule:
             raise EstimationError("keyframe schedule needs at least one grid with period > 0")
 
     @classmethod
-    def keyframes(cls, t0_ns: int, dt_ns: int, measurement_grid: tuple[int, int] | None) -> Schedule:
+    def keyframes(cls, t0_ns: int, dt_ns: int,
+                  measurement_grid: tuple[int, int] | None) -> Schedule:
         """Keyframes every dt_ns from t0 plus the window centres (origin_ns, period_ns)
         (one grid when the centres lie on the regular one)."""
         if measurement_grid is None:
