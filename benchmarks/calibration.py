@@ -255,7 +255,11 @@ FREQ_CASES = (  # scenario, duration s, seed, frequency error, handshake s after
 def run_frequency(scenario, dur, seed, fe, t_hs, mask):
     """Tracked frequencies vs truth; online/batch RMSE flying the nominal references and
     the tracked ones (what `emfusion calibrate` writes)."""
-    from emfusion.calibration.calibrate import _frequencies, tracked_measurements, with_frequencies
+    from emfusion.calibration.calibrate import (
+        tracked_frequencies,
+        tracked_measurements,
+        with_frequencies,
+    )
     from emfusion.smoother.batch import replay
     from emfusion.smoother.online import OnlineSmoother
 
@@ -264,7 +268,7 @@ def run_frequency(scenario, dur, seed, fe, t_hs, mask):
     hs = truth_handshake(truth, t_hs, np.random.default_rng(seed))
     f_true = np.asarray(truth.meta["true_frequencies_hz"])
     _, lo = tracked_measurements(dive, CFG_, hs)
-    f, fs = _frequencies(lo, CFG_)
+    f, fs = tracked_frequencies(lo, CFG_)
     out = {"off": f_true - CFG_.beacon.frequencies_hz, "err": f - f_true, "std": fs}
     for name, c in (("nominal", CFG_), ("tracked", with_frequencies(CFG_, f))):
         fm = smoother_measurements(dive, c, hs)

@@ -93,7 +93,7 @@ def _score(e, truth, t_hs: int) -> dict:
 def measured(seed: int, dv, truth, cfg0: Config, variants: bool = False) -> dict:
     """The lead's measurement: online and batch smoother RMSE [m] within 1.5 m, fixed mount;
     with ``variants`` also the online smoother under SMOOTHER_VARIANTS (SmootherParams)."""
-    from emfusion.compare import _with_data
+    from emfusion.compare import with_data
     from emfusion.frontend.handshake import find_handshake
     from emfusion.frontend.pipeline import smoother_measurements
     from emfusion.smoother.batch import replay, smooth
@@ -102,7 +102,7 @@ def measured(seed: int, dv, truth, cfg0: Config, variants: bool = False) -> dict
 
     cfg = cfg0.replace(dock=dataclasses.replace(cfg0.dock, mount="fixed"))
     hs = find_handshake(dv, cfg)
-    fm = _with_data(smoother_measurements(dv, cfg, hs))
+    fm = with_data(smoother_measurements(dv, cfg, hs))
     grid = (int(fm.t_ns[0]), int(np.median(np.diff(fm.t_ns))))
     t_hs = int(truth.meta.get("t_handshake_ns", truth.t_ns[0]))
 

@@ -81,18 +81,18 @@ def _inputs(stage: str, d: Path, spec: BenchSpec):
 
         bm = pipeline.baseline_measurements(dive, cfg, hs)
         return lambda: run_baseline_dive(dive, cfg, hs, measurements=bm), span, "both rows"
-    from emfusion.compare import _with_data
+    from emfusion.compare import with_data
 
-    fm = _with_data(pipeline.smoother_measurements(dive, cfg, hs))
+    fm = with_data(pipeline.smoother_measurements(dive, cfg, hs))
     if stage == "filter":
         from emfusion.filter.dive import run_filter
 
         return lambda: run_filter(dive, cfg, hs, measurements=fm), span, ""
     if stage == "online":
-        from emfusion.compare import _online
+        from emfusion.compare import online_estimates
         from emfusion.smoother.params import SmootherParams
 
-        return lambda: _online(dive, cfg, hs, fm, SmootherParams(), False), span, "0.1 s keyframes"
+        return lambda: online_estimates(dive, cfg, hs, fm, SmootherParams(), False), span, "0.1 s keyframes"
     if stage == "batch":
         from emfusion.smoother.batch import smooth
 

@@ -70,7 +70,8 @@ class CompareResult:
     input_stamps: dict = field(default_factory=dict)  # kind -> StampReport.as_dict()
 
 
-def _online(dive, cfg, hs, fm, params, use_images: bool) -> PoseEstimates:
+def online_estimates(dive, cfg, hs, fm, params, use_images: bool) -> PoseEstimates:
+    """The online smoother's estimates of ``dive`` replayed with the windows ``fm``."""
     from emfusion.smoother.batch import replay
     from emfusion.smoother.online import OnlineSmoother
 
@@ -80,7 +81,7 @@ def _online(dive, cfg, hs, fm, params, use_images: bool) -> PoseEstimates:
     return sm.estimates("online")
 
 
-def _with_data(fm):
+def with_data(fm):
     """Drop windows without data (no valid coil and a zero covariance, e.g. the partial
     window after the last sample): they carry no information, and the smoothers' factor
     builder rejects a zero covariance."""
@@ -131,13 +132,13 @@ def run_estimators(dive: Dive, cfg: Config, hs, estimators=ESTIMATORS, params=No
             out.update({k: v for k, v in (("baseline", printed), ("baseline_lagcomp", lagcomp))
                         if k in want})
         elif step == "frontend_windowed":
-            fm = _with_data(smoother_measurements(dive, cfg, hs))
+            fm = with_data(smoother_measurements(dive, cfg, hs))
         elif step == "filter":
             from emfusion.filter.dive import run_filter
 
             out["filter"] = run_filter(dive, cfg, hs, measurements=fm)
         elif step == "online":
-            out["online"] = _online(dive, cfg, hs, fm, params, use_images)
+            out["online"] = online_estimates(dive, cfg, hs, fm, params, use_images)
         elif step == "batch":
             from emfusion.smoother.batch import smooth
 

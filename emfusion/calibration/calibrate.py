@@ -168,7 +168,7 @@ def tracked_measurements(dive, cfg: Config, hs, pre_s: float = 6.0):
 FREQUENCY_TOL_HZ = 1e-3  # below this a frequency error turns the carrier < 0.2 deg per 0.5 s window
 
 
-def _frequencies(lo, cfg: Config) -> tuple[np.ndarray, np.ndarray]:
+def tracked_frequencies(lo, cfg: Config) -> tuple[np.ndarray, np.ndarray]:
     """(frequencies, std) [Hz] from the tracker's (t_ns, phase, locked) ``lo`` (or None)."""
     n = len(cfg.beacon.coils)
     if lo is None:
@@ -212,7 +212,7 @@ def calibrate(dive, cfg: Config, handshake, measurements: FieldMeasurements | No
     freq, fstd = np.asarray(cfg.beacon.frequencies_hz, float), np.full(n, np.nan)
     if measurements is None:
         measurements, lo = tracked_measurements(dive, cfg, handshake)
-        freq, fstd = _frequencies(lo, cfg)
+        freq, fstd = tracked_frequencies(lo, cfg)
         off = np.abs(freq - cfg.beacon.frequencies_hz)
         if refine_frequencies and np.any(off > np.maximum(4 * np.nan_to_num(fstd, nan=np.inf),
                                                           FREQUENCY_TOL_HZ)):
@@ -223,7 +223,7 @@ def calibrate(dive, cfg: Config, handshake, measurements: FieldMeasurements | No
                      np.round(freq - cfg.beacon.frequencies_hz, 5))
             cfg_f = with_frequencies(cfg, freq)
             measurements, lo = tracked_measurements(dive, cfg_f, handshake)
-            freq, fstd = _frequencies(lo, cfg_f)
+            freq, fstd = tracked_frequencies(lo, cfg_f)
     grid = None
     if len(measurements) > 1:
         grid = (int(measurements.t_ns[0]), int(np.median(np.diff(measurements.t_ns))))
