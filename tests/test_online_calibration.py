@@ -120,8 +120,8 @@ def test_config_priors_and_switches():
                       magnetometer=dataclasses.replace(CFG.magnetometer, misalignment_sigma_deg=(0.0, 0.0, 0.0)))
     sm = OnlineSmoother(cfg, hs, SmootherParams(calibrate=True))
     assert sm.builder.calib.keys == [S(0), S(2)]
-    assert sm._isam.valueExists(S(0)) and not sm._isam.valueExists(S(1))
-    assert not sm._isam.valueExists(Q_KEY)
+    assert sm.state.isam.valueExists(S(0)) and not sm.state.isam.valueExists(S(1))
+    assert not sm.state.isam.valueExists(Q_KEY)
     none = dataclasses.replace(cfg, beacon=dataclasses.replace(
         cfg.beacon, coils=tuple(dataclasses.replace(c, moment_sigma=0.0) for c in coils)))
     with pytest.raises(EstimationError, match="nothing to estimate"):
@@ -142,7 +142,7 @@ def test_online_calibration_recovers_hardware_and_consistency(dive):
     assert n_cal < CHI2_3_975
     _check_estimate(online_estimate(cal), truth)
     # the variables stay global: still in the fixed-lag smoother at the end of the dive
-    assert all(cal._isam.valueExists(k) for k in cal.builder.calib.keys)
+    assert all(cal.state.isam.valueExists(k) for k in cal.builder.calib.keys)
     # the window gate predicts with the estimates, not the configured hardware
     s = online_estimate(cal).scales
     np.testing.assert_allclose(cal.gate.beacon.moments, CFG.beacon.moments * s[:, None], rtol=1e-9)

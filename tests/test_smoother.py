@@ -151,8 +151,8 @@ def test_online_equals_batch_with_full_lag(dyn, batch):
     rows = {e.t_ns: e for e in batch.rows}
     k = max(j for j, t in enumerate(sm.times) if t in rows)  # the last keyframe output as itself
     assert k >= len(sm.times) - 2
-    x = sm._isam.calculateEstimatePose3(X(k))
-    d = sm._isam.calculateEstimatePose3(D(k))
+    x = sm.state.isam.calculateEstimatePose3(X(k))
+    d = sm.state.isam.calculateEstimatePose3(D(k))
     r_online = np.asarray(d.transformTo(x.translation()))
     last = rows[sm.times[k]]
     sigma = last.position_std

@@ -77,7 +77,7 @@ def test_reset_path_recovers(dyn, fault):
     if fault == "exception":  # the first update at or after the keyframe at 10 s
         sm.smoother = _Flaky(sm.smoother, 0, lambda: len(sm.times) - 1 >= k_fault)
     else:
-        orig = sm._fetch
+        orig = sm.fetch
 
         def fetch(k):
             st = orig(k)
@@ -88,7 +88,7 @@ def test_reset_path_recovers(dyn, fault):
                 st["x"] = gtsam.Pose3(gtsam.Rot3(), np.full(3, np.nan))
             return st
 
-        sm._fetch = fetch
+        sm.fetch = fetch
     replay(sm, dive, fm)
     assert sm.counts["reset"] == 1
     # a state still non-finite after the reset is neither emitted nor predicted from: every
@@ -119,10 +119,10 @@ def test_reset_from_nonfinite_prediction_uses_last_good_state(dyn):
     v.insert(V(k), np.full(3, np.nan))
     v.insert(H(k), np.zeros(1))
     v.insert(B(k), gtsam.imuBias.ConstantBias())
-    good = sm._good["x"].translation()
+    good = sm.state.good["x"].translation()
     sm._reset(k, v, "test")
     assert sm.counts["reset"] == 1
-    x = sm._isam.calculateEstimatePose3(X(k)).translation()
+    x = sm.state.isam.calculateEstimatePose3(X(k)).translation()
     np.testing.assert_allclose(x, good, atol=1e-6)  # restarted at the last finite estimate
 
 

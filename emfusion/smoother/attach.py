@@ -35,7 +35,7 @@ def field(sm, item, k_new: int | None = None, v=None) -> None:
     t, b, cov, valid, frame = item
     k, off = nearest(sm.times, t)
     pred = k_new is not None and k == k_new
-    if not pred and not sm._alive(k):
+    if not pred and not sm.alive(k):
         sm.counts["window_too_old"] += 1
         return
     if abs(off) > sm.p.attach_tol_s * 1e9:
@@ -46,7 +46,7 @@ def field(sm, item, k_new: int | None = None, v=None) -> None:
     if pred:
         x, d = v.atPose3(X(k)), v.atPose3(D(k))
     else:
-        x, d = sm._isam.calculateEstimatePose3(X(k)), sm._isam.calculateEstimatePose3(D(k))
+        x, d = sm.state.isam.calculateEstimatePose3(X(k)), sm.state.isam.calculateEstimatePose3(D(k))
     r = np.asarray(d.transformTo(x.translation()))
     if frame == "M":
         strong, weak = split_coils(b, cov, valid)
@@ -59,25 +59,25 @@ def field(sm, item, k_new: int | None = None, v=None) -> None:
         valid = strong | (reacquire.weak_consistent(sm, k, x, d, b, cov, weak, r) if weak.any() else weak)
     fs = sm.builder.field_factors(k, b, cov, valid, r, frame)
     for f in fs:
-        sm._pending.add(f)
+        sm.state.pending.add(f)
     if fs:
         _note(sm, t, len(fs))
 
 
 def _note(sm, t: int, n: int) -> None:
     sm.counts["field_factors"] += n
-    sm._fields_new = True
-    sm._fields_pending = True
-    last = sm._last_field_t
+    sm.state.fields_new = True
+    sm.state.fields_pending = True
+    last = sm.state.last_field_t
     if last is None or (t - last) * 1e-9 > sm.p.reacquire_gap_s:
-        sm._reacquire = True  # IMU-only drift: the new window may be far off
-    sm._last_field_t = t if last is None else max(last, t)
+        sm.state.reacquire_next = True  # IMU-only drift: the new window may be far off
+    sm.state.last_field_t = t if last is None else max(last, t)
 
 
 def aruco(sm, bid, k_new: int | None = None) -> None:
     """ArUco prior of a sighting ``bid`` (:func:`~emfusion.frontend.aruco.body_in_dock`)."""
     k, off = nearest(sm.times, int(bid.t_ns))
-    if k != k_new and not sm._alive(k):
+    if k != k_new and not sm.alive(k):
         return
-    sm._pending.add(sm.builder.aruco_factor(k, bid.r_D, bid.R_DB, bid.cov, off * 1e-9))
-    sm._fields_pending = True
+    sm.state.pending.add(sm.builder.aruco_factor(k, bid.r_D, bid.R_DB, bid.cov, off * 1e-9))
+    sm.state.fields_pending = True

@@ -103,7 +103,7 @@ def _replay_chunks(sm: OnlineSmoother, dive, fm, events, use_images: bool, bar, 
     done = [0] * len(_KINDS)  # events of each kind pushed so far
     at, last_s = 0, 0
     while at < n:
-        j = max(int(imu_t.searchsorted(max(sm._t_next, t_min), side="left")), done[2])
+        j = max(int(imu_t.searchsorted(max(sm.state.t_next, t_min), side="left")), done[2])
         end = int(imu_pos[j]) + 1 if j < len(imu_pos) else n
         lo, hi = [], []
         for c in range(len(_KINDS)):
@@ -149,9 +149,9 @@ def replay(sm: OnlineSmoother, dive, fm: FieldMeasurements | None = None,
     if events is None:
         events = ((t, kind, i) for t, _, kind, i in streams)
     if fm is not None:
-        sat = np.flatnonzero(np.any(np.abs(mag.field) >= sm._sat_level, axis=1))
+        sat = np.flatnonzero(np.any(np.abs(mag.field) >= sm.sat_level, axis=1))
         for i in sat:  # saturation check on the raw samples still applies
-            sm._sat.append(int(mag.t_ns[i]))
+            sm.state.sat.append(int(mag.t_ns[i]))
     bar = None
     if progress:
         from tqdm import tqdm

@@ -109,7 +109,7 @@ class OnlineCalibration:
         """Point the online smoother's window gate at the current estimates (scaled beacon,
         estimated R_BM); keeps the previous ones if they are not finite."""
         try:
-            s, R = self.current(sm._isam)
+            s, R = self.current(sm.state.isam)
         except RuntimeError:
             return
         if not (np.all(np.isfinite(s)) and np.all(np.isfinite(R.matrix())) and np.all(s > 0)):
@@ -217,7 +217,7 @@ def online_estimate(sm) -> OnlineCalibrationEstimate | None:
     if cal is None:
         return None
     try:
-        return cal.estimate(sm._isam)
+        return cal.estimate(sm.state.isam)
     except RuntimeError as exc:
         raise EstimationError(f"calibration: marginals failed: {exc}") from exc
 

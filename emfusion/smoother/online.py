@@ -35,7 +35,6 @@ from emfusion.smoother import attach, emit, reacquire, recovery
 from emfusion.smoother.depth import DepthAt, DepthBuffer, DepthStatus, depth_m
 from emfusion.smoother.feed import (
     FrontendFeed,
-    ImuBuffer,
     floats,
     imu_chunk,
     saturated,
@@ -49,6 +48,7 @@ from emfusion.smoother.params import SmootherParams, resolve
 from emfusion.smoother.predict import Predictor
 from emfusion.smoother.record import Recorder
 from emfusion.smoother.schedule import Schedule
+from emfusion.smoother.state import SmootherState
 from emfusion.types import RecordKind
 
 log = logging.getLogger(__name__)
@@ -101,7 +101,8 @@ class OnlineSmoother:
         self.out_schedule = Schedule.keyframes(self.t0, dt_ns, measurement_grid)
         self._emit_keyframe = True  # the keyframe being made is also an output stamp
         self.times: list[int] = [self.t0]
-        self._new_smoother()
+        self.state = SmootherState()  # shared with the helper modules (smoother.state)
+        self.new_smoother()
         self.record = record
         self.recorder = Recorder() if record else None
         self.log = EstimateLog(keep_history)
@@ -110,40 +111,31 @@ class OnlineSmoother:
         self.output_cpu_s: list[float] = []  # ... per predicted estimate [s]
         self.output_latency_s: list[float] = []
         self.counts = collections.Counter()
-        self._imu = ImuBuffer()
         self._imu_last: int | None = None  # newest IMU stamp accepted
         self.pred = Predictor(self.builder.pim_params, self.builder.coast_params, self.p.heave,
                               round(self.p.imu_gap_s * 1e9))
-        self._pending = gtsam.NonlinearFactorGraph()
         self._future_fields: list[tuple[int, np.ndarray, np.ndarray, np.ndarray, str]] = []
         self._future_aruco: list = []
-        self._await_depth: list[int] = []
         self._depth = DepthBuffer(3.0 / cfg.depth.rate_hz)
-        self._sat: collections.deque = collections.deque(maxlen=4096)
-        self._has_origin = False
         self.feed = FrontendFeed(frontend, handshake, self.t0) if frontend is not None else None
-        self._t_next = min(self.schedule.after(self.t0), self.out_schedule.after(self.t0))
-        self._last_field_t: int | None = None
-        self._reacquire = False
+        self.state.t_next = min(self.schedule.after(self.t0), self.out_schedule.after(self.t0))
         self.gate = reacquire.WindowGate(self.p, cfg.beacon)
         self._latest = None  # (k, estimates of keyframe k) fetched after its update
-        self._joint_k = -1
-        self._fields_pending = False  # field (or ArUco) factors wait for an update
         self.covariances = True  # False: emitted covariances stay the first one (batch pass)
-        self._fields_new = False  # field factors added since the last joint marginal
         self._camera_info = camera_info
         self._aruco_dt_ns = round(aruco_min_interval_s * 1e9)
         self._last_aruco_t = self.t0
-        self._sat_level = cfg.magnetometer.range_tesla - cfg.magnetometer.resolution_tesla
+        # magnetometer samples at or above this (T, any axis) are saturated
+        self.sat_level = cfg.magnetometer.range_tesla - cfg.magnetometer.resolution_tesla
         self._win_ns = round(cfg.frontend.window_s * 1e9)
         g, v = self.builder.first(handshake)
         self.cur = {"x": v.atPose3(X(0)), "v": np.zeros(3), "b": gtsam.imuBias.ConstantBias(),
                     "d": gtsam.Pose3(), "h": 0.0}
-        self._good = self.cur  # last finite keyframe estimates (reset fallback)
+        self.state.good = self.cur  # last finite keyframe estimates (reset fallback)
         self._update(g, v, {k: 0.0 for k in keyframe_keys(0)})
         self._emit(0)
 
-    def _new_smoother(self) -> None:
+    def new_smoother(self) -> None:
         ip = gtsam.ISAM2Params()
         ip.setRelinearizeThreshold(self.p.relinearize_threshold)
         ip.relinearizeSkip = self.p.relinearize_skip
@@ -154,14 +146,14 @@ class OnlineSmoother:
         ip.setOptimizationParams(gn)
         lag = self.p.lag_s if math.isfinite(self.p.lag_s) else 1e9
         self.smoother = gtsam.IncrementalFixedLagSmoother(lag, ip)
-        self._isam = self.smoother.getISAM2()  # a reference (checked in the tests)
-        self._lp = None
+        self.state.isam = self.smoother.getISAM2()  # a reference (checked in the tests)
+        self.state.lp = None
 
     def _reset(self, k: int, v, why: str) -> None:
         recovery.reset(self, k, v, why)
 
-    def _fetch(self, k: int) -> dict:
-        return recovery.fetch_state(self._isam, k)
+    def fetch(self, k: int) -> dict:
+        return recovery.fetch_state(self.state.isam, k)
 
     # ------------------------------------------------------------------ input
     def push(self, kind: RecordKind | str, record) -> None:
@@ -195,8 +187,8 @@ class OnlineSmoother:
             self.feed.imu.append(t, g)
         if t < self.t0 - 10**9:  # long before the handshake: only the front end needs it
             return
-        self._imu.append(t, g, a)
-        if t >= self._t_next:
+        self.state.imu.append(t, g, a)
+        if t >= self.state.t_next:
             self._feed_frontend()
             self._advance(t)
 
@@ -211,29 +203,29 @@ class OnlineSmoother:
         self._imu_last = int(t[-1])
         if self.feed is not None:
             self.feed.imu.extend(t, g)
-        if self._imu.extend_from(self.t0 - 10**9, t, g, a) and int(t[-1]) >= self._t_next:
+        if self.state.imu.extend_from(self.t0 - 10**9, t, g, a) and int(t[-1]) >= self.state.t_next:
             self._feed_frontend()
             self._advance(int(t[-1]))
 
     def _advance(self, t: int) -> None:
         """Keyframes and estimates at every output stamp <= t, in order."""
-        while t >= (s := self._t_next):
+        while t >= (s := self.state.t_next):
             out = s == self.out_schedule.after(s - 1)
             if s == self.schedule.after(self.times[-1]):
                 self._emit_keyframe = out
                 self._keyframe(s)
             elif out:
-                if self._fields_pending:  # new windows on existing keyframes: update first
+                if self.state.fields_pending:  # new windows on existing keyframes: update first
                     self._update(gtsam.NonlinearFactorGraph(), gtsam.Values(), {})
                     emit.refresh(self, len(self.times) - 1, fresh=True)
                 emit.output(self, s)
-            self._t_next = min(self.schedule.after(s), self.out_schedule.after(s))
+            self.state.t_next = min(self.schedule.after(s), self.out_schedule.after(s))
 
     def push_mag(self, t_ns: int, field) -> None:
         """One magnetometer sample (T, frame M): saturation check, then the front end."""
         f = floats(field, 3)
-        if abs(f[0]) >= self._sat_level or abs(f[1]) >= self._sat_level or abs(f[2]) >= self._sat_level:
-            self._sat.append(int(t_ns))
+        if abs(f[0]) >= self.sat_level or abs(f[1]) >= self.sat_level or abs(f[2]) >= self.sat_level:
+            self.state.sat.append(int(t_ns))
             self.counts["mag_saturated"] += 1
         if self.feed is not None:
             self.feed.mag.append(int(t_ns), f)
@@ -247,9 +239,9 @@ class OnlineSmoother:
         f = np.asarray(field, dtype=float).reshape(-1, 3)
         if len(t) != len(f):
             raise ArgumentError(f"push_mag_batch: {len(t)} stamps, {len(f)} field rows")
-        sat = np.flatnonzero((np.abs(f) >= self._sat_level).any(axis=1)) if saturated(f, self._sat_level) else ()
+        sat = np.flatnonzero((np.abs(f) >= self.sat_level).any(axis=1)) if saturated(f, self.sat_level) else ()
         if len(sat):
-            self._sat.extend(t[sat].tolist())
+            self.state.sat.extend(t[sat].tolist())
             self.counts["mag_saturated"] += len(sat)
         if self.feed is not None:
             self.feed.mag.extend(t, f)
@@ -265,14 +257,14 @@ class OnlineSmoother:
             self.counts["pressure_out_of_order"] += 1
             return
         keep = []
-        for k in self._await_depth:
+        for k in self.state.await_depth:
             r = self._depth.at(self.times[k])
             if r.status is DepthStatus.LATER:
                 keep.append(k)
-            elif r.status is DepthStatus.FOUND and self._alive(k):
-                z = self._isam.calculateEstimatePose3(X(k)).translation()[2] if k else self.cur["x"].translation()[2]
-                self._depth_factors(self._pending, k, r.depth_m, float(z))
-        self._await_depth = keep
+            elif r.status is DepthStatus.FOUND and self.alive(k):
+                z = self.state.isam.calculateEstimatePose3(X(k)).translation()[2] if k else self.cur["x"].translation()[2]
+                self._depth_factors(self.state.pending, k, r.depth_m, float(z))
+        self.state.await_depth = keep
 
     def push_field(self, fm: FieldMeasurements) -> None:
         """Field windows (signed coil fields with covariance) at their centre stamps."""
@@ -331,22 +323,22 @@ class OnlineSmoother:
     def finish(self) -> None:
         """Flush the front end (its last window) and apply pending factors."""
         self._feed_frontend(flush=True)
-        if self._pending.size():
+        if self.state.pending.size():
             self._update(gtsam.NonlinearFactorGraph(), gtsam.Values(), {})
 
     # -------------------------------------------------------------- internals
     def _saturated(self, t_c: int) -> bool:
-        if not self._sat:
+        if not self.state.sat:
             return False
         lo, hi = t_c - self._win_ns // 2, t_c + self._win_ns // 2
-        i = bisect.bisect_left(self._sat, lo)
-        return i < len(self._sat) and self._sat[i] <= hi
+        i = bisect.bisect_left(self.state.sat, lo)
+        return i < len(self.state.sat) and self.state.sat[i] <= hi
 
     def _nearest(self, t: int) -> tuple[int, int]:
         return attach.nearest(self.times, t)
 
-    def _alive(self, k: int) -> bool:
-        return self._isam.valueExists(X(k)) and (
+    def alive(self, k: int) -> bool:
+        return self.state.isam.valueExists(X(k)) and (
             (self.times[-1] - self.times[k]) * 1e-9 < self.p.lag_s - self.kf_dt_s)
 
     def _attach_field(self, item, k_new: int | None = None, v=None) -> None:
@@ -360,14 +352,14 @@ class OnlineSmoother:
         t0 = self.times[-1]
         # the predictor's preintegration from keyframe k-1 (its anchor), coast parameters
         # over an IMU outage (constant velocity)
-        pim = self.pred.preintegrated(t1, *self._imu.arrays())
+        pim = self.pred.preintegrated(t1, *self.state.imu.arrays())
         coasting = self.pred.coasting
         self.counts["coast_keyframes"] += coasting
-        self._fields_new |= coasting  # the covariance grows fast: a fresh joint marginal
+        self.state.fields_new |= coasting  # the covariance grows fast: a fresh joint marginal
         g, v = self.builder.next(k, (t1 - t0) * 1e-9, pim, self.cur, (t1 - self.t0) * 1e-9)
         self.times.append(t1)
         self._update_new(k, g, v)
-        self._imu.drop_before(t1)  # keep the sample in force at t1 and later ones
+        self.state.imu.drop_before(t1)  # keep the sample in force at t1 and later ones
 
     def _update_new(self, k: int, g, v) -> None:
         tk = self.times[k]
@@ -387,11 +379,11 @@ class OnlineSmoother:
             else:
                 self._future_aruco.append(bid)
         r = self._depth.at(tk)
-        stamps = dict.fromkeys(keyframe_keys(k), self._stamp(tk))
+        stamps = dict.fromkeys(keyframe_keys(k), self.stamp(tk))
         self._update(g, v, stamps, new_k=k, depth=r)
         self._emit(k)
 
-    def _stamp(self, t_ns: int) -> float:
+    def stamp(self, t_ns: int) -> float:
         """Smoother timestamp [s]: quantised to ``marginalise_every_s`` blocks, so the
         fixed-lag smoother marginalises a block of keyframes at once (cheaper than one
         re-ordering per keyframe); the lag then varies within [lag, lag + block). The block
@@ -404,18 +396,18 @@ class OnlineSmoother:
     def _update(self, g, v, stamps: dict, new_k: int | None = None,
                 depth: DepthAt | None = None) -> None:
         start, cpu = time.perf_counter(), time.process_time()
-        g.push_back(self._pending)
-        self._pending = gtsam.NonlinearFactorGraph()
-        self._fields_pending = False
+        g.push_back(self.state.pending)
+        self.state.pending = gtsam.NonlinearFactorGraph()
+        self.state.fields_pending = False
         if new_k is not None and depth is not None and depth.status is not DepthStatus.NONE:
             if depth.status is DepthStatus.LATER:
-                self._await_depth.append(new_k)
+                self.state.await_depth.append(new_k)
             else:
                 self._depth_factors(g, new_k, depth.depth_m, float(v.atPose3(X(new_k)).translation()[2]))
-        latest = max(stamps.values(), default=self._stamp(self.times[-1]))
-        if self._has_origin:
-            if not self._isam.valueExists(O_KEY) and not v.exists(O_KEY):
-                v.insert(O_KEY, self._origin_values.atVector(O_KEY))
+        latest = max(stamps.values(), default=self.stamp(self.times[-1]))
+        if self.state.has_origin:
+            if not self.state.isam.valueExists(O_KEY) and not v.exists(O_KEY):
+                v.insert(O_KEY, self.state.origin_values.atVector(O_KEY))
             stamps[O_KEY] = latest
         if self.builder.has_mean:
             stamps[M_KEY] = latest  # global: never marginalised
@@ -434,34 +426,34 @@ class OnlineSmoother:
                 raise EstimationError(f"smoother update failed at keyframe {len(self.times) - 1}: {exc}") from exc
             k = len(self.times) - 1 if new_k is None else new_k
             self._reset(k, v if new_k is not None else None, f"update failed: {exc}")
-        if self._lp is None:
-            self._lp = self.smoother.getLinearizationPoint()  # keep alive: no Values copy per callback
-        if self._reacquire:
+        if self.state.lp is None:
+            self.state.lp = self.smoother.getLinearizationPoint()  # keep alive: no Values copy per callback
+        if self.state.reacquire_next:
             # fields back after an IMU-only stretch: one GN step of iSAM2 from a state that
             # drifted centimetres next to the beacon (1000x the noise) can overshoot, so
             # iterate (re-linearising) before emitting
-            self._reacquire = False
+            self.state.reacquire_next = False
             self.counts["reacquire"] += 1
             for _ in range(self.p.reacquire_iterations):
                 self.smoother.update()
         if cal is not None:
             cal.refresh(self)  # the window gate predicts with the current calibration
         if new_k is not None and new_k > 0:
-            st = self._fetch(new_k)
+            st = self.fetch(new_k)
             if recovery.diverged(st, self.p.diverge_speed_factor * self.vmax):
                 self._reset(new_k, v, "diverged (non-finite or speed far above the limit)")
-                st = self._fetch(new_k)
+                st = self.fetch(new_k)
             self._latest = (new_k, st)
         self.latency_s.append(time.perf_counter() - start)
         self.cpu_s.append(time.process_time() - cpu)
 
     def _depth_factors(self, g, k: int, depth: float, z: float) -> None:
         """Depth factor of keyframe k (and, first, the origin prior; z = z_WB estimate) into g."""
-        if not self._has_origin:
+        if not self.state.has_origin:
             g.add(self.builder.origin_prior(depth, z))
-            self._origin_values = gtsam.Values()
-            self._origin_values.insert(O_KEY, np.array([depth + z]))
-            self._has_origin = True
+            self.state.origin_values = gtsam.Values()
+            self.state.origin_values.insert(O_KEY, np.array([depth + z]))
+            self.state.has_origin = True
         g.add(self.builder.depth_factor(k, depth))
         self.counts["depth_factors"] += 1
 
@@ -486,5 +478,5 @@ class OnlineSmoother:
             raise EstimationError("OnlineSmoother was created without record=True")
         g, v = self.recorder.finish(self)
         if self.builder.calib is not None:
-            self.builder.calib.update_values(v, self._isam)
+            self.builder.calib.update_values(v, self.state.isam)
         return g, v

@@ -297,7 +297,7 @@ def _prior(sm, k: int, x, d, r: np.ndarray, c: np.ndarray):
     cov = np.zeros((6, 6))
     cov[:3, :3] = np.eye(3)
     cov[3:, 3:] = R.T @ c @ R + np.eye(3) * sm.p.reacquire_sigma_m**2
-    sm._pending.add(gtsam.BetweenFactorPose3(D(k), X(k), T, gtsam.noiseModel.Gaussian.Covariance(cov)))
+    sm.state.pending.add(gtsam.BetweenFactorPose3(D(k), X(k), T, gtsam.noiseModel.Gaussian.Covariance(cov)))
 
 
 def _prior_cov(sm, k: int) -> np.ndarray:
@@ -341,7 +341,7 @@ def screen(sm, k: int, x, d, b, cov, valid, r_pred: np.ndarray, v=None):
     b, cov = np.asarray(b, dtype=float), np.asarray(cov, dtype=float)
     ci = _floored(sm, b, cov)
     P_r = _prior_cov(sm, k)
-    lt = sm._last_field_t
+    lt = sm.state.last_field_t
     gap = lt is not None and (sm.times[k] - lt) * 1e-9 > sm.p.reacquire_gap_s
     verdict, r, c = sm.gate.screen(x, d, b, ci, valid, r_pred, P_r, sm.builder.R_BM, sm.counts, gap)
     if verdict == "reject":
@@ -355,7 +355,7 @@ def screen(sm, k: int, x, d, b, cov, valid, r_pred: np.ndarray, v=None):
         sm.counts["refix"] += 1
     else:
         sm.counts["reacquired"] += 1
-        sm._reacquire = True
+        sm.state.reacquire_next = True
     log.info("%s at keyframe %d: %.1f mm from the prediction", verdict, k, 1e3 * float(np.linalg.norm(r - r_pred)))
     if v is not None:
         sm.counts["reinit"] += 1

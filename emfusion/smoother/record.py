@@ -34,7 +34,7 @@ class Recorder:
         horizon = sm.times[-1] - round((sm.p.lag_s - 2 * sm.kf_dt_s) * 1e9)
         k_hi = bisect.bisect_left(sm.times, horizon)
         for k in range(self.stored, min(k_hi, len(sm.times))):
-            if sm._isam.valueExists(X(k)):
+            if sm.state.isam.valueExists(X(k)):
                 self.store(sm, k)
         self.stored = max(self.stored, k_hi)
 
@@ -45,16 +45,16 @@ class Recorder:
 
         for k in range(self.stored, len(sm.times)):
             try:
-                if not sm._isam.valueExists(X(k)):
+                if not sm.state.isam.valueExists(X(k)):
                     continue
-                if diverged(fetch_state(sm._isam, k), sm.p.diverge_speed_factor * sm.vmax):
+                if diverged(fetch_state(sm.state.isam, k), sm.p.diverge_speed_factor * sm.vmax):
                     continue  # the update that diverged: its predictions are the better start
                 self.store(sm, k, finite_only=True)
             except RuntimeError:  # the failed iSAM2 cannot back-substitute: keep what we have
                 continue
 
     def store(self, sm, k: int, finite_only: bool = False) -> None:
-        isam = sm._isam
+        isam = sm.state.isam
         for key, get in ((X(k), isam.calculateEstimatePose3), (D(k), isam.calculateEstimatePose3),
                          (V(k), isam.calculateEstimateVector), (H(k), isam.calculateEstimateVector),
                          (B(k), isam.calculateEstimateConstantBias)):
@@ -66,11 +66,11 @@ class Recorder:
     def finish(self, sm) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
         """(all factors, best values): live keyframes and the global variables updated."""
         for k in range(len(sm.times)):
-            if sm._isam.valueExists(X(k)):
+            if sm.state.isam.valueExists(X(k)):
                 self.store(sm, k)
         for key in (O_KEY, M_KEY):
-            if sm._isam.valueExists(key) and self.values.exists(key):
-                self.values.update(key, sm._isam.calculateEstimateVector(key))
+            if sm.state.isam.valueExists(key) and self.values.exists(key):
+                self.values.update(key, sm.state.isam.calculateEstimateVector(key))
         return self.graph, self.values
 
 

@@ -66,16 +66,16 @@ def reset(sm, k: int, v: gtsam.Values, why: str) -> None:
     itself when ``v`` is None or lacks them."""
     sm.counts["reset"] += 1
     log.warning("online smoother reset at keyframe %d (%s)", k, why)
-    o = _global(sm._isam, O_KEY, sm._origin_values.atVector(O_KEY)) if sm._has_origin else None
-    m = _global(sm._isam, M_KEY, np.zeros(1)) if sm.builder.has_mean else None
+    o = _global(sm.state.isam, O_KEY, sm.state.origin_values.atVector(O_KEY)) if sm.state.has_origin else None
+    m = _global(sm.state.isam, M_KEY, np.zeros(1)) if sm.builder.has_mean else None
     cal = sm.builder.calib
-    cg, cv = cal.reset_priors(sm._isam) if cal is not None else (None, None)
+    cg, cv = cal.reset_priors(sm.state.isam) if cal is not None else (None, None)
     if sm.record:
         sm.recorder.store_live(sm)
-    sm._new_smoother()
-    sm._joint_k = -(10**9)  # the next estimate takes a fresh marginal (the broad reset priors)
-    sm._pending = gtsam.NonlinearFactorGraph()
-    sm._await_depth = []
+    sm.new_smoother()
+    sm.state.joint_k = -(10**9)  # the next estimate takes a fresh marginal (the broad reset priors)
+    sm.state.pending = gtsam.NonlinearFactorGraph()
+    sm.state.await_depth = []
     g = gtsam.NonlinearFactorGraph()
     if v is not None and v.exists(X(k)):
         pred = {"x": v.atPose3(X(k)), "d": v.atPose3(D(k)), "v": v.atVector(V(k)),
@@ -84,7 +84,7 @@ def reset(sm, k: int, v: gtsam.Values, why: str) -> None:
     else:  # an update that added factors to existing keyframes failed: no prediction
         pred = None
     if pred is None or not finite_state(pred):  # restart from the last good state
-        pred = sm._good
+        pred = sm.state.good
     vals = gtsam.Values()
     vals.insert(X(k), pred["x"])
     vals.insert(D(k), pred["d"])
@@ -98,7 +98,7 @@ def reset(sm, k: int, v: gtsam.Values, why: str) -> None:
     g.add(gtsam.PriorFactorVector(V(k), vals.atVector(V(k)), gtsam.noiseModel.Isotropic.Sigma(3, 0.05)))
     g.add(bias_prior(B(k), sm.cfg.imu, vals.atConstantBias(B(k))))
     g.add(make_heave_rate_prior(H(k), sm.p.heave, value=vals.atVector(H(k))))
-    stamp = sm._stamp(sm.times[k])
+    stamp = sm.stamp(sm.times[k])
     stamps = {key: stamp for key in keyframe_keys(k)}
     if o is not None:
         vals.insert(O_KEY, o)
@@ -116,4 +116,4 @@ def reset(sm, k: int, v: gtsam.Values, why: str) -> None:
     for key, st in stamps.items():
         ts.insert((key, st))
     sm.smoother.update(g, vals, ts)
-    sm._lp = sm.smoother.getLinearizationPoint()
+    sm.state.lp = sm.smoother.getLinearizationPoint()
