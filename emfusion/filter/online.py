@@ -137,14 +137,16 @@ class OnlineFilter:
         t = int(t_ns)
         g = np.asarray(gyro, dtype=float).reshape(3)
         a = np.asarray(accel, dtype=float).reshape(3)
-        ok = bool(np.isfinite(g).all() and np.isfinite(a).all()) and (
+        gl, al = g.tolist(), a.tolist()
+        # finite iff the sum is (a NaN or an infinity propagates)
+        ok = math.isfinite(gl[0] + gl[1] + gl[2] + al[0] + al[1] + al[2]) and (
             self._imu_max is None or t > self._imu_max)
         self._imu_max = t if self._imu_max is None else max(self._imu_max, t)
         if not ok:
             self.counts["imu_skipped"] += 1
             return
         if self.feed is not None:
-            self.feed.imu.append(t, tuple(g.tolist()))
+            self.feed.imu.append(t, tuple(gl))
         if self._level_t is not None and self.t0 <= t <= self._level_t:
             self._level.append(a)
         if t <= self.t0:  # the sample in force at the handshake
