@@ -212,7 +212,7 @@ class ErrorStateEKF:
                        "depth_updates": 0, "depth_rejected": 0, "speed_updates": 0,
                        "gravity_updates": 0}
         self.last_nis = float("nan")
-        self._rejected = 0  # consecutive rejected windows
+        self.rejections = 0  # consecutive rejected windows (re-acquisition after max_rejections)
         self.variance_factors: list[float] = []  # per consistent window with >= 2 coils
         self.scale = 1.0  # the R scale in force (median of the last variance factors)
         self.pending_fix = None  # the last unconfirmed re-acquisition fix
@@ -338,7 +338,9 @@ class ErrorStateEKF:
         self.x = self.boxplus(self.x, self.ekf.x)
         self.ekf.x = np.zeros(DIM)
 
-    def _update(self, z: np.ndarray, h: np.ndarray, H: np.ndarray, Rm: np.ndarray) -> None:
+    def update(self, z: np.ndarray, h: np.ndarray, H: np.ndarray, Rm: np.ndarray) -> None:
+        """Joseph-form update with measurement z (m,), prediction h (m,), Jacobian H (m, DIM)
+        and noise Rm (m, m), then the error injected into the nominal state."""
         self.ekf.update(z, lambda _x: H, lambda _x: h, R=Rm)
         self._inject()
 
@@ -384,7 +386,7 @@ class ErrorStateEKF:
         if y * y / s > chi2_gate(self.p.depth_gate_prob, 1):
             self.counts["depth_rejected"] += 1
             return False
-        self._update(np.array([float(depth_m)]), h, H, Rm)
+        self.update(np.array([float(depth_m)]), h, H, Rm)
         self.counts["depth_updates"] += 1
         return True
 
@@ -399,7 +401,7 @@ class ErrorStateEKF:
         H = np.zeros((3, DIM))
         H[:, TH] = skew(h - x.ba)
         H[:, BA] = np.eye(3)
-        self._update(np.asarray(f_B, float), h, H, np.eye(3) * sigma**2)
+        self.update(np.asarray(f_B, float), h, H, np.eye(3) * sigma**2)
         self.counts["gravity_updates"] += 1
 
     def update_speed_limit(self) -> bool:
@@ -415,7 +417,7 @@ class ErrorStateEKF:
         # uncertain velocity would cut its correlation with the tilt error
         if s - self.vmax < 3.0 * math.sqrt(float((H @ self.ekf.P @ H.T)[0, 0])):
             return False
-        self._update(np.array([self.vmax]), np.array([s]), H, np.array([[self.p.speed_sigma**2]]))
+        self.update(np.array([self.vmax]), np.array([s]), H, np.array([[self.p.speed_sigma**2]]))
         self.counts["speed_updates"] += 1
         return True
 

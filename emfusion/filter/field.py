@@ -77,7 +77,7 @@ def field_update(ekf, b: np.ndarray, cov: np.ndarray, valid: np.ndarray) -> bool
     cov = floored_cov(b, cov, p.field_rel_floor)
     fix = window_fix(ekf, b, cov, strong)  # None with fewer than 2 coils
     if fix is not None and not fix[2] <= p.reacquire_max_rms:
-        ekf._rejected += 1  # no position fits the window: a gross error
+        ekf.rejections += 1  # no position fits the window: a gross error
         ekf.counts["field_inconsistent"] += 1
         return False
     if fix is not None and p.variance_factor_windows > 0:
@@ -86,12 +86,12 @@ def field_update(ekf, b: np.ndarray, cov: np.ndarray, valid: np.ndarray) -> bool
         ekf.variance_factors.append(fix[3])
         ekf.scale = float(np.median(ekf.variance_factors[-p.variance_factor_windows:]))
     cov = cov * ekf.scale
-    forced = ekf._rejected >= p.max_rejections
+    forced = ekf.rejections >= p.max_rejections
     pos_std = math.sqrt(max(float(np.max(np.linalg.eigvalsh(ekf.ekf.P[P_, P_]))), 0.0))
     # the gate has shut the field out, or the IMU-only state is too uncertain for a
     # linearisation at its prediction: try the window alone
     if (forced or pos_std > p.reacquire_std_m) and try_reacquire(ekf, fix, forced):
-        ekf._rejected = 0
+        ekf.rejections = 0
         ekf.last_nis = float("nan")
         return True
     P = ekf.ekf.P
@@ -112,7 +112,7 @@ def field_update(ekf, b: np.ndarray, cov: np.ndarray, valid: np.ndarray) -> bool
         raise EstimationError("field update: singular innovation covariance") from None
     ekf.last_nis = nis
     if not nis <= gate:
-        ekf._rejected += 1
+        ekf.rejections += 1
         ekf.counts["field_rejected"] += 1
         return False
     for j in range(len(idx)):  # Huber: inflate R of coils with a large innovation
@@ -139,12 +139,12 @@ def field_update(ekf, b: np.ndarray, cov: np.ndarray, valid: np.ndarray) -> bool
         # prediction can understate how far the window pulls the state
         yj = z - h
         if not prior_cost + float(yj @ np.linalg.solve(Rm, yj)) <= gate:
-            ekf._rejected += 1
+            ekf.rejections += 1
             ekf.counts["field_rejected_iterated"] += 1
             return False
-    ekf._rejected = 0
+    ekf.rejections = 0
     ekf.pending_fix = None
     # final (Joseph-form) update at the last linearisation: x = K (z - (h - H dx))
-    ekf._update(z, h - H @ dx, H, Rm)
+    ekf.update(z, h - H @ dx, H, Rm)
     ekf.counts["field_updates"] += 1
     return True

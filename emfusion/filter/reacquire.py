@@ -76,7 +76,7 @@ def reset_position(ekf, r: np.ndarray, cov_r: np.ndarray) -> None:
     H[:, P_] = R_DW
     H[:, DP] = -R_DW
     H[:, DY] = np.cross(x.r_D, EZ)
-    ekf._update(np.asarray(r, float), x.r_D, H, np.asarray(cov_r, float))
+    ekf.update(np.asarray(r, float), x.r_D, H, np.asarray(cov_r, float))
 
 
 def try_reacquire(ekf, fix, forced: bool) -> bool:

@@ -45,13 +45,6 @@ _I3 = np.eye(3)
 _G0 = np.eye(15)
 
 
-def skew(w: np.ndarray) -> np.ndarray:
-    """(3, 3) cross-product matrix [w]x of a 3-vector (read as Python floats: no NumPy
-    scalar indexing on the hot path)."""
-    x, y, z = w.tolist()
-    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
-
-
 def skews(p: np.ndarray, v: np.ndarray, dt: float) -> np.ndarray:
     """(3, 9): [p]x | [v]x | [v / dt]x (one array build for the three)."""
     x, y, z = p.tolist()
