@@ -177,9 +177,10 @@ class Frontend:
 class Dock:
     """How the dock moves (the site and sea state): the estimators' dock model.
 
-    ``mount``: "hanging" (on a wire from a surface platform: heave as a damped oscillator
-    at the wave period with this stationary std, horizontal sway as a Gauss-Markov process,
-    slow yaw) or "fixed" (rigidly mounted, e.g. a tank: the dock does not move)."""
+    ``mount`` (:class:`~emfusion.types.DockMount`): "hanging" (on a wire from a surface
+    platform: heave as a damped oscillator at the wave period with this stationary std,
+    horizontal sway as a Gauss-Markov process, slow yaw) or "fixed" (rigidly mounted, e.g.
+    a tank: the dock does not move)."""
 
     mount: DockMount = DockMount.HANGING
     wave_period_s: float = 6.0
