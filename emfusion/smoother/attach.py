@@ -46,7 +46,8 @@ def field(sm, item, k_new: int | None = None, v=None) -> None:
     if pred:
         x, d = v.atPose3(X(k)), v.atPose3(D(k))
     else:
-        x, d = sm.state.isam.calculateEstimatePose3(X(k)), sm.state.isam.calculateEstimatePose3(D(k))
+        isam = sm.state.isam
+        x, d = isam.calculateEstimatePose3(X(k)), isam.calculateEstimatePose3(D(k))
     r = np.asarray(d.transformTo(x.translation()))
     if frame == "M":
         strong, weak = split_coils(b, cov, valid)
@@ -56,7 +57,9 @@ def field(sm, item, k_new: int | None = None, v=None) -> None:
         r = reacquire.screen(sm, k, x, d, b, cov, strong, r, v if pred else None)
         if r is None:
             return
-        valid = strong | (reacquire.weak_consistent(sm, k, x, d, b, cov, weak, r) if weak.any() else weak)
+        if weak.any():
+            weak = reacquire.weak_consistent(sm, k, x, d, b, cov, weak, r)
+        valid = strong | weak
     fs = sm.builder.field_factors(k, b, cov, valid, r, frame)
     for f in fs:
         sm.state.pending.add(f)

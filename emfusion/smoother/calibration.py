@@ -70,7 +70,8 @@ class OnlineCalibration:
         for i in self.coils:
             s = 1.0 if scales is None else float(scales[i])
             sd = self.scale_sigma[i] if scale_sigma is None else float(scale_sigma[i])
-            g.add(gtsam.PriorFactorVector(S(i), np.array([s]), gtsam.noiseModel.Isotropic.Sigma(1, sd)))
+            noise = gtsam.noiseModel.Isotropic.Sigma(1, sd)
+            g.add(gtsam.PriorFactorVector(S(i), np.array([s]), noise))
             v.insert(S(i), np.array([s]))
         if self.has_q:
             R = R_BM or self.R_BM0
@@ -158,7 +159,8 @@ class OnlineCalibration:
     def estimate_from(self, values: gtsam.Values, marg) -> OnlineCalibrationEstimate:
         """The same from batch values and a :class:`gtsam.Marginals`."""
         n = len(self.scale_sigma)
-        s = np.array([float(values.atVector(S(i))[0]) if i in self.coils else 1.0 for i in range(n)])
+        s = np.array([float(values.atVector(S(i))[0]) if i in self.coils else 1.0
+                      for i in range(n)])
         R = values.atRot3(Q_KEY) if self.has_q else self.R_BM0
         sc, qc = _marg(marg, self.coils, n, self.has_q)
         return OnlineCalibrationEstimate(s, sc, R.matrix(), qc, self.coils, self.has_q)
@@ -198,7 +200,8 @@ class OnlineCalibrationEstimate:
         frequencies): its summary, common/relative scales and calibrated TOML."""
         n = len(self.scales)
         return CalibrationResult(self.scales.copy(), self.scale_cov.copy(), self.R_BM.copy(),
-                                 np.degrees(matrix_to_rpy(self.R_BM)), self.misalignment_cov_rad.copy(),
+                                 np.degrees(matrix_to_rpy(self.R_BM)),
+                                 self.misalignment_cov_rad.copy(),
                                  np.asarray(cfg.beacon.frequencies_hz, float), np.full(n, np.nan))
 
     def summary(self, cfg: Config) -> dict:

@@ -1,7 +1,8 @@
 """Estimates of the online smoother: keyframe anchors and IMU-predicted outputs.
 
 The online graph has sparse keyframes (``online_keyframe_dt_s`` plus the window centres);
-estimates come at the output schedule (``keyframe_dt_s`` plus the window centres). After every iSAM2 update the newest keyframe's estimate becomes the anchor of
+estimates come at the output schedule (``keyframe_dt_s`` plus the window centres). After
+every iSAM2 update the newest keyframe's estimate becomes the anchor of
 a :class:`~emfusion.smoother.predict.Predictor`, with its (X, V, B, D, H) joint marginal
 when it is fresh (field factors since the last one, an IMU outage, or ``cov_every``
 keyframes since), else the previous anchor's covariance propagated to it (the IMU and dock
@@ -35,7 +36,9 @@ def refresh(sm, k: int, st: dict | None = None, fresh: bool = False) -> None:
         st = sm.cur = sm.state.good
     tk = sm.times[k]
     old = sm.pred.anchor
-    if old is None or (sm.covariances and (fresh or sm.state.fields_new or k - sm.state.joint_k >= sm.p.cov_every)):
+    state = sm.state
+    if old is None or (sm.covariances and (fresh or state.fields_new
+                                            or k - state.joint_k >= sm.p.cov_every)):
         cov = anchor_cov(sm.state.isam, k)
         sm.state.joint_k = k
         sm.state.fields_new = False
@@ -55,7 +58,8 @@ def output(sm, t_ns: int) -> None:
     start, cpu = time.perf_counter(), time.process_time()
     t = int(t_ns)
     p = sm.pred.predict(t, *sm.state.imu.arrays())
-    stale = sm.state.last_field_t is None or (t - sm.state.last_field_t) * 1e-9 > sm.p.field_timeout_s
+    last = sm.state.last_field_t
+    stale = last is None or (t - last) * 1e-9 > sm.p.field_timeout_s
     i = bisect.bisect_right(sm.state.sat, t)  # samples up to t only
     sat = i > 0 and (t - sm.state.sat[i - 1]) < 10**9
     sm.log.append(make_estimate(t, p.x, p.d, p.v, float(p.h[0]), p.joint_xd, sm.p.valid_max_std_m,

@@ -33,8 +33,8 @@ from emfusion.smoother.schedule import Schedule
 def output_rows(times: list[int], vals: gtsam.Values, covs: list[np.ndarray], imu,
                 predictor: Predictor, schedule: Schedule, valid_max_std_m: float) -> list[Estimate]:
     """Estimates at every stamp of ``schedule`` up to the last IMU sample (keyframe stamps
-    ``times`` [ns], smoothed ``vals``, (21 + nh, 21 + nh) marginal of each keyframe's (X, V, B, D, H)
-    in :mod:`emfusion.smoother.predict`'s layout, the dive's ImuSamples)."""
+    ``times`` [ns], smoothed ``vals``, (21 + nh, 21 + nh) marginal of each keyframe's
+    (X, V, B, D, H) in :mod:`emfusion.smoother.predict`'s layout, the dive's ImuSamples)."""
     t_imu, gyr, acc = _usable_imu(imu)
     out_t = schedule.times(max(int(times[-1]), int(t_imu[-1]) if len(t_imu) else int(times[-1])))
     m = float(vals.atVector(M_KEY)[0]) if vals.exists(M_KEY) else 0.0
@@ -43,12 +43,14 @@ def output_rows(times: list[int], vals: gtsam.Values, covs: list[np.ndarray], im
     for t in (int(x) for x in out_t):
         k = bisect.bisect_right(times, t) - 1
         if times[k] == t or not len(t_imu):
-            rows.append(make_estimate(t, vals.atPose3(X(k)), vals.atPose3(D(k)), vals.atVector(V(k)),
-                                      float(vals.atVector(H(k))[0]), _xd(covs[k]), valid_max_std_m))
+            rows.append(make_estimate(t, vals.atPose3(X(k)), vals.atPose3(D(k)),
+                                      vals.atVector(V(k)), float(vals.atVector(H(k))[0]),
+                                      _xd(covs[k]), valid_max_std_m))
             continue
         if k != k_cur:
             k_cur = k
-            predictor.set_anchor(Anchor(times[k], vals.atPose3(X(k)), np.asarray(vals.atVector(V(k))),
+            predictor.set_anchor(Anchor(times[k], vals.atPose3(X(k)),
+                                        np.asarray(vals.atVector(V(k))),
                                         vals.atConstantBias(B(k)), vals.atPose3(D(k)),
                                         np.asarray(vals.atVector(H(k)), float), m, covs[k]))
         p = predictor.predict(t, t_imu, gyr, acc)

@@ -224,7 +224,8 @@ class OnlineSmoother:
     def push_mag(self, t_ns: int, field) -> None:
         """One magnetometer sample (T, frame M): saturation check, then the front end."""
         f = floats(field, 3)
-        if abs(f[0]) >= self.sat_level or abs(f[1]) >= self.sat_level or abs(f[2]) >= self.sat_level:
+        lv = self.sat_level
+        if abs(f[0]) >= lv or abs(f[1]) >= lv or abs(f[2]) >= lv:
             self.state.sat.append(int(t_ns))
             self.counts["mag_saturated"] += 1
         if self.feed is not None:
@@ -239,7 +240,8 @@ class OnlineSmoother:
         f = np.asarray(field, dtype=float).reshape(-1, 3)
         if len(t) != len(f):
             raise ArgumentError(f"push_mag_batch: {len(t)} stamps, {len(f)} field rows")
-        sat = np.flatnonzero((np.abs(f) >= self.sat_level).any(axis=1)) if saturated(f, self.sat_level) else ()
+        lv = self.sat_level
+        sat = np.flatnonzero((np.abs(f) >= lv).any(axis=1)) if saturated(f, lv) else ()
         if len(sat):
             self.state.sat.extend(t[sat].tolist())
             self.counts["mag_saturated"] += len(sat)
@@ -262,7 +264,8 @@ class OnlineSmoother:
             if r.status is DepthStatus.LATER:
                 keep.append(k)
             elif r.status is DepthStatus.FOUND and self.alive(k):
-                z = self.state.isam.calculateEstimatePose3(X(k)).translation()[2] if k else self.cur["x"].translation()[2]
+                x = self.state.isam.calculateEstimatePose3(X(k)) if k else self.cur["x"]
+                z = x.translation()[2]
                 self._depth_factors(self.state.pending, k, r.depth_m, float(z))
         self.state.await_depth = keep
 
@@ -403,7 +406,8 @@ class OnlineSmoother:
             if depth.status is DepthStatus.LATER:
                 self.state.await_depth.append(new_k)
             else:
-                self._depth_factors(g, new_k, depth.depth_m, float(v.atPose3(X(new_k)).translation()[2]))
+                z = float(v.atPose3(X(new_k)).translation()[2])
+                self._depth_factors(g, new_k, depth.depth_m, z)
         latest = max(stamps.values(), default=self.stamp(self.times[-1]))
         if self.state.has_origin:
             if not self.state.isam.valueExists(O_KEY) and not v.exists(O_KEY):
@@ -423,11 +427,13 @@ class OnlineSmoother:
         except RuntimeError as exc:  # IndeterminantLinearSystemException and friends
             self.counts["indeterminant"] += 1
             if new_k == 0:
-                raise EstimationError(f"smoother update failed at keyframe {len(self.times) - 1}: {exc}") from exc
+                raise EstimationError(f"smoother update failed at keyframe "
+                                      f"{len(self.times) - 1}: {exc}") from exc
             k = len(self.times) - 1 if new_k is None else new_k
             self._reset(k, v if new_k is not None else None, f"update failed: {exc}")
         if self.state.lp is None:
-            self.state.lp = self.smoother.getLinearizationPoint()  # keep alive: no Values copy per callback
+            # keep alive: no Values copy per callback
+            self.state.lp = self.smoother.getLinearizationPoint()
         if self.state.reacquire_next:
             # fields back after an IMU-only stretch: one GN step of iSAM2 from a state that
             # drifted centimetres next to the beacon (1000x the noise) can overshoot, so

@@ -71,7 +71,8 @@ def make_estimate(t_ns: int, x: gtsam.Pose3, d: gtsam.Pose3, vel: np.ndarray, h:
     q = (q if q[3] >= 0 else -q) / math.sqrt(q.dot(q))  # = np.linalg.norm(q), without its wrapper
     health = (IMU_ONLY if field_stale else 0) | (SATURATED if saturated else 0)
     # all finite iff the sum is (a NaN or inf propagates); exact check only if it is not
-    ok = math.isfinite(float(r.sum()) + float(cov.sum())) or bool(np.isfinite(r).all() and np.isfinite(cov).all())
+    ok = math.isfinite(float(r.sum()) + float(cov.sum())) or bool(
+        np.isfinite(r).all() and np.isfinite(cov).all())
     if not ok:
         health |= NONFINITE
     elif math.sqrt(max(max(cov[0, 0], cov[1, 1], cov[2, 2]), 0.0)) > valid_max_std_m:
@@ -105,7 +106,8 @@ def to_pose_estimates(rows: list[Estimate], label: str) -> PoseEstimates:
     n = len(rows)
     if n == 0:
         return PoseEstimates(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 4)),
-                             np.zeros((0, 6, 6)), np.zeros((0, 3)), np.zeros(0), np.zeros(0, bool), label)
+                             np.zeros((0, 6, 6)), np.zeros((0, 3)), np.zeros(0), np.zeros(0, bool),
+                             label)
     return PoseEstimates(
         t_ns=np.array([e.t_ns for e in rows], dtype=np.int64),
         position=np.array([e.r_D for e in rows]), quat_DB=np.array([e.q_DB for e in rows]),

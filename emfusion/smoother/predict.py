@@ -17,7 +17,8 @@ R_j = R_i dR, p_j = p_i + v_i dt + g dt^2 / 2 + R_i dp, v_j = v_i + g dt + R_i d
 (``PreintegratedCombinedMeasurements.predict``). First-order propagation (right
 perturbations): th_j = dR^T th_i - dt bg, p_j = dR^T (p_i - [dp]x th_i - dt^2/2 ba
 + dt^3/6 [f]x bg) + dt R_j^T v, v_j = v - R_i [dv]x th_i - R_i (dt ba - dt^2/2 [f]x bg)
-(f = dv / dt, the mean specific force in frame i; bias Jacobians to leading order in dt), plus the preintegration noise (``preintMeasCov``: th, p, v, ba, bg in frame i).
+(f = dv / dt, the mean specific force in frame i; bias Jacobians to leading order in dt),
+plus the preintegration noise (``preintMeasCov``: th, p, v, ba, bg in frame i).
 Dock: attitude held, x/y Gauss-Markov (or random walk), (z - m, H) through the heave
 oscillators' transition T = A^-1 Phi(dt) A (A: :func:`~emfusion.factors.heave.state_map`,
 Phi block-diagonal, the heave factor's model; or a z random walk), process noise
@@ -132,8 +133,10 @@ class DockModel:
         T, Qx, A, QW, rot = self.terms(dt_ns)
         if d is not self._d:  # constant per anchor: convert once
             R = d.rotation().matrix()
-            self._d, self._d_parts = d, (d.rotation(), R, d.translation().tolist(), R.T, R[2], R[2][:, None])
-        rot3, R, (tx, ty, tz), Rt, rz, rzc = self._d_parts  # rz = e_z^T R (d z_W / d dock body translation)
+            self._d = d
+            self._d_parts = (d.rotation(), R, d.translation().tolist(), R.T, R[2], R[2][:, None])
+        # rz = e_z^T R (d z_W / d dock body translation)
+        rot3, R, (tx, ty, tz), Rt, rz, rzc = self._d_parts
         x = np.concatenate(([tz - m], h))
         x_new = T @ x
         t_new = np.array([A[0, 0] * tx, A[1, 1] * ty, m + x_new[0]])
@@ -191,7 +194,8 @@ class Predictor:
         if not len(imu_t):
             raise EstimationError(f"no IMU samples to predict to {t} ns")
         if self._pim is None or t < self._t_pim:
-            self._pim, self._t_pim, self._coasting = make_preintegrated(self.pim_params, a.b), a.t_ns, False
+            self._pim = make_preintegrated(self.pim_params, a.b)
+            self._t_pim, self._coasting = a.t_ns, False
         if t > self._t_pim:
             tp = self._t_pim
             lo = max(int(imu_t.searchsorted(tp, side="right")) - 1, 0)  # the sample in force
@@ -199,10 +203,12 @@ class Predictor:
             ts = imu_t[lo:hi].tolist()  # (Python ints: a few samples, no small-array overhead)
             first = 1 if ts and ts[0] <= tp else 0  # (else the first sample holds back to tp)
             ends = ts[first:] + [t]
-            holds = [e - s for e, s in zip(ends, [ts[0] if first else tp] + ends[:-1])]  # as imu_gap
+            # as imu_gap
+            holds = [e - s for e, s in zip(ends, [ts[0] if first else tp] + ends[:-1])]
             if not self._coasting and max(holds) > self.gap_ns:
                 # an outage: the whole interval with the coast noise (as the keyframe factor)
-                self._pim, tp, self._coasting = make_preintegrated(self.coast_params, a.b), a.t_ns, True
+                self._pim = make_preintegrated(self.coast_params, a.b)
+                tp, self._coasting = a.t_ns, True
                 lo = max(int(imu_t.searchsorted(tp, side="right")) - 1, 0)
             if self._coasting:
                 b = a.b

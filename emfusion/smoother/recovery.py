@@ -1,4 +1,5 @@
-"""Recovery of the online smoother: state read-back, divergence check, restart after a failed update.
+"""Recovery of the online smoother: state read-back, divergence check, restart after a failed
+update.
 
 A failed iSAM2 update (IndeterminantLinearSystemException and friends) or a diverged one
 (non-finite state, or a speed far above the configured limit) must not end the dive:
@@ -66,7 +67,9 @@ def reset(sm, k: int, v: gtsam.Values, why: str) -> None:
     itself when ``v`` is None or lacks them."""
     sm.counts["reset"] += 1
     log.warning("online smoother reset at keyframe %d (%s)", k, why)
-    o = _global(sm.state.isam, O_KEY, sm.state.origin_values.atVector(O_KEY)) if sm.state.has_origin else None
+    state = sm.state
+    o = (_global(state.isam, O_KEY, state.origin_values.atVector(O_KEY)) if state.has_origin
+         else None)
     m = _global(sm.state.isam, M_KEY, np.zeros(1)) if sm.builder.has_mean else None
     cal = sm.builder.calib
     cg, cv = cal.reset_priors(sm.state.isam) if cal is not None else (None, None)
@@ -95,7 +98,8 @@ def reset(sm, k: int, v: gtsam.Values, why: str) -> None:
     r2, r1 = math.radians(2.0), math.radians(1.0)
     g.add(gtsam.PriorFactorPose3(X(k), vals.atPose3(X(k)), Dg(np.r_[r2, r2, r2, 0.05, 0.05, 0.05])))
     g.add(gtsam.PriorFactorPose3(D(k), vals.atPose3(D(k)), Dg(np.r_[r1, r1, r2, 0.05, 0.05, 0.1])))
-    g.add(gtsam.PriorFactorVector(V(k), vals.atVector(V(k)), gtsam.noiseModel.Isotropic.Sigma(3, 0.05)))
+    noise = gtsam.noiseModel.Isotropic.Sigma(3, 0.05)
+    g.add(gtsam.PriorFactorVector(V(k), vals.atVector(V(k)), noise))
     g.add(bias_prior(B(k), sm.cfg.imu, vals.atConstantBias(B(k))))
     g.add(make_heave_rate_prior(H(k), sm.p.heave, value=vals.atVector(H(k))))
     stamp = sm.stamp(sm.times[k])
