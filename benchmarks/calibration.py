@@ -25,7 +25,7 @@ from emfusion.geometry import quat_to_matrix
 from emfusion.simulation.impairments import Impairments
 from emfusion.simulation.simulate import SimOptions, simulate
 from emfusion.smoother.batch import smooth
-from emfusion.smoother.graph import SmootherParams
+from emfusion.smoother.params import SmootherParams
 
 HANDSHAKE_S = 4.0  # inside the first hold; the front end's 6 s pre-buffer has settled by then
 PARAMS = SmootherParams(velocity_prior_sigma=0.02)  # the vehicle hovers at the handshake
@@ -200,7 +200,7 @@ def online_lines(mc: int) -> list[str]:
                 f"{r[(True, 'cpu')][0]:.0f} / {r[(True, 'cpu')][1]:.0f} |")
             print(lines[-1], flush=True)
     # calibrate once (batch, on a calibration dive with the same hardware), then fly
-    from emfusion.calibration.calibrate import calibrated_config
+    from emfusion.calibration.result import calibrated_config
 
     d2, t2 = simulate("dynamic", CFG_, 2, Impairments(moment_error=0.10, seed=3), SimOptions(camera=False))
     k = int(np.searchsorted(t2.t_ns, t2.t_ns[0] + round(HANDSHAKE_S * 1e9)))
@@ -255,7 +255,11 @@ FREQ_CASES = (  # scenario, duration s, seed, frequency error, handshake s after
 def run_frequency(scenario, dur, seed, fe, t_hs, mask):
     """Tracked frequencies vs truth; online/batch RMSE flying the nominal references and
     the tracked ones (what `emfusion calibrate` writes)."""
-    from emfusion.calibration.calibrate import _frequencies, tracked_measurements, with_frequencies
+    from emfusion.calibration.calibrate import (
+        tracked_frequencies,
+        tracked_measurements,
+        with_frequencies,
+    )
     from emfusion.smoother.batch import replay
     from emfusion.smoother.online import OnlineSmoother
 
@@ -264,7 +268,7 @@ def run_frequency(scenario, dur, seed, fe, t_hs, mask):
     hs = truth_handshake(truth, t_hs, np.random.default_rng(seed))
     f_true = np.asarray(truth.meta["true_frequencies_hz"])
     _, lo = tracked_measurements(dive, CFG_, hs)
-    f, fs = _frequencies(lo, CFG_)
+    f, fs = tracked_frequencies(lo, CFG_)
     out = {"off": f_true - CFG_.beacon.frequencies_hz, "err": f - f_true, "std": fs}
     for name, c in (("nominal", CFG_), ("tracked", with_frequencies(CFG_, f))):
         fm = smoother_measurements(dive, c, hs)

@@ -27,16 +27,18 @@ import numpy as np
 from emfusion.config import Config
 from emfusion.dive import Dive
 from emfusion.errors import EstimationError
-from emfusion.evaluation import ErrorStats, error_stats, phase_stats, range_bin_stats
+from emfusion.evaluation import (
+    ErrorStats,
+    error_stats,
+    interp_positions,
+    phase_stats,
+    range_bin_stats,
+)
 from emfusion.io.estimates import PoseEstimates
 
 log = logging.getLogger(__name__)
 
 ESTIMATORS = ("baseline", "baseline_lagcomp", "baseline_tracked", "filter", "online", "batch")
-TITLES = {"baseline": "baseline (as printed)", "baseline_lagcomp": "baseline (lag-compensated)",
-          "baseline_tracked": "baseline LM, carrier sign tracker (lag-compensated)",
-          "filter": "EKF (conventional peer)", "online": "online smoother (iSAM2)",
-          "batch": "batch smoother", "truth": "truth"}
 
 
 @dataclass
@@ -77,7 +79,8 @@ class CompareResult:
     range_bounds: dict = field(default_factory=dict)  # (lo, hi) -> (causal, smoothing) bound, m
 
 
-def _online(dive, cfg, hs, fm, params, use_images: bool) -> PoseEstimates:
+def online_estimates(dive, cfg, hs, fm, params, use_images: bool) -> PoseEstimates:
+    """The online smoother's estimates of ``dive`` replayed with the windows ``fm``."""
     from emfusion.smoother.batch import replay
     from emfusion.smoother.online import OnlineSmoother
 
@@ -87,7 +90,7 @@ def _online(dive, cfg, hs, fm, params, use_images: bool) -> PoseEstimates:
     return sm.estimates("online")
 
 
-def _with_data(fm):
+def with_data(fm):
     """Drop windows without data (no valid coil and a zero covariance, e.g. the partial
     window after the last sample): they carry no information, and the smoothers' factor
     builder rejects a zero covariance."""
@@ -104,7 +107,7 @@ def run_estimators(dive: Dive, cfg: Config, hs, estimators=ESTIMATORS, params=No
     Returns (label -> estimates, stage -> CPU seconds, baseline FieldMeasurements or None).
     """
     from emfusion.frontend.pipeline import baseline_measurements, smoother_measurements
-    from emfusion.smoother.graph import SmootherParams
+    from emfusion.smoother.params import SmootherParams
 
     unknown = [e for e in estimators if e not in ESTIMATORS]
     if unknown:
@@ -144,13 +147,13 @@ def run_estimators(dive: Dive, cfg: Config, hs, estimators=ESTIMATORS, params=No
 
             out["baseline_tracked"] = run_tracked_baseline(dive, cfg, hs)[0]
         elif step == "frontend_windowed":
-            fm = _with_data(smoother_measurements(dive, cfg, hs))
+            fm = with_data(smoother_measurements(dive, cfg, hs))
         elif step == "filter":
             from emfusion.filter.dive import run_filter
 
             out["filter"] = run_filter(dive, cfg, hs, measurements=fm)
         elif step == "online":
-            out["online"] = _online(dive, cfg, hs, fm, params, use_images)
+            out["online"] = online_estimates(dive, cfg, hs, fm, params, use_images)
         elif step == "batch":
             from emfusion.smoother.batch import smooth
 
@@ -183,13 +186,6 @@ def lockin_trace(bm, t0_ns: int) -> LockInTrace:
     return LockInTrace(t_s, b, bm.valid, flips)
 
 
-def _interp_positions(ref: PoseEstimates, t_ns: np.ndarray) -> np.ndarray:
-    m = ref.valid
-    tr = (ref.t_ns[m] - ref.t_ns[0]).astype(float)
-    tq = (t_ns - ref.t_ns[0]).astype(float)
-    return np.column_stack([np.interp(tq, tr, ref.position[m, k]) for k in range(3)])
-
-
 def mutual_stats(estimates: dict[str, PoseEstimates], reference: str) -> dict[str, ErrorStats]:
     """Stats of each estimator's position minus the reference's (interpolated), inside the
     reference's valid span."""
@@ -200,7 +196,7 @@ def mutual_stats(estimates: dict[str, PoseEstimates], reference: str) -> dict[st
         if k == reference or len(rt) < 2:
             continue
         m = e.valid & (e.t_ns >= rt[0]) & (e.t_ns <= rt[-1])
-        out[k] = error_stats(e.position[m] - _interp_positions(ref, e.t_ns[m]))
+        out[k] = error_stats(e.position[m] - interp_positions(ref, e.t_ns[m]))
     return out
 
 

@@ -131,3 +131,11 @@ def range_bin_nees(est: PoseEstimates, truth: Truth, bins=RANGE_BINS_M,
             e = None
         out[b] = float(np.mean(np.sum(err[sel] * e, axis=1))) if e is not None else float("nan")
     return out
+
+
+def interp_positions(ref: PoseEstimates, t_ns: np.ndarray) -> np.ndarray:
+    """(N, 3) [m]: the valid positions of ``ref`` linearly interpolated at t_ns (N,) [ns]."""
+    m = ref.valid
+    tr = (ref.t_ns[m] - ref.t_ns[0]).astype(float)
+    tq = (t_ns - ref.t_ns[0]).astype(float)
+    return np.column_stack([np.interp(tq, tr, ref.position[m, k]) for k in range(3)])

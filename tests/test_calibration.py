@@ -130,7 +130,7 @@ def test_observability_degeneracies():
 
 
 def test_calibrated_toml_round_trips(tmp_path):
-    from emfusion.calibration.calibrate import CalibrationResult, calibrated_config, calibrated_toml
+    from emfusion.calibration.result import CalibrationResult, calibrated_config, calibrated_toml
 
     res = CalibrationResult(np.array([1.1, 0.9, 0.95]), np.eye(3) * 1e-4, np.eye(3),
                             np.array([1.0, -2.0, 0.5]), np.eye(3) * 1e-6,
@@ -290,7 +290,7 @@ def test_misalignment_yaw_within_half_a_degree_when_the_vehicle_rolls_and_pitche
     from emfusion.simulation.impairments import Impairments
     from emfusion.simulation.simulate import SimOptions, simulate
     from emfusion.simulation.trajectory import Attitude, ScenarioOptions
-    from emfusion.smoother.graph import SmootherParams
+    from emfusion.smoother.params import SmootherParams
 
     opt = SimOptions(camera=False, duration_s=40.0, scenario=ScenarioOptions(
         attitude=Attitude(amplitudes_deg=(15.0, 10.0, 30.0), periods_s=(7.0, 9.0, 30.0))))

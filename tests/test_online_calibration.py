@@ -30,8 +30,8 @@ from emfusion.simulation.impairments import Impairments
 from emfusion.simulation.simulate import SimOptions, simulate
 from emfusion.smoother.batch import replay, smooth
 from emfusion.smoother.calibration import Q_KEY, S, batch_estimate, online_estimate
-from emfusion.smoother.graph import SmootherParams
 from emfusion.smoother.online import OnlineSmoother
+from emfusion.smoother.params import SmootherParams
 from emfusion.smoother.synthetic import synthetic_measurements
 
 CFG = load_config()
@@ -120,8 +120,8 @@ def test_config_priors_and_switches():
                       magnetometer=dataclasses.replace(CFG.magnetometer, misalignment_sigma_deg=(0.0, 0.0, 0.0)))
     sm = OnlineSmoother(cfg, hs, SmootherParams(calibrate=True))
     assert sm.builder.calib.keys == [S(0), S(2)]
-    assert sm._isam.valueExists(S(0)) and not sm._isam.valueExists(S(1))
-    assert not sm._isam.valueExists(Q_KEY)
+    assert sm.state.isam.valueExists(S(0)) and not sm.state.isam.valueExists(S(1))
+    assert not sm.state.isam.valueExists(Q_KEY)
     none = dataclasses.replace(cfg, beacon=dataclasses.replace(
         cfg.beacon, coils=tuple(dataclasses.replace(c, moment_sigma=0.0) for c in coils)))
     with pytest.raises(EstimationError, match="nothing to estimate"):
@@ -142,7 +142,7 @@ def test_online_calibration_recovers_hardware_and_consistency(dive):
     assert n_cal < CHI2_3_975
     _check_estimate(online_estimate(cal), truth)
     # the variables stay global: still in the fixed-lag smoother at the end of the dive
-    assert all(cal._isam.valueExists(k) for k in cal.builder.calib.keys)
+    assert all(cal.state.isam.valueExists(k) for k in cal.builder.calib.keys)
     # the window gate predicts with the estimates, not the configured hardware
     s = online_estimate(cal).scales
     np.testing.assert_allclose(cal.gate.beacon.moments, CFG.beacon.moments * s[:, None], rtol=1e-9)
@@ -237,7 +237,8 @@ def test_frequency_errors_tracked_calibrated_and_flown():
     frequencies, and its config meets the dynamic target (the nominal references fly at
     ~17 mm since the front end's carrier phase is continuous at the tracker's start; before,
     every coil's sign flipped within 6 s: 913 / 883 mm online / batch)."""
-    from emfusion.calibration.calibrate import calibrate, calibrated_config, with_frequencies
+    from emfusion.calibration.calibrate import calibrate, with_frequencies
+    from emfusion.calibration.result import calibrated_config
     from emfusion.frontend.pipeline import smoother_measurements
 
     d, truth = simulate("dynamic", CFG, 1, Impairments(frequency_error=0.006, seed=1),

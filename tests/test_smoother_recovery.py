@@ -15,8 +15,8 @@ from emfusion.frontend.handshake import manual_handshake, truth_handshake
 from emfusion.geometry import quat_to_matrix
 from emfusion.simulation.simulate import SimOptions, simulate
 from emfusion.smoother.batch import replay, smooth
-from emfusion.smoother.graph import SmootherParams
 from emfusion.smoother.online import OnlineSmoother
+from emfusion.smoother.params import SmootherParams
 
 
 class _Flaky:
@@ -79,7 +79,7 @@ def test_reset_path_recovers(dyn, fault):
     if fault == "exception":  # the first update at or after the keyframe at 10 s
         sm.smoother = _Flaky(sm.smoother, 0, lambda: len(sm.times) - 1 >= k_fault)
     else:
-        orig = sm._fetch
+        orig = sm.fetch
 
         def fetch(k):
             st = orig(k)
@@ -90,7 +90,7 @@ def test_reset_path_recovers(dyn, fault):
                 st["x"] = gtsam.Pose3(gtsam.Rot3(), np.full(3, np.nan))
             return st
 
-        sm._fetch = fetch
+        sm.fetch = fetch
     replay(sm, dive, fm)
     assert sm.counts["reset"] == 1
     # a state still non-finite after the reset is neither emitted nor predicted from: every
@@ -110,7 +110,7 @@ def test_reset_path_recovers(dyn, fault):
 def test_reset_from_nonfinite_prediction_uses_last_good_state(dyn):
     import gtsam
 
-    from emfusion.smoother.graph import B, D, H, V, X
+    from emfusion.smoother.keys import B, D, H, V, X
 
     _dive, truth, _fm, _hs = dyn
     sm = online_replay(dyn, t_end=int(truth.t_ns[0]) + 10_000_000_000)
@@ -121,10 +121,10 @@ def test_reset_from_nonfinite_prediction_uses_last_good_state(dyn):
     v.insert(V(k), np.full(3, np.nan))
     v.insert(H(k), np.zeros(1))
     v.insert(B(k), gtsam.imuBias.ConstantBias())
-    good = sm._good["x"].translation()
+    good = sm.state.good["x"].translation()
     sm._reset(k, v, "test")
     assert sm.counts["reset"] == 1
-    x = sm._isam.calculateEstimatePose3(X(k)).translation()
+    x = sm.state.isam.calculateEstimatePose3(X(k)).translation()
     np.testing.assert_allclose(x, good, atol=1e-6)  # restarted at the last finite estimate
 
 

@@ -40,7 +40,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def params_from_args(args):
     from emfusion.errors import EstimationError
-    from emfusion.smoother.graph import SmootherParams
+    from emfusion.smoother.params import SmootherParams
 
     if getattr(args, "calibrated_config", None) and not getattr(args, "calibrate", False):
         raise EstimationError("--calibrated-config needs --calibrate")
@@ -78,7 +78,7 @@ def write_calibrated(args, cfg, cal) -> None:
         return
     from pathlib import Path
 
-    from emfusion.calibration.calibrate import calibrated_toml
+    from emfusion.calibration.result import calibrated_toml
 
     dive = args.dive if isinstance(args.dive, str) else args.dive[0]
     tool = f"emfusion {'smooth' if isinstance(args.dive, list) else 'run'} --calibrate"

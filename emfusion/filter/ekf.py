@@ -29,28 +29,22 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, replace
-from functools import lru_cache
 
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
-from scipy.stats import chi2
 
 from emfusion.config import Config
-from emfusion.errors import EstimationError
+from emfusion.errors import ArgumentError
 from emfusion.factors.heave import HeaveParams, heave_from_config, oscillator_transition
 from emfusion.factors.imu import GRAVITY
 from emfusion.factors.motion import depth_sigma
+from emfusion.filter.field import field_update
+from emfusion.filter.state import BA, BG, DH, DIM, DO, DP, DY, DZ, EZ, P_, TH, V_, chi2_gate
 from emfusion.geometry import matrix_to_quat, rot_z, skew, so3_exp
 from emfusion.physics.beacon import coil_field_jacobians, coil_fields
 
 log = logging.getLogger(__name__)
 
-# error-state layout
-P_, V_, TH, BA, BG, DP = (slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12),
-                          slice(12, 15), slice(15, 18))
-DZ, DH, DY, DO = 17, 18, 19, 20
-DIM = 21
-EZ = np.array([0.0, 0.0, 1.0])
 G_W = np.array([0.0, 0.0, -GRAVITY])
 
 
@@ -68,14 +62,9 @@ def _exp_small(v: np.ndarray) -> np.ndarray:
                      [b * x * z - a * y, b * y * z + a * x, 1.0 - b * (x * x + y * y)]])
 
 
-@lru_cache(maxsize=64)
-def _chi2_gate(prob: float, dof: int) -> float:
-    return float(chi2.ppf(prob, dof))
-
-
 @dataclass(frozen=True)
 class FilterParams:
-    """Filter tuning (SI). Defaults mirror :class:`emfusion.smoother.graph.SmootherParams`.
+    """Filter tuning (SI). Defaults mirror :class:`emfusion.smoother.params.SmootherParams`.
 
     gate_prob: a window whose NIS (and, with ``iterations`` > 1, whose iterated cost)
     exceeds the chi-square quantile at this probability (dof = 3 x valid coils) is
@@ -94,9 +83,11 @@ class FilterParams:
     its innovation covariance) above which that coil's R is inflated by (d / k); 3.37 is
     the 99 % point of a 3-dof chi; speed_limit: soft |v| <= v_max pseudo-measurement
     (std ``speed_sigma``) at every output stamp; valid_max_std_m: outputs with a larger
-    position std are flagged not valid; cov_step_s: longest covariance step; level_s:
+    position std are flagged not valid; field_timeout_s: no field update for this long ->
+    health flag IMU_ONLY (as the smoother's); cov_step_s: longest covariance step; level_s:
     the mean specific force over the first ``level_s`` after the handshake (the vehicle
     hovers there) levels roll and pitch (std ``level_sigma`` m/s^2); 0 switches it off.
+    Raises :class:`~emfusion.errors.ArgumentError` (a ValueError) for a value out of range.
     """
 
     keyframe_dt_s: float = 0.1
@@ -120,21 +111,23 @@ class FilterParams:
     origin_depth_sigma: float = 1.0
     depth_gate_prob: float = 0.9999
     valid_max_std_m: float = 0.1
+    field_timeout_s: float = 2.0
     cov_step_s: float = 0.05
     heave: HeaveParams | None = None  # dock model; None: from the config's [dock] section
 
     def __post_init__(self) -> None:
         for name in ("keyframe_dt_s", "huber_k", "speed_sigma", "origin_depth_sigma",
                      "valid_max_std_m", "cov_step_s", "reacquire_max_rms", "reacquire_std_m",
-                     "imu_gap_s", "gap_accel_sigma", "gap_gyro_sigma"):
+                     "imu_gap_s", "gap_accel_sigma", "gap_gyro_sigma", "field_timeout_s"):
             if not getattr(self, name) > 0:
-                raise EstimationError(f"FilterParams.{name} must be > 0, got {getattr(self, name)}")
+                raise ArgumentError(f"FilterParams.{name} must be > 0, got {getattr(self, name)}")
         for name in ("gate_prob", "depth_gate_prob"):
             if not 0.0 < getattr(self, name) < 1.0:
-                raise EstimationError(f"FilterParams.{name} must be in (0, 1), got {getattr(self, name)}")
+                raise ArgumentError(f"FilterParams.{name} must be in (0, 1), "
+                                    f"got {getattr(self, name)}")
         if (self.iterations < 1 or self.max_rejections < 1 or self.field_rel_floor < 0
                 or self.variance_factor_windows < 0):
-            raise EstimationError("FilterParams: iterations and max_rejections must be >= 1, "
+            raise ArgumentError("FilterParams: iterations and max_rejections must be >= 1, "
                                   "field_rel_floor and variance_factor_windows >= 0")
 
 
@@ -154,7 +147,8 @@ class Nominal:
 
     def copy(self) -> Nominal:
         return Nominal(self.p.copy(), self.v.copy(), self.R.copy(), self.ba.copy(),
-                       self.bg.copy(), self.pD.copy(), self.heave_rate, self.yaw_D, self.origin_depth)
+                       self.bg.copy(), self.pD.copy(), self.heave_rate, self.yaw_D,
+                       self.origin_depth)
 
     @property
     def R_WD(self) -> np.ndarray:
@@ -197,7 +191,8 @@ class ErrorStateEKF:
         T[:3, :3] = np.eye(3)
         T[3:, 3:] = R_DB.T  # dtheta_B = R_BD dphi_D
         c = T @ cov @ T.T
-        P[0:3, 0:3], P[0:3, 6:9], P[6:9, 0:3], P[6:9, 6:9] = c[:3, :3], c[:3, 3:], c[3:, :3], c[3:, 3:]
+        P[0:3, 0:3], P[0:3, 6:9] = c[:3, :3], c[:3, 3:]
+        P[6:9, 0:3], P[6:9, 6:9] = c[3:, :3], c[3:, 3:]
         sv = self.p.velocity_prior_sigma or self.vmax
         P[V_, V_] = np.eye(3) * sv**2
         P[BA, BA] = np.eye(3) * imu.accel_bias_init**2
@@ -209,14 +204,15 @@ class ErrorStateEKF:
         self.ekf.P = P
         self.ekf.x = np.zeros(DIM)
         self._blk = self._new_block()
-        self.counts = {"predict": 0, "cov_steps": 0, "field_updates": 0, "field_rejected": 0, "coils_downweighted": 0,
-                       "reacquired": 0, "reacquire_failed": 0, "field_inconsistent": 0,
-                       "reacquire_unconfirmed": 0, "field_rejected_iterated": 0, "iekf_iterations": 0,
+        self.counts = {"predict": 0, "cov_steps": 0, "field_updates": 0, "field_rejected": 0,
+                       "coils_downweighted": 0, "reacquired": 0, "reacquire_failed": 0,
+                       "field_inconsistent": 0, "reacquire_unconfirmed": 0,
+                       "field_rejected_iterated": 0, "iekf_iterations": 0,
                        "coast_steps": 0, "weak_coils_gated": 0,
                        "depth_updates": 0, "depth_rejected": 0, "speed_updates": 0,
                        "gravity_updates": 0}
         self.last_nis = float("nan")
-        self._rejected = 0  # consecutive rejected windows
+        self.rejections = 0  # consecutive rejected windows (re-acquisition after max_rejections)
         self.variance_factors: list[float] = []  # per consistent window with >= 2 coils
         self.scale = 1.0  # the R scale in force (median of the last variance factors)
         self.pending_fix = None  # the last unconfirmed re-acquisition fix
@@ -342,7 +338,9 @@ class ErrorStateEKF:
         self.x = self.boxplus(self.x, self.ekf.x)
         self.ekf.x = np.zeros(DIM)
 
-    def _update(self, z: np.ndarray, h: np.ndarray, H: np.ndarray, Rm: np.ndarray) -> None:
+    def update(self, z: np.ndarray, h: np.ndarray, H: np.ndarray, Rm: np.ndarray) -> None:
+        """Joseph-form update with measurement z (m,), prediction h (m,), Jacobian H (m, DIM)
+        and noise Rm (m, m), then the error injected into the nominal state."""
         self.ekf.update(z, lambda _x: H, lambda _x: h, R=Rm)
         self._inject()
 
@@ -367,8 +365,6 @@ class ErrorStateEKF:
     def update_field(self, b: np.ndarray, cov: np.ndarray, valid: np.ndarray) -> bool:
         """One window: b (n, 3) [T] in M, cov (n, 3, 3) [T^2], valid (n,). True if used
         (applied as an update or as a re-acquisition); see :mod:`emfusion.filter.field`."""
-        from emfusion.filter.field import field_update
-
         return field_update(self, b, cov, valid)
 
     def update_depth(self, depth_m: float) -> bool:
@@ -387,10 +383,10 @@ class ErrorStateEKF:
         Rm = np.array([[self.depth_sigma**2]])
         y = float(depth_m) - h[0]
         s = float((H @ self.ekf.P @ H.T)[0, 0]) + Rm[0, 0]
-        if y * y / s > _chi2_gate(self.p.depth_gate_prob, 1):
+        if y * y / s > chi2_gate(self.p.depth_gate_prob, 1):
             self.counts["depth_rejected"] += 1
             return False
-        self._update(np.array([float(depth_m)]), h, H, Rm)
+        self.update(np.array([float(depth_m)]), h, H, Rm)
         self.counts["depth_updates"] += 1
         return True
 
@@ -405,7 +401,7 @@ class ErrorStateEKF:
         H = np.zeros((3, DIM))
         H[:, TH] = skew(h - x.ba)
         H[:, BA] = np.eye(3)
-        self._update(np.asarray(f_B, float), h, H, np.eye(3) * sigma**2)
+        self.update(np.asarray(f_B, float), h, H, np.eye(3) * sigma**2)
         self.counts["gravity_updates"] += 1
 
     def update_speed_limit(self) -> bool:
@@ -421,7 +417,7 @@ class ErrorStateEKF:
         # uncertain velocity would cut its correlation with the tilt error
         if s - self.vmax < 3.0 * math.sqrt(float((H @ self.ekf.P @ H.T)[0, 0])):
             return False
-        self._update(np.array([self.vmax]), np.array([s]), H, np.array([[self.p.speed_sigma**2]]))
+        self.update(np.array([self.vmax]), np.array([s]), H, np.array([[self.p.speed_sigma**2]]))
         self.counts["speed_updates"] += 1
         return True
 

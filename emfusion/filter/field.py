@@ -32,7 +32,8 @@ import math
 import numpy as np
 
 from emfusion.errors import EstimationError
-from emfusion.filter.ekf import DIM, P_, _chi2_gate
+from emfusion.filter.reacquire import try_reacquire, window_fix
+from emfusion.filter.state import DIM, P_, chi2_gate
 from emfusion.frontend.measurements import axis_mask, split_coils
 
 
@@ -74,7 +75,7 @@ def _weak_consistent(ekf, b: np.ndarray, cov: np.ndarray, weak: np.ndarray) -> l
     y = np.concatenate([b[i] for i in idx])[rows] - h
     S = H @ ekf.ekf.P @ H.T + _block(cov, idx)[np.ix_(rows, rows)]
     try:
-        ok = float(y @ np.linalg.solve(S, y)) <= _chi2_gate(ekf.p.gate_prob, len(y))
+        ok = float(y @ np.linalg.solve(S, y)) <= chi2_gate(ekf.p.gate_prob, len(y))
     except np.linalg.LinAlgError:
         ok = False
     if not ok:
@@ -84,8 +85,6 @@ def _weak_consistent(ekf, b: np.ndarray, cov: np.ndarray, weak: np.ndarray) -> l
 
 def field_update(ekf, b: np.ndarray, cov: np.ndarray, valid: np.ndarray) -> bool:
     """Apply one window to ``ekf`` (see the module docstring); True if it was used."""
-    from emfusion.filter.reacquire import try_reacquire, window_fix
-
     p = ekf.p
     # decisions on the strong coils; a weak one joins where it agrees with the prediction
     strong, weak = split_coils(b, cov, valid)
@@ -96,7 +95,7 @@ def field_update(ekf, b: np.ndarray, cov: np.ndarray, valid: np.ndarray) -> bool
     cov = floored_cov(b, cov, p.field_rel_floor)
     fix = window_fix(ekf, b, cov, strong)  # None with fewer than 2 coils
     if fix is not None and not fix[2] <= p.reacquire_max_rms:
-        ekf._rejected += 1  # no position fits the window: a gross error
+        ekf.rejections += 1  # no position fits the window: a gross error
         ekf.counts["field_inconsistent"] += 1
         return False
     if fix is not None and p.variance_factor_windows > 0:
@@ -105,12 +104,12 @@ def field_update(ekf, b: np.ndarray, cov: np.ndarray, valid: np.ndarray) -> bool
         ekf.variance_factors.append(fix[3])
         ekf.scale = float(np.median(ekf.variance_factors[-p.variance_factor_windows:]))
     cov = cov * ekf.scale
-    forced = ekf._rejected >= p.max_rejections
+    forced = ekf.rejections >= p.max_rejections
     pos_std = math.sqrt(max(float(np.max(np.linalg.eigvalsh(ekf.ekf.P[P_, P_]))), 0.0))
     # the gate has shut the field out, or the IMU-only state is too uncertain for a
     # linearisation at its prediction: try the window alone
     if (forced or pos_std > p.reacquire_std_m) and try_reacquire(ekf, fix, forced):
-        ekf._rejected = 0
+        ekf.rejections = 0
         ekf.last_nis = float("nan")
         return True
     P = ekf.ekf.P
@@ -118,7 +117,7 @@ def field_update(ekf, b: np.ndarray, cov: np.ndarray, valid: np.ndarray) -> bool
         idx += _weak_consistent(ekf, b, cov, np.flatnonzero(weak))
     rows = _rows(cov, idx)
     m = len(rows)
-    gate = _chi2_gate(p.gate_prob, m)
+    gate = chi2_gate(p.gate_prob, m)
     z = np.concatenate([b[i] for i in idx])[rows]
     h, H = _stack(ekf, ekf.x, idx, rows)
     Rm = _block(cov, idx)[np.ix_(rows, rows)]
@@ -130,7 +129,7 @@ def field_update(ekf, b: np.ndarray, cov: np.ndarray, valid: np.ndarray) -> bool
         raise EstimationError("field update: singular innovation covariance") from None
     ekf.last_nis = nis
     if not nis <= gate:
-        ekf._rejected += 1
+        ekf.rejections += 1
         ekf.counts["field_rejected"] += 1
         return False
     coil_of = np.repeat(np.arange(len(idx)), 3)[rows]
@@ -161,12 +160,12 @@ def field_update(ekf, b: np.ndarray, cov: np.ndarray, valid: np.ndarray) -> bool
         # prediction can understate how far the window pulls the state
         yj = z - h
         if not prior_cost + float(yj @ np.linalg.solve(Rm, yj)) <= gate:
-            ekf._rejected += 1
+            ekf.rejections += 1
             ekf.counts["field_rejected_iterated"] += 1
             return False
-    ekf._rejected = 0
+    ekf.rejections = 0
     ekf.pending_fix = None
     # final (Joseph-form) update at the last linearisation: x = K (z - (h - H dx))
-    ekf._update(z, h - H @ dx, H, Rm)
+    ekf.update(z, h - H @ dx, H, Rm)
     ekf.counts["field_updates"] += 1
     return True

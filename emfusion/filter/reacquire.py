@@ -14,7 +14,8 @@ two or more coils its variance factor (:mod:`emfusion.filter.field` scales R by 
 s of the last windows, and rejects a window that no position fits, rms >
 ``reacquire_max_rms``: a gross error).
 The reset forgets the position and velocity (their IMU-only values are wrong together) and
-applies the (confirmed, see :func:`try_reacquire`) fix as a measurement of r_D = R_DW (p_WB - p_WD): correlations with the dock
+applies the (confirmed, see :func:`try_reacquire`) fix as a measurement of
+r_D = R_DW (p_WB - p_WD): correlations with the dock
 state and the dock yaw are kept.
 """
 
@@ -24,6 +25,7 @@ import logging
 
 import numpy as np
 
+from emfusion.filter.state import DIM, DP, DY, EZ, P_, V_
 from emfusion.frontend.measurements import axis_mask
 
 log = logging.getLogger(__name__)
@@ -58,8 +60,6 @@ def window_fix(ekf, b: np.ndarray, cov: np.ndarray, valid: np.ndarray):
 
 def reset_position(ekf, r: np.ndarray, cov_r: np.ndarray) -> None:
     """Forget position and velocity of ``ekf`` and take the fix r (3,) [m, D], cov_r [m^2]."""
-    from emfusion.filter.ekf import DIM, DP, DY, EZ, P_, V_
-
     ekf.flush()
     P = ekf.ekf.P
     for sl in (P_, V_):
@@ -77,7 +77,7 @@ def reset_position(ekf, r: np.ndarray, cov_r: np.ndarray) -> None:
     H[:, P_] = R_DW
     H[:, DP] = -R_DW
     H[:, DY] = np.cross(x.r_D, EZ)
-    ekf._update(np.asarray(r, float), x.r_D, H, np.asarray(cov_r, float))
+    ekf.update(np.asarray(r, float), x.r_D, H, np.asarray(cov_r, float))
 
 
 def try_reacquire(ekf, fix, forced: bool) -> bool:

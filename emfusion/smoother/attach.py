@@ -18,7 +18,7 @@ import numpy as np
 
 from emfusion.frontend.measurements import split_coils
 from emfusion.smoother import reacquire
-from emfusion.smoother.graph import D, X
+from emfusion.smoother.keys import D, X
 
 log = logging.getLogger(__name__)
 
@@ -38,7 +38,7 @@ def field(sm, item, k_new: int | None = None, v=None) -> None:
     t, b, cov, valid, frame, sl = item
     k, off = nearest(sm.times, t)
     pred = k_new is not None and k == k_new
-    if not pred and not sm._alive(k):
+    if not pred and not sm.alive(k):
         sm.counts["window_too_old"] += 1
         return
     if abs(off) > sm.p.attach_tol_s * 1e9:
@@ -49,7 +49,8 @@ def field(sm, item, k_new: int | None = None, v=None) -> None:
     if pred:
         x, d = v.atPose3(X(k)), v.atPose3(D(k))
     else:
-        x, d = sm._isam.calculateEstimatePose3(X(k)), sm._isam.calculateEstimatePose3(D(k))
+        isam = sm.state.isam
+        x, d = isam.calculateEstimatePose3(X(k)), isam.calculateEstimatePose3(D(k))
     r = np.asarray(d.transformTo(x.translation()))
     if frame == "M":
         strong, weak = split_coils(b, cov, valid)
@@ -59,16 +60,18 @@ def field(sm, item, k_new: int | None = None, v=None) -> None:
         r = reacquire.screen(sm, k, x, d, b, cov, strong, r, v if pred else None)
         if r is None:
             return
-        valid = strong | (reacquire.weak_consistent(sm, k, x, d, b, cov, weak, r) if weak.any() else weak)
+        if weak.any():
+            weak = reacquire.weak_consistent(sm, k, x, d, b, cov, weak, r)
+        valid = strong | weak
     fs = sm.builder.field_factors(k, b, cov, valid, r, frame)
     for f in fs:
-        sm._pending.add(f)
+        sm.state.pending.add(f)
     if fs:
         _note(sm, t, len(fs))
         if sl is not None:
             item = (t, sl[0], sl[1], valid, r)
-            if t + sm._win_ns // 2 > sm.times[-1]:
-                sm._future_slopes.append(item)
+            if t + sm.win_ns // 2 > sm.times[-1]:
+                sm.state.future_slopes.append(item)
             else:
                 slope(sm, item, k_new)
 
@@ -79,37 +82,37 @@ def slope(sm, item, k_new: int | None = None) -> None:
     exist (``k_new``: the keyframe being created); none if either is off the grid or
     marginalised."""
     t, dz, cov, valid, r = item
-    half = sm._win_ns // 2
+    half = sm.win_ns // 2
     tol = sm.p.attach_tol_s * 1e9
     ends = []
     for ta in ((t - half) if sm.p.slope_from_start else t, t + half):
         k, off = nearest(sm.times, ta)
-        if abs(off) > tol or (k != k_new and not sm._alive(k)):
+        if abs(off) > tol or (k != k_new and not sm.alive(k)):
             sm.counts["slope_no_keyframe"] += 1
             return
         ends.append(k)
     fs = sm.builder.slope_factors(ends[0], ends[1], 2.0 if sm.p.slope_from_start else 1.0,
                                   dz, cov, valid, r)
     for f in fs:
-        sm._pending.add(f)
+        sm.state.pending.add(f)
     sm.counts["slope_factors"] += len(fs)
-    sm._fields_pending |= bool(fs)
+    sm.state.fields_pending |= bool(fs)
 
 
 def _note(sm, t: int, n: int) -> None:
     sm.counts["field_factors"] += n
-    sm._fields_new = True
-    sm._fields_pending = True
-    last = sm._last_field_t
+    sm.state.fields_new = True
+    sm.state.fields_pending = True
+    last = sm.state.last_field_t
     if last is None or (t - last) * 1e-9 > sm.p.reacquire_gap_s:
-        sm._reacquire = True  # IMU-only drift: the new window may be far off
-    sm._last_field_t = t if last is None else max(last, t)
+        sm.state.reacquire_next = True  # IMU-only drift: the new window may be far off
+    sm.state.last_field_t = t if last is None else max(last, t)
 
 
 def aruco(sm, bid, k_new: int | None = None) -> None:
     """ArUco prior of a sighting ``bid`` (:func:`~emfusion.frontend.aruco.body_in_dock`)."""
     k, off = nearest(sm.times, int(bid.t_ns))
-    if k != k_new and not sm._alive(k):
+    if k != k_new and not sm.alive(k):
         return
-    sm._pending.add(sm.builder.aruco_factor(k, bid.r_D, bid.R_DB, bid.cov, off * 1e-9))
-    sm._fields_pending = True
+    sm.state.pending.add(sm.builder.aruco_factor(k, bid.r_D, bid.R_DB, bid.cov, off * 1e-9))
+    sm.state.fields_pending = True

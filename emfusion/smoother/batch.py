@@ -25,15 +25,18 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
+from emfusion.calibration.sea import SeaFit, fit_sea, with_sea
 from emfusion.config import Config
 from emfusion.errors import EstimationError
 from emfusion.frontend.measurements import FieldMeasurements
-from emfusion.smoother.graph import D, H, Schedule, SmootherParams, V, X, resolve
 from emfusion.smoother.interpolate import output_rows
+from emfusion.smoother.keys import D, H, V, X
 from emfusion.smoother.marginals import XD_INDEX, keyframe_marginals
 from emfusion.smoother.online import OnlineSmoother
 from emfusion.smoother.output import Estimate, make_estimate, to_pose_estimates
+from emfusion.smoother.params import SmootherParams, resolve
 from emfusion.smoother.predict import Predictor, anchor_cov
+from emfusion.smoother.schedule import Schedule
 
 log = logging.getLogger(__name__)
 
@@ -100,7 +103,7 @@ def _replay_chunks(sm: OnlineSmoother, dive, fm, events, use_images: bool, bar, 
     done = [0] * len(_KINDS)  # events of each kind pushed so far
     at, last_s = 0, 0
     while at < n:
-        j = max(int(imu_t.searchsorted(max(sm._t_next, t_min), side="left")), done[2])
+        j = max(int(imu_t.searchsorted(max(sm.state.t_next, t_min), side="left")), done[2])
         end = int(imu_pos[j]) + 1 if j < len(imu_pos) else n
         lo, hi = [], []
         for c in range(len(_KINDS)):
@@ -146,9 +149,9 @@ def replay(sm: OnlineSmoother, dive, fm: FieldMeasurements | None = None,
     if events is None:
         events = ((t, kind, i) for t, _, kind, i in streams)
     if fm is not None:
-        sat = np.flatnonzero(np.any(np.abs(mag.field) >= sm._sat_level, axis=1))
+        sat = np.flatnonzero(np.any(np.abs(mag.field) >= sm.sat_level, axis=1))
         for i in sat:  # saturation check on the raw samples still applies
-            sm._sat.append(int(mag.t_ns[i]))
+            sm.state.sat.append(int(mag.t_ns[i]))
     bar = None
     if progress:
         from tqdm import tqdm
@@ -193,7 +196,7 @@ class BatchResult:
     fallback: str | None = None  # why Gauss-Newton failed (rows are then the online estimates)
     graph: gtsam.NonlinearFactorGraph | None = None  # the polished graph and its solution
     values: gtsam.Values | None = None
-    sea: object | None = None  # the SeaFit used (emfusion.calibration.sea), if fitted
+    sea: SeaFit | None = None  # the sea fit used, if fitted
 
     def estimates(self, label: str = "batch"):
         return to_pose_estimates(self.rows, label)
@@ -325,11 +328,26 @@ def pass_dock_depths(sm: OnlineSmoother) -> tuple[np.ndarray, np.ndarray]:
     return t, np.array([vals.atPose3(D(k)).translation()[2] for k in range(len(sm.times))])
 
 
+def fit_dive_sea(dive, cfg, handshake, measurements=None, use_images: bool = True) -> SeaFit:
+    """The sea of a recorded dive: one fixed-lag smoothing pass with the configured dock
+    model (:func:`fixed_lag_pass`), then :func:`emfusion.calibration.sea.fit_sea` on its dock
+    depths. Raises EstimationError if the record is too short."""
+    if measurements is None:
+        from emfusion.frontend.pipeline import smoother_measurements
+
+        measurements = smoother_measurements(dive, cfg, handshake)
+    grid = None
+    if len(measurements) > 1:
+        grid = (int(measurements.t_ns[0]), int(np.median(np.diff(measurements.t_ns))))
+    p = resolve(None, cfg)
+    sm = fixed_lag_pass(dive, cfg, handshake, p, measurements, measurement_grid=grid,
+                        use_images=use_images)
+    return fit_sea(*pass_dock_depths(sm), reference=p.heave.oscillators)
+
+
 def _fit_sea(sm: OnlineSmoother, p: SmootherParams):
     """(SeaFit, params with the fitted heave) from a pass's dock depths, or (None, p) if the
     fit failed or did not beat the configured model (BIC)."""
-    from emfusion.calibration.sea import fit_sea, with_sea
-
     try:
         fit = fit_sea(*pass_dock_depths(sm), reference=p.heave.oscillators)
     except EstimationError as exc:

@@ -28,6 +28,7 @@ import logging
 import gtsam
 import numpy as np
 
+from emfusion.calibration.result import CalibrationResult
 from emfusion.config import Config
 from emfusion.errors import EstimationError
 from emfusion.geometry import matrix_to_rpy, rpy_to_matrix
@@ -69,7 +70,8 @@ class OnlineCalibration:
         for i in self.coils:
             s = 1.0 if scales is None else float(scales[i])
             sd = self.scale_sigma[i] if scale_sigma is None else float(scale_sigma[i])
-            g.add(gtsam.PriorFactorVector(S(i), np.array([s]), gtsam.noiseModel.Isotropic.Sigma(1, sd)))
+            noise = gtsam.noiseModel.Isotropic.Sigma(1, sd)
+            g.add(gtsam.PriorFactorVector(S(i), np.array([s]), noise))
             v.insert(S(i), np.array([s]))
         if self.has_q:
             R = R_BM or self.R_BM0
@@ -108,7 +110,7 @@ class OnlineCalibration:
         """Point the online smoother's window gate at the current estimates (scaled beacon,
         estimated R_BM); keeps the previous ones if they are not finite."""
         try:
-            s, R = self.current(sm._isam)
+            s, R = self.current(sm.state.isam)
         except RuntimeError:
             return
         if not (np.all(np.isfinite(s)) and np.all(np.isfinite(R.matrix())) and np.all(s > 0)):
@@ -157,7 +159,8 @@ class OnlineCalibration:
     def estimate_from(self, values: gtsam.Values, marg) -> OnlineCalibrationEstimate:
         """The same from batch values and a :class:`gtsam.Marginals`."""
         n = len(self.scale_sigma)
-        s = np.array([float(values.atVector(S(i))[0]) if i in self.coils else 1.0 for i in range(n)])
+        s = np.array([float(values.atVector(S(i))[0]) if i in self.coils else 1.0
+                      for i in range(n)])
         R = values.atRot3(Q_KEY) if self.has_q else self.R_BM0
         sc, qc = _marg(marg, self.coils, n, self.has_q)
         return OnlineCalibrationEstimate(s, sc, R.matrix(), qc, self.coils, self.has_q)
@@ -193,13 +196,12 @@ class OnlineCalibrationEstimate:
     has_q: bool
 
     def result(self, cfg: Config):
-        """As a :class:`~emfusion.calibration.calibrate.CalibrationResult` (configured
+        """As a :class:`~emfusion.calibration.result.CalibrationResult` (configured
         frequencies): its summary, common/relative scales and calibrated TOML."""
-        from emfusion.calibration.calibrate import CalibrationResult
-
         n = len(self.scales)
         return CalibrationResult(self.scales.copy(), self.scale_cov.copy(), self.R_BM.copy(),
-                                 np.degrees(matrix_to_rpy(self.R_BM)), self.misalignment_cov_rad.copy(),
+                                 np.degrees(matrix_to_rpy(self.R_BM)),
+                                 self.misalignment_cov_rad.copy(),
                                  np.asarray(cfg.beacon.frequencies_hz, float), np.full(n, np.nan))
 
     def summary(self, cfg: Config) -> dict:
@@ -218,7 +220,7 @@ def online_estimate(sm) -> OnlineCalibrationEstimate | None:
     if cal is None:
         return None
     try:
-        return cal.estimate(sm._isam)
+        return cal.estimate(sm.state.isam)
     except RuntimeError as exc:
         raise EstimationError(f"calibration: marginals failed: {exc}") from exc
 

@@ -4,9 +4,9 @@ velocity, health) and their conversion to :class:`~emfusion.io.estimates.PoseEst
 Relative pose T_DB = T_WD^-1 T_WB: position r (m, in D), attitude R_DB, covariance in ROS
 order (x, y, z, rot x, rot y, rot z) read in the dock frame. Velocity is the vehicle's
 world velocity V (m/s, frame W: the controller's frame; W = dock frame at the handshake).
-Health bits: IMU_ONLY (no field factor for ``field_timeout_s``), SATURATED (magnetometer
-saturated within the last second), LARGE_COV (position std > ``valid_max_std_m``,
-also clears ``valid``), NONFINITE.
+Health bits (:class:`emfusion.types.Health`): IMU_ONLY (no field factor for
+``field_timeout_s``), SATURATED (magnetometer saturated within the last second), LARGE_COV
+(position std > ``valid_max_std_m``, also clears ``valid``), NONFINITE.
 """
 
 from __future__ import annotations
@@ -18,12 +18,12 @@ import gtsam
 import numpy as np
 
 from emfusion.io.estimates import PoseEstimates
+from emfusion.types import Health
 
 _I6 = np.eye(6)
 
-IMU_ONLY, SATURATED, LARGE_COV, NONFINITE = 1, 2, 4, 8
-HEALTH_BITS = {"imu_only": IMU_ONLY, "saturated": SATURATED, "large_cov": LARGE_COV,
-               "nonfinite": NONFINITE}
+IMU_ONLY, SATURATED, LARGE_COV, NONFINITE = (int(Health.IMU_ONLY), int(Health.SATURATED),
+                                             int(Health.LARGE_COV), int(Health.NONFINITE))
 
 
 @dataclass
@@ -38,14 +38,15 @@ class Estimate:
     dock_z: float
     heave_rate: float
     valid: bool
-    health: int
+    health: Health
 
     @property
     def position_std(self) -> np.ndarray:
         return np.sqrt(np.clip(np.diag(self.cov)[:3], 0.0, None))
 
     def health_names(self) -> list[str]:
-        return [n for n, b in HEALTH_BITS.items() if self.health & b]
+        """The names of the health bits set, lower case (e.g. ["imu_only"])."""
+        return [b.name.lower() for b in Health if self.health & b]
 
 
 def make_estimate(t_ns: int, x: gtsam.Pose3, d: gtsam.Pose3, vel: np.ndarray, h: float,
@@ -55,7 +56,7 @@ def make_estimate(t_ns: int, x: gtsam.Pose3, d: gtsam.Pose3, vel: np.ndarray, h:
     T = d.between(x)
     rot = T.rotation()
     R = rot.matrix()
-    # relative_cov and gtsam_cov_to_ros inlined (hot path: every emitted estimate)
+    # the covariance of T_DB (xi_T = xi_X - Ad(T^-1) xi_D) in ROS order, inlined (hot path)
     J = np.empty((6, 12))
     J[:, :6] = _I6
     np.negative(T.inverse().AdjointMap(), out=J[:, 6:])
@@ -70,14 +71,15 @@ def make_estimate(t_ns: int, x: gtsam.Pose3, d: gtsam.Pose3, vel: np.ndarray, h:
     q = (q if q[3] >= 0 else -q) / math.sqrt(q.dot(q))  # = np.linalg.norm(q), without its wrapper
     health = (IMU_ONLY if field_stale else 0) | (SATURATED if saturated else 0)
     # all finite iff the sum is (a NaN or inf propagates); exact check only if it is not
-    ok = math.isfinite(float(r.sum()) + float(cov.sum())) or bool(np.isfinite(r).all() and np.isfinite(cov).all())
+    ok = math.isfinite(float(r.sum()) + float(cov.sum())) or bool(
+        np.isfinite(r).all() and np.isfinite(cov).all())
     if not ok:
         health |= NONFINITE
     elif math.sqrt(max(max(cov[0, 0], cov[1, 1], cov[2, 2]), 0.0)) > valid_max_std_m:
         health |= LARGE_COV
         ok = False
     return Estimate(int(t_ns), r, q, cov, np.asarray(vel, dtype=float).copy(),
-                    float(d.translation()[2]), float(h), ok, health)
+                    float(d.translation()[2]), float(h), ok, Health(health))
 
 
 class EstimateLog:
@@ -104,7 +106,8 @@ def to_pose_estimates(rows: list[Estimate], label: str) -> PoseEstimates:
     n = len(rows)
     if n == 0:
         return PoseEstimates(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 4)),
-                             np.zeros((0, 6, 6)), np.zeros((0, 3)), np.zeros(0), np.zeros(0, bool), label)
+                             np.zeros((0, 6, 6)), np.zeros((0, 3)), np.zeros(0), np.zeros(0, bool),
+                             label)
     return PoseEstimates(
         t_ns=np.array([e.t_ns for e in rows], dtype=np.int64),
         position=np.array([e.r_D for e in rows]), quat_DB=np.array([e.q_DB for e in rows]),

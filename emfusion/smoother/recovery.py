@@ -1,4 +1,5 @@
-"""Recovery of the online smoother: state read-back, divergence check, restart after a failed update.
+"""Recovery of the online smoother: state read-back, divergence check, restart after a failed
+update.
 
 A failed iSAM2 update (IndeterminantLinearSystemException and friends) or a diverged one
 (non-finite state, or a speed far above the configured limit) must not end the dive:
@@ -20,7 +21,8 @@ import numpy as np
 
 from emfusion.factors.heave import make_heave_rate_prior, make_mean_depth_prior
 from emfusion.factors.imu import bias_prior
-from emfusion.smoother.graph import M_KEY, O_KEY, B, D, H, V, X, heave_value, keyframe_keys
+from emfusion.smoother.graph import heave_value
+from emfusion.smoother.keys import M_KEY, O_KEY, B, D, H, V, X, keyframe_keys
 
 log = logging.getLogger(__name__)
 
@@ -65,16 +67,18 @@ def reset(sm, k: int, v: gtsam.Values, why: str) -> None:
     itself when ``v`` is None or lacks them."""
     sm.counts["reset"] += 1
     log.warning("online smoother reset at keyframe %d (%s)", k, why)
-    o = _global(sm._isam, O_KEY, sm._origin_values.atVector(O_KEY)) if sm._has_origin else None
-    m = _global(sm._isam, M_KEY, np.zeros(1)) if sm.builder.has_mean else None
+    state = sm.state
+    o = (_global(state.isam, O_KEY, state.origin_values.atVector(O_KEY)) if state.has_origin
+         else None)
+    m = _global(sm.state.isam, M_KEY, np.zeros(1)) if sm.builder.has_mean else None
     cal = sm.builder.calib
-    cg, cv = cal.reset_priors(sm._isam) if cal is not None else (None, None)
+    cg, cv = cal.reset_priors(sm.state.isam) if cal is not None else (None, None)
     if sm.record:
         sm.recorder.store_live(sm)
-    sm._new_smoother()
-    sm._joint_k = -(10**9)  # the next estimate takes a fresh marginal (the broad reset priors)
-    sm._pending = gtsam.NonlinearFactorGraph()
-    sm._await_depth = []
+    sm.new_smoother()
+    sm.state.joint_k = -(10**9)  # the next estimate takes a fresh marginal (the broad reset priors)
+    sm.state.pending = gtsam.NonlinearFactorGraph()
+    sm.state.await_depth = []
     g = gtsam.NonlinearFactorGraph()
     if v is not None and v.exists(X(k)):
         pred = {"x": v.atPose3(X(k)), "d": v.atPose3(D(k)), "v": v.atVector(V(k)),
@@ -83,7 +87,7 @@ def reset(sm, k: int, v: gtsam.Values, why: str) -> None:
     else:  # an update that added factors to existing keyframes failed: no prediction
         pred = None
     if pred is None or not finite_state(pred):  # restart from the last good state
-        pred = sm._good
+        pred = sm.state.good
     vals = gtsam.Values()
     vals.insert(X(k), pred["x"])
     vals.insert(D(k), pred["d"])
@@ -94,10 +98,11 @@ def reset(sm, k: int, v: gtsam.Values, why: str) -> None:
     r2, r1 = math.radians(2.0), math.radians(1.0)
     g.add(gtsam.PriorFactorPose3(X(k), vals.atPose3(X(k)), Dg(np.r_[r2, r2, r2, 0.05, 0.05, 0.05])))
     g.add(gtsam.PriorFactorPose3(D(k), vals.atPose3(D(k)), Dg(np.r_[r1, r1, r2, 0.05, 0.05, 0.1])))
-    g.add(gtsam.PriorFactorVector(V(k), vals.atVector(V(k)), gtsam.noiseModel.Isotropic.Sigma(3, 0.05)))
+    noise = gtsam.noiseModel.Isotropic.Sigma(3, 0.05)
+    g.add(gtsam.PriorFactorVector(V(k), vals.atVector(V(k)), noise))
     g.add(bias_prior(B(k), sm.cfg.imu, vals.atConstantBias(B(k))))
     g.add(make_heave_rate_prior(H(k), sm.p.heave, value=vals.atVector(H(k))))
-    stamp = sm._stamp(sm.times[k])
+    stamp = sm.stamp(sm.times[k])
     stamps = {key: stamp for key in keyframe_keys(k)}
     if o is not None:
         vals.insert(O_KEY, o)
@@ -115,4 +120,4 @@ def reset(sm, k: int, v: gtsam.Values, why: str) -> None:
     for key, st in stamps.items():
         ts.insert((key, st))
     sm.smoother.update(g, vals, ts)
-    sm._lp = sm.smoother.getLinearizationPoint()
+    sm.state.lp = sm.smoother.getLinearizationPoint()
