@@ -302,7 +302,8 @@ def test_window_that_cannot_separate_the_tones_is_refused(tmp_path, window, slop
     """0.25 s at 16/20/25 Hz with amplitude slopes inflates the tone variance ~50x (0.7 m
     errors), 0.1 s is singular: refused with the key and the shortest window that works."""
     p = write_variant(tmp_path, "window_s = 0.5", f"window_s = {window}")
-    p.write_text(p.read_text().replace("ls_amplitude_slope = true", f"ls_amplitude_slope = {slope}"))
+    p.write_text(p.read_text().replace("ls_amplitude_slope = true", f"ls_amplitude_slope = {slope}")
+                 .replace("slope_factors = true", f"slope_factors = {slope}"))  # (needs the slope)
     if ok:
         assert load_config(p).frontend.window_s == window
         return
