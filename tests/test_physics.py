@@ -169,6 +169,45 @@ def test_loop_model_matches_magpylib_tilted_axis():
     assert rel_err(loop_field(r, axis, A, NI), ref, 1).max() < 1e-6
 
 
+@pytest.mark.parametrize("length", [0.03, 0.12])
+def test_solenoid_model_matches_magpylib(beacon, length):
+    """A coil with a winding length: the 4-point Gauss-Legendre solenoid against magpylib's
+    sum of 400 loops evenly spread over the length (a uniform winding), from 0.12 m out."""
+    import dataclasses
+
+    coils = tuple(dataclasses.replace(c, length_m=length) for c in beacon.coils)
+    sol = dataclasses.replace(beacon, coils=coils)
+    r = random_points(300, seed=5)
+    r = r[np.linalg.norm(r, axis=1) >= 0.12]
+    B = coil_fields(r, sol, model="loop")
+    n = 400
+    offsets = ((np.arange(n) + 0.5) / n - 0.5) * length
+    for i, c in enumerate(coils):
+        rot = Rotation.align_vectors([c.axis], [[0.0, 0.0, 1.0]])[0]
+        axis = np.asarray(c.axis, float)
+        ref = sum(magpylib.current.Circle(current=c.turns * c.current_a / n, diameter=c.core_diameter_m,
+                                          orientation=rot, position=o * axis).getB(r)
+                  for o in offsets) * (MU0 / MU0_CODATA)
+        assert rel_err(B[:, i], ref, 1).max() < 2e-4
+        # and the flat loop of the same coil is several per cent off there
+        flat = coil_fields(r, beacon, model="loop")[:, i]
+        assert rel_err(flat, ref, 1).max() > (0.002 if length < 0.05 else 0.05)
+
+
+def test_solenoid_jacobian_matches_central_differences(beacon):
+    import dataclasses
+
+    sol = dataclasses.replace(beacon, coils=tuple(dataclasses.replace(c, length_m=0.1)
+                                                  for c in beacon.coils))
+    r = random_points(200, seed=6)
+    r = r[np.linalg.norm(r, axis=1) >= 0.15]
+    h = 1e-5 * (np.linalg.norm(r, axis=1) - 0.1)
+    Ja = coil_field_jacobians(r, sol, model="loop")
+    for i in range(len(sol.coils)):
+        Jn = central_difference(lambda x, i=i: coil_fields(x, sol, model="loop")[:, i], r, h)
+        assert rel_err(Ja[:, i], Jn, (1, 2)).max() < 1e-6
+
+
 # ------------------------------------------------------------------ Jacobians
 
 

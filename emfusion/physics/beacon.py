@@ -4,7 +4,10 @@
 [T], at magnetometer positions r (N, 3) [m] in D; the instantaneous field of coil i is
 B_i(r) sin(w_i t + phi_i). ``coil_field_jacobians`` returns dB_i/dr (N, n, 3, 3) [T/m].
 Model "dipole" is the paper's Eq. 1; "loop" is the exact field of a circular current loop
-of the core's diameter carrying N I (see :mod:`emfusion.physics.loop`).
+of the core's diameter carrying N I (see :mod:`emfusion.physics.loop`), or, for a coil with
+a winding length L > 0 (``Coil.length_m``), of a uniform solenoid: the loop field averaged
+over the length by 6-point Gauss-Legendre quadrature (within 0.02 % of a uniform winding
+from 0.12 m for L <= 0.12 m and the paper's 0.12 m cores; tests/test_physics.py).
 """
 
 from __future__ import annotations
@@ -16,6 +19,20 @@ from emfusion.physics.dipole import dipole_field, dipole_jacobian
 from emfusion.physics.loop import loop_field, loop_jacobian
 
 MODELS = ("dipole", "loop")
+_GL_X, _GL_W = np.polynomial.legendre.leggauss(6)
+
+
+def _finite(fn, r: np.ndarray, c, mu_r: float) -> np.ndarray:
+    """``fn`` (loop_field or loop_jacobian) of coil c: one loop, or the weighted sum over the
+    quadrature loops of its winding (one vectorised call over all of them)."""
+    axis = np.asarray(c.axis, dtype=float)
+    current = c.moment / (np.pi * c.radius_m**2)
+    if c.length_m <= 0:
+        return fn(r, axis, c.radius_m, current, mu_r)
+    z = 0.5 * c.length_m * _GL_X  # (K,) axial offsets [m]
+    rr = (r[:, None, :] - z[None, :, None] * axis).reshape(-1, 3)
+    f = fn(rr, axis, c.radius_m, current, mu_r)
+    return np.tensordot(0.5 * _GL_W, f.reshape(len(r), len(z), *f.shape[1:]), axes=(0, 1))
 
 
 def _check_model(model: str) -> None:
@@ -34,7 +51,7 @@ def coil_fields(r: np.ndarray, beacon: Beacon, model: str | None = None) -> np.n
         if model == "dipole":
             out[:, i] = dipole_field(r, c.moment * axis, beacon.mu_r)
         else:
-            out[:, i] = loop_field(r, axis, c.radius_m, c.moment / (np.pi * c.radius_m**2), beacon.mu_r)
+            out[:, i] = _finite(loop_field, r, c, beacon.mu_r)
     return out
 
 
@@ -49,5 +66,5 @@ def coil_field_jacobians(r: np.ndarray, beacon: Beacon, model: str | None = None
         if model == "dipole":
             out[:, i] = dipole_jacobian(r, c.moment * axis, beacon.mu_r)
         else:
-            out[:, i] = loop_jacobian(r, axis, c.radius_m, c.moment / (np.pi * c.radius_m**2), beacon.mu_r)
+            out[:, i] = _finite(loop_jacobian, r, c, beacon.mu_r)
     return out
