@@ -47,10 +47,12 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 CACHE = HERE.parent / "out" / "independent"
-EST = ("online", "batch", "filter", "baseline")
-TITLE = {"online": "online smoother", "batch": "batch smoother", "filter": "EKF",
+EST = ("online", "online_cal", "batch", "batch_cal", "filter", "baseline")
+TITLE = {"online": "online smoother", "online_cal": "online smoother, calibrating",
+         "batch": "batch smoother", "batch_cal": "batch smoother, calibrating", "filter": "EKF",
          "baseline": "baseline (paper, as printed)"}
-BOUND = {"online": 0, "filter": 0, "baseline": 0, "batch": 1}  # 0 causal, 1 smoothing
+# 0 causal, 1 smoothing
+BOUND = {"online": 0, "online_cal": 0, "filter": 0, "baseline": 0, "batch": 1, "batch_cal": 1}
 
 
 def _label(b) -> str:
@@ -78,6 +80,7 @@ def run_seed(seed: int, variant: str) -> dict:
     from emfusion.io.dive_mcap import read_dive
     from emfusion.simulation.independent import draw_scenario, write_bench_dive
     from emfusion.simulation.truth import Truth
+    from emfusion.smoother.params import SmootherParams
 
     sc = draw_scenario(seed, variant)
     tmp = Path(tempfile.mkdtemp(prefix=f"bench{seed}_"))
@@ -100,9 +103,14 @@ def run_seed(seed: int, variant: str) -> dict:
         res = compare_dive(dive, cfg, hs, truth, ("baseline", "filter", "online", "batch"),
                            use_images=True)
         out["cpu_s"] = {k: v for k, v in res.timings_s.items()}
+        # the smoothers again with the hardware calibrated online (SmootherParams.calibrate)
+        cal = compare_dive(dive, cfg, hs, truth, ("online", "batch"),
+                           params=SmootherParams(calibrate=True), use_images=True)
+        out["cpu_s"].update({f"{k}_cal": cal.timings_s[k] for k in ("online", "batch")})
+        ests = dict(res.estimates, **{f"{k}_cal": e for k, e in cal.estimates.items()})
         ex = ("handshake",)
         out["est"] = {}
-        for k, e in res.estimates.items():
+        for k, e in ests.items():
             st = range_bin_stats(e, truth, RANGE_BINS_M, ex)
             ne = range_bin_nees(e, truth, RANGE_BINS_M, ex)
             whole = phase_stats(e, truth)
@@ -207,7 +215,7 @@ def report(results: dict[str, list[dict]], args) -> list[str]:
     if ok:
         cpu = {k: _nanmed([r["cpu_s"].get(k, float("nan")) for r in ok])
                for k in ("frontend_lockin", "baseline", "frontend_windowed", "filter", "online",
-                         "batch")}
+                         "batch", "online_cal", "batch_cal")}
         L += ["## Run time (median CPU s per dive)", "",
               f"Dives {_nanmed([r['duration_s'] for r in ok]):.1f} s (median; "
               f"{min(r['duration_s'] for r in ok):.1f}-{max(r['duration_s'] for r in ok):.1f}); "
@@ -215,8 +223,8 @@ def report(results: dict[str, list[dict]], args) -> list[str]:
               f"{_nanmed([r['bound_cpu_s'] for r in ok]):.2f} s, "
               + ", ".join(f"{k} {v:.2f} s" for k, v in cpu.items()) + ".", ""]
         L += ["## Dives", "", ("| seed | s | hold s | heave sum m | depth | markers | clipped "
-                               "samples | online all | batch all | EKF all | baseline all |"),
-              "|---|---|---|---|---|---|---|---|---|---|---|"]
+                               "samples | " + " | ".join(f"{TITLE[k]} all" for k in EST) + " |"),
+              "|---|---|---|---|---|---|---|" + "---|" * len(EST)]
         for r in plain:
             e = r.get("est", {})
             L.append(f"| {r['seed']} | {r['duration_s']:.1f} | {r['hold_s']:.1f} | "
