@@ -45,7 +45,8 @@ def test_calibration_factor_jacobians(model):
 def test_calibration_factor_prediction_is_rotated_scaled_field():
     r = np.array([0.4, -0.3, 0.2])
     Q = gtsam.Rot3.Expmap([0.05, -0.02, 0.08])
-    f = make_calibration_factor(1, 2, 3, 4, 1, np.zeros(3), COV, CFG.beacon, robust=None)
+    f = make_calibration_factor(1, 2, 3, 4, 1, np.zeros(3), COV, CFG.beacon, model=CFG.beacon.model,
+                                robust=None)
     v = gtsam.Values()
     v.insert(1, gtsam.Pose3(gtsam.Rot3(), r))
     v.insert(2, gtsam.Pose3())
