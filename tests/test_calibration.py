@@ -319,3 +319,141 @@ def test_calibrate_honours_the_configured_dock_mount():
     hanging = first_pass_params(None, CFG)
     assert hanging.heave == heave_from_config(CFG.dock) != FIXED_DOCK
     assert not hanging.calibrate
+
+
+# ------------------------------------------------------------------ window-slope factors
+
+def _slope_state(rng):
+    """(X_a, D_a, X_b, D_b): r at 0.2-0.8 m, b a short move of the vehicle and the dock."""
+    Da = gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3) * 0.3), rng.normal(size=3) * 0.3)
+    u = rng.normal(size=3)
+    Xa = gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3)),
+                     Da.transformFrom(u / np.linalg.norm(u) * rng.uniform(0.2, 0.8)))
+    Db = Da.compose(gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3) * 0.01), rng.normal(size=3) * 0.02))
+    Xb = Xa.compose(gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3) * 0.05), rng.normal(size=3) * 0.03))
+    return Xa, Da, Xb, Db
+
+
+def _clipped(cov, lost):
+    from emfusion.frontend.measurements import CLIPPED_VAR
+
+    c = cov.copy()
+    c[list(lost), :] = 0.0
+    c[:, list(lost)] = 0.0
+    c[list(lost), list(lost)] = CLIPPED_VAR
+    return c
+
+
+COV_CORR = np.array([[4.0, 1.0, 0.5], [1.0, 3.0, 0.2], [0.5, 0.2, 2.0]]) * 1e-14
+
+
+@pytest.mark.parametrize("model", ["dipole", "loop"])
+@pytest.mark.parametrize("lost", [(), (2,), (0, 1)])
+def test_calibration_slope_factor_jacobians(model, lost):
+    """Against numerical derivatives w.r.t. every key, with and without the scale key and
+    with axes lost to saturation (k-row errors)."""
+    from gtsam.utils.numerical_derivative import (
+        numericalDerivative51,
+        numericalDerivative52,
+        numericalDerivative53,
+        numericalDerivative54,
+        numericalDerivative55,
+        numericalDerivative61,
+        numericalDerivative62,
+        numericalDerivative63,
+        numericalDerivative64,
+        numericalDerivative65,
+        numericalDerivative66,
+    )
+
+    from emfusion.calibration.factors import make_calibration_slope_factor
+
+    rng = np.random.default_rng(11 if model == "dipole" else 12)
+    cov = _clipped(COV_CORR, lost)
+    for trial in range(3):
+        Xa, Da, Xb, Db = _slope_state(rng)
+        Q = gtsam.Rot3.Expmap(rng.normal(size=3) * 0.1)
+        s = np.array([rng.uniform(0.9, 1.1)])
+        dz = rng.normal(size=3) * 1e-7
+        f = make_calibration_slope_factor(1, 2, 3, 4, 5, 6, trial, dz, cov, CFG.beacon, span=2.0,
+                                          model=model, robust=None)
+        assert list(f.keys()) == [1, 2, 3, 4, 5, 6] and f.dim() == 3 - len(lost)
+        check_jacobians(f, (Xa, Da, Xb, Db, s, Q),
+                        [numericalDerivative61, numericalDerivative62, numericalDerivative63,
+                         numericalDerivative64, numericalDerivative65, numericalDerivative66])
+        f = make_calibration_slope_factor(1, 2, 3, 4, None, 6, trial, dz, cov, CFG.beacon,
+                                          model=model, robust=None)
+        assert list(f.keys()) == [1, 2, 3, 4, 6]
+        check_jacobians(f, (Xa, Da, Xb, Db, Q),
+                        [numericalDerivative51, numericalDerivative52, numericalDerivative53,
+                         numericalDerivative54, numericalDerivative55])
+
+
+@pytest.mark.parametrize("lost", [(), (1,), (0, 2)])
+def test_calibration_slope_factor_is_the_rotated_scaled_field_difference(lost):
+    """e = Q^T s (b_B(X_b, D_b) - b_B(X_a, D_a)) - span dz on the kept axes of M, from the
+    vectorised field model (not the factors' callbacks); whitened by span^2 times the kept
+    covariance block; at Q = R_BM and s = 1 it is the fixed-misalignment slope factor."""
+    from emfusion.calibration.factors import make_calibration_slope_factor
+    from emfusion.factors.field_slope import make_slope_factor
+
+    rng = np.random.default_rng(13)
+    keep = np.setdiff1d(np.arange(3), lost)
+    cov = _clipped(COV_CORR, lost)
+    Xa, Da, Xb, Db = _slope_state(rng)
+    Q = gtsam.Rot3.Expmap([0.05, -0.02, 0.08])
+    dz = rng.normal(size=3) * 1e-7
+
+    def b_B(X, D, coil):
+        r = D.transformTo(X.translation())
+        R_BD = X.rotation().matrix().T @ D.rotation().matrix()
+        return R_BD @ coil_fields(np.asarray(r)[None], CFG.beacon)[0, coil]
+
+    for coil in range(3):
+        v = gtsam.Values()
+        for kk, x in ((1, Xa), (2, Da), (3, Xb), (4, Db), (5, np.array([1.07])), (6, Q)):
+            v.insert(kk, x)
+        want = (Q.matrix().T @ (1.07 * (b_B(Xb, Db, coil) - b_B(Xa, Da, coil))) - 2.0 * dz)[keep]
+        f = make_calibration_slope_factor(1, 2, 3, 4, 5, 6, coil, dz, cov, CFG.beacon, span=2.0,
+                                          robust=None)
+        np.testing.assert_allclose(f.unwhitenedError(v), want, rtol=1e-9)
+        ck = 4.0 * COV_CORR[np.ix_(keep, keep)]
+        assert f.error(v) == pytest.approx(0.5 * want @ np.linalg.solve(ck, want), rel=1e-9)
+        # the fixed-misalignment factor with the scale key: the same error
+        g = make_slope_factor(1, 2, 3, 4, coil, dz, cov, CFG.beacon, span=2.0, robust=None,
+                              R_BM=Q, key_scale=5)
+        assert list(g.keys()) == [1, 2, 3, 4, 5]
+        np.testing.assert_allclose(g.unwhitenedError(v), want, rtol=1e-9)
+
+
+@pytest.mark.parametrize("lost", [(2,), (0, 1)])
+def test_calibration_factor_leaves_out_clipped_axes(lost):
+    """Axes at CLIPPED_VAR (in M) are left out: the full factor's other rows, the kept
+    covariance block, Jacobians against numerical ones."""
+    rng = np.random.default_rng(14)
+    keep = np.setdiff1d(np.arange(3), lost)
+    cl = _clipped(COV_CORR, lost)
+    for coil in range(3):
+        D = gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3) * 0.3), rng.normal(size=3) * 0.3)
+        u = rng.normal(size=3)
+        X = gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3)), D.transformFrom(u / np.linalg.norm(u) * 0.5))
+        Q = gtsam.Rot3.Expmap(rng.normal(size=3) * 0.1)
+        s = np.array([1.04])
+        z = rng.normal(size=3) * 1e-6
+        full = make_calibration_factor(1, 2, 3, 4, coil, z, COV_CORR, CFG.beacon, robust=None)
+        f = make_calibration_factor(1, 2, 3, 4, coil, z, cl, CFG.beacon, robust=None)
+        assert f.dim() == len(keep)
+        v = gtsam.Values()
+        for kk, x in ((1, X), (2, D), (3, s), (4, Q)):
+            v.insert(kk, x)
+        ek = full.unwhitenedError(v)[keep]
+        np.testing.assert_allclose(f.unwhitenedError(v), ek, rtol=1e-12)
+        np.testing.assert_allclose(f.error(v), 0.5 * ek @ np.linalg.solve(COV_CORR[np.ix_(keep, keep)], ek),
+                                   rtol=1e-9)
+        check_jacobians(f, (X, D, s, Q), [numericalDerivative41, numericalDerivative42,
+                                          numericalDerivative43, numericalDerivative44])
+    from emfusion.errors import EstimationError
+    from emfusion.frontend.measurements import CLIPPED_VAR
+
+    with pytest.raises(EstimationError, match="every axis"):
+        make_calibration_factor(1, 2, 3, 4, 0, np.zeros(3), np.eye(3) * CLIPPED_VAR, CFG.beacon)

@@ -63,6 +63,41 @@ def test_slope_factor_jacobians(model, span):
                                                   numericalDerivative43, numericalDerivative44])
 
 
+@pytest.mark.parametrize("model", ["dipole", "loop"])
+@pytest.mark.parametrize("lost", [(), (1,), (0, 2)])
+def test_slope_factor_with_scale_key_jacobians(model, lost):
+    """The scale key s (online calibration, R_BM fixed) multiplies both predictions:
+    Jacobians w.r.t. (X_a, D_a, X_b, D_b, s) against numerical ones, also with axes lost
+    to saturation (k-row errors)."""
+    from gtsam.utils.numerical_derivative import (
+        numericalDerivative51,
+        numericalDerivative52,
+        numericalDerivative53,
+        numericalDerivative54,
+        numericalDerivative55,
+    )
+
+    from emfusion.frontend.measurements import CLIPPED_VAR
+
+    rng = np.random.default_rng(17 if model == "dipole" else 18)
+    R_BM = gtsam.Rot3.Expmap([0.02, -0.03, 0.01])
+    cov = np.array([[4.0, 1.0, 0.5], [1.0, 3.0, 0.2], [0.5, 0.2, 2.0]]) * 1e-14
+    cov[list(lost), :] = 0.0
+    cov[:, list(lost)] = 0.0
+    cov[list(lost), list(lost)] = CLIPPED_VAR
+    for trial in range(3):
+        Xa, Da = _state(rng, None)
+        Db = Da.compose(gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3) * 0.01), rng.normal(size=3) * 0.02))
+        Xb = Xa.compose(gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3) * 0.05), rng.normal(size=3) * 0.03))
+        for rbm in (None, R_BM):
+            f = make_slope_factor(XA, DA, XB, DB, trial, rng.normal(size=3) * 1e-7, cov, BEACON,
+                                  span=2.0, model=model, robust=None, R_BM=rbm, key_scale=5)
+            assert list(f.keys()) == [XA, DA, XB, DB, 5] and f.dim() == 3 - len(lost)
+            check_jacobians(f, [Xa, Da, Xb, Db, np.array([1.06])],
+                            [numericalDerivative51, numericalDerivative52, numericalDerivative53,
+                             numericalDerivative54, numericalDerivative55])
+
+
 def test_slope_factor_is_the_difference_of_two_field_predictions():
     """e = b(X_b, D_b) - b(X_a, D_a) - span dz, with b the dipole factor's prediction."""
     rng = np.random.default_rng(9)

@@ -117,14 +117,33 @@ def choose_model(r_hint: np.ndarray, beacon: Beacon, cov: np.ndarray, ratio: flo
     return "loop" if np.linalg.norm(diff, axis=1).max() > ratio * sigma else "dipole"
 
 
+def informative_rows(cov, what: str) -> tuple[np.ndarray | None, np.ndarray]:
+    """(rows, covariance block) of the axes of ``cov`` (3, 3) [T^2] not lost to saturation
+    (:func:`emfusion.frontend.measurements.axis_mask`): rows None and ``cov`` itself when all
+    three are informative; raises EstimationError ("<what> is lost ...") when none is."""
+    c = np.asarray(cov, dtype=float)
+    ax = axis_mask(c) if c.shape == (3, 3) else np.ones(3, bool)
+    if not ax.any():
+        raise EstimationError(f"{what} is lost to saturation")
+    if ax.all():
+        return None, c
+    rows = np.flatnonzero(ax)
+    return rows, c[np.ix_(rows, rows)]
+
+
 def _skew(v: np.ndarray) -> np.ndarray:
     x, y, z = v.tolist()
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
-def _error(field, z, R_MB, frame, kx, kd, ks, rows, this, values, jacobians):
-    """CustomFactor callback: prediction - z (3,), Jacobians w.r.t. (X, D[, s]); ``rows``:
-    the informative axes (None: all three), the error's and Jacobians' rows."""
+def field_error(field, z, R_MB, frame, kx, kd, ks, rows, this, values, jacobians):
+    """CustomFactor callback: prediction - z (3,) [T], Jacobians w.r.t. (X, D[, s]).
+
+    ``field``: a :func:`coil_model` function; ``R_MB``: R_BM^T or None (identity);
+    ``frame`` "M" (with R_MB None: the body frame B) or "W"; ``ks``: scale key or None;
+    ``rows``: the informative axes (None: all three), the error's and Jacobians' rows.
+    Other factors call it with z = 0 for the prediction itself (and its Jacobians when
+    ``jacobians`` is a list to fill)."""
     TX = values.atPose3(kx).matrix()
     TD = values.atPose3(kd).matrix()
     R_WB = TX[:3, :3]
@@ -203,13 +222,7 @@ def make_dipole_factor(
         raise EstimationError(f"coil {coil_index}: field measurement must be 3 finite numbers, got {z!r}")
     if frame not in ("M", "W"):
         raise EstimationError(f"frame must be 'M' or 'W', got {frame!r}")
-    c = np.asarray(cov, dtype=float)
-    ax = axis_mask(c) if c.shape == (3, 3) else np.ones(3, bool)
-    if not ax.any():
-        raise EstimationError(f"coil {coil_index}: every axis of the field measurement is lost to saturation")
-    rows = None if ax.all() else np.flatnonzero(ax)
-    if rows is not None:
-        c = c[np.ix_(rows, rows)]
+    rows, c = informative_rows(cov, f"coil {coil_index}: every axis of the field measurement")
     noise = robustify(gaussian_noise(c, f"coil {coil_index} field"), robust, k)
     R_MB = None
     if R_BM is not None and frame == "M":
@@ -218,5 +231,5 @@ def make_dipole_factor(
             R_MB = np.ascontiguousarray(R.T)
     field = coil_model(beacon, coil_index, model)
     keys = [key_pose, key_dock] + ([key_scale] if key_scale is not None else [])
-    return gtsam.CustomFactor(noise, keys, partial(_error, field, zz, R_MB, frame, key_pose, key_dock,
+    return gtsam.CustomFactor(noise, keys, partial(field_error, field, zz, R_MB, frame, key_pose, key_dock,
                                                    key_scale, rows))

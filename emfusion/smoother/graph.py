@@ -197,7 +197,8 @@ class GraphBuilder:
     def slope_factors(self, ka: int, kb: int, span: float, slope: np.ndarray, cov: np.ndarray,
                       valid: np.ndarray, r_hint: np.ndarray) -> list:
         """Window-slope factors (slope (n, 3) [T], cov (n, 3, 3) [T^2], valid (n,)) between
-        keyframes ka and kb, ``span`` half windows apart (frame M)."""
+        keyframes ka and kb, ``span`` half windows apart (frame M); with calibration on the
+        calibration variables too, as the field factors."""
         out = []
         beacon = self.cfg.beacon
         for i in range(len(beacon.coils)):
@@ -208,6 +209,11 @@ class GraphBuilder:
                 ci = ci + (self.p.slope_rel_floor**2 * float(slope[i] @ slope[i])) * np.eye(3)
             model = ("dipole" if beacon.model == "dipole"
                      else choose_model(r_hint, beacon, ci, self.p.loop_ratio))
+            if self.calib is not None:
+                out.append(self.calib.slope_factor((X(ka), D(ka)), (X(kb), D(kb)), i, slope[i],
+                                                   ci, span, model, self.p.robust,
+                                                   self.p.robust_k))
+                continue
             out.append(make_slope_factor(X(ka), D(ka), X(kb), D(kb), i, slope[i], ci, beacon,
                                          span=span, model=model, robust=self.p.robust,
                                          k=self.p.robust_k, R_BM=self.R_BM))

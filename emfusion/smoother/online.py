@@ -117,8 +117,7 @@ class OnlineSmoother:
         self.pred = Predictor(self.builder.pim_params, self.builder.coast_params, self.p.heave,
                               round(self.p.imu_gap_s * 1e9))
         self._future_fields: list[tuple] = []  # windows (attach.field items) ahead of the keyframes
-        # (not with online calibration: the slope factors have no calibration variables)
-        self._slopes = cfg.frontend.slope_factors and self.p.slope_factors and not self.p.calibrate
+        self._slopes = cfg.frontend.slope_factors and self.p.slope_factors
         self._future_aruco: list = []
         self._depth = DepthBuffer(3.0 / cfg.depth.rate_hz)
         self.feed = FrontendFeed(frontend, handshake, self.t0) if frontend is not None else None
