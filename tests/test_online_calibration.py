@@ -261,3 +261,103 @@ def test_frequency_errors_tracked_calibrated_and_flown():
     # so the nominal references now fly too (before that fix: every sign flipped, ~0.9 m)
     assert err["nominal"] < 0.05, err
     assert err["tracked frequencies"] < 0.015, err  # the dynamic target
+
+
+def _slope_keys(graph):
+    """Key lists of the recorded graph's window-slope factors (two poses and two docks)."""
+    out = []
+    for i in range(graph.size()):
+        f = graph.at(i)
+        if f is None:
+            continue
+        keys = list(f.keys())
+        if len(keys) >= 5 and sum(gtsam.Symbol(k).chr() in (ord("x"), ord("d")) for k in keys) == 4:
+            out.append(keys)
+    return out
+
+
+def test_online_calibration_takes_the_window_slope_factors(dive):
+    """With calibrate=True the front end's window slopes become slope factors on the
+    calibration variables (every coil's scale and Q): one per centre factor, the run finite
+    and within the dynamic target (front-end windows of this dive; measured 11.2 mm with
+    the slopes, 9.2 mm without: at 0.43-0.86 m the slopes cost ~1 mm here, with or without
+    calibration)."""
+    from emfusion.frontend.pipeline import smoother_measurements
+
+    d, truth, _, hs = dive
+    fm = smoother_measurements(d, CFG, hs)
+    assert fm.slope is not None
+    sm = OnlineSmoother(CFG, hs, SmootherParams(calibrate=True),
+                        measurement_grid=(int(fm.t_ns[0]), round(CFG.frontend.window_s * 1e9)),
+                        record=True)
+    replay(sm, d, fm)
+    n, nf = sm.counts["slope_factors"], sm.counts["field_factors"]
+    assert nf > 100 and 0.95 * nf <= n <= nf
+    graph, _ = sm.recorded()
+    keys = _slope_keys(graph)
+    assert len(keys) == n
+    assert all(k[-1] == Q_KEY and k[-2] in (S(0), S(1), S(2)) for k in keys)
+    est = sm.estimates()
+    assert np.all(np.isfinite(est.position)) and np.all(np.isfinite(est.cov))
+    rmse, nees = _errors(est, truth)
+    assert rmse < 0.015
+    assert nees < CHI2_3_975
+    _check_estimate(online_estimate(sm), truth)
+
+
+def test_batch_calibration_takes_slope_factors_only_when_asked(dive):
+    """batch_slope_factors keeps its meaning under calibration: off by default, on adds them
+    to the polished graph (on Q) and the result stays within the batch's few mm (measured
+    2.5 mm off, 2.6 mm on)."""
+    from emfusion.frontend.pipeline import smoother_measurements
+
+    d, truth, _, hs = dive
+    fm = smoother_measurements(d, CFG, hs)
+    for on in (False, True):
+        res = smooth(d, CFG, hs, fm, SmootherParams(calibrate=True, batch_slope_factors=on))
+        assert res.fallback is None
+        keys = _slope_keys(res.graph)
+        assert (len(keys) > 100) if on else not keys
+        assert all(k[-1] == Q_KEY for k in keys)
+        rmse, _ = _errors(res.estimates(), truth)
+        assert rmse < 0.005
+
+
+def test_calibration_slope_factor_with_fixed_misalignment():
+    """Q held fixed (misalignment sigmas 0): the slope factor is the plain one at the
+    configured R_BM with the coil's scale key, or without one for a coil held fixed."""
+    import dataclasses
+
+    from emfusion.factors.field_slope import make_slope_factor
+    from emfusion.geometry import rpy_to_matrix
+    from emfusion.smoother.calibration import OnlineCalibration
+
+    coils = tuple(dataclasses.replace(c, moment_sigma=0.0 if i == 1 else c.moment_sigma)
+                  for i, c in enumerate(CFG.beacon.coils))
+    cfg = CFG.replace(beacon=dataclasses.replace(CFG.beacon, coils=coils),
+                      magnetometer=dataclasses.replace(CFG.magnetometer, misalignment_rpy_deg=(2.0, -1.0, 3.0),
+                                                       misalignment_sigma_deg=(0.0, 0.0, 0.0)))
+    cal = OnlineCalibration(cfg)
+    R = gtsam.Rot3(rpy_to_matrix(*np.radians([2.0, -1.0, 3.0])))
+    rng = np.random.default_rng(4)
+    D = gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3) * 0.2), rng.normal(size=3) * 0.2)
+    Xa = gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3)), D.transformFrom([0.3, -0.2, 0.25]))
+    Xb = Xa.compose(gtsam.Pose3(gtsam.Rot3.Expmap([0.02, 0.01, -0.03]), [0.02, 0.0, 0.01]))
+    cov = np.eye(3) * 1e-14
+    dz = rng.normal(size=3) * 1e-7
+    for i in range(3):
+        f = cal.slope_factor((1, 2), (3, 4), i, dz, cov, 2.0, "dipole", None, None)
+        ks = None if i == 1 else S(i)
+        assert list(f.keys()) == [1, 2, 3, 4] + ([] if ks is None else [ks])
+        v = gtsam.Values()
+        for k, x in ((1, Xa), (2, D), (3, Xb), (4, D)):
+            v.insert(k, x)
+        if ks is not None:
+            v.insert(ks, np.array([1.05]))
+        g = make_slope_factor(1, 2, 3, 4, i, dz, cov, cfg.beacon, span=2.0, robust=None, R_BM=R,
+                              key_scale=ks)
+        np.testing.assert_allclose(f.unwhitenedError(v), g.unwhitenedError(v), rtol=1e-12)
+        plain = make_slope_factor(1, 2, 3, 4, i, dz, cov, cfg.beacon, span=2.0, robust=None, R_BM=R)
+        s = 1.0 if ks is None else 1.05
+        np.testing.assert_allclose(f.unwhitenedError(v) + 2.0 * dz,
+                                   s * (plain.unwhitenedError(v) + 2.0 * dz), rtol=1e-9)
