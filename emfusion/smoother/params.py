@@ -57,7 +57,9 @@ class SmootherParams:
     # batch unchanged at 1.6x its CPU); floor relative to the slope, cov += (rel |X'_i|)^2 I
     # (the field model's error is mostly common to the window's keyframes; 0.005-0.05 gave
     # the same RMSE); the keyframes tied: window start to end (True) or centre to end (the
-    # field's curvature biases that one: online 0.3-0.6 m 4.5 -> 5.9 mm, seed 1)
+    # field's curvature biases that one: online 0.3-0.6 m 4.5 -> 5.9 mm, seed 1); with
+    # calibrate, on the calibration variables (independent bench seeds 9 / 12, loop model,
+    # online 0-0.3 m 10.4 -> 8.3 / 7.2 -> 5.0 mm)
     slope_factors: bool = True
     batch_slope_factors: bool = False
     slope_rel_floor: float = 0.02
