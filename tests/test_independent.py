@@ -172,7 +172,7 @@ def test_bench_field_is_magpylib_not_the_projects_model():
                                                  1.0 + np.asarray(sc.moment_error)))[0].sum(0)
     want = st.R_WB[0].T @ (peak + np.asarray(cfg.magnetometer.earth_field_tesla))
     np.testing.assert_allclose(b[0], want, rtol=1e-9, atol=1e-15)
-    dip = coil_fields(st.p, cfg.beacon)[0] * (1.0 + np.asarray(sc.moment_error))[:, None]
+    dip = coil_fields(st.p, cfg.beacon, "dipole")[0] * (1.0 + np.asarray(sc.moment_error))[:, None]
     assert np.linalg.norm(peak - dip.sum(0)) > 1e-4 * np.linalg.norm(peak)
 
 
