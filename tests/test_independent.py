@@ -276,3 +276,53 @@ def test_per_sample_clipping_keeps_the_unclipped_samples():
     w = es.field_weights(b, R, clip_all, 3.0).reshape(3, 3)
     assert np.all(w[:, [0, 2]] == 0.0) and np.all(w[:, 1] == 1.0)  # y reads ~0: never clips
     assert np.all(es.field_weights(b, R, dataclasses.replace(s, range_tesla=1.0), 3.0) == 1.0)
+
+
+# ------------------------------------------------------------------ static grid
+def test_grid_dive_is_static_where_it_should_be():
+    """Dock still throughout, 16 points 0.15 m apart at 0.45 m below the beacon, zero
+    velocity in every hold, each hold long enough for the calibration's dwell detection."""
+    from emfusion.calibration.calibrate import RestParams, rest_keyframes
+
+    sc = ind.draw_scenario(3)
+    tr = ind.grid_trajectory(sc)
+    t = np.arange(0.0, tr.duration_s, 0.01)
+    st = tr.vehicle(t)
+    p_WD, R_WD = tr.dock(t)
+    assert np.all(p_WD == 0.0) and np.allclose(R_WD, np.eye(3), atol=0.0)
+    seg, phase = tr.labels(t)
+    pts = ind.grid_points()
+    assert len(np.unique(np.round(pts, 9), axis=0)) == 16
+    assert np.allclose(pts[:, 2], -0.45) and np.ptp(pts[:, 0]) == pytest.approx(0.45)
+    hops = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    np.testing.assert_allclose(hops, ind.GRID_SPACING_M)
+    assert sorted(set(seg[seg >= 0])) == list(range(16))
+    first = phase == PHASES.index("handshake")
+    assert np.all(st.p[first] == pts[0]) and t[first][-1] >= ind.GRID_FIRST_HOLD_S - 0.011
+    rest = rest_keyframes(np.round(t * 1e9).astype(np.int64), st.v, RestParams())
+    for k in range(16):
+        m = seg == k
+        assert np.all(st.v[m] == 0.0) and np.allclose(st.p[m], pts[k], rtol=0, atol=1e-12)
+        assert np.ptp(t[m]) == pytest.approx(ind.GRID_DWELL_S, abs=0.011)
+        assert rest[m].mean() > 0.7  # the calibration's zero-velocity prior covers the hold
+    moving = (seg < 0) & ~first
+    speed = np.linalg.norm(st.v, axis=1)
+    assert speed.max() <= ind.GRID_SPEED_M_S + 1e-9 and speed[moving].max() > 0.9 * ind.GRID_SPEED_M_S
+    assert not rest[moving & (speed > 0.01)].any()
+
+
+def test_grid_dive_deterministic_and_fixed_in_config():
+    sc = ind.draw_scenario(6)
+    a_d, a_t, a_cfg = ind.simulate_bench(sc, camera=False, manoeuvre="grid")
+    b_d, b_t, _ = ind.simulate_bench(ind.draw_scenario(6), camera=False, manoeuvre="grid")
+    c_d, _, _ = ind.simulate_bench(ind.draw_scenario(7), camera=False, manoeuvre="grid")
+    assert np.array_equal(a_d.mag.field, b_d.mag.field) and np.array_equal(a_d.imu.gyro, b_d.imu.gyro)
+    assert np.array_equal(a_t.r_D, b_t.r_D)
+    assert a_d.mag.field.shape == c_d.mag.field.shape  # the same grid, other hardware and noise
+    assert not np.allclose(a_d.mag.field, c_d.mag.field, atol=1e-6)
+    assert a_cfg.dock.mount == "fixed" and a_t.meta["manoeuvre"] == "grid"
+    assert np.all(a_t.p_WD == 0.0) and np.allclose(a_t.q_WD, [0.0, 0.0, 0.0, 1.0])
+    # the hardware of the draw, the nominal config otherwise
+    assert a_cfg.replace(dock=CFG.dock) == ind.nominal_config(sc).replace(dock=CFG.dock)
+    with pytest.raises(Exception, match="unknown bench manoeuvre"):
+        ind.simulate_bench(sc, camera=False, manoeuvre="circle")

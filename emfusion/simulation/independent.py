@@ -4,7 +4,8 @@
 perturbations; ``simulate_bench(scenario)`` returns (Dive, Truth, nominal Config);
 ``write_bench_dive(directory, scenario)`` stores dive.mcap, truth files, meta.json,
 config.toml (NOMINAL hardware only: what a user would write; the estimators are never told
-the perturbations) and scenario.json (the draw, for the record).
+the perturbations) and scenario.json (the draw, for the record). ``manoeuvre="grid"``
+flies the same draw's hardware on a static calibration grid instead (:func:`grid_trajectory`).
 
 The magnetometer's field comes from finite coils in magpylib
 (:mod:`emfusion.simulation.finite_coils`), never from :mod:`emfusion.physics`; the
@@ -27,6 +28,15 @@ Draw (uniform unless stated; same seed and variant, same dive):
 - nominal hardware (in the config): 4 or 6 markers of 8-12 cm on a 8-12 cm ring at
   -5..+15 cm, ring rotated at random; camera 0.25-0.40 m ahead, +-5 cm, +-3 deg; depth
   sensor on or off (p = 0.5). The magnetometer clips at its range (+-2.5 G).
+- static grid (``manoeuvre="grid"``, the calibration workflow of docs/calibration.md): the
+  dock rigidly mounted (no heave, tilt or yaw drift; the config says ``[dock] mount =
+  "fixed"``), the vehicle on a 4 x 4 grid at :data:`GRID_SPACING_M` in the plane
+  :data:`GRID_DEPTH_M` below the beacon, centred on its axis (range 0.46-0.55 m), visited
+  in snake order: :data:`GRID_FIRST_HOLD_S` at the first point, then a minimum-jerk hop
+  (peak :data:`GRID_SPEED_M_S`) and :data:`GRID_DWELL_S` of zero velocity at each point;
+  body yaw constant (the drawn bearing + 180 deg) with the simulator's small attitude
+  wobble. Hardware errors, coil windings, marker layout, camera and depth sensor as drawn;
+  the sea and the docking manoeuvre of the draw are not used.
 - variants (reported without a target): ``gains`` per-axis magnetometer gains and soft
   iron up to 3 %; ``drift`` coil currents drifting up to 2 % over the dive; ``thrusters``
   two interference lines 0.5-2 Hz from two of the paper's coil frequencies, fixed in the
@@ -51,6 +61,7 @@ from emfusion.simulation import sensors
 from emfusion.simulation.finite_coils import CoilGeometry, coil_sources, finite_coil_fields
 from emfusion.simulation.simulate import EPOCH_NS, SimOptions, _quat, _render, _stamps
 from emfusion.simulation.trajectory import (
+    NO_WAVES,
     Attitude,
     ScenarioOptions,
     Trajectory,
@@ -58,8 +69,15 @@ from emfusion.simulation.trajectory import (
     _Builder,
 )
 from emfusion.simulation.truth import PHASES, Truth
+from emfusion.types import DockMount
 
 VARIANTS = ("plain", "gains", "drift", "thrusters")
+MANOEUVRES = ("docking", "grid")
+GRID_SPACING_M = 0.15  # between neighbouring grid points
+GRID_DEPTH_M = 0.45  # the grid's plane below the beacon (z_D = -0.45 m)
+GRID_DWELL_S = 4.0  # zero velocity at each point (the calibration's dwells need >= 2 s)
+GRID_FIRST_HOLD_S = 6.0  # at the first point, the handshake
+GRID_SPEED_M_S = 0.05  # peak speed of a hop (0.15 m in 5.7 s)
 MAX_REL_SPEED = 0.25  # m/s, vehicle relative to the dock
 _DRAW = {"manoeuvre": 1, "sea": 2, "hardware": 3, "nominal": 4, "variant": 5, "sensors": 6}
 
@@ -228,6 +246,32 @@ def trajectory(sc: BenchScenario) -> Trajectory:
                        "contact_W": contact.tolist(), "azimuth_deg": sc.azimuth_deg})
 
 
+def grid_points() -> np.ndarray:
+    """The static grid's 16 points (16, 3) [m] in D, in the order visited (snake rows)."""
+    off = GRID_SPACING_M * (np.arange(4) - 1.5)
+    return np.array([[off[ix], off[iy if ix % 2 == 0 else 3 - iy], -GRID_DEPTH_M]
+                     for ix in range(4) for iy in range(4)])
+
+
+def grid_trajectory(sc: BenchScenario) -> Trajectory:
+    """The static calibration grid (module docstring) as an analytic :class:`Trajectory`:
+    dock still, ``handshake`` hold at point 0, then per point a ``transit`` hop and a hold
+    labelled with the point's index as its segment."""
+    pts = grid_points()
+    b = _Builder(pts[0], GRID_SPEED_M_S)
+    b.hold(GRID_FIRST_HOLD_S, "handshake")
+    for k, q in enumerate(pts):
+        b.move(q, "transit")
+        b.hold(GRID_DWELL_S, "transit", seg=k)
+    yaw0 = float(math.radians(sc.azimuth_deg) + math.pi)
+    opts = ScenarioOptions(speed_m_s=GRID_SPEED_M_S, dwell_s=GRID_DWELL_S,
+                           handshake_s=GRID_FIRST_HOLD_S, waves=NO_WAVES, attitude=Attitude())
+    rng = np.random.default_rng([sc.seed, _DRAW["sensors"], 0])
+    return Trajectory(b, yaw0, opts, NO_WAVES, rng,
+                      {"scenario": "independent-grid", "points_D": pts.tolist(),
+                       "handshake_W": pts[0].tolist()})
+
+
 def magnetometer(cfg: Config, sc: BenchScenario, traj: Trajectory, t: np.ndarray,
                  phases: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """Field samples (N, 3) [T] in M at times t [s] from magpylib's coils, and the clip mask.
@@ -255,11 +299,18 @@ def magnetometer(cfg: Config, sc: BenchScenario, traj: Trajectory, t: np.ndarray
     return np.clip(q, -mc.range_tesla, mc.range_tesla), np.abs(b) >= mc.range_tesla
 
 
-def simulate_bench(sc: BenchScenario, base: Config | None = None,
-                   camera: bool = True) -> tuple[Dive, Truth, Config]:
-    """(dive, truth, nominal config) of the drawn scenario ``sc``."""
+def simulate_bench(sc: BenchScenario, base: Config | None = None, camera: bool = True,
+                   manoeuvre: str = "docking") -> tuple[Dive, Truth, Config]:
+    """(dive, truth, nominal config) of the drawn scenario ``sc`` flown as ``manoeuvre``
+    (:data:`MANOEUVRES`): the drawn docking dive, or the static grid on a fixed dock (the
+    config then says ``[dock] mount = "fixed"``)."""
+    if manoeuvre not in MANOEUVRES:
+        raise ConfigError(f"unknown bench manoeuvre {manoeuvre!r}; use one of "
+                          f"{', '.join(MANOEUVRES)}")
     cfg = nominal_config(sc, base)
-    traj = trajectory(sc)
+    if manoeuvre == "grid":
+        cfg = cfg.replace(dock=dataclasses.replace(cfg.dock, mount=DockMount.FIXED))
+    traj = grid_trajectory(sc) if manoeuvre == "grid" else trajectory(sc)
     duration = traj.duration_s
     rng = {k: np.random.default_rng(s) for k, s in zip(
         ("phases", "mag", "imu", "depth", "camera"),
@@ -289,7 +340,7 @@ def simulate_bench(sc: BenchScenario, base: Config | None = None,
                 true_frequencies_hz=(cfg.beacon.frequencies_hz
                                      * (1.0 + np.asarray(sc.frequency_error))).tolist(),
                 saturated_samples=int(clipped.any(axis=1).sum()), phases=PHASES,
-                phase_intervals=traj.phase_intervals(), bench=sc.as_dict())
+                phase_intervals=traj.phase_intervals(), bench=sc.as_dict(), manoeuvre=manoeuvre)
     truth = Truth(t_ns=mag_ns, p_WB=st.p, q_WB=_quat(st.R_WB), v_WB=st.v, p_WD=p_WD,
                   q_WD=_quat(R_WD), r_D=sensors.relative_position(st.p, p_WD, R_WD),
                   q_DB=_quat(np.einsum("nji,njk->nik", R_WD, st.R_WB)), segment=seg,
@@ -297,12 +348,15 @@ def simulate_bench(sc: BenchScenario, base: Config | None = None,
     return dive, truth, cfg
 
 
-def write_bench_dive(directory: str | Path, sc: BenchScenario, base: Config | None = None) -> Path:
-    """Write dive.mcap, truth.npz/.tum, meta.json, config.toml (nominal) and scenario.json."""
+def write_bench_dive(directory: str | Path, sc: BenchScenario, base: Config | None = None,
+                     manoeuvre: str = "docking") -> Path:
+    """Write dive.mcap, truth.npz/.tum, meta.json, config.toml (nominal) and scenario.json
+    (the draw and the ``manoeuvre``, see :func:`simulate_bench`)."""
     from emfusion.simulation.simulate import write_simulation
 
-    dive, truth, cfg = simulate_bench(sc, base)
+    dive, truth, cfg = simulate_bench(sc, base, manoeuvre=manoeuvre)
     d = write_simulation(directory, dive, truth, cfg)
     (d / "config.toml").write_text(config_to_toml(cfg) + "\n", encoding="utf-8")
-    (d / "scenario.json").write_text(json.dumps(sc.as_dict(), indent=2) + "\n", encoding="utf-8")
+    (d / "scenario.json").write_text(json.dumps(dict(sc.as_dict(), manoeuvre=manoeuvre), indent=2)
+                                     + "\n", encoding="utf-8")
     return d
