@@ -7,7 +7,14 @@ phases), the depth sensor only if the dive has one, and the camera
 sightings the online smoother takes (ArUco on the dive's frames, >= 0.25 s apart, with
 their reported covariance). It returns, per range bin (lo <= |r_true| < hi, m), the RMS
 over time of sqrt(trace P_r) [m] of the Kalman filter (causal bound) and of the RTS
-smoother (smoothing bound), outside the truth phases ``exclude_phases``.
+smoother (smoothing bound), outside the truth phases ``exclude_phases``; with the beacon
+hardware known (the config's coil moments, R_BM = I) or, for an estimator that calibrates
+it online from a nominal config, within its priors (coil moment scales and misalignment
+unknown constants; ``hardware="priors"``). The within-priors bound is linearised at the
+config's hardware (moments as configured, R_BM = I). Cost (2026-12, one core): on a
+40.6 s bench dive (812 steps of 0.05 s) one run of the bound takes 0.52 s CPU with 24 states
+and 0.62 s with the 6 hardware states; ``"both"`` 1.4 s against 0.8 s for the known-hardware
+bound alone (the camera sightings, 0.3 s, are shared).
 """
 
 from __future__ import annotations
@@ -43,8 +50,14 @@ def camera_sightings(dive, truth, cfg: Config, min_interval_s: float = 0.25,
 
 def dive_bounds(dive, truth, cfg: Config, bins=RANGE_BINS_M,
                 exclude_phases: tuple[str, ...] = ("handshake",), dt: float = 0.05,
-                ) -> dict[tuple[float, float], tuple[float, float]]:
-    """{(lo, hi): (causal, smoothing)} [m] of the dive (see the module docstring)."""
+                hardware: str = "known"):
+    """{(lo, hi): (causal, smoothing)} [m] of the dive (see the module docstring).
+
+    ``hardware``: "known" (coil moments and R_BM = I as in ``cfg``), "priors" (unknown
+    constants under the online calibration's priors, :func:`errorstate.hardware_priors`), or
+    "both": a tuple (known, priors) of such dicts, sharing the camera sightings."""
+    if hardware not in ("known", "priors", "both"):
+        raise ValueError(f"hardware must be 'known', 'priors' or 'both', got {hardware!r}")
     from emfusion.simulation.truth import PHASES
 
     ct, cc = camera_sightings(dive, truth, cfg)
@@ -59,7 +72,10 @@ def dive_bounds(dive, truth, cfg: Config, bins=RANGE_BINS_M,
                                 phase_t0_s=(t_hs - int(truth.t_ns[0])) * 1e-9)
     use = es.ALL if dive.pressure is not None else es.ALL - {"depth"}
     path = es.path_from_truth(truth, dt)
-    res = es.run(path, s, cfg, use=use)
     ph = np.asarray(truth.phase)[truth_index(truth, t_hs + np.round(path.t * 1e9).astype(np.int64))]
     keep = ~np.isin(ph, [PHASES.index(p) for p in exclude_phases])
-    return es.range_bin_bounds(path, res, s, bins, keep)
+    out = []
+    for hw in (("known", "priors") if hardware == "both" else (hardware,)):
+        sh = s if hw == "known" else dataclasses.replace(s, **es.hardware_priors(cfg))
+        out.append(es.range_bin_bounds(path, es.run(path, sh, cfg, use=use), sh, bins, keep))
+    return tuple(out) if hardware == "both" else out[0]

@@ -11,15 +11,23 @@ R_WB = Exp(dtheta) R_hat), dba (3, B, m/s^2), dbg (3, B, rad/s), O (1: depth of 
 below the surface, m); with heave M (the dock's mean height in W) and (h, h') per heave
 oscillator (z_WD = M + sum h), then (a, a') per dock tilt oscillator about W x, y (rad), then
 one state per first-order dock process (``Sensors.dock_gm``: sway x, y [m], roll, pitch, yaw
-[rad]; Gauss-Markov or random walk). :func:`dock_model` gives the dock model the estimators
-use (``[dock]``: heave oscillators, stationary sway, yaw walk, roll/pitch held level).
+[rad]; Gauss-Markov or random walk), then optionally the static hardware (off by default):
+one moment-scale error per coil (``Sensors.scale_sigma``, relative) and the magnetometer
+misalignment angles (``Sensors.misalignment_sigma``, rad), constants under their priors
+(zero process noise; a coil or axis of sigma 0 gets no state). :func:`dock_model` gives the
+dock model the estimators use (``[dock]``: heave oscillators, stationary sway, yaw walk,
+roll/pitch held level); :func:`hardware_priors` the hardware priors of the online
+calibration (``SmootherParams.calibrate``).
 Dynamics: dp' = dv, dv' = -[f_W]x dtheta - R_WB dba + w_a, dtheta' = -R_WB dbg + w_g, bias
 random walks, oscillators h'' = -w^2 h - 2 zeta w h' + noise (zeta 0.02 unless given),
 x' = -x / tau + noise; discretised exactly (Van Loan) on the path's grid with R_WB
 (mid-step) and f_W = a_W + 9.81 z.
 
 Measurements (:func:`measurements`): field windows every window_s (centres window_s / 2 +
-k window_s after the handshake), b_i = R_WB^T R_WD B_i(r) (9 numbers, std per component);
+k window_s after the handshake), b_i = R_BM^T s_i R_WB^T R_WD B_i(r) (9 numbers, std per
+component) with s_i = 1 and R_BM = I on the path; with the hardware states d b_i / d s_i =
+b_i and, R_BM = Exp(w) (right perturbation, measurement in M), d b_i / d w = [b_i]x
+(:mod:`emfusion.calibration.factors`);
 per-axis saturation (``Sensors.range_tesla``, :func:`field_weights`): a clipped axis carries
 nothing, the other axes still do. With the coils' true frequencies and phases
 (``Sensors.excitation``) clipping is judged per sample of the window (axis j of a sample clips
@@ -76,6 +84,8 @@ class Sensors:
     excitation: tuple = ()  # ((frequency Hz, phase rad), ...) per coil: clipping per sample
     sample_rate_hz: float = 200.0  # magnetometer rate (per-sample clipping)
     phase_t0_s: float = 0.0  # the handshake's time on the excitation's clock [s]
+    scale_sigma: tuple = ()  # per coil: prior std of the moment scale (relative; 0 = known)
+    misalignment_sigma: tuple = ()  # (3,) prior std of the R_BM angles [rad] (0 = known)
 
     @classmethod
     def from_config(cls, cfg: Config, cam_cov: np.ndarray, cam_times: np.ndarray) -> Sensors:
@@ -146,8 +156,32 @@ def gm_states(s: Sensors) -> list[tuple[int, int, float, float]]:
     return [(i0 + k, _DOFS[d], std, tau) for k, (d, std, tau) in enumerate(s.dock_gm)]
 
 
-def state_size(s: Sensors) -> int:
+def _dock_size(s: Sensors) -> int:
     return NB + (1 if s.heave else 0) + 2 * (len(s.heave) + len(s.tilt)) + len(s.dock_gm)
+
+
+def hardware_states(s: Sensors) -> tuple[list[tuple[int, int, float]], list[tuple[int, int, float]]]:
+    """([(state index, coil, std)], [(state index, axis, std [rad])]) of the static hardware
+    states: moment scales of the coils with sigma > 0, then misalignment axes with sigma > 0."""
+    i = _dock_size(s)
+    sc = [(c, float(sd)) for c, sd in enumerate(s.scale_sigma) if sd > 0]
+    mis = [(a, float(sd)) for a, sd in enumerate(s.misalignment_sigma) if sd > 0]
+    return ([(i + k, c, sd) for k, (c, sd) in enumerate(sc)],
+            [(i + len(sc) + k, a, sd) for k, (a, sd) in enumerate(mis)])
+
+
+def state_size(s: Sensors) -> int:
+    sc, mis = hardware_states(s)
+    return _dock_size(s) + len(sc) + len(mis)
+
+
+def hardware_priors(cfg: Config) -> dict:
+    """Sensors fields (scale_sigma, misalignment_sigma) of the online calibration's priors
+    (:mod:`emfusion.smoother.calibration`): ``Coil.moment_sigma`` per coil and
+    ``Magnetometer.misalignment_sigma_deg`` (to rad) per axis."""
+    return {"scale_sigma": tuple(float(c.moment_sigma) for c in cfg.beacon.coils),
+            "misalignment_sigma": tuple(math.radians(float(d))
+                                        for d in cfg.magnetometer.misalignment_sigma_deg)}
 
 
 def dock_model(dock) -> dict:
@@ -260,9 +294,22 @@ def field_jacobian(r: np.ndarray, R: np.ndarray, cfg: Config) -> tuple[np.ndarra
     return (B @ R).reshape(-1), H
 
 
+def hardware_jacobian(b: np.ndarray, s: Sensors) -> np.ndarray:
+    """d b / d (hardware states) (3 n, n_hw) of the fields b (3 n,) [T] (coil-major, in M =
+    B on the path): coil i's scale -> b_i; misalignment axis a -> column a of [b_i]x."""
+    sc, mis = hardware_states(s)
+    bb = b.reshape(-1, 3)
+    H = np.zeros((len(b), len(sc) + len(mis)))
+    for k, (_, c, _) in enumerate(sc):
+        H[3 * c:3 * c + 3, k] = bb[c]
+    for k, (_, a, _) in enumerate(mis):
+        H[:, len(sc) + k] = np.concatenate([skew(v)[:, a] for v in bb])
+    return H
+
+
 def initial_cov(s: Sensors) -> np.ndarray:
     """Flat position, attitude and depth origin (and dock mean height); hover velocity prior;
-    biases from the turn-on stds; oscillators stationary."""
+    biases from the turn-on stds; oscillators stationary; hardware at its priors."""
     n = state_size(s)
     d = np.zeros(n)
     d[P] = d[TH] = s.flat**2
@@ -276,6 +323,9 @@ def initial_cov(s: Sensors) -> np.ndarray:
         d[i], d[i + 1] = std**2, (2 * math.pi / period * std) ** 2
     for i, _, std, tau in gm_states(s):
         d[i] = s.flat**2 if math.isinf(tau) else std**2  # pinned at the handshake (dock0)
+    for states in hardware_states(s):
+        for i, _, std in states:
+            d[i] = std**2
     return np.diag(d)
 
 
@@ -303,7 +353,7 @@ def measurements(path: TruthPath, s: Sensors, cfg: Config, k: int, kinds: set):
     n = state_size(s)
     Ar, Ath = rel_maps(s, path.p[k])
     out = []
-    if "dock0" in kinds and state_size(s) > NB:  # W is the dock at the handshake: pin it
+    if "dock0" in kinds and _dock_size(s) > NB:  # W is the dock at the handshake: pin it
         rows = []
         if s.heave:
             rows.append(-Ar[2] + np.eye(n)[2])  # z_WD(0) = M + sum h(0) = 0
@@ -322,7 +372,11 @@ def measurements(path: TruthPath, s: Sensors, cfg: Config, k: int, kinds: set):
         w = field_weights(b, path.R[k], s, float(path.t[k]))
         keep = w > 1e-9
         if keep.any():
-            out.append(((Hf[:, :3] @ Ar + Hf[:, 3:] @ Ath)[keep], np.diag(var[keep] / w[keep])))
+            H = Hf[:, :3] @ Ar + Hf[:, 3:] @ Ath
+            Hh = hardware_jacobian(b, s)
+            if Hh.shape[1]:
+                H[:, n - Hh.shape[1]:] = Hh
+            out.append((H[keep], np.diag(var[keep] / w[keep])))
     return out
 
 
