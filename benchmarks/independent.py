@@ -13,13 +13,17 @@ along the true path (:func:`emfusion.calibration.dive_bound.dive_bounds`): the e
 dock model (nominal ``[dock]``), per-axis saturation at the magnetometer's range judged per
 sample (a clipped axis of a sample carries nothing, the other axes and samples still do),
 camera sightings as the online smoother takes them, the depth sensor if fitted, the truth's
-coil moments with the finite-loop field ("loop"). The report gives per estimator
-and bin the median over seeds and the worst seed, each beside its bound (causal for the
-online smoother, EKF and baseline; smoothing for the batch smoother) and as a ratio.
+coil moments with the finite-loop field ("loop"), the hardware either known (the truth's
+moments, no misalignment) or within its priors (the moment scales and the misalignment as
+unknown constants under the priors the estimators calibrate them with online,
+``dive_bounds(hardware="both")``: the fair bound for estimators given the nominal config).
+The report gives per estimator and bin the median over seeds and the worst seed, each beside
+its bound (causal for the online smoother, EKF and baseline; smoothing for the batch smoother)
+and as a ratio, against both bounds.
 
 Variants ``gains``, ``drift`` and ``thrusters`` (real-hardware effects, no target) run on
 ``--variant-seeds``. Per-seed results are cached as JSON under out/independent/ (resumable;
-``--force`` recomputes). Run: ``python benchmarks/independent.py [--seeds 1-20] [--jobs 2]``
+``--force`` recomputes; ``--cache`` elsewhere). Run: ``python benchmarks/independent.py [--seeds 1-20] [--jobs 2]``
 -> benchmarks/independent.md.
 """
 
@@ -57,15 +61,21 @@ def _label(b) -> str:
     return f"{b[0]:.1f}-{b[1]:.1f} m"
 
 
-def bounds(dive, truth, cfg, sc) -> dict:
-    """{bin label: [causal, smoothing]} [m] after the camera hold, for the TRUE coil moments
-    with the finite-loop field (the information the dive carries; the rest is nominal)."""
+def bounds(dive, truth, cfg, sc) -> tuple[dict, dict]:
+    """({bin label: [causal, smoothing]} [m] after the camera hold, known hardware; the same
+    within the priors), for the TRUE coil moments with the finite-loop field (the information
+    the dive carries; the rest is nominal). Within the priors, the scales are relative to the
+    true moments: the nominal prior N(1, sigma^2) on true / nominal has the std
+    sigma / (1 + e) on the scale relative to the truth (1 + e = true / nominal)."""
     from emfusion.calibration.dive_bound import dive_bounds
 
-    coils = tuple(dataclasses.replace(c, current_a=c.current_a * (1.0 + e))
+    coils = tuple(dataclasses.replace(c, current_a=c.current_a * (1.0 + e),
+                                      moment_sigma=c.moment_sigma / (1.0 + e))
                   for c, e in zip(cfg.beacon.coils, sc.moment_error))
     true_hw = cfg.replace(beacon=dataclasses.replace(cfg.beacon, coils=coils, model="loop"))
-    return {_label(k): list(v) for k, v in dive_bounds(dive, truth, true_hw).items()}
+    known, priors = dive_bounds(dive, truth, true_hw, hardware="both")
+    return ({_label(k): list(v) for k, v in known.items()},
+            {_label(k): list(v) for k, v in priors.items()})
 
 
 def run_seed(seed: int, variant: str) -> dict:
@@ -110,15 +120,15 @@ def run_seed(seed: int, variant: str) -> dict:
                                                  "nees": ne[b]} for b in RANGE_BINS_M},
                              "all": whole["all"].rmse_m}
         c1 = time.process_time()
-        out["bounds"] = bounds(dive, truth, cfg, sc)
+        out["bounds"], out["bounds_priors"] = bounds(dive, truth, cfg, sc)
         out["bound_cpu_s"] = time.process_time() - c1
         return out
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def _cached(seed: int, variant: str, force: bool) -> dict:
-    p = CACHE / variant / f"seed_{seed}.json"
+def _cached(seed: int, variant: str, force: bool, cache: Path = CACHE) -> dict:
+    p = Path(cache) / variant / f"seed_{seed}.json"
     if p.exists() and not force:
         return json.loads(p.read_text())
     r = run_seed(seed, variant)
@@ -144,45 +154,65 @@ def _nanmed(x) -> float:
     return float(np.median(x)) if x else float("nan")
 
 
+def _bound(r: dict, key: str, b: str, j: int) -> float:
+    """Bound j (0 causal, 1 smoothing) of bin b under ``key`` (nan if the seed lacks it:
+    cached before the within-priors bound)."""
+    v = r.get(key, {}).get(b)
+    return float(v[j]) if v is not None and v[j] is not None else float("nan")
+
+
 def table(rows: list[dict]) -> list[str]:
-    """Per estimator and bin: median and worst seed RMSE, bound, ratio, NEES (mm)."""
+    """Per estimator and bin: median and worst seed RMSE, bound, ratio, NEES (mm); the
+    known-hardware bound and the within-priors one."""
     from emfusion.evaluation import RANGE_BINS_M
 
     ok = [r for r in rows if "est" in r]
     L = [("| estimator | range | n seeds | RMSE median | bound median | median ratio | "
-          "worst seed: RMSE / bound (ratio) | NEES median |"), "|---|---|---|---|---|---|---|---|"]
+          "worst seed: RMSE / bound (ratio) | within-priors bound median | median ratio | "
+          "worst ratio | NEES median |"), "|---|---|---|---|---|---|---|---|---|---|---|"]
     for k in EST:
         for b in map(_label, RANGE_BINS_M):
             cells = []
             for r in ok:
                 e = r["est"].get(k, {}).get("bins", {}).get(b)
-                bound = r["bounds"][b][BOUND[k]]
+                bound = _bound(r, "bounds", b, BOUND[k])
+                bp = _bound(r, "bounds_priors", b, BOUND[k])
                 if e and e["n"] and math.isfinite(bound):
-                    cells.append((r["seed"], e["rmse"], bound, e["rmse"] / bound, e["nees"]))
+                    cells.append((r["seed"], e["rmse"], bound, e["rmse"] / bound, e["nees"], bp,
+                                  e["rmse"] / bp))
             if not cells:
-                L.append(f"| {TITLE[k]} | {b} | 0 | - | - | - | - | - |")
+                L.append(f"| {TITLE[k]} | {b} | 0 | - | - | - | - | - | - | - | - |")
                 continue
             w = max(cells, key=lambda c: c[3])
+            wp = [c for c in cells if math.isfinite(c[6])]
+            wp = max(wp, key=lambda c: c[6]) if wp else None
             L.append(f"| {TITLE[k]} | {b} | {len(cells)} | {_mm(_nanmed([c[1] for c in cells]))} | "
                      f"{_mm(_nanmed([c[2] for c in cells]))} | "
                      f"{_nanmed([c[3] for c in cells]):.2f} | "
                      f"seed {w[0]}: {_mm(w[1])} / {_mm(w[2])} ({w[3]:.2f}) | "
+                     f"{_mm(_nanmed([c[5] for c in cells]))} | "
+                     f"{_nanmed([c[6] for c in cells]):.2f} | "
+                     + (f"seed {wp[0]}: {wp[6]:.2f}" if wp else "-") + " | "
                      f"{_nanmed([c[4] for c in cells]):.1f} |")
     return L
 
 
 def bound_table(rows: list[dict]) -> list[str]:
+    """Per bin: the causal and smoothing bounds over seeds, hardware known and within priors."""
     from emfusion.evaluation import RANGE_BINS_M
 
     ok = [r for r in rows if "bounds" in r]
-    L = ["| range | causal bound median (min-max) | smoothing bound median (min-max) |",
-         "|---|---|---|"]
+
+    def cell(key: str, b: str, j: int) -> str:
+        v = [x for x in (_bound(r, key, b, j) for r in ok) if math.isfinite(x)]
+        return f"{_mm(np.median(v))} ({_mm(min(v))}-{_mm(max(v))})" if v else "-"
+
+    L = [("| range | causal bound median (min-max) | smoothing bound median (min-max) | "
+          "within priors: causal | within priors: smoothing |"), "|---|---|---|---|---|"]
     for b in map(_label, RANGE_BINS_M):
-        c = [r["bounds"][b][0] for r in ok if math.isfinite(r["bounds"][b][0])]
-        s = [r["bounds"][b][1] for r in ok if math.isfinite(r["bounds"][b][1])]
-        if c:
-            L.append(f"| {b} | {_mm(np.median(c))} ({_mm(min(c))}-{_mm(max(c))}) | "
-                     f"{_mm(np.median(s))} ({_mm(min(s))}-{_mm(max(s))}) |")
+        if any(math.isfinite(_bound(r, "bounds", b, 0)) for r in ok):
+            L.append(f"| {b} | {cell('bounds', b, 0)} | {cell('bounds', b, 1)} | "
+                     f"{cell('bounds_priors', b, 0)} | {cell('bounds_priors', b, 1)} |")
     return L
 
 
@@ -197,7 +227,8 @@ def report(results: dict[str, list[dict]], args) -> list[str]:
          "", __doc__.split("\n\n", 1)[1].rsplit("\n\nVariants", 1)[0].strip(), "",
          (f"Seeds {min(seeds)}-{max(seeds)} ({len(seeds)} dives, variant plain). Errors in mm; "
           "'ratio' is a seed's RMSE over its own bound (median over seeds; worst = the seed of "
-          "the largest ratio); NEES: mean position NEES in the bin (3 = consistent)."), ""]
+          "the largest ratio), beside the known hardware's and the within-priors bound; "
+          "NEES: mean position NEES in the bin (3 = consistent)."), ""]
     fails = [r for r in plain if "error" in r]
     if fails:
         L += ["Failed: " + ", ".join(f"seed {r['seed']} ({r['error']})" for r in fails) + ".", ""]
@@ -241,13 +272,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--jobs", type=int, default=2, help="worker processes")
     ap.add_argument("--force", action="store_true", help="recompute cached seeds")
     ap.add_argument("--out", default=str(HERE / "independent.md"))
+    ap.add_argument("--cache", default=str(CACHE), help="per-seed JSON directory")
     args = ap.parse_args(argv)
     args.seeds_text = " ".join(args.seeds)
     todo = [(s, "plain") for s in _seeds(args.seeds)]
     todo += [(s, v) for v in args.variants for s in _seeds(args.variant_seeds)]
     results: dict[str, list[dict]] = {}
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
-        futs = {pool.submit(_cached, s, v, args.force): (s, v) for s, v in todo}
+        futs = {pool.submit(_cached, s, v, args.force, Path(args.cache)): (s, v)
+                for s, v in todo}
         for f in tqdm(as_completed(futs), total=len(futs), desc="independent bench", unit="dive"):
             results.setdefault(futs[f][1], []).append(f.result())
     for rows in results.values():

@@ -77,6 +77,7 @@ class CompareResult:
     input_stamps: dict = field(default_factory=dict)  # kind -> StampReport.as_dict()
     range_bins: dict = field(default_factory=dict)  # label -> {(lo, hi) m: stats}, after the hold
     range_bounds: dict = field(default_factory=dict)  # (lo, hi) -> (causal, smoothing) bound, m
+    range_bounds_priors: dict = field(default_factory=dict)  # the same, hardware within priors
 
 
 def online_estimates(dive, cfg, hs, fm, params, use_images: bool) -> PoseEstimates:
@@ -229,20 +230,33 @@ def heave_rmse(e: PoseEstimates, truth) -> float:
     return float(np.sqrt(np.mean((e.dock_z[m] - zt) ** 2)))
 
 
+def cfg_hardware_uncertain(cfg: Config) -> bool:
+    """Whether the config gives the beacon hardware a calibration prior (a coil's
+    ``moment_sigma`` or a ``misalignment_sigma_deg`` axis > 0)."""
+    return (any(c.moment_sigma > 0 for c in cfg.beacon.coils)
+            or any(x > 0 for x in cfg.magnetometer.misalignment_sigma_deg))
+
+
 def compare_dive(dive: Dive, cfg: Config, hs, truth=None, estimators=ESTIMATORS, params=None,
                  iterations: int = 10, use_images: bool = False,
                  progress: bool = False) -> CompareResult:
-    """Run and evaluate the estimators on ``dive`` (``truth``: a Truth or None)."""
+    """Run and evaluate the estimators on ``dive`` (``truth``: a Truth or None). With a truth,
+    the range bins' bounds (:func:`emfusion.calibration.dive_bound.dive_bounds`) with the
+    config's hardware known and, when the config has calibration priors, within them (about
+    0.6 s CPU more on a 40 s dive)."""
     wall = time.perf_counter()
     est, cpu, bm = run_estimators(dive, cfg, hs, estimators, params, iterations, use_images,
                                   progress)
     stats = {k: phase_stats(e, truth) for k, e in est.items()} if truth is not None else {}
-    bins, bounds = {}, {}
+    bins, bounds, bounds_p = {}, {}, {}
     if truth is not None:  # range-resolved errors beside the Cramér-Rao bounds of each bin
         from emfusion.calibration.dive_bound import dive_bounds
 
         bins = {k: range_bin_stats(e, truth, exclude_phases=("handshake",)) for k, e in est.items()}
-        bounds = dive_bounds(dive, truth, cfg)
+        if cfg_hardware_uncertain(cfg):  # also with the hardware within its calibration priors
+            bounds, bounds_p = dive_bounds(dive, truth, cfg, hardware="both")
+        else:
+            bounds = dive_bounds(dive, truth, cfg)
     reference = next((k for k in ("batch", "online", "filter") if k in est),
                      next(iter(est), None))
     mutual = mutual_stats(est, reference) if reference else {}
@@ -256,7 +270,7 @@ def compare_dive(dive: Dive, cfg: Config, hs, truth=None, estimators=ESTIMATORS,
         lockin=lockin_trace(bm, dive.t0_ns) if bm is not None and len(bm) else None,
         truth=truth, input_notes=input_notes(dive),
         input_stamps={k: r.as_dict() for k, r in dive.stamps.items()},
-        range_bins=bins, range_bounds=bounds)
+        range_bins=bins, range_bounds=bounds, range_bounds_priors=bounds_p)
 
 
 def input_summary(dive: Dive) -> dict:

@@ -71,7 +71,8 @@ def tables(res) -> list[tuple[str, list[str], list[list[str]]]]:
 
 def range_table(res) -> tuple[str, list[str], list[list[str]]]:
     """RMSE per range bin (|r_true|, after the handshake hold) and the bins' causal and
-    smoothing Cramér-Rao bounds (:mod:`emfusion.calibration.dive_bound`)."""
+    smoothing Cramér-Rao bounds (:mod:`emfusion.calibration.dive_bound`): hardware known and,
+    when computed, within its calibration priors."""
     bins = list(next(iter(res.range_bins.values())))
     head = ["estimator", *[f"{lo:.1f}-{hi:.1f} m" for lo, hi in bins]]
     rows = [[_title(k), *[f"{_cm(s[b].rmse_m)} ({s[b].n})" for b in bins]]
@@ -79,6 +80,11 @@ def range_table(res) -> tuple[str, list[str], list[list[str]]]:
     for j, name in enumerate(("causal bound (Kalman)", "smoothing bound (RTS)")):
         if res.range_bounds:
             rows.append([name, *[_cm(res.range_bounds[b][j]) for b in bins]])
+    pri = res.range_bounds_priors
+    for j, name in enumerate(("causal bound, hardware within priors",
+                              "smoothing bound, hardware within priors")):
+        if pri:
+            rows.append([name, *[_cm(pri[b][j]) for b in bins]])
     return ("RMSE per range bin after the handshake hold [cm] (n estimates), beside the bounds",
             head, rows)
 
@@ -168,5 +174,7 @@ def summary_dict(res) -> dict:
                        for k, v in res.range_bins.items()},
         "range_bounds_m": {f"{lo:g}-{hi:g}": {"causal": c, "smoothing": sm}
                            for (lo, hi), (c, sm) in res.range_bounds.items()},
+        "range_bounds_priors_m": {f"{lo:g}-{hi:g}": {"causal": c, "smoothing": sm}
+                                  for (lo, hi), (c, sm) in res.range_bounds_priors.items()},
         "input": {"notes": res.input_notes, "stamps": res.input_stamps},
     }

@@ -84,6 +84,11 @@ def test_range_bins_beside_their_bounds(run):
     for lo, hi in filled:
         b = summary["range_bounds_m"][f"{lo:g}-{hi:g}"]
         assert 0 < b["smoothing"] <= b["causal"] * (1 + 1e-9)
+        # the default config has calibration priors: that bound too, never below the known one
+        p = summary["range_bounds_priors_m"][f"{lo:g}-{hi:g}"]
+        assert p["causal"] >= b["causal"] * (1 - 1e-12)
+        assert p["smoothing"] >= b["smoothing"] * (1 - 1e-12)
+    assert "causal bound, hardware within priors" in md
 
 
 def _evo_rmse(*cmd: str) -> float:
