@@ -25,7 +25,8 @@ Definitions (positions are the magnetometer's r in the dock frame D, metres):
   average spans 0.25 s, far shorter than the ~1 s noise correlation, so it barely helps);
   ``reported``: the same from the covariance the baseline itself outputs.
 
-The estimator always keeps the nominal config; the truth gets the impairments and, for
+Truth and estimator use the point dipole, as the paper did. The estimator always keeps the
+nominal config; the truth gets the impairments and, for
 the paper's cases, an IMU without gyro bias (the paper simulated a known attitude R_B).
 """
 
@@ -307,6 +308,8 @@ def run_reproduction(cfg: Config | None = None, quick: bool = False, seed: int =
     """Run every case (``quick``: shortened dives; ``jobs`` processes); no files written
     (:func:`emfusion.reproduce_report.reproduce` writes the table, CSV and plots)."""
     cfg = cfg or load_config()
+    # the paper's simulation and solver are the point dipole (its Eq. 1), truth and model
+    cfg = cfg.replace(beacon=dataclasses.replace(cfg.beacon, model="dipole"))
     wall = time.perf_counter()
     jobs_args = [(c, cfg, seed, quick, False) for c in CASES]
     if jobs > 1:

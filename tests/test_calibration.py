@@ -3,6 +3,7 @@ k vs r^3 degeneracy, and a short calibration run that recovers the relative mome
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import gtsam
@@ -23,6 +24,8 @@ from emfusion.config import config_from_dict, load_config
 from emfusion.physics.beacon import coil_fields
 
 CFG = load_config()
+# the dipole (paper Eq. 1): the CRLB and observability checks below rest on its homogeneity
+DIPOLE = CFG.replace(beacon=dataclasses.replace(CFG.beacon, model="dipole"))
 COV = np.diag([1.0, 2.0, 1.5]) * 1e-14
 
 
@@ -58,31 +61,31 @@ def test_calibration_factor_prediction_is_rotated_scaled_field():
 
 def test_crlb_jacobian_matches_finite_differences():
     r0 = np.array([0.6, 0.5, -0.4])
-    A = epoch_jacobian(r0, CFG, ("position", "yaw", "scales"))
+    A = epoch_jacobian(r0, DIPOLE, ("position", "yaw", "scales"))
     eps = 1e-7
 
     def model(th):
         r, psi, s = th[:3], th[3], th[4:]
         c, si = math.cos(psi), math.sin(psi)
         Rz = np.array([[c, -si, 0], [si, c, 0], [0, 0, 1.0]])
-        return (coil_fields(r[None], CFG.beacon)[0] * s[:, None] @ Rz.T).reshape(-1)
+        return (coil_fields(r[None], DIPOLE.beacon)[0] * s[:, None] @ Rz.T).reshape(-1)
 
     th0 = np.r_[r0, 0.0, np.ones(3)]
     N = np.stack([(model(th0 + eps * e) - model(th0 - eps * e)) / (2 * eps) for e in np.eye(7)], 1)
     np.testing.assert_allclose(A, N, rtol=1e-6, atol=1e-8 * np.abs(N).max())
     # the common moment scale trades with the range: F singular with all scales free
-    assert position_bound(fisher(r0, CFG, 1e-8, ("position", "scales"))) == math.inf
-    assert math.isfinite(position_bound(fisher(r0, CFG, 1e-8, ("position", "scales")),
+    assert position_bound(fisher(r0, DIPOLE, 1e-8, ("position", "scales"))) == math.inf
+    assert math.isfinite(position_bound(fisher(r0, DIPOLE, 1e-8, ("position", "scales")),
                                         prior=np.r_[0, 0, 0, 0.01, 0.01, 0.01]))
 
 
 def test_crlb_issue_claim_at_1p4m():
     """One lock-in output at 1.4 m: about 4 cm (position only), worse with the yaw free."""
-    noise = EpochNoise.from_config(CFG)
+    noise = EpochNoise.from_config(DIPOLE)
     assert 0.8 < noise.lockin_looks_per_s < 0.84
     u = np.ones(3) / math.sqrt(3)
-    b = position_bound(fisher(1.4 * u, CFG, noise.lockin_sigma))
-    by = position_bound(fisher(1.4 * u, CFG, noise.lockin_sigma, ("position", "yaw")))
+    b = position_bound(fisher(1.4 * u, DIPOLE, noise.lockin_sigma))
+    by = position_bound(fisher(1.4 * u, DIPOLE, noise.lockin_sigma, ("position", "yaw")))
     assert 0.035 < b < 0.05
     assert 0.055 < by < 0.08
     # equal information per second from both front ends (white noise)
@@ -97,12 +100,12 @@ def test_crlb_matches_lm_monte_carlo():
 
     r = np.array([0.5, 0.4, -0.25])
     sigma = 2e-8
-    lm = DipoleLM(CFG.beacon.moments, CFG.beacon.mu_r)
-    B = coil_fields(r[None], CFG.beacon)[0]
+    lm = DipoleLM(DIPOLE.beacon.moments, DIPOLE.beacon.mu_r)
+    B = coil_fields(r[None], DIPOLE.beacon)[0]
     rng = np.random.default_rng(11)
     est = np.array([lm.solve(B + rng.normal(0, sigma, B.shape), np.r_[r, 0.0], sigma).x
                     for _ in range(1500)])
-    C = np.linalg.inv(fisher(r, CFG, sigma, ("position", "yaw")))
+    C = np.linalg.inv(fisher(r, DIPOLE, sigma, ("position", "yaw")))
     emp = np.cov(est.T)
     # relative standard error of a variance from 1500 samples: sqrt(2/1500) = 3.7 %
     np.testing.assert_allclose(np.diag(emp), np.diag(C), rtol=0.15)
@@ -115,15 +118,15 @@ def test_observability_degeneracies():
     t = np.linspace(0, 1, 40)
     r = np.column_stack([0.7 - 0.5 * t, 0.3 + 0.1 * t, -0.3 + 0.05 * np.sin(6 * t)])
     R_held = np.broadcast_to(np.eye(3), (40, 3, 3)).copy()
-    F = information(r, R_held, CFG, 3e-8, positions="free")
+    F = information(r, R_held, DIPOLE, 3e-8, positions="free")
     o = analyse(F)
     assert o.rank <= 9 - 3 - 1  # 3 misalignment/dock pairs + the common scale
-    rigid = analyse(information(r, R_held, CFG, 3e-8, positions="rigid"))
+    rigid = analyse(information(r, R_held, DIPOLE, 3e-8, positions="rigid"))
     assert rigid.rank == 12  # exact IMU translation pins the scale and the dock rotation
     from emfusion.geometry import so3_exp
 
     R_turn = np.stack([so3_exp(rng.normal(size=3) * 0.3) for _ in range(40)])
-    o2 = analyse(information(r, R_turn, CFG, 3e-8, positions="free"))
+    o2 = analyse(information(r, R_turn, DIPOLE, 3e-8, positions="free"))
     assert o2.rank == 8  # attitude changes separate misalignment from dock; k stays free
     pr = prior_information(Priors(scale=0.1), 9)
     with_prior = analyse(F + pr)
@@ -237,8 +240,8 @@ def test_common_scale_bound_is_the_dipole_homogeneity():
 
     r = np.array([0.3, 0.15, 0.35])
     c = 1.01
-    np.testing.assert_allclose(coil_fields(c * r[None], CFG.beacon)[0] * c**3,
-                               coil_fields(r[None], CFG.beacon)[0], rtol=1e-12)
+    np.testing.assert_allclose(coil_fields(c * r[None], DIPOLE.beacon)[0] * c**3,
+                               coil_fields(r[None], DIPOLE.beacon)[0], rtol=1e-12)
     sk, sr = common_scale_bound(float(np.linalg.norm(r)), 0.002, 0.64)
     assert abs(sk - 3 * 0.002 / np.linalg.norm(r)) < 1e-15
     assert abs(sr - 0.002 * 0.64 / np.linalg.norm(r)) < 1e-15

@@ -37,7 +37,7 @@ def paper() -> Config:
 def test_paper_beacon_matches_table(paper):
     # Table "Transmitting beacon properties": 120 mm core, 370 turns, 1.53/1.3/1.4 A, 16/20/25 Hz
     b = paper.beacon
-    assert b.model == "dipole" and b.mu_r == 1.0
+    assert b.model == "loop" and b.mu_r == 1.0  # (finite coils by default; the paper: dipole)
     np.testing.assert_array_equal(b.frequencies_hz, [16.0, 20.0, 25.0])
     assert [c.current_a for c in b.coils] == [1.53, 1.3, 1.4]
     assert all(c.turns == 370 for c in b.coils)
@@ -125,7 +125,7 @@ BAD = [
     ("unknown key", "range_tesla = 2.5e-4", "range_tesla = 2.5e-4\nrange = 2.5", "magnetometer.range",
      "unknown key"),
     ("unknown section", "[depth]", "[dpeth]", "dpeth", "unknown section"),
-    ("unknown model", 'model = "dipole"', 'model = "sphere"', "beacon.model", "dipole"),
+    ("unknown model", 'model = "loop"', 'model = "sphere"', "beacon.model", "dipole"),
     ("above Nyquist", "frequency_hz = 25.0", "frequency_hz = 150.0", "beacon.coils[2].frequency_hz",
      "Nyquist"),
     ("band-pass above Nyquist", "rate_hz = 200.0\nnoise_std", "rate_hz = 40.0\nnoise_std",

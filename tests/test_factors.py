@@ -182,7 +182,7 @@ def test_robust_loss_downweights_outlier():
     rng = np.random.default_rng(4)
     X, D, r = random_state(rng)
     v = values_of(x=X, d=D)
-    z = (X.rotation().matrix().T @ D.rotation().matrix() @ coil_fields(r[None], BEACON, "dipole")[0, 0])
+    z = (X.rotation().matrix().T @ D.rotation().matrix() @ coil_fields(r[None], BEACON)[0, 0])
     k = 1.345
     for offset_sigmas, expect_down in ((0.5, False), (10.0, True)):
         zo = z + np.array([offset_sigmas * SIG, 0.0, 0.0])

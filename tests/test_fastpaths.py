@@ -4,6 +4,8 @@ piece, the IMU buffer's filtered extend, the saturation pre-check and depth from
 
 from __future__ import annotations
 
+import dataclasses
+
 import gtsam
 import numpy as np
 
@@ -18,7 +20,7 @@ from emfusion.smoother.keys import B, D, H, V, X
 from emfusion.smoother.predict import anchor_cov
 
 CFG = load_config()
-BC = CFG.beacon
+BC = dataclasses.replace(CFG.beacon, model="dipole")  # the gate's dipole fast path
 
 
 def _window(rng, valid):

@@ -4,6 +4,8 @@ implementation it replaced), and the single-point dipole fields against the phys
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 from scipy.optimize import least_squares
 
@@ -13,7 +15,7 @@ from emfusion.physics.beacon import coil_field_jacobians, coil_fields
 from emfusion.smoother.reacquire import dipole_fields, fix_cov, window_position
 
 CFG = load_config()
-BC = CFG.beacon
+BC = dataclasses.replace(CFG.beacon, model="dipole")  # the gate's dipole fast path
 
 
 def _scipy_fix(b, cov, valid, R_AD, r0):

@@ -37,7 +37,7 @@ def _fit(field: np.ndarray, t: np.ndarray, freqs, phases):
     return coef[:-1], coef[-1], np.linalg.inv(X.T @ X)
 
 
-def _ideal_peaks_M(truth: Truth, rows: slice, scale=None, model="dipole"):
+def _ideal_peaks_M(truth: Truth, rows: slice, scale=None, model=None):
     """Expected per-coil peak field in M at truth rows (vehicle and dock still there)."""
     r = truth.r_D[rows].mean(axis=0)
     peaks_D = coil_fields(r[None], CFG.beacon, model)[0] * (1 if scale is None else scale[:, None])

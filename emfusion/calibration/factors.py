@@ -103,7 +103,7 @@ def make_calibration_factor(
     z: np.ndarray,
     cov: np.ndarray,
     beacon: Beacon,
-    model: str | None = "dipole",
+    model: str | None = None,
     robust: str | None = "huber",
     k: float | None = None,
 ) -> gtsam.CustomFactor:
@@ -137,7 +137,7 @@ def make_calibration_slope_factor(
     cov: np.ndarray,
     beacon: Beacon,
     span: float = 1.0,
-    model: str | None = "dipole",
+    model: str | None = None,
     robust: str | None = "huber",
     k: float | None = None,
 ) -> gtsam.CustomFactor:

@@ -199,7 +199,7 @@ def make_dipole_factor(
     z: np.ndarray,
     cov: np.ndarray,
     beacon: Beacon,
-    model: str | None = "dipole",
+    model: str | None = None,
     robust: str | None = "huber",
     k: float | None = None,
     R_BM: gtsam.Rot3 | None = None,

@@ -84,7 +84,7 @@ def make_slope_factor(
     cov: np.ndarray,
     beacon: Beacon,
     span: float = 1.0,
-    model: str | None = "dipole",
+    model: str | None = None,
     robust: str | None = "huber",
     k: float | None = None,
     R_BM: gtsam.Rot3 | None = None,
