@@ -179,6 +179,10 @@ class Frontend:
     # magnetometer impulses removed before the lock-in: residual to the tone model above
     # this many robust (MAD) scales (frontend.impulses; 0: off)
     impulse_k: float = 10.0
+    # inside the saturation radius: an M axis keeping this fraction of a window's samples
+    # unclipped is fitted on them (its own covariance), below it the axis is lost (at
+    # 0.10 m every axis clips 50-80 % of its samples; 0.5 lost them all there)
+    min_axis_fill: float = 0.2
     # a coil's window below the sign logic's SNR 3 still feeds the smoothers and the EKF
     # from this debiased amplitude SNR (|a| / sigma) up, if the coil was strong within
     # fusion_hold_s (the carrier phase that signs it is fresh)
@@ -409,6 +413,8 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> Config:
     fe = cfg.frontend
     if fe.slope_factors and not fe.ls_amplitude_slope:
         raise _err(source, "frontend.slope_factors", "needs frontend.ls_amplitude_slope = true")
+    if not 0.0 < fe.min_axis_fill <= 1.0:
+        raise _err(source, "frontend.min_axis_fill", f"must be in (0, 1], got {fe.min_axis_fill}")
     if fe.bandpass_low_hz >= fe.bandpass_high_hz:
         raise _err(source, "frontend.bandpass_low_hz", "must be below frontend.bandpass_high_hz")
     nyq = cfg.magnetometer.rate_hz / 2.0

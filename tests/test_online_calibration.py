@@ -354,10 +354,11 @@ def test_calibration_slope_factor_with_fixed_misalignment():
             v.insert(k, x)
         if ks is not None:
             v.insert(ks, np.array([1.05]))
-        g = make_slope_factor(1, 2, 3, 4, i, dz, cov, cfg.beacon, span=2.0, robust=None, R_BM=R,
-                              key_scale=ks)
+        g = make_slope_factor(1, 2, 3, 4, i, dz, cov, cfg.beacon, span=2.0, model="dipole",
+                              robust=None, R_BM=R, key_scale=ks)
         np.testing.assert_allclose(f.unwhitenedError(v), g.unwhitenedError(v), rtol=1e-12)
-        plain = make_slope_factor(1, 2, 3, 4, i, dz, cov, cfg.beacon, span=2.0, robust=None, R_BM=R)
+        plain = make_slope_factor(1, 2, 3, 4, i, dz, cov, cfg.beacon, span=2.0, model="dipole",
+                                  robust=None, R_BM=R)
         s = 1.0 if ks is None else 1.05
         np.testing.assert_allclose(f.unwhitenedError(v) + 2.0 * dz,
                                    s * (plain.unwhitenedError(v) + 2.0 * dz), rtol=1e-9)

@@ -39,12 +39,16 @@ def window_fix(ekf, b: np.ndarray, cov: np.ndarray, valid: np.ndarray):
     model and the covariance are right), which scales cov_r.
 
     b (n, 3) [T] in M, cov (n, 3, 3) [T^2] (already including the model-error floor).
-    None if the solution is not finite or the window has fewer than two valid coils.
+    None if the solution is not finite, the window has fewer than two valid coils or fewer
+    than ``MIN_FIX_COMPONENTS`` informative components (axes lost to saturation).
     """
-    from emfusion.smoother.reacquire import fix_cov, window_position
+    from emfusion.smoother.reacquire import MIN_FIX_COMPONENTS, fix_cov, window_position
 
     idx = np.flatnonzero(np.asarray(valid) & np.all(np.isfinite(b), axis=1))
     if len(idx) < 2:  # 3 unknowns need two coil vectors (one coil: a 1-D family of r)
+        return None
+    m = int(axis_mask(np.asarray(cov, dtype=float)[idx]).sum())  # informative components
+    if m < MIN_FIX_COMPONENTS:
         return None
     x = ekf.x
     R_MD = ekf.R_MB @ x.R.T @ x.R_WD
@@ -54,8 +58,7 @@ def window_fix(ekf, b: np.ndarray, cov: np.ndarray, valid: np.ndarray):
     cov_r = fix_cov(b, cov, valid, R_MD, r, rms, ekf.beacon)
     if cov_r is None:
         return None
-    m = int(axis_mask(np.asarray(cov, dtype=float)[idx]).sum())  # informative components
-    return r, cov_r, rms, max(1.0, rms**2 * m / (m - 3)) if m > 3 else 1.0
+    return r, cov_r, rms, max(1.0, rms**2 * m / (m - 3))
 
 
 def reset_position(ekf, r: np.ndarray, cov_r: np.ndarray) -> None:

@@ -54,6 +54,10 @@ FLAGS = {"few": FLAG_FEW, "saturated": FLAG_SATURATED, "residual": FLAG_RESIDUAL
          "dropped": FLAG_DROPPED, "outliers": FLAG_OUTLIERS, "stuck": FLAG_STUCK}
 INVALID = FLAG_FEW | FLAG_RESIDUAL | FLAG_STUCK
 MAX_CURVED_INFLATION = 50.0  # tone variance inflation up to which the u^2 refit is used
+# an axis fitted on its unclipped samples alone is kept while its tones' variance is at most
+# this many times a whole window's (sigma^2 2 / n): the kept samples cluster between the
+# clipped peaks, and too few of them leave the fit ill-conditioned (metres of field)
+MAX_AXIS_INFLATION = 50.0
 
 
 @dataclass
@@ -123,7 +127,7 @@ class WindowedDemodulator:
         refitted (a few passes, largest first), if they are at most ``max_outliers`` of it
         (isolated spikes); more leave the window as is (RESIDUAL-flagged if it misfits).
     min_axis_fill : fraction of a window's samples an axis must keep unclipped to be fitted
-        (M frame; see the module docstring).
+        (M frame; see the module docstring); None: ``[frontend] min_axis_fill``.
     stuck_factor : residual std below this times the expected noise on every axis flags
         the window STUCK (a frozen driver repeats one value; its zero residual would
         claim infinite precision).
@@ -142,7 +146,7 @@ class WindowedDemodulator:
                  min_fill: float = 0.8, residual_factor: float = 2.0,
                  outlier_sigma: float = 8.0, max_outliers: float = 0.05,
                  stuck_factor: float = 0.05, regularise_stamps: bool = False,
-                 min_axis_fill: float = 0.5) -> None:
+                 min_axis_fill: float | None = None) -> None:
         fe, mag = cfg.frontend, cfg.magnetometer
         self.regularise = regularise_stamps
         self.T_ns = 1e9 / mag.rate_hz
@@ -160,7 +164,7 @@ class WindowedDemodulator:
         self.noise_std = noise_std
         self.expected = fe.window_s * mag.rate_hz
         self.min_fill = min_fill
-        self.min_axis_fill = min_axis_fill
+        self.min_axis_fill = fe.min_axis_fill if min_axis_fill is None else min_axis_fill
         self.sigma_expected = float(np.hypot(mag.noise_std_tesla, mag.resolution_tesla / 12**0.5))
         self.residual_factor = residual_factor
         self.outlier_sigma = outlier_sigma
@@ -288,7 +292,8 @@ class WindowedDemodulator:
                   clip: np.ndarray, tc: int, flags: int) -> WindowedDemod:
         """One raw (M-frame) window with clipped samples: each axis fitted on its own
         unclipped samples among ``base`` (n,); clip (n, 3). An axis keeping fewer than
-        ``min_axis_fill`` of ``base`` is lost (axes False, z and cov zero)."""
+        ``min_axis_fill`` of ``base``, or whose fit on them inflates the tones' variance
+        beyond ``MAX_AXIS_INFLATION``, is lost (axes False, z and cov zero)."""
         m = 2 * self.nc
         nb = int(base.sum())
         if nb < self.min_fill * self.expected:
@@ -311,7 +316,11 @@ class WindowedDemodulator:
             wd = self._fit(t, x[:, cols], psi, use, tc, [flags], fill_ref=0.0)[0]
             if wd.n[0] <= m + (m if self.slope else 0) + self.order + 2:
                 continue
+            ref = self.sigma_expected**2 * 2.0 / self.expected  # a whole window's tone variance
             for j, a in enumerate(ax):
+                if not np.all(np.isfinite(wd.z[0][:, j])) or (
+                        np.diag(wd.cov[0][j]).max() > MAX_AXIS_INFLATION * ref):
+                    continue  # ill-conditioned on the kept samples: the axis is lost
                 z[:, a], cov[a], sigma[a], axes[a] = wd.z[0][:, j], wd.cov[0][j], wd.sigma[0][j], True
                 if sl:
                     sl[0][:, a], sl[1][a], sl[2][a] = wd.dz[0][:, j], wd.cov_dz[0][j], wd.cov_zdz[0][j]

@@ -52,6 +52,7 @@ from emfusion.factors.motion import (
     make_speed_limit_factor,
 )
 from emfusion.factors.sighting import make_sighting_factor
+from emfusion.frontend.measurements import axis_mask
 from emfusion.geometry import rpy_to_matrix
 from emfusion.io.estimates import ros_cov_to_gtsam
 from emfusion.smoother.calibration import OnlineCalibration
@@ -177,8 +178,12 @@ class GraphBuilder:
             # model-error floor: near the beacon the fields are ~1000x the noise, so 0.1 %
             # model errors (dipole vs coil, window averaging, dock tilt) are sigmas
             ci = np.asarray(cov[i], dtype=float)
-            if self.p.field_rel_floor > 0:
-                ci = ci + (self.p.field_rel_floor**2 * float(b[i] @ b[i])) * np.eye(3)
+            ax = axis_mask(ci)
+            if not ax.any():  # (every axis lost to saturation: nothing to add)
+                continue
+            if self.p.field_rel_floor > 0:  # on the informative axes' field
+                bi = b[i][ax]
+                ci = ci + (self.p.field_rel_floor**2 * float(bi @ bi)) * np.diag(ax.astype(float))
             # the configured model is the truth; with "loop", use the dipole where it is
             # indistinguishable (10x cheaper)
             model = ("dipole" if beacon.model == "dipole"

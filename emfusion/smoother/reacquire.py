@@ -24,10 +24,15 @@ from scipy.linalg.lapack import dgesv
 from emfusion.config import MU0, Beacon
 from emfusion.frontend.measurements import axis_mask
 from emfusion.smoother.keys import D, X
+
+log = logging.getLogger(__name__)
+# a window-only fix needs this many informative field components: 3 unknowns and 3 left to
+# test the fit (inside the saturation radius a window can keep one axis per coil, whose 3
+# numbers an exactly determined fix always fits: a wrong root then passes every test)
+MIN_FIX_COMPONENTS = 6
 from emfusion.smoother.output import make_estimate
 from emfusion.smoother.predict import XD
 
-log = logging.getLogger(__name__)
 _I3 = np.eye(3)
 
 
@@ -266,7 +271,9 @@ class WindowGate:
         nis, m, at_pred = _nis(b, cov, valid, R_AD, r_pred, P_r, self.beacon)
         r, rms, self.rms0, Jw, n = _fit(b, cov, valid, R_AD, r_pred, self.beacon, at_r0=at_pred)
         # = fix_cov(b, cov, valid, R_AD, r, rms, beacon), from the fit's last Jacobian at r
-        c = _gn_cov(Jw, n, rms, m) if n >= 2 and np.isfinite(r).all() else None
+        # (no window-only fix from fewer than MIN_FIX_COMPONENTS informative components)
+        c = (_gn_cov(Jw, n, rms, m) if n >= 2 and m >= MIN_FIX_COMPONENTS and np.isfinite(r).all()
+             else None)
         if c is not None and not rms < self.p.reacquire_max_rms:
             c = None
         d2 = 0.0
