@@ -181,8 +181,9 @@ class Frontend:
     impulse_k: float = 10.0
     # inside the saturation radius: an M axis keeping this fraction of a window's samples
     # unclipped is fitted on them (its own covariance), below it the axis is lost (at
-    # 0.10 m every axis clips 50-80 % of its samples; 0.5 lost them all there)
-    min_axis_fill: float = 0.2
+    # 0.10 m every axis clips 50-80 % of its samples; 0.5 lost them all there: bench seeds
+    # 1 / 2 online inside 0.3 m 28 / 164 mm -> 8 / 3 mm)
+    min_axis_fill: float = 0.1
     # a coil's window below the sign logic's SNR 3 still feeds the smoothers and the EKF
     # from this debiased amplitude SNR (|a| / sigma) up, if the coil was strong within
     # fusion_hold_s (the carrier phase that signs it is fresh)

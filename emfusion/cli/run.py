@@ -24,10 +24,13 @@ def add_common(p: argparse.ArgumentParser) -> None:
                    help="estimate spacing, s (default 0.1; the graph's keyframes: the window "
                         "centres, SmootherParams.online_keyframe_dt_s)")
     p.add_argument("--no-camera", action="store_true", help="ignore marker sightings after the handshake")
-    p.add_argument("--calibrate", action="store_true",
+    p.add_argument("--calibrate", action="store_true", default=None,
                    help="estimate the coil moment scales and the magnetometer misalignment in the "
                         "graph (priors: beacon.coils[].moment_sigma, magnetometer.misalignment_sigma_deg; "
-                        "the estimates with their std go into summary.json)")
+                        "the estimates with their std go into summary.json; default: off for run "
+                        "and compare, on for smooth when the config has a prior)")
+    p.add_argument("--no-calibrate", action="store_false", dest="calibrate",
+                   help="keep the configured moments and misalignment fixed")
     p.add_argument("--calibrated-config", metavar="TOML",
                    help="with --calibrate: write the config with the estimates (and their std as "
                         "the next priors) to TOML")
@@ -38,16 +41,26 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_common(p)
 
 
-def params_from_args(args):
+def has_priors(cfg) -> bool:
+    """True if the config leaves some hardware to calibrate (a moment or misalignment prior)."""
+    return (any(c.moment_sigma > 0 for c in cfg.beacon.coils)
+            or any(s > 0 for s in cfg.magnetometer.misalignment_sigma_deg))
+
+
+def params_from_args(args, cfg=None, calibrate_default: bool = False):
+    """SmootherParams from the options; without --calibrate / --no-calibrate, calibrate if
+    ``calibrate_default`` and the config ``cfg`` has a prior (:func:`has_priors`)."""
     from emfusion.errors import EstimationError
     from emfusion.smoother.params import SmootherParams
 
-    if getattr(args, "calibrated_config", None) and not getattr(args, "calibrate", False):
+    calibrate = getattr(args, "calibrate", None)
+    if calibrate is None:
+        calibrate = calibrate_default and cfg is not None and has_priors(cfg)
+    if getattr(args, "calibrated_config", None) and not calibrate:
         raise EstimationError("--calibrated-config needs --calibrate")
     if not args.lag > 0 or not args.keyframe_dt > 0:
         raise EstimationError(f"--lag and --keyframe-dt must be > 0, got {args.lag}, {args.keyframe_dt}")
-    return SmootherParams(lag_s=args.lag, keyframe_dt_s=args.keyframe_dt,
-                          calibrate=bool(getattr(args, "calibrate", False)))
+    return SmootherParams(lag_s=args.lag, keyframe_dt_s=args.keyframe_dt, calibrate=bool(calibrate))
 
 
 def summarise(est, truth_path, extra: dict) -> dict:

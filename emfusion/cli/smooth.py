@@ -43,7 +43,9 @@ def smooth_one(dive_path: str, out_dir: str, args: argparse.Namespace,
     from emfusion.smoother.batch import smooth
 
     cfg = load_config(args.config)
-    params = params_from_args(args)
+    # the batch calibrates by default where the config has priors (the independent bench:
+    # RMSE per range bin about halved with moments +-10 % off, docs/results.md)
+    params = params_from_args(args, cfg, calibrate_default=True)
     dive = read_dive(dive_path, cfg.topics, progress=progress)
     hs = handshake_from_args(args, dive, cfg)
     wall = time.perf_counter()

@@ -57,7 +57,7 @@ MAX_CURVED_INFLATION = 50.0  # tone variance inflation up to which the u^2 refit
 # an axis fitted on its unclipped samples alone is kept while its tones' variance is at most
 # this many times a whole window's (sigma^2 2 / n): the kept samples cluster between the
 # clipped peaks, and too few of them leave the fit ill-conditioned (metres of field)
-MAX_AXIS_INFLATION = 50.0
+MAX_AXIS_INFLATION = 1000.0
 
 
 @dataclass
