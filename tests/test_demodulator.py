@@ -287,7 +287,8 @@ def test_clipped_axis_is_lost_and_the_others_keep_their_fit():
 
 def test_curvature_refit_keeps_windows_of_a_fast_rise():
     """Rising at 0.05 m/s from 0.25 to 0.12 m: the field grows ~x8; with the u^2 refit the
-    windows stay valid and their centre values match the field at the centre stamp."""
+    windows stay valid and their centre values match the field at the centre stamp (on the
+    axes fitted: near 0.12 m some clip)."""
     import dataclasses
 
     def r_of_t(t):
@@ -301,5 +302,7 @@ def test_curvature_refit_keeps_windows_of_a_fast_rise():
     off = D.demodulate_windows(off_cfg, t_ns, b, t0_ns=T0)
     assert on.valid.sum() > off.valid.sum()
     v = on.valid
-    rel = np.abs(on.z[v] - Btc[v]).max() / np.abs(Btc[v]).max()
+    ax = np.broadcast_to(on.axes[:, None, :], on.z.shape)[v]  # the fitted (unclipped) axes
+    assert ax.mean() > 0.5
+    rel = np.abs(on.z[v] - Btc[v])[ax].max() / np.abs(Btc[v]).max()
     assert rel < 2e-3

@@ -25,6 +25,9 @@ The field is singular on the wire itself (rho = a, z = 0).
 
 from __future__ import annotations
 
+import math
+from functools import lru_cache
+
 import numpy as np
 from scipy.special import ellipe, ellipk
 
@@ -65,16 +68,28 @@ def _g(m: np.ndarray, K: np.ndarray, E: np.ndarray) -> np.ndarray:
 
 def _basis(axis: np.ndarray) -> np.ndarray:
     """Orthonormal basis U (3, 3), columns (e1, e2, n): local loop frame expressed in D."""
-    n = np.asarray(axis, dtype=float)
-    nn = np.linalg.norm(n)
-    if not np.isfinite(nn) or nn == 0.0:
-        raise ValueError(f"loop axis must be a non-zero vector, got {axis!r}")
+    a = np.asarray(axis, dtype=float).reshape(-1)
+    if a.shape != (3,):
+        raise ValueError(f"loop axis must be a 3-vector, got {axis!r}")
+    return _basis_of(float(a[0]), float(a[1]), float(a[2]))
+
+
+@lru_cache(maxsize=64)
+def _basis_of(x: float, y: float, z: float) -> np.ndarray:
+    """:func:`_basis` of the axis (x, y, z), cached (a coil's axis is fixed; the cross
+    products cost more than the field itself)."""
+    n = np.array([x, y, z], dtype=float)
+    nn = math.sqrt(x * x + y * y + z * z)
+    if not math.isfinite(nn) or nn == 0.0:
+        raise ValueError(f"loop axis must be a non-zero vector, got {(x, y, z)!r}")
     n = n / nn
     helper = np.eye(3)[int(np.argmin(np.abs(n)))]
     e1 = np.cross(helper, n)
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(n, e1)
-    return np.column_stack([e1, e2, n])
+    U = np.column_stack([e1, e2, n])
+    U.setflags(write=False)
+    return U
 
 
 def _cylindrical(r: np.ndarray, axis: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
