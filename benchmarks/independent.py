@@ -51,12 +51,12 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 CACHE = HERE.parent / "out" / "independent"
-EST = ("online", "online_cal", "batch", "batch_cal", "filter", "baseline")
-TITLE = {"online": "online smoother", "online_cal": "online smoother, calibrating",
-         "batch": "batch smoother", "batch_cal": "batch smoother, calibrating", "filter": "EKF",
-         "baseline": "baseline (paper, as printed)"}
+EST = ("online", "online_fixed", "batch", "batch_fixed", "filter", "baseline")
+TITLE = {"online": "online smoother", "online_fixed": "online smoother, hardware fixed",
+         "batch": "batch smoother", "batch_fixed": "batch smoother, hardware fixed",
+         "filter": "EKF", "baseline": "baseline (paper, as printed)"}
 # 0 causal, 1 smoothing
-BOUND = {"online": 0, "online_cal": 0, "filter": 0, "baseline": 0, "batch": 1, "batch_cal": 1}
+BOUND = {"online": 0, "online_fixed": 0, "filter": 0, "baseline": 0, "batch": 1, "batch_fixed": 1}
 
 
 def _label(b) -> str:
@@ -113,11 +113,12 @@ def run_seed(seed: int, variant: str) -> dict:
         res = compare_dive(dive, cfg, hs, truth, ("baseline", "filter", "online", "batch"),
                            use_images=True)
         out["cpu_s"] = {k: v for k, v in res.timings_s.items()}
-        # the smoothers again with the hardware calibrated online (SmootherParams.calibrate)
-        cal = compare_dive(dive, cfg, hs, truth, ("online", "batch"),
-                           params=SmootherParams(calibrate=True), use_images=True)
-        out["cpu_s"].update({f"{k}_cal": cal.timings_s[k] for k in ("online", "batch")})
-        ests = dict(res.estimates, **{f"{k}_cal": e for k, e in cal.estimates.items()})
+        # the smoothers again with the configured hardware held fixed (--no-calibrate; by
+        # default they calibrate the moments and the misalignment within the config's priors)
+        fixed = compare_dive(dive, cfg, hs, truth, ("online", "batch"),
+                             params=SmootherParams(calibrate=False), use_images=True)
+        out["cpu_s"].update({f"{k}_fixed": fixed.timings_s[k] for k in ("online", "batch")})
+        ests = dict(res.estimates, **{f"{k}_fixed": e for k, e in fixed.estimates.items()})
         ex = ("handshake",)
         out["est"] = {}
         for k, e in ests.items():
@@ -246,7 +247,7 @@ def report(results: dict[str, list[dict]], args) -> list[str]:
     if ok:
         cpu = {k: _nanmed([r["cpu_s"].get(k, float("nan")) for r in ok])
                for k in ("frontend_lockin", "baseline", "frontend_windowed", "filter", "online",
-                         "batch", "online_cal", "batch_cal")}
+                         "batch", "online_fixed", "batch_fixed")}
         L += ["## Run time (median CPU s per dive)", "",
               f"Dives {_nanmed([r['duration_s'] for r in ok]):.1f} s (median; "
               f"{min(r['duration_s'] for r in ok):.1f}-{max(r['duration_s'] for r in ok):.1f}); "

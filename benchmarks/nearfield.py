@@ -5,7 +5,8 @@ the beacon at 0.05 m horizontal offset (``contact_below_m``, ``contact_offset_m`
 the last ~0.1 m lies inside the magnetometer's saturation radius (some axis at +-2.5 G
 inside ~0.15-0.2 m); the dock heaves 5 + 3 cm at 7 / 5 s; no camera (handshake = truth
 plus a draw from its covariance, :func:`runners.handshake`); seeds 1-4. The estimators run
-with the config's defaults (dipole model) on the windowed front end's measurements.
+with the config's defaults (``--model`` overrides the field model) on the windowed front
+end's measurements.
 
 Variants: *clean*; *spikes k sigma*: one single-sample spike per second (random sample
 of each second, random axis and sign) of k times the magnetometer's noise std

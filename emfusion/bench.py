@@ -106,10 +106,10 @@ def _inputs(stage: str, d: Path, spec: BenchSpec):
         return lambda: smooth(dive, cfg, hs, fm), span, "incl. its online pass + marginals"
     if stage == "output":
         from emfusion.cli.run import write_outputs
-        from emfusion.compare import _online
+        from emfusion.compare import online_estimates
         from emfusion.smoother.graph import SmootherParams
 
-        est = _online(dive, cfg, hs, fm, SmootherParams(), False)
+        est = online_estimates(dive, cfg, hs, fm, SmootherParams(), False)
         out = d / "bench_output"
         return lambda: write_outputs(out, est, {}), span, "estimates.mcap, .tum, summary"
     raise ValueError(f"unknown stage {stage!r}")

@@ -4,8 +4,8 @@ Both :class:`emfusion.smoother.online.OnlineSmoother` (iSAM2 fixed-lag smoother)
 :class:`emfusion.filter.online.OnlineFilter` (error-state EKF) implement it, so a stack can
 swap one for the other. Samples are pushed in arrival order, one at a time (``push_imu``)
 or as arrays (``push_imu_batch``); stamps are int64 ns on the dive's clock, units SI,
-frames per SPEC.md (IMU in B, magnetometer in M). :meth:`~OnlineEstimator.poll` returns the
-newest :class:`~emfusion.smoother.output.Estimate` (pose of B in the dock frame D with its
+frames per docs/data-contract.md (IMU in B, magnetometer in M).
+:meth:`~OnlineEstimator.poll` returns the newest :class:`~emfusion.smoother.output.Estimate` (pose of B in the dock frame D with its
 ROS-order covariance), each made from the data that arrived by its stamp. Bad arguments
 raise ValueError, run-time failures :class:`~emfusion.errors.EstimationError`.
 """
@@ -59,3 +59,23 @@ class OnlineEstimator(Protocol):
 
     def finish(self) -> None:
         """End of data: flush the front end and apply what is pending."""
+
+
+def dispatch(est: OnlineEstimator, kind, record) -> bool:
+    """Push an :func:`~emfusion.io.dive_mcap.iter_dive` record into ``est`` by its kind
+    (:class:`~emfusion.types.RecordKind`; ValueError for an unknown kind); False for a
+    CameraInfo record, which the caller keeps or ignores."""
+    from emfusion.types import RecordKind
+
+    kind = RecordKind(kind)
+    if kind is RecordKind.IMU:
+        est.push_imu(record.t_ns, record.gyro, record.accel)
+    elif kind is RecordKind.MAG:
+        est.push_mag(record.t_ns, record.field)
+    elif kind is RecordKind.PRESSURE:
+        est.push_pressure(record.t_ns, record.pressure_pa)
+    elif kind is RecordKind.IMAGE:
+        est.push_image(record)
+    else:
+        return False
+    return True

@@ -144,22 +144,22 @@ def test_calibrated_config_path_checked(tmp_path, capsys):
 
 @pytest.mark.parametrize("command, flags, want", [
     ("smooth", [], True), ("smooth", ["--no-calibrate"], False), ("smooth", ["--calibrate"], True),
-    ("run", [], False), ("run", ["--calibrate"], True), ("compare", [], False)])
+    ("run", [], True), ("run", ["--no-calibrate"], False), ("compare", [], True)])
 def test_calibration_defaults(command, flags, want):
-    """smooth calibrates by default where the config has priors (the paper's: 10 % moments,
-    5 deg misalignment); run and compare only when asked; --no-calibrate turns it off."""
+    """The smoothers calibrate moments and misalignment by default wherever the config has
+    priors (the paper's: 10 % moments, 5 deg misalignment); --no-calibrate turns it off."""
     import dataclasses
 
     from emfusion.cli.run import params_from_args
     from emfusion.config import load_config
+    from emfusion.smoother.params import resolve
 
     cfg = load_config()
     _, args = parse_args([command, "d.mcap", "-o", "o", *flags])
-    p = params_from_args(args, cfg, calibrate_default=command == "smooth")
-    assert p.calibrate is want
-    if command == "smooth" and not flags:  # nothing to calibrate: a config without priors
+    assert resolve(params_from_args(args), cfg).calibrate is want
+    if not flags:  # nothing to calibrate: a config without priors
         coils = tuple(dataclasses.replace(c, moment_sigma=0.0) for c in cfg.beacon.coils)
         bare = cfg.replace(beacon=dataclasses.replace(cfg.beacon, coils=coils),
                            magnetometer=dataclasses.replace(cfg.magnetometer,
                                                             misalignment_sigma_deg=(0.0, 0.0, 0.0)))
-        assert params_from_args(args, bare, calibrate_default=True).calibrate is False
+        assert resolve(params_from_args(args), bare).calibrate is False

@@ -10,7 +10,9 @@ speed, update-latency percentiles, and RMSE when --truth is given).
 from __future__ import annotations
 
 import argparse
+import logging
 
+log = logging.getLogger(__name__)
 
 def add_common(p: argparse.ArgumentParser) -> None:
     from emfusion.frontend.handshake import add_init_arguments
@@ -27,8 +29,8 @@ def add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--calibrate", action="store_true", default=None,
                    help="estimate the coil moment scales and the magnetometer misalignment in the "
                         "graph (priors: beacon.coils[].moment_sigma, magnetometer.misalignment_sigma_deg; "
-                        "the estimates with their std go into summary.json; default: off for run "
-                        "and compare, on for smooth when the config has a prior)")
+                        "the estimates with their std go into summary.json; default: on wherever "
+                        "the config gives a prior)")
     p.add_argument("--no-calibrate", action="store_false", dest="calibrate",
                    help="keep the configured moments and misalignment fixed")
     p.add_argument("--calibrated-config", metavar="TOML",
@@ -41,26 +43,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_common(p)
 
 
-def has_priors(cfg) -> bool:
-    """True if the config leaves some hardware to calibrate (a moment or misalignment prior)."""
-    return (any(c.moment_sigma > 0 for c in cfg.beacon.coils)
-            or any(s > 0 for s in cfg.magnetometer.misalignment_sigma_deg))
-
-
-def params_from_args(args, cfg=None, calibrate_default: bool = False):
-    """SmootherParams from the options; without --calibrate / --no-calibrate, calibrate if
-    ``calibrate_default`` and the config ``cfg`` has a prior (:func:`has_priors`)."""
+def params_from_args(args):
+    """SmootherParams from the options; without --calibrate / --no-calibrate the smoothers
+    calibrate wherever the config has priors (SmootherParams.calibrate None)."""
     from emfusion.errors import EstimationError
     from emfusion.smoother.params import SmootherParams
 
     calibrate = getattr(args, "calibrate", None)
-    if calibrate is None:
-        calibrate = calibrate_default and cfg is not None and has_priors(cfg)
-    if getattr(args, "calibrated_config", None) and not calibrate:
-        raise EstimationError("--calibrated-config needs --calibrate")
+    if getattr(args, "calibrated_config", None) and calibrate is False:
+        raise EstimationError("--calibrated-config needs the calibration (not --no-calibrate)")
     if not args.lag > 0 or not args.keyframe_dt > 0:
         raise EstimationError(f"--lag and --keyframe-dt must be > 0, got {args.lag}, {args.keyframe_dt}")
-    return SmootherParams(lag_s=args.lag, keyframe_dt_s=args.keyframe_dt, calibrate=bool(calibrate))
+    return SmootherParams(lag_s=args.lag, keyframe_dt_s=args.keyframe_dt, calibrate=calibrate)
 
 
 def summarise(est, truth_path, extra: dict) -> dict:
@@ -87,6 +81,9 @@ def summarise(est, truth_path, extra: dict) -> dict:
 def write_calibrated(args, cfg, cal) -> None:
     """``--calibrated-config``: the config with the estimates ``cal`` (or nothing if None)."""
     path = getattr(args, "calibrated_config", None)
+    if path and cal is None:
+        log.warning("--calibrated-config %s not written: nothing was calibrated (no prior in "
+                    "the config, --no-calibrate, or the batch fell back)", path)
     if not path or cal is None:
         return
     from pathlib import Path
@@ -238,7 +235,7 @@ def run(args: argparse.Namespace) -> int:
              "update_ms_p50": float(np.percentile(lat, 50) * 1e3),
              "update_ms_p99": float(np.percentile(lat, 99) * 1e3),
              "counts": dict(sm.counts), "lag_s": params.lag_s}
-    if params.calibrate:
+    if sm.p.calibrate:
         from emfusion.smoother.calibration import online_estimate
 
         cal = online_estimate(sm)

@@ -41,11 +41,10 @@ def smooth_one(dive_path: str, out_dir: str, args: argparse.Namespace,
     from emfusion.frontend.pipeline import smoother_measurements
     from emfusion.io.dive_mcap import read_dive
     from emfusion.smoother.batch import smooth
+    from emfusion.smoother.params import resolve
 
     cfg = load_config(args.config)
-    # the batch calibrates by default where the config has priors (the independent bench:
-    # RMSE per range bin about halved with moments +-10 % off, docs/results.md)
-    params = params_from_args(args, cfg, calibrate_default=True)
+    params = resolve(params_from_args(args), cfg)
     dive = read_dive(dive_path, cfg.topics, progress=progress)
     hs = handshake_from_args(args, dive, cfg)
     wall = time.perf_counter()

@@ -184,7 +184,7 @@ def field_error(field, z, R_MB, frame, kx, kd, ks, rows, this, values, jacobians
             jacobians[1] = HD
             if ks is not None:
                 jacobians[2] = b_unit.reshape(3, 1)
-        else:  # (2-D float64 arrays of the error's k rows: GTSAM_NOTES pitfall 3)
+        else:  # (2-D float64 arrays of the error's k rows: GTSAM copies them as matrices)
             jacobians[0] = np.ascontiguousarray(HX[rows])
             jacobians[1] = np.ascontiguousarray(HD[rows])
             if ks is not None:

@@ -1,5 +1,5 @@
 """The one dive reader: MCAP files, rosbag2 directories (sqlite3 or MCAP storage) and ROS 1
-bags, decoded in one sequential pass into the records of the input contract (SPEC.md).
+bags, decoded in one sequential pass into the records of the input contract (docs/data-contract.md).
 
 Payloads are read in batches (an MCAP chunk, or a run of bag messages): the contract's
 fixed-layout types by the NumPy decoders of :mod:`emfusion.io.cdr` when the channel's

@@ -59,7 +59,13 @@ from emfusion.errors import ConfigError
 from emfusion.geometry import so3_exp
 from emfusion.simulation import sensors
 from emfusion.simulation.finite_coils import CoilGeometry, coil_sources, finite_coil_fields
-from emfusion.simulation.simulate import EPOCH_NS, SimOptions, _quat, _render, _stamps
+from emfusion.simulation.simulate import (
+    EPOCH_NS,
+    SimOptions,
+    quat_xyzw,
+    render_camera,
+    sample_stamps,
+)
 from emfusion.simulation.trajectory import (
     NO_WAVES,
     Attitude,
@@ -315,18 +321,18 @@ def simulate_bench(sc: BenchScenario, base: Config | None = None, camera: bool =
     rng = {k: np.random.default_rng(s) for k, s in zip(
         ("phases", "mag", "imu", "depth", "camera"),
         np.random.SeedSequence([sc.seed, _DRAW["sensors"]]).spawn(5))}
-    mag_ns, t = _stamps(duration, cfg.magnetometer.rate_hz)
+    mag_ns, t = sample_stamps(duration, cfg.magnetometer.rate_hz)
     phases = rng["phases"].uniform(0.0, 2 * np.pi, len(cfg.beacon.coils))
     field_M, clipped = magnetometer(cfg, sc, traj, t, phases, rng["mag"])
-    imu_ns, t_imu = _stamps(duration, cfg.imu.rate_hz)
+    imu_ns, t_imu = sample_stamps(duration, cfg.imu.rate_hz)
     gyro, accel, _ = sensors.imu(cfg, traj, t_imu, rng["imu"])
     pressure = None
     if sc.depth:
-        p_ns, t_p = _stamps(duration, cfg.depth.rate_hz)
+        p_ns, t_p = sample_stamps(duration, cfg.depth.rate_hz)
         pressure = PressureSamples(p_ns, sensors.pressure(cfg, traj, t_p, rng["depth"], 1.5))
     images, info = ([], None)
     if camera:
-        images, info = _render(cfg, traj, duration, rng["camera"], SimOptions())
+        images, info = render_camera(cfg, traj, duration, rng["camera"], SimOptions())
     dive = Dive(mag=MagSamples(mag_ns, field_M), imu=ImuSamples(imu_ns, gyro, accel, None),
                 images=images, camera_info=info, pressure=pressure,
                 source=f"independent:{sc.variant}:seed={sc.seed}")
@@ -341,9 +347,9 @@ def simulate_bench(sc: BenchScenario, base: Config | None = None, camera: bool =
                                      * (1.0 + np.asarray(sc.frequency_error))).tolist(),
                 saturated_samples=int(clipped.any(axis=1).sum()), phases=PHASES,
                 phase_intervals=traj.phase_intervals(), bench=sc.as_dict(), manoeuvre=manoeuvre)
-    truth = Truth(t_ns=mag_ns, p_WB=st.p, q_WB=_quat(st.R_WB), v_WB=st.v, p_WD=p_WD,
-                  q_WD=_quat(R_WD), r_D=sensors.relative_position(st.p, p_WD, R_WD),
-                  q_DB=_quat(np.einsum("nji,njk->nik", R_WD, st.R_WB)), segment=seg,
+    truth = Truth(t_ns=mag_ns, p_WB=st.p, q_WB=quat_xyzw(st.R_WB), v_WB=st.v, p_WD=p_WD,
+                  q_WD=quat_xyzw(R_WD), r_D=sensors.relative_position(st.p, p_WD, R_WD),
+                  q_DB=quat_xyzw(np.einsum("nji,njk->nik", R_WD, st.R_WB)), segment=seg,
                   phase=phase, meta=meta)
     return dive, truth, cfg
 

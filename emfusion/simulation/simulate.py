@@ -51,14 +51,14 @@ class SimOptions:
     scenario: ScenarioOptions = field(default_factory=ScenarioOptions)
 
 
-def _stamps(duration_s: float, rate_hz: float) -> tuple[np.ndarray, np.ndarray]:
+def sample_stamps(duration_s: float, rate_hz: float) -> tuple[np.ndarray, np.ndarray]:
     """Nominal stamps (int64 ns) and dive-relative times (s) at ``rate_hz`` over the dive."""
     k = np.arange(int(np.floor(duration_s * rate_hz + 1e-9)) + 1)
     t = k / rate_hz
     return EPOCH_NS + np.round(k * (1e9 / rate_hz)).astype(np.int64), t
 
 
-def _quat(R: np.ndarray) -> np.ndarray:
+def quat_xyzw(R: np.ndarray) -> np.ndarray:
     """Rotation matrices (N, 3, 3) -> quaternions (N, 4) xyzw with w >= 0 (vectorised)."""
     from scipy.spatial.transform import Rotation
 
@@ -87,9 +87,9 @@ def simulate(scenario: str, cfg: Config | None = None, seed: int = 0,
     traj = build_trajectory(scenario, opt.scenario, rng["trajectory"], opt.duration_s)
     duration = opt.duration_s if opt.duration_s is not None else traj.duration_s
 
-    mag_ns, t = _stamps(duration, cfg.magnetometer.rate_hz)
+    mag_ns, t = sample_stamps(duration, cfg.magnetometer.rate_hz)
     # Truth on the magnetometer's nominal stamps (or its own, coarser grid if asked).
-    truth_ns, t_tr = (mag_ns, t) if opt.truth_rate_hz is None else _stamps(duration, opt.truth_rate_hz)
+    truth_ns, t_tr = (mag_ns, t) if opt.truth_rate_hz is None else sample_stamps(duration, opt.truth_rate_hz)
     st = traj.vehicle(t_tr)
     p_WD, R_WD = traj.dock(t_tr)
     r_D = sensors.relative_position(st.p, p_WD, R_WD)
@@ -107,19 +107,19 @@ def simulate(scenario: str, cfg: Config | None = None, seed: int = 0,
     t_true = t + imp.sample_offsets_s(len(t))
     field_M, saturated = sensors.magnetometer(cfg, traj, t_true, mtruth, rng["mag"], opt.noise)
 
-    imu_ns, t_imu = _stamps(duration, cfg.imu.rate_hz)
+    imu_ns, t_imu = sample_stamps(duration, cfg.imu.rate_hz)
     gyro, accel, biases = sensors.imu(cfg, traj, t_imu, rng["imu"], opt.noise)
 
     use_depth = cfg.depth.enabled if opt.depth is None else opt.depth
     pressure = None
     if use_depth:
-        p_ns, t_p = _stamps(duration, cfg.depth.rate_hz)
+        p_ns, t_p = sample_stamps(duration, cfg.depth.rate_hz)
         pressure = PressureSamples(p_ns, sensors.pressure(cfg, traj, t_p, rng["depth"],
                                                           opt.dock_depth_m, opt.noise))
 
     images, info = [], None
     if opt.camera and scenario == "docking":
-        images, info = _render(cfg, traj, duration, rng["camera"], opt)
+        images, info = render_camera(cfg, traj, duration, rng["camera"], opt)
 
     dive = Dive(
         mag=MagSamples(mag_ns, field_M),
@@ -141,22 +141,22 @@ def simulate(scenario: str, cfg: Config | None = None, seed: int = 0,
         camera_frames=len(images), phases=PHASES, phase_intervals=traj.phase_intervals(),
         **imp.describe(n),
     )
-    truth = Truth(t_ns=truth_ns, p_WB=st.p, q_WB=_quat(st.R_WB), v_WB=st.v, p_WD=p_WD,
-                  q_WD=_quat(R_WD), r_D=r_D, q_DB=_quat(R_DB), segment=seg, phase=phase,
+    truth = Truth(t_ns=truth_ns, p_WB=st.p, q_WB=quat_xyzw(st.R_WB), v_WB=st.v, p_WD=p_WD,
+                  q_WD=quat_xyzw(R_WD), r_D=r_D, q_DB=quat_xyzw(R_DB), segment=seg, phase=phase,
                   meta=meta)
     logger.info("simulated %s: %.1f s, %d mag, %d imu, %d frames in %.2f s", scenario, duration,
                 len(mag_ns), len(imu_ns), len(images), time.perf_counter() - wall)
     return dive, truth
 
 
-def _render(cfg: Config, traj, duration: float, rng: np.random.Generator,
+def render_camera(cfg: Config, traj, duration: float, rng: np.random.Generator,
             opt: SimOptions) -> tuple[list[ImageFrame], object]:
     """JPEG frames at the camera rate during the handshake hold, and the CameraInfo."""
     import cv2
 
     from emfusion.simulation.camera import camera_info, render_frame
 
-    cam_ns, t_c = _stamps(duration, cfg.camera.rate_hz)
+    cam_ns, t_c = sample_stamps(duration, cfg.camera.rate_hz)
     _, phase = traj.labels(t_c)
     keep = phase == PHASES.index("handshake")
     cam_ns, t_c = cam_ns[keep], t_c[keep]

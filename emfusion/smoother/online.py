@@ -32,6 +32,7 @@ import numpy as np
 
 from emfusion.config import Config
 from emfusion.errors import ArgumentError, EstimationError
+from emfusion.estimator import dispatch
 from emfusion.frontend.measurements import FieldMeasurements
 from emfusion.smoother import attach, emit, reacquire, recovery
 from emfusion.smoother.depth import DepthAt, DepthBuffer, DepthStatus, depth_m
@@ -162,16 +163,7 @@ class OnlineSmoother:
     def push(self, kind: RecordKind | str, record) -> None:
         """Dispatch an :func:`~emfusion.io.dive_mcap.iter_dive` record by kind
         (:class:`~emfusion.types.RecordKind`; ValueError for an unknown kind)."""
-        kind = RecordKind(kind)
-        if kind is RecordKind.IMU:
-            self.push_imu(record.t_ns, record.gyro, record.accel)
-        elif kind is RecordKind.MAG:
-            self.push_mag(record.t_ns, record.field)
-        elif kind is RecordKind.PRESSURE:
-            self.push_pressure(record.t_ns, record.pressure_pa)
-        elif kind is RecordKind.IMAGE:
-            self.push_image(record)
-        else:
+        if not dispatch(self, kind, record):
             self._camera_info = record
 
     def push_imu(self, t_ns: int, gyro, accel) -> None:

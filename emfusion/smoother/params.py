@@ -88,7 +88,12 @@ class SmootherParams:
     batch_cov_every: int = 5  # batch: joint marginal every n keyframes (reused in between;
     # 10-min dive: marginals 23.5 -> 11.9 s, dynamic batch NEES 0.61 -> 0.57)
     heave: HeaveParams | None = None  # dock model; None: from the config's [dock] section
-    calibrate: bool = False  # moment scales + R_BM as global variables (smoother.calibration)
+    # moment scales + R_BM as global variables (smoother.calibration); None: wherever the
+    # config gives them a prior (Coil.moment_sigma, Magnetometer.misalignment_sigma_deg).
+    # Independent bench, 20 seeds, medians per range bin 0-0.3/0.3-0.6/0.6-1.0/1.0-1.5 m
+    # (benchmarks/independent.md): online 4.3/9.5/20.0/44.7 -> 4.1/6.4/19.9/36.1 mm, batch
+    # 3.2/8.7/14.1/19.8 -> 0.9/3.1/7.1/13.4 mm
+    calibrate: bool | None = None
 
     def __post_init__(self) -> None:
         for name in ("cov_every", "batch_cov_every", "max_rejections"):
@@ -103,7 +108,18 @@ class SmootherParams:
                 raise ArgumentError(f"SmootherParams.{name} must be > 0, got {getattr(self, name)}")
 
 
+def has_priors(cfg: Config) -> bool:
+    """True if the config leaves some hardware to calibrate (a moment or misalignment prior)."""
+    return (any(c.moment_sigma > 0 for c in cfg.beacon.coils)
+            or any(s > 0 for s in cfg.magnetometer.misalignment_sigma_deg))
+
+
 def resolve(params: SmootherParams | None, cfg: Config) -> SmootherParams:
-    """``params`` (default: SmootherParams()) with the dock model from ``cfg.dock`` if unset."""
+    """``params`` (default: SmootherParams()) with what it leaves to the config filled in:
+    the dock model from ``cfg.dock`` and ``calibrate`` from :func:`has_priors`."""
     p = params or SmootherParams()
-    return p if p.heave is not None else dataclasses.replace(p, heave=heave_from_config(cfg.dock))
+    if p.heave is None:
+        p = dataclasses.replace(p, heave=heave_from_config(cfg.dock))
+    if p.calibrate is None:
+        p = dataclasses.replace(p, calibrate=has_priors(cfg))
+    return p
