@@ -30,6 +30,7 @@ from emfusion.simulation.simulate import SimOptions, simulate
 from emfusion.smoother.batch import replay
 from emfusion.smoother.graph import X
 from emfusion.smoother.online import OnlineSmoother
+from emfusion.smoother.params import SmootherParams
 
 CFG = load_config()
 BEACON = CFG.beacon
@@ -207,7 +208,9 @@ def test_online_smoother_ties_window_start_and_end_keyframes(still_sensor_dive):
     counts = {}
     for on in (False, True):
         cfg = CFG.replace(frontend=dataclasses.replace(CFG.frontend, slope_factors=on))
-        sm = OnlineSmoother(cfg, hs, measurement_grid=grid, record=True)
+        # (the plain slope factor: with calibration it also takes the S_i and Q keys)
+        sm = OnlineSmoother(cfg, hs, SmootherParams(calibrate=False), measurement_grid=grid,
+                            record=True)
         replay(sm, dive, fm)
         counts[on] = sm.counts
         if on:

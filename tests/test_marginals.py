@@ -26,7 +26,7 @@ def solved():
     dive, truth = simulate("dynamic", CFG, seed=4, options=SimOptions(duration_s=12.0, camera=False))
     fm = synthetic_measurements(truth, CFG, seed=5)
     hs = truth_handshake(truth, 0.0, np.random.default_rng(4))
-    sm = OnlineSmoother(CFG, hs, SmootherParams(lag_s=2.0), measurement_grid=(int(fm.t_ns[0]), 500_000_000),
+    sm = OnlineSmoother(CFG, hs, SmootherParams(lag_s=2.0, calibrate=False), measurement_grid=(int(fm.t_ns[0]), 500_000_000),
                         record=True, keep_history=False)
     replay(sm, dive, fm)
     graph, vals = sm.recorded()

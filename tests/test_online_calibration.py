@@ -31,7 +31,7 @@ from emfusion.simulation.simulate import SimOptions, simulate
 from emfusion.smoother.batch import replay, smooth
 from emfusion.smoother.calibration import Q_KEY, S, batch_estimate, online_estimate
 from emfusion.smoother.online import OnlineSmoother
-from emfusion.smoother.params import SmootherParams
+from emfusion.smoother.params import SmootherParams, resolve
 from emfusion.smoother.synthetic import synthetic_measurements
 
 CFG = load_config()
@@ -107,10 +107,11 @@ def test_config_priors_and_switches():
     bad["beacon"]["coils"][1]["moment_sigma"] = -0.1
     with pytest.raises(ConfigError, match="moment_sigma"):
         config_from_dict(bad)
-    # off by default: no calibration variables
-    assert SmootherParams().calibrate is False
+    # calibrate None: wherever the config gives a prior (the paper's file does); False: none
+    assert SmootherParams().calibrate is None and resolve(SmootherParams(), CFG).calibrate is True
     hs = handshake_from_truth(simulate("dynamic", CFG, 1, options=SimOptions(duration_s=2.0, camera=False))[1])
-    assert OnlineSmoother(CFG, hs).builder.calib is None
+    assert OnlineSmoother(CFG, hs).builder.calib is not None
+    assert OnlineSmoother(CFG, hs, SmootherParams(calibrate=False)).builder.calib is None
     # per-parameter: a coil with sigma 0 keeps its moment, misalignment sigmas 0 -> no Q
     import dataclasses
 
@@ -189,7 +190,7 @@ def test_batch_smoother_polishes_with_the_calibration(dive):
                 and Q_KEY in list(graph.at(i).keys()))
     assert n_cal > 100  # field factors (3 per window) + the prior
     rmse, nees = _errors(res.estimates(), truth)
-    nominal, _ = _errors(smooth(d, CFG, hs, fm).estimates(), truth)
+    nominal, _ = _errors(smooth(d, CFG, hs, fm, SmootherParams(calibrate=False)).estimates(), truth)
     assert rmse < 0.015 and rmse < 0.5 * nominal
     assert nees < CHI2_3_975
     est = batch_estimate(res)

@@ -303,7 +303,9 @@ def test_faded_windows_on_the_returning_ramp_are_gated():
     dive, _ = faults.leave_range(dive, truth, 8.0, 4.0, cfg=CFG)
     hs = manual_handshake(truth.r_D[0], int(truth.t_ns[0]), R_DB=quat_to_matrix(truth.q_DB[0]))
     fm = smoother_measurements(dive, CFG, hs)
-    sm = OnlineSmoother(CFG, hs, measurement_grid=(int(fm.t_ns[0]), int(np.median(np.diff(fm.t_ns)))))
+    # the hardware held fixed (calibrating, the fade drags the moment scales: docs/faults.md)
+    sm = OnlineSmoother(CFG, hs, SmootherParams(calibrate=False),
+                        measurement_grid=(int(fm.t_ns[0]), int(np.median(np.diff(fm.t_ns)))))
     est = replay(sm, dive, fm).estimates()
     e = np.linalg.norm(est.position - truth.interp_r(est.t_ns), axis=1)
     t = (est.t_ns - truth.t_ns[0]) * 1e-9
