@@ -59,7 +59,9 @@ def matrix_to_rpy(R: np.ndarray) -> np.ndarray:
 
 
 def skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    """[v]x (3, 3): skew(v) @ u = v x u."""
+    x, y, z = np.asarray(v, dtype=float).reshape(3).tolist()  # (floats: faster than indexing)
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
 def so3_exp(w: np.ndarray) -> np.ndarray:

@@ -66,10 +66,13 @@ def summarise(est, truth_path, extra: dict) -> dict:
         from emfusion.simulation.truth import Truth
 
         truth = Truth.load(truth_path)
+        from emfusion.evaluation import error_stats
+
         e = est.position - truth.interp_r(est.t_ns)
         ok = est.valid
-        s["rmse_m"] = float(np.sqrt(np.mean(np.sum(e[ok] ** 2, axis=1)))) if ok.any() else None
-        s["max_error_m"] = float(np.max(np.linalg.norm(e[ok], axis=1))) if ok.any() else None
+        st = error_stats(e[ok])
+        s["rmse_m"] = st.rmse_m if ok.any() else None
+        s["max_error_m"] = st.max_m if ok.any() else None
         s["mean_error_m"] = [float(x) for x in e[ok].mean(axis=0)] if ok.any() else None
         dz = truth.p_WD[:, 2]
         t = (truth.t_ns - truth.t_ns[0]).astype(float)

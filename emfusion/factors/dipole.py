@@ -36,6 +36,7 @@ from scipy.linalg.lapack import dpotrf
 from emfusion.config import Beacon
 from emfusion.errors import EstimationError
 from emfusion.frontend.measurements import axis_mask
+from emfusion.geometry import skew
 from emfusion.physics.beacon import MODELS, coil_field_jacobians, coil_fields
 from emfusion.physics.point import dipole_point
 
@@ -131,11 +132,6 @@ def informative_rows(cov, what: str) -> tuple[np.ndarray | None, np.ndarray]:
     return rows, c[np.ix_(rows, rows)]
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    x, y, z = v.tolist()
-    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
-
-
 def field_error(field, z, R_MB, frame, kx, kd, ks, rows, this, values, jacobians):
     """CustomFactor callback: prediction - z (3,) [T], Jacobians w.r.t. (X, D[, s]).
 
@@ -172,12 +168,12 @@ def field_error(field, z, R_MB, frame, kx, kd, ks, rows, this, values, jacobians
             HX[:, 3:] = JA @ R_AD.T  # dr/dv_X = R_DB = R_AD^T here
         else:
             HX[:, 3:] = JA @ (R_WD.T @ R_WB)  # dr/dv_X = R_DB
-        Sb = _skew(b)
+        Sb = skew(b)
         if frame == "M":
             # rotation of X: b_B -> b_B + [b_B]x w ; with b_M = R_MB b_B: [b_M]x R_MB w
             HX[:, :3] = Sb if R_MB is None else Sb @ R_MB
         HD = np.empty((3, 6))
-        HD[:, :3] = JA @ _skew(r) - Sb @ R_AD  # R_AD [B]x = [R_AD B]x R_AD
+        HD[:, :3] = JA @ skew(r) - Sb @ R_AD  # R_AD [B]x = [R_AD B]x R_AD
         HD[:, 3:] = -JA
         if rows is None:
             jacobians[0] = HX
