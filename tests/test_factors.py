@@ -455,3 +455,31 @@ def test_heave_estimated_from_field():
     assert rms < 5e-3  # per-state sigma_z ~ sigma_B / (|dB/dz| 3) ~ 1 mm; 1.6 mm seen
     rp = [np.abs(res.atPose3(D(k)).rotation().rpy()[:2]).max() for k in range(n)]
     assert max(rp) < np.radians(1.0)
+
+
+@pytest.mark.parametrize("length", [0.0, 0.12])
+def test_choose_model_envelope_gives_the_exact_decision(length):
+    """The cached far-field envelope only short-cuts: on 3000 random points (0.1-5 m) and
+    noise levels (1e-10 to 1e-6 T) the decision equals the exact per-point comparison of
+    model_error with ratio x sigma, and a shared cache gives the same."""
+    import dataclasses
+
+    from emfusion.factors.dipole import model_error
+
+    beacon = dataclasses.replace(BEACON, model="loop", coils=tuple(
+        dataclasses.replace(c, length_m=length) for c in BEACON.coils))
+    rng = np.random.default_rng(11)
+    u = rng.normal(size=(3000, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    pts = u * np.exp(rng.uniform(np.log(0.1), np.log(5.0), (3000, 1)))
+    sig = np.exp(rng.uniform(np.log(1e-10), np.log(1e-6), 3000))
+    n_loop = 0
+    for p, s in zip(pts, sig):
+        cov = np.eye(3) * s * s
+        exact = "loop" if model_error(p, beacon) > 0.1 * s else "dipole"
+        cache: dict = {}
+        assert choose_model(p, beacon, cov, cache=cache) == exact
+        assert choose_model(p, beacon, cov * 4.0, cache=cache) == (
+            "loop" if model_error(p, beacon) > 0.2 * s else "dipole")
+        n_loop += exact == "loop"
+    assert 300 < n_loop < 2700  # both decisions are exercised

@@ -105,17 +105,52 @@ def _coil_model(beacon: Beacon, coil_index: int, model: str):
     return field
 
 
-def choose_model(r_hint: np.ndarray, beacon: Beacon, cov: np.ndarray, ratio: float = 0.1) -> str:
-    """"loop" where the dipole's error at r_hint (3,) [m, in D] matters, else "dipole".
-
-    The finite-coil model costs ~10x more per linearize, so use it only where any coil's
-    |B_loop - B_dipole| exceeds ``ratio`` times the smallest field std of ``cov`` (3, 3).
-    The model error falls as |r|^-5, so this is a sharp, per-factor decision.
-    """
+def model_error(r_hint: np.ndarray, beacon: Beacon) -> float:
+    """max over the coils of |B_loop - B_dipole| at r_hint (3,) [m, in D] [T]."""
     rr = np.asarray(r_hint, dtype=float).reshape(1, 3)
     diff = coil_fields(rr, beacon, "loop")[0] - coil_fields(rr, beacon, "dipole")[0]
-    sigma = float(np.sqrt(np.linalg.eigvalsh(np.asarray(cov, dtype=float))[0]))
-    return "loop" if np.linalg.norm(diff, axis=1).max() > ratio * sigma else "dipole"
+    return float(np.linalg.norm(diff, axis=1).max())
+
+
+@lru_cache(maxsize=16)
+def _error_envelope(beacon: Beacon) -> tuple[np.ndarray, np.ndarray]:
+    """(radii [m], twice the largest :func:`model_error` over 256 directions at each)."""
+    n = 256
+    k = np.arange(n) + 0.5
+    z = 1.0 - 2.0 * k / n
+    phi = np.pi * (1.0 + 5.0**0.5) * k
+    u = np.column_stack([np.sqrt(1.0 - z * z) * np.cos(phi), np.sqrt(1.0 - z * z) * np.sin(phi), z])
+    radii = np.geomspace(0.05, 20.0, 80)
+    pts = (radii[:, None, None] * u[None]).reshape(-1, 3)
+    diff = np.linalg.norm(coil_fields(pts, beacon, "loop") - coil_fields(pts, beacon, "dipole"), axis=2)
+    return radii, 2.0 * diff.max(axis=1).reshape(len(radii), n).max(axis=1)
+
+
+def choose_model(r_hint: np.ndarray, beacon: Beacon, cov: np.ndarray, ratio: float = 0.1,
+                 cache: dict | None = None) -> str:
+    """"loop" where the dipole's error at r_hint (3,) [m, in D] matters, else "dipole".
+
+    The finite-coil model costs ~7x more per linearize, so use it only where any coil's
+    |B_loop - B_dipole| (:func:`model_error`, kept in ``cache`` for the next coil of the
+    same r_hint) exceeds ``ratio`` times the smallest field std of ``cov`` (3, 3). The model error falls as |r|^-5, so
+    this is a sharp, per-factor decision; far from the beacon a cached envelope (twice the
+    error over 256 directions, at the next radius in) settles it without evaluating either.
+    """
+    lim = ratio * float(np.sqrt(np.linalg.eigvalsh(np.asarray(cov, dtype=float))[0]))
+    try:
+        radii, env = _error_envelope(beacon)
+        i = int(np.searchsorted(radii, float(np.linalg.norm(r_hint)), side="right")) - 1
+        if i >= 0 and env[i] <= lim:
+            return "dipole"
+    except TypeError:  # an unhashable beacon: no envelope
+        pass
+    if cache is None or "error" not in cache:
+        error = model_error(r_hint, beacon)
+        if cache is not None:
+            cache["error"] = error
+    else:
+        error = cache["error"]
+    return "loop" if error > lim else "dipole"
 
 
 def informative_rows(cov, what: str) -> tuple[np.ndarray | None, np.ndarray]:

@@ -172,6 +172,7 @@ class GraphBuilder:
         keyframe k."""
         out = []
         beacon = self.cfg.beacon
+        cache: dict = {}  # the dipole's error at r_hint, the same for every coil
         for i in range(len(beacon.coils)):
             if not valid[i] or not np.isfinite(b[i]).all():
                 continue
@@ -187,7 +188,7 @@ class GraphBuilder:
             # the configured model is the truth; with "loop", use the dipole where it is
             # indistinguishable (10x cheaper)
             model = ("dipole" if beacon.model == "dipole"
-                     else choose_model(r_hint, beacon, ci, self.p.loop_ratio))
+                     else choose_model(r_hint, beacon, ci, self.p.loop_ratio, cache))
             self.models_used[model] += 1
             if self.calib is not None:
                 out.append(self.calib.factor(X(k), D(k), i, b[i], ci, model, self.p.robust,
@@ -206,6 +207,7 @@ class GraphBuilder:
         calibration variables too, as the field factors."""
         out = []
         beacon = self.cfg.beacon
+        cache: dict = {}
         for i in range(len(beacon.coils)):
             if not valid[i] or not np.isfinite(slope[i]).all():
                 continue
@@ -213,7 +215,7 @@ class GraphBuilder:
             if self.p.slope_rel_floor > 0:
                 ci = ci + (self.p.slope_rel_floor**2 * float(slope[i] @ slope[i])) * np.eye(3)
             model = ("dipole" if beacon.model == "dipole"
-                     else choose_model(r_hint, beacon, ci, self.p.loop_ratio))
+                     else choose_model(r_hint, beacon, ci, self.p.loop_ratio, cache))
             if self.calib is not None:
                 out.append(self.calib.slope_factor((X(ka), D(ka)), (X(kb), D(kb)), i, slope[i],
                                                    ci, span, model, self.p.robust,
