@@ -431,7 +431,7 @@ def whole_section(res: dict, cmd: str, commit: str, base_commit: str | None) -> 
         lines += ["", "Estimates (estimates.tum) of this tree and the base: "
                   + ", ".join(f"{c} {'identical' if v else 'DIFFERENT'}" for c, v in same.items())
                   + "."]
-    lines += ["", ("Targets (issue 16): run >= 100x real time (<= 6 s), smooth <= 10 s, reading "
+    lines += ["", ("Targets: run >= 100x real time (<= 6 s), smooth <= 10 s, reading "
               ">= 300x real time (<= 2 s), peak memory <= 1 GB, bounded for run."), "",
               "## Stages (CPU s in one process, median)", "",
               "| stage | CPU s | x real time |", "|---|---|---|"]
