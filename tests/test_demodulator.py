@@ -306,3 +306,23 @@ def test_curvature_refit_keeps_windows_of_a_fast_rise():
     assert ax.mean() > 0.5
     rel = np.abs(on.z[v] - Btc[v])[ax].max() / np.abs(Btc[v]).max()
     assert rel < 2e-3
+
+
+def test_an_impulse_on_a_clipped_reading_is_clipped():
+    """A tone sum clipped at the range: the mask is the threshold's, and a single sample
+    knocked off the rail between two clipped ones (an impulse on a saturated reading) is
+    masked too, while the tones' own excursions (smooth at 200 Hz) are never split so."""
+    t = np.arange(400) / 200.0
+    x = np.stack([3e-4 * np.sin(2 * np.pi * 16 * t), 2.6e-4 * np.sin(2 * np.pi * 20 * t + 1.0),
+                  1e-4 * np.sin(2 * np.pi * 25 * t)], axis=1)
+    level = 2.5e-4
+    x = np.clip(x, -level, level)
+    plain = np.abs(x) >= level
+    np.testing.assert_array_equal(D.clipped_samples(x, level), plain)
+    k = int(np.flatnonzero(plain[1:-1, 0] & plain[:-2, 0] & plain[2:, 0])[0]) + 1
+    for spike in (2e-6, 2e-5, 2e-4):  # 10, 100, 1000 sigma below the rail
+        y = x.copy()
+        y[k, 0] -= np.sign(y[k, 0]) * spike
+        m = D.clipped_samples(y, level)
+        assert m[k, 0] and not (np.abs(y[k, 0]) >= level)
+        np.testing.assert_array_equal(np.delete(m, k, axis=0), np.delete(plain, k, axis=0))

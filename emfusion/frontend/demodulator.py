@@ -222,7 +222,7 @@ class WindowedDemodulator:
             return (self._empty(),) * nf
         if self.t0_ns is None:
             self.t0_ns = int(t[0])
-        clip = np.abs(np.where(np.isfinite(x), x, 0.0)) >= self.sat_level  # (n, 3) raw axes
+        clip = clipped_samples(x, self.sat_level)  # (n, 3) raw axes
         raw = (False, True) if pair else (R_HM is None,)  # per frame: the raw M samples
         if R_HM is not None:
             xH = np.einsum("nij,nj->ni", R_HM, x)
@@ -464,6 +464,19 @@ class WindowedDemodulator:
             keep &= ~out
             res = xx - A @ _lstsq(A[keep], xx[keep])[0]
         return None if keep.all() else keep
+
+
+def clipped_samples(x: np.ndarray, level: float) -> np.ndarray:
+    """(n, 3) bool: the samples x (n, 3) [T] at the sensor's range (|x| >= level), and a
+    single sample between two clipped ones of the same sign on its axis: the coil tones
+    (<= 25 Hz at 200 Hz) cannot leave the rail for one sample, an impulse on a clipped
+    reading can (it would otherwise enter the fit as an in-range value)."""
+    xf = np.where(np.isfinite(x), x, 0.0)
+    clip = np.abs(xf) >= level
+    if len(x) >= 3:
+        rail = np.sign(xf) * clip
+        clip[1:-1] |= (rail[:-2] != 0) & (rail[:-2] == rail[2:])
+    return clip
 
 
 def _lstsq(A: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
