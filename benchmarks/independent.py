@@ -146,7 +146,8 @@ def _cached(seed: int, variant: str, force: bool, cache: Path = CACHE) -> dict:
     return r
 
 
-def _seeds(text: list[str]) -> list[int]:
+def seed_list(text: list[str]) -> list[int]:
+    """Seeds from command-line words: numbers and inclusive ranges ("1-20")."""
     out = []
     for t in text:
         a, _, b = t.partition("-")
@@ -284,8 +285,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cache", default=str(CACHE), help="per-seed JSON directory")
     args = ap.parse_args(argv)
     args.seeds_text = " ".join(args.seeds)
-    todo = [(s, "plain") for s in _seeds(args.seeds)]
-    todo += [(s, v) for v in args.variants for s in _seeds(args.variant_seeds)]
+    todo = [(s, "plain") for s in seed_list(args.seeds)]
+    todo += [(s, v) for v in args.variants for s in seed_list(args.variant_seeds)]
     results: dict[str, list[dict]] = {}
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
         futs = {pool.submit(_cached, s, v, args.force, Path(args.cache)): (s, v)

@@ -46,6 +46,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from independent import seed_list
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
@@ -153,14 +154,6 @@ def _cached(seed: int, mount_check: bool, force: bool) -> dict:
     return r
 
 
-def _seeds(text: list[str]) -> list[int]:
-    out = []
-    for t in text:
-        a, _, b = t.partition("-")
-        out += list(range(int(a), int(b) + 1)) if b else [int(a)]
-    return out
-
-
 def _pct(xs) -> str:
     return " / ".join(f"{100 * (x - 1):+.2f}" for x in xs)
 
@@ -252,7 +245,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default=str(HERE / "static_calibration.md"))
     args = ap.parse_args(argv)
     args.seeds_text = " ".join(args.seeds)
-    seeds = _seeds(args.seeds)
+    seeds = seed_list(args.seeds)
     mount_seed = seeds[0] if args.mount_seed is None else args.mount_seed
     check = subprocess.run([sys.executable, "-c", "import emfusion; print(emfusion.__file__)"],
                            cwd=tempfile.gettempdir(), env=ENV, capture_output=True, text=True,

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from emfusion.errors import ConfigError
+from emfusion.tones import window_problem
 from emfusion.types import DockMount, FieldModel
 
 MU0 = 4e-7 * math.pi  # T m / A
@@ -429,61 +430,14 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> Config:
     return cfg
 
 
-MAX_TONE_INFLATION = 2.0  # refused above: the window cannot separate the coils' tones
-
-
-def tone_inflation(freqs_hz, rate_hz: float, window_s: float, poly_order: int,
-                   slope: bool, curvature: bool = False) -> float:
-    """Worst variance inflation of a tone amplitude in the windowed LS demodulator's design
-    (:mod:`emfusion.frontend.demodulator`): diag((A^T A)^-1) n / 2 of the sin/cos columns
-    (1 for a tone alone in a long window), over a few window start times; inf if singular.
-    Tones closer than ~2 / window_s (with amplitude slopes) are not separable. ``curvature``:
-    with the u^2 amplitude terms of a refitted window (needs ``slope``)."""
-    f = np.asarray(freqs_hz, dtype=float)
-    n = round(window_s * rate_hz)
-    m = 2 * len(f)
-    k = m * (1 + slope + (slope and curvature)) + poly_order + 1
-    if n <= k + 1:
-        return math.inf
-    worst = 0.0
-    for t0 in (0.0, 0.13, 0.29, 0.41):
-        t = t0 + np.arange(n) / rate_hz
-        u = (t - t0 - 0.5 * window_s) / (0.5 * window_s)
-        th = 2.0 * np.pi * t[:, None] * f[None, :]
-        cols = [np.sin(th), np.cos(th)]
-        if slope:
-            cols += [np.sin(th) * u[:, None], np.cos(th) * u[:, None]]
-            if curvature:
-                cols += [np.sin(th) * (u * u)[:, None], np.cos(th) * (u * u)[:, None]]
-        cols.append(np.polynomial.legendre.legvander(u, poly_order))
-        A = np.concatenate(cols, axis=1)
-        try:
-            C = np.linalg.inv(A.T @ A)
-        except np.linalg.LinAlgError:
-            return math.inf
-        worst = max(worst, float(np.max(np.diag(C)[:m])) * n / 2.0)
-    return worst if math.isfinite(worst) and worst > 0 else math.inf
-
-
 def _check_window(cfg: Config, source: str) -> None:
-    """[frontend] window_s must let the windowed demodulator separate the coils' tones (a
-    window of 0.25 s at 16/20/25 Hz with amplitude slopes inflates the tone variance ~50x,
-    0.1 s is singular: the estimators got no usable field)."""
-    fe, rate = cfg.frontend, cfg.magnetometer.rate_hz
-    freqs = [c.frequency_hz for c in cfg.beacon.coils]
-    g = tone_inflation(freqs, rate, fe.window_s, fe.ls_poly_order, fe.ls_amplitude_slope)
-    if g <= MAX_TONE_INFLATION:
-        return
-    ok = next((w / 20 for w in range(1, 81) if tone_inflation(
-        freqs, rate, w / 20, fe.ls_poly_order, fe.ls_amplitude_slope) <= MAX_TONE_INFLATION), None)
-    what = f"inflates their amplitude variance {g:.0f}x" if math.isfinite(g) else "is singular"
-    hint = f"use window_s >= {ok:g}" if ok is not None else "no window up to 4 s does"
-    if fe.ls_amplitude_slope and tone_inflation(freqs, rate, fe.window_s, fe.ls_poly_order,
-                                                False) <= MAX_TONE_INFLATION:
-        hint += " or ls_amplitude_slope = false"
-    raise _err(source, "frontend.window_s",
-               f"{fe.window_s:g} s cannot separate the coil tones {', '.join(f'{f:g}' for f in freqs)} Hz "
-               f"at {rate:g} Hz sampling (the windowed fit {what}, limit {MAX_TONE_INFLATION:g}x); {hint}")
+    """[frontend] window_s must let the windowed demodulator separate the coils' tones
+    (:func:`emfusion.tones.window_problem`)."""
+    fe = cfg.frontend
+    msg = window_problem([c.frequency_hz for c in cfg.beacon.coils], cfg.magnetometer.rate_hz,
+                         fe.window_s, fe.ls_poly_order, fe.ls_amplitude_slope)
+    if msg:
+        raise _err(source, "frontend.window_s", msg)
 
 
 def _check_sea(dock: Dock, source: str) -> None:

@@ -153,6 +153,14 @@ def choose_model(r_hint: np.ndarray, beacon: Beacon, cov: np.ndarray, ratio: flo
     return "loop" if error > lim else "dipole"
 
 
+def magnetometer_from_body(R_BM: gtsam.Rot3 | None) -> np.ndarray | None:
+    """R_MB (3, 3) of a configured misalignment R_BM; None for none or the identity."""
+    if R_BM is None:
+        return None
+    R = R_BM.matrix()
+    return None if np.allclose(R, np.eye(3), rtol=0.0, atol=1e-15) else np.ascontiguousarray(R.T)
+
+
 def informative_rows(cov, what: str) -> tuple[np.ndarray | None, np.ndarray]:
     """(rows, covariance block) of the axes of ``cov`` (3, 3) [T^2] not lost to saturation
     (:func:`emfusion.frontend.measurements.axis_mask`): rows None and ``cov`` itself when all
@@ -255,11 +263,7 @@ def make_dipole_factor(
         raise EstimationError(f"frame must be 'M' or 'W', got {frame!r}")
     rows, c = informative_rows(cov, f"coil {coil_index}: every axis of the field measurement")
     noise = robustify(gaussian_noise(c, f"coil {coil_index} field"), robust, k)
-    R_MB = None
-    if R_BM is not None and frame == "M":
-        R = R_BM.matrix()
-        if not np.allclose(R, np.eye(3), rtol=0.0, atol=1e-15):
-            R_MB = np.ascontiguousarray(R.T)
+    R_MB = magnetometer_from_body(R_BM) if frame == "M" else None
     field = coil_model(beacon, coil_index, model)
     keys = [key_pose, key_dock] + ([key_scale] if key_scale is not None else [])
     return gtsam.CustomFactor(noise, keys, partial(field_error, field, zz, R_MB, frame, key_pose, key_dock,

@@ -34,6 +34,7 @@ from emfusion.factors.dipole import (
     field_error,
     gaussian_noise,
     informative_rows,
+    magnetometer_from_body,
     robustify,
 )
 
@@ -103,11 +104,7 @@ def make_slope_factor(
     key_scale : optional Vector1 key of the coil-moment scale s multiplying both fields.
     """
     dz, rows, noise = slope_measurement(coil_index, slope, cov, span, robust, k)
-    R_MB = None
-    if R_BM is not None:
-        R = R_BM.matrix()
-        if not np.allclose(R, np.eye(3), rtol=0.0, atol=1e-15):
-            R_MB = np.ascontiguousarray(R.T)
+    R_MB = magnetometer_from_body(R_BM)
     field = coil_model(beacon, coil_index, model)
     keys = (key_pose_a, key_dock_a, key_pose_b, key_dock_b, key_scale)
     return gtsam.CustomFactor(noise, [kk for kk in keys if kk is not None],

@@ -37,7 +37,7 @@ from emfusion.factors.motion import pressure_to_depth
 from emfusion.filter.ekf import ErrorStateEKF, FilterParams
 from emfusion.frontend.measurements import FieldMeasurements
 from emfusion.io.estimates import PoseEstimates
-from emfusion.smoother.feed import FrontendFeed
+from emfusion.smoother.feed import FrontendFeed, mag_chunk
 from emfusion.smoother.output import Estimate, EstimateLog
 from emfusion.smoother.schedule import Schedule
 from emfusion.types import Frame, Health, RecordKind
@@ -165,11 +165,7 @@ class OnlineFilter:
     def push_mag_batch(self, t_ns: np.ndarray, field: np.ndarray) -> None:
         """Magnetometer samples (N,) int64 ns, (N, 3) T in M (as N :meth:`push_mag` calls).
         Raises ValueError if the lengths differ."""
-        t = np.asarray(t_ns, dtype=np.int64)
-        f = np.asarray(field, dtype=float).reshape(-1, 3)
-        if len(t) != len(f):
-            raise ArgumentError(f"push_mag_batch: {len(t)} stamps, {len(f)} field rows")
-        sat = t[np.any(np.abs(f) >= self._sat_level, axis=1)]
+        t, f, sat = mag_chunk(t_ns, field, self._sat_level)
         for s in sat.tolist():
             if self._sat and s < self._sat[-1]:
                 bisect.insort(self._sat, s)

@@ -39,10 +39,11 @@ import itertools
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import lapack
 
-from emfusion.config import Config, tone_inflation
+from emfusion.config import Config
 from emfusion.errors import DiveError
+from emfusion.frontend.lsq import legendre_columns, lstsq_qr, median0
+from emfusion.tones import tone_inflation
 
 FLAG_FEW = 1  # fewer than min_fill of the expected samples (gap, NaNs)
 FLAG_SATURATED = 2  # clipped samples in the window (dropped from their axis' fit; see axes)
@@ -366,8 +367,8 @@ class WindowedDemodulator:
             A[:, m:2 * m] = A[:, :m] * u[:, None]
             if curved:
                 A[:, 2 * m:3 * m] = A[:, :m] * (u * u)[:, None]
-        _legendre_columns(u, A[:, m + ms:])
-        coef, rinv = _lstsq(A, xx)  # (k, 3 nf), R^-1 (k, k)
+        legendre_columns(u, A[:, m + ms:])
+        coef, rinv = lstsq_qr(A, xx)  # (k, 3 nf), R^-1 (k, k)
         res = xx - A @ coef
         s2 = np.sum(res**2, axis=0) / (n - k)  # (3 nf,)
         spiky = self._outliers(res, np.ones(n, bool))  # (n, nf)
@@ -386,7 +387,7 @@ class WindowedDemodulator:
             nk = int(keep.sum())
             if nk < few:
                 fl |= FLAG_FEW
-            coef2, rinv2 = _lstsq(A[keep], xx[keep, c])
+            coef2, rinv2 = lstsq_qr(A[keep], xx[keep, c])
             s2_2 = np.sum((xx[keep, c] - A[keep] @ coef2) ** 2, axis=0) / (nk - k)
             out.append(self._stats(tc, coef2, s2_2, (rinv2 @ rinv2.T)[:mt, :mt], nk, fl))
         if self.curvature and not curved and any(o.flags[0] & FLAG_RESIDUAL for o in out):
@@ -443,7 +444,7 @@ class WindowedDemodulator:
         above ``outlier_sigma`` x max(expected noise, robust (MAD) scale of the kept
         samples' residuals, per axis) on some axis of that frame."""
         a = np.abs(res)
-        scale = np.maximum(1.4826 * _median0(a[keep]), self.sigma_expected)
+        scale = np.maximum(1.4826 * median0(a[keep]), self.sigma_expected)
         return keep[:, None] & (a > self.outlier_sigma * scale).reshape(len(a), -1, 3).any(axis=2)
 
     def _spikes(self, A: np.ndarray, xx: np.ndarray, res: np.ndarray, k: int, out: np.ndarray,
@@ -462,7 +463,7 @@ class WindowedDemodulator:
             if (~keep | out).sum() > self.max_outliers * n or (keep & ~out).sum() <= k + 1:
                 return None
             keep &= ~out
-            res = xx - A @ _lstsq(A[keep], xx[keep])[0]
+            res = xx - A @ lstsq_qr(A[keep], xx[keep])[0]
         return None if keep.all() else keep
 
 
@@ -477,43 +478,6 @@ def clipped_samples(x: np.ndarray, level: float) -> np.ndarray:
         rail = np.sign(xf) * clip
         clip[1:-1] |= (rail[:-2] != 0) & (rail[:-2] == rail[2:])
     return clip
-
-
-def _lstsq(A: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Least-squares coefficients of A (n, k) x = y (n, p) by Householder QR, A = Q R, and
-    R^-1 (k, k) (for the covariance (A^T A)^-1 = R^-1 R^-T): x = R^-1 (Q^T y)[:k].
-
-    LAPACK directly (dgeqrf, Q^T y by dormqr without forming Q, dtrtri): what
-    ``np.linalg.qr`` and ``inv`` compute, at half their call overhead on a 100 x 15 window."""
-    n, k = A.shape
-    qr, tau, _, info = lapack.dgeqrf(A)
-    if info == 0:
-        qty, _, info = lapack.dormqr("L", "T", qr, tau, y, max(64 * y.shape[1], 1))
-    if info == 0:
-        rinv, info = lapack.dtrtri(np.triu(qr[:k]))
-    if info != 0:  # (a zero pivot: the singular case np.linalg.inv refuses too)
-        raise np.linalg.LinAlgError(f"windowed LS: singular design matrix ({n} x {k}, info {info})")
-    return rinv @ qty[:k], rinv
-
-
-def _legendre_columns(u: np.ndarray, out: np.ndarray) -> None:
-    """Legendre polynomials P_0 .. P_d of u (n,) into the columns of out (n, d + 1), by
-    the recurrence of numpy's ``legvander`` (the same values), without its overhead."""
-    out[:, 0] = 1.0
-    if out.shape[1] > 1:
-        out[:, 1] = u
-    for i in range(2, out.shape[1]):
-        out[:, i] = (out[:, i - 1] * u * (2 * i - 1) - out[:, i - 2] * (i - 1)) / i
-
-
-def _median0(a: np.ndarray) -> np.ndarray:
-    """np.median(a, axis=0) of finite a (n, p), n >= 1, by one partial sort (the same values)."""
-    n = len(a)
-    h = n // 2
-    if n % 2:
-        return np.partition(a, h, axis=0)[h]
-    p = np.partition(a, (h - 1, h), axis=0)
-    return (p[h - 1] + p[h]) / 2.0
 
 
 def _window(tc: int, z: np.ndarray, cov: np.ndarray, sigma: np.ndarray, n: int,

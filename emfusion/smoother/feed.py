@@ -232,6 +232,17 @@ def saturated(f: np.ndarray, level: float) -> bool:
     return bool(len(f)) and float(np.abs(f).max()) >= level
 
 
+def mag_chunk(t_ns, field, level: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Magnetometer samples as (N,) int64 ns and (N, 3) T, and the stamps of those at the
+    sensor's range ``level`` (any axis); raises ArgumentError if the lengths differ."""
+    t = np.asarray(t_ns, dtype=np.int64).reshape(-1)
+    f = np.asarray(field, dtype=float).reshape(-1, 3)
+    if len(t) != len(f):
+        raise ArgumentError(f"push_mag_batch: {len(t)} stamps, {len(f)} field rows")
+    with np.errstate(invalid="ignore"):
+        return t, f, t[(np.abs(f) >= level).any(axis=1)]
+
+
 def imu_chunk(t_ns, gyro, accel, last: int | None, counts) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """IMU samples (N,) ns, (N, 3), (N, 3) without the non-finite ones and those not after
     the newest accepted stamp ``last`` (counted in ``counts`` as imu_bad / imu_out_of_order)."""

@@ -31,7 +31,7 @@ import gtsam
 import numpy as np
 
 from emfusion.config import Config
-from emfusion.errors import ArgumentError, EstimationError
+from emfusion.errors import EstimationError
 from emfusion.estimator import dispatch
 from emfusion.frontend.measurements import FieldMeasurements
 from emfusion.smoother import attach, emit, reacquire, recovery
@@ -40,7 +40,7 @@ from emfusion.smoother.feed import (
     FrontendFeed,
     floats,
     imu_chunk,
-    saturated,
+    mag_chunk,
     sight_markers,
     window_valid,
 )
@@ -231,14 +231,9 @@ class OnlineSmoother:
     def push_mag_batch(self, t_ns: np.ndarray, field: np.ndarray) -> None:
         """Magnetometer samples (N,) int64 ns, (N, 3) T in M (as N :meth:`push_mag` calls).
         Raises ValueError if the lengths differ."""
-        t = np.asarray(t_ns, dtype=np.int64)
-        f = np.asarray(field, dtype=float).reshape(-1, 3)
-        if len(t) != len(f):
-            raise ArgumentError(f"push_mag_batch: {len(t)} stamps, {len(f)} field rows")
-        lv = self.sat_level
-        sat = np.flatnonzero((np.abs(f) >= lv).any(axis=1)) if saturated(f, lv) else ()
+        t, f, sat = mag_chunk(t_ns, field, self.sat_level)
         if len(sat):
-            self.state.sat.extend(t[sat].tolist())
+            self.state.sat.extend(sat.tolist())
             self.counts["mag_saturated"] += len(sat)
         if self.feed is not None:
             self.feed.mag.extend(t, f)
