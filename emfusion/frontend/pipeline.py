@@ -48,6 +48,7 @@ from emfusion.frontend.signs import (
     PaperSignTracker,
     track_batch,
 )
+from emfusion.frontend.window_carrier import WindowCarrierTracker
 from emfusion.geometry import rpy_to_matrix
 
 log = logging.getLogger(__name__)
@@ -63,6 +64,12 @@ def _increments(t_ns: np.ndarray, gyro: np.ndarray) -> np.ndarray:
     trapezoidal rate times the stamp spacing (see :mod:`emfusion.frontend.attitude`)."""
     dt = np.diff(t_ns).astype(float) * 1e-9
     return 0.5 * (gyro[:-1] + gyro[1:]) * dt[:, None]
+
+
+def _complex_var(C: np.ndarray, re: np.ndarray, im: np.ndarray) -> np.ndarray:
+    """E|noise|^2 (n, 3) [T^2] of each coil's complex amplitude per axis, from one window's
+    (Re, Im) covariance C (3, 2n, 2n)."""
+    return (C[:, re, re] + C[:, im, im]).T
 
 
 def config_R_BM(cfg: Config) -> np.ndarray:
@@ -111,7 +118,7 @@ class FieldFrontend:
         self.lockin: LockIn | None = None
         self.demod: WindowedDemodulator | None = None  # fits in H and M (push_pair)
         self.impulses: ImpulseFilter | None = None  # spikes removed before the lock-in
-        self.tracker: CarrierSignTracker | None = None
+        self.tracker: WindowCarrierTracker | None = None
         if handshake is not None:
             self.set_handshake(handshake)
 
@@ -159,7 +166,9 @@ class FieldFrontend:
         fe = cfg.frontend
         self.impulses = ImpulseFilter(cfg, k=fe.impulse_k) if fe.impulse_k > 0 else None
         sig = _window_sigma(cfg)
-        self.tracker = CarrierSignTracker(cfg.beacon.moments, sig, WINDOW_TRACKER)
+        self.tracker = WindowCarrierTracker(cfg.beacon.moments, sig, WINDOW_TRACKER)
+        self._psi_t = np.zeros(0, np.int64)  # recent stamps and references psi (for window centres)
+        self._psi_v = np.zeros((0, self.n))
         self._min_snr = cfg.frontend.fusion_min_snr
         self._hold_ns = round(cfg.frontend.fusion_hold_s * 1e9)
         self._strong_ns = np.full(self.n, int(hs.t_ns), np.int64)  # signed at the handshake
@@ -243,7 +252,19 @@ class FieldFrontend:
         if self.captured is not None:
             self.captured.append((lo.t_ns, lo.carrier_phase, lo.locked))
         psi, self._psi0 = continuous_phase(lo.carrier_phase, self._psi0)
+        n_keep = len(t) + int(2 * self.demod.expected) + 2  # this chunk and two windows more
+        self._psi_t = np.concatenate([self._psi_t, t])[-n_keep:]
+        self._psi_v = np.concatenate([self._psi_v, psi])[-n_keep:]
         return self._measure(*self.demod.push_pair(t, b, R_HM, psi))
+
+    def _psi_at(self, t_ns: int) -> np.ndarray:
+        """The demodulator's reference phase psi (n,) [rad] at t_ns (interpolated)."""
+        ts = self._psi_t
+        if len(ts) == 0:
+            return np.zeros(self.n)
+        x = (ts - ts[0]).astype(float)
+        u = float(t_ns - ts[0])
+        return np.array([np.interp(u, x, self._psi_v[:, i]) for i in range(self.n)])
 
     def flush(self) -> FieldMeasurements:
         """Emit the last (partial) window."""
@@ -271,15 +292,19 @@ class FieldFrontend:
                 # output is an invalid zero
                 b[w] = 0.0
                 continue
+            psi_c = self._psi_at(int(wM.t_ns[w]))
             if clipped:
                 # the H fit lost its clipped samples: the carrier phase from the M axes that
                 # kept theirs (sum_j Z_j^2 and |Z|^2 are rotation invariant), without the
                 # cross-coil check (it needs the whole vector in a dock-aligned frame)
                 zM = np.where(wM.axes[w][None], wM.z[w], 0.0)
                 R = self._R_HM(np.array([wM.t_ns[w]]))[0]
-                s = self.tracker.update(zM @ R.T, int(wM.t_ns[w]), cross_check=False)
+                nv = np.where(wM.axes[w][None], _complex_var(wM.cov[w], re, im), 0.0)
+                s = self.tracker.update(zM @ R.T, int(wM.t_ns[w]), cross_check=False,
+                                        psi_c=psi_c, noise_var=nv)
             else:
-                s = self.tracker.update(wH.z[w], int(wH.t_ns[w]))
+                s = self.tracker.update(wH.z[w], int(wH.t_ns[w]), psi_c=psi_c,
+                                        noise_var=_complex_var(wH.cov[w], re, im))
             phi = self.tracker.carrier_phase
             b[w] = np.real(wM.z[w] * np.exp(-1j * phi)[:, None])
             # var = u^T C u, u = (cos phi, sin phi), C the (Re, Im) covariance per coil and axis
@@ -325,11 +350,11 @@ def continuous_phase(psi: np.ndarray, psi0: np.ndarray | None) -> tuple[np.ndarr
     """(psi - psi0, psi0): the lock-in's tracked carrier phase psi (N, n) [rad] without its
     initialisation step. psi is exactly 0 until the tracker's first update (when the lock-in
     amplitude passes its gate, ~4 s after the front end starts) and then jumps to the first
-    measured carrier phase (any angle); the window-rate sign loop (0.05 Hz) takes ~2.5 s to
-    follow that jump, and meanwhile the windows are projected cos(jump) short (measured:
-    16-42 % low at 0.4 % reported std, seed 5) - right at the handshake when the dive starts
-    there, which biased the common scale low. psi0 (n,): the latched first value per coil
-    (NaN: not yet), carried between chunks."""
+    measured carrier phase (any angle). The window tracker takes psi as a known input
+    (:mod:`emfusion.frontend.window_carrier`), but a jump inside a window breaks that
+    window's fit, and a slower loop once took ~2.5 s to follow it (windows projected
+    16-42 % short at the handshake). psi0 (n,): the latched first value per coil (NaN: not
+    yet), carried between chunks."""
     psi = np.array(psi, dtype=float)
     p0 = np.full(psi.shape[1], np.nan) if psi0 is None else np.array(psi0, dtype=float)
     if np.isfinite(p0).all():  # (every coil latched: the usual case)

@@ -358,16 +358,7 @@ class CarrierSignTracker(_SignTracker):
         noise_power = np.maximum(2.0 * self.noise_fast, 1e-6 * self.noise_std**2)
         # debiased |a|^2 / noise power: |w| alone is O(noise power) on pure noise
         snr2 = np.maximum(total - noise_power, 0.0) / noise_power
-        fresh = np.isnan(self.theta)
-        self.theta = np.where(fresh, np.angle(w), self.theta)
-        wn = 2.0 * np.pi * cfg.loop_bandwidth_hz
-        pred = self.theta + self.rate * dt
-        err = np.angle(w * np.exp(-1j * pred))
-        c = snr2 / (snr2 + cfg.snr0**2)
-        self.theta = pred + c * (2.0 * cfg.damping * wn * dt) * err
-        # the frequency state adapts only at good SNR (c^2), so noise cannot spin it up
-        self.rate = np.minimum(np.maximum(self.rate + c * c * (wn * wn * dt) * err, -cfg.max_rate_rad_s),
-                               cfg.max_rate_rad_s)  # (np.clip, without its overhead)
+        self._loop(w, total, snr2, dt)
         r0 = self._due(t_ns)
         phasor = np.exp(-1j * self.carrier_phase)[:, None]
         if r0 is not None:
@@ -390,6 +381,20 @@ class CarrierSignTracker(_SignTracker):
         sector = self._update_sector(v, var, valid)
         return SignedField(t_ns, v, var, valid, sector,
                            np.sqrt(snr2) if self.handshook else np.zeros(self.n))
+
+    def _loop(self, w: np.ndarray, total: np.ndarray, snr2: np.ndarray, dt: float) -> None:
+        """One step of the 2-phi loop on w = sum_j Z_j^2 (n,) (total = sum_j |Z_j|^2)."""
+        cfg = self.cfg
+        fresh = np.isnan(self.theta)
+        self.theta = np.where(fresh, np.angle(w), self.theta)
+        wn = 2.0 * np.pi * cfg.loop_bandwidth_hz
+        pred = self.theta + self.rate * dt
+        err = np.angle(w * np.exp(-1j * pred))
+        c = snr2 / (snr2 + cfg.snr0**2)
+        self.theta = pred + c * (2.0 * cfg.damping * wn * dt) * err
+        # the frequency state adapts only at good SNR (c^2), so noise cannot spin it up
+        self.rate = np.minimum(np.maximum(self.rate + c * c * (wn * wn * dt) * err, -cfg.max_rate_rad_s),
+                               cfg.max_rate_rad_s)  # (np.clip, without its overhead)
 
     def _cross_check(self, v: np.ndarray, valid: np.ndarray, dt: float) -> np.ndarray:
         """Off-axis pair consistency: sign(v_i[j] v_j[i] m_i m_j) must be +; undo one-coil slips."""
