@@ -93,7 +93,7 @@ def test_signs_and_projection_follow_the_handshake():
     # the projection Re(Z e^{-i phi_c}) returns the signed dipole field after the handshake
     dw = np.zeros(3)
     sigma = 1e-3 * np.linalg.norm(dipole_field(R0[None], MOMENTS[0])[0])
-    t_ns, Z, psi, res = windows(20, dw, sigma, lambda t: np.zeros((len(t), 3)), seed=5)
+    t_ns, Z, psi, _ = windows(20, dw, sigma, lambda t: np.zeros((len(t), 3)), seed=5)
     tr = WindowCarrierTracker(MOMENTS, sigma, WINDOW_TRACKER)
     phi = run(tr, t_ns, Z, psi, sigma, True)
     b = np.stack([dipole_field(R0[None], m)[0] for m in MOMENTS])
