@@ -41,9 +41,10 @@ class Coil:
     current_a: float = 1.0
     core_diameter_m: float = 0.12
     # winding length along the axis [m] (model "loop": a solenoid of this length; 0 = one
-    # flat loop). Wound as n separate layers or turns over a length L, give L sqrt(1 - 1/n^2)
-    # (the same second moment along the axis, docs/method.md)
+    # flat loop), and the winding's sections: 0 = turns spread uniformly over length_m; n > 0
+    # = n coaxial groups of turns, each at the middle of its share of length_m (docs/method.md)
     length_m: float = 0.0
+    sections: int = 0
     moment_am2: float | None = None  # overrides turns * current * area when given
     moment_sigma: float = 0.1  # relative std of the moment (online calibration prior; 0 = fixed)
 
@@ -254,7 +255,7 @@ _NON_NEGATIVE = {
     "gyro_bias_random_walk", "accel_bias_random_walk", "gyro_bias_init", "accel_bias_init",
     "noise_std_pa", "atmospheric_pressure_pa", "pixel_noise", "blur_px", "activation_snr",
     "cx", "cy", "id", "ls_poly_order", "moment_sigma", "fusion_min_snr", "fusion_hold_s",
-    "impulse_k", "length_m",
+    "impulse_k", "length_m", "sections",
 }
 
 

@@ -194,6 +194,52 @@ def test_solenoid_model_matches_magpylib(beacon, length):
         assert rel_err(flat, ref, 1).max() > (0.002 if length < 0.05 else 0.05)
 
 
+@pytest.mark.parametrize("sections", [2, 3, 5, 9])
+def test_sectioned_winding_matches_magpylib(beacon, sections):
+    """A winding in n sections (coaxial groups of turns at the middles of their shares of
+    0.11 m): n <= 6 summed exactly, against magpylib's n loops down to 0.08 m (inside the
+    winding's reach, where the uniform solenoid is 2-20 % off); n = 9 as the uniform
+    winding of the same second moment, from 0.12 m."""
+    import dataclasses
+
+    length = 0.11
+    coils = tuple(dataclasses.replace(c, length_m=length, sections=sections)
+                  for c in beacon.coils)
+    sec = dataclasses.replace(beacon, coils=coils)
+    r = random_points(400, seed=8)
+    near = 0.08 if sections <= 6 else 0.12
+    r = r[np.linalg.norm(r, axis=1) >= near]
+    B = coil_fields(r, sec, model="loop")
+    offsets = ((np.arange(sections) + 0.5) / sections - 0.5) * length
+    for i, c in enumerate(coils):
+        rot = Rotation.align_vectors([c.axis], [[0.0, 0.0, 1.0]])[0]
+        axis = np.asarray(c.axis, float)
+        ref = sum(magpylib.current.Circle(current=c.turns * c.current_a / sections,
+                                          diameter=c.core_diameter_m, orientation=rot,
+                                          position=o * axis).getB(r)
+                  for o in offsets) * (MU0 / MU0_CODATA)
+        assert rel_err(B[:, i], ref, 1).max() < (1e-8 if sections <= 6 else 2e-3)
+    if sections <= 3:  # the uniform solenoid of the length is far off this close
+        uni = dataclasses.replace(beacon, coils=tuple(dataclasses.replace(c, length_m=length)
+                                                      for c in beacon.coils))
+        off = rel_err(coil_fields(r, uni, model="loop")[:, 0], B[:, 0], 1).max()
+        assert off > (0.05 if sections == 2 else 0.02)
+
+
+def test_sectioned_winding_jacobian_matches_central_differences(beacon):
+    import dataclasses
+
+    sec = dataclasses.replace(beacon, coils=tuple(dataclasses.replace(c, length_m=0.1, sections=3)
+                                                  for c in beacon.coils))
+    r = random_points(200, seed=9)
+    r = r[np.linalg.norm(r, axis=1) >= 0.15]
+    h = 1e-5 * (np.linalg.norm(r, axis=1) - 0.1)
+    Ja = coil_field_jacobians(r, sec, model="loop")
+    for i in range(len(sec.coils)):
+        Jn = central_difference(lambda x, i=i: coil_fields(x, sec, model="loop")[:, i], r, h)
+        assert rel_err(Ja[:, i], Jn, (1, 2)).max() < 1e-6
+
+
 def test_solenoid_jacobian_matches_central_differences(beacon):
     import dataclasses
 

@@ -23,8 +23,8 @@ Draw (uniform unless stated; same seed and variant, same dive):
 - hardware errors of the truth: coil frequencies +-0.5 %, moments +-10 %, magnetometer
   misalignment 0-5 deg about a random axis.
 - coil windings: 0-0.12 m long (1-5 loops, each at the middle of its share of the length);
-  the config states the winding as built (``length_m`` = L sqrt(1 - 1/n^2), the uniform
-  winding with the same second moment along the axis: whoever wound the coil knows it).
+  the config states the winding as built (``length_m`` = L, ``sections`` = n: whoever wound
+  the coil knows it).
 - nominal hardware (in the config): 4 or 6 markers of 8-12 cm on a 8-12 cm ring at
   -5..+15 cm, ring rotated at random; camera 0.25-0.40 m ahead, +-5 cm, +-3 deg; depth
   sensor on or off (p = 0.5). The magnetometer clips at its range (+-2.5 G).
@@ -219,9 +219,9 @@ def nominal_config(sc: BenchScenario, base: Config | None = None) -> Config:
                       tuple(Marker(i, p, r) for i, p, r in sc.markers))
     cam: Camera = dataclasses.replace(cfg.camera, position_m=sc.camera_position_m,
                                       rpy_deg=sc.camera_rpy_deg)
-    length = sc.coil_length_m * math.sqrt(1.0 - 1.0 / sc.coil_loops**2)
     beacon = dataclasses.replace(cfg.beacon, coils=tuple(
-        dataclasses.replace(c, length_m=length) for c in cfg.beacon.coils))
+        dataclasses.replace(c, length_m=sc.coil_length_m, sections=sc.coil_loops)
+        for c in cfg.beacon.coils))
     return cfg.replace(beacon=beacon, markers=markers, camera=cam,
                        depth=dataclasses.replace(cfg.depth, enabled=sc.depth))
 
