@@ -136,6 +136,9 @@ BAD = [
     ("infinite value", "gravity = 9.81", "gravity = inf", "depth.gravity", "finite"),
     ("unknown dock mount", 'mount = "hanging"', 'mount = "floating"', "dock.mount", "fixed"),
     ("zero wave period", "wave_period_s = 6.0", "wave_period_s = 0.0", "dock.wave_period_s", "> 0"),
+    ("negative sections", "sections = 0", "sections = -2", "beacon.coils[0].sections", ">= 0"),
+    ("fractional sections", "sections = 0", "sections = 1.5", "beacon.coils[0].sections",
+     "integer"),
 ]
 
 
