@@ -46,12 +46,13 @@ class SmootherParams:
     attach_tol_s: float = 0.002
     field_timeout_s: float = 2.0
     valid_max_std_m: float = 0.1
-    # iSAM2 relinearises a variable once its update passes this (m, rad, m/s): near the
-    # beacon the field bends within millimetres (3 % per mm at 0.1 m, more beside a winding),
-    # and a state 1-3 cm off its linearisation point drifted away while accepting windows
-    # (independent bench seed 14 in contact: online inside 0.3 m 31.6 -> 3.5 mm at 0.005);
-    # docking dives 1-3 (0.5 % frequency errors): online 0.3-1.5 m 0-10 % better, batch same
-    relinearize_threshold: float = 0.005
+    # iSAM2 relinearises a variable once its update passes this (rad, m, m/s, ...), and the
+    # positions of X and D once theirs passes relinearize_position_m [m]: near the beacon the
+    # field bends within millimetres (3 % per mm at 0.1 m, more beside a winding), and with
+    # 0.05 m a state 1-3 cm off its linearisation point drifted away in contact while still
+    # accepting windows (independent bench seed 14: online inside 0.3 m 31.6 -> 3.5 mm)
+    relinearize_threshold: float = 0.05
+    relinearize_position_m: float = 0.005
     relinearize_skip: int = 1
     marginalise_every_s: float = 5.0  # block: 1 s cost 33 ms each second, 2 s 10 ms, 5 s p99 8 ms
     wildfire_threshold: float = 1e-6
