@@ -129,11 +129,12 @@ def test_scenario_trajectory(seed):
 def test_nominal_config_carries_no_perturbation(tmp_path):
     sc = ind.draw_scenario(5, "gains")
     cfg = ind.nominal_config(sc)
-    # the beacon as configured, with the winding as built (the same second moment)
-    L = sc.coil_length_m * np.sqrt(1 - 1 / sc.coil_loops**2)
-    assert all(c.length_m == pytest.approx(L) for c in cfg.beacon.coils)
+    # the beacon as configured, with the winding as built (its length and sections)
+    assert all(c.length_m == sc.coil_length_m and c.sections == sc.coil_loops
+               for c in cfg.beacon.coils)
     assert cfg.beacon == dataclasses.replace(CFG.beacon, coils=tuple(
-        dataclasses.replace(c, length_m=cn.length_m) for c, cn in zip(CFG.beacon.coils, cfg.beacon.coils)))
+        dataclasses.replace(c, length_m=cn.length_m, sections=cn.sections)
+        for c, cn in zip(CFG.beacon.coils, cfg.beacon.coils)))
     assert cfg.magnetometer == CFG.magnetometer
     assert cfg.depth.enabled == sc.depth and len(cfg.markers.markers) == len(sc.markers)
     assert cfg.camera.rpy_deg == sc.camera_rpy_deg
