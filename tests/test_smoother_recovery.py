@@ -295,7 +295,9 @@ def test_faded_windows_on_the_returning_ramp_are_gated():
     over [8, 12) s): the NIS gate takes the prediction's covariance at the window's own
     keyframe. With the covariance of the newest emitted estimate (an IMU prediction up to
     0.35 s newer, grown since) partly faded windows on the returning ramp passed and pulled
-    the estimate 67 cm off (reported std 3 cm); now 4.2 cm, and 1 cm after 14 s."""
+    the estimate 67 cm off (reported std 3 cm). The first window after the gap, its fix off
+    the prediction and not yet confirmed by the next one, is held out: 3.7 cm, 1.3 cm after
+    14 s (attaching it unconfirmed: 7.1 cm, 12.6 cm with positions relinearised at 5 mm)."""
     from emfusion.frontend.pipeline import smoother_measurements
     from emfusion.simulation import faults
 
@@ -309,6 +311,7 @@ def test_faded_windows_on_the_returning_ramp_are_gated():
     est = replay(sm, dive, fm).estimates()
     e = np.linalg.norm(est.position - truth.interp_r(est.t_ns), axis=1)
     t = (est.t_ns - truth.t_ns[0]) * 1e-9
-    assert e.max() < 0.10, e.max()
+    assert e.max() < 0.06, e.max()
     assert e[t > 14.0].max() < 0.03
     assert sm.counts["gate_prior_anchor"] > 0
+    assert sm.counts["window_unconfirmed"] >= 1

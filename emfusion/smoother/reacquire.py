@@ -388,7 +388,9 @@ def screen(sm, k: int, x, d, b, cov, valid, r_pred: np.ndarray, v=None):
             sm.gate.pending = None
             return r_pred
         if not sm.gate.confirm(x, d, r, c, sm.counts):  # a window on the returning ramp
-            return r_pred  # may be partly faded: its fix must agree with the next one's
+            # may be partly faded: held out until the next window's fix agrees with its own
+            sm.counts["window_unconfirmed"] += 1
+            return None
         sm.counts["refix"] += 1
     else:
         sm.counts["reacquired"] += 1
