@@ -19,7 +19,7 @@ from scipy.spatial.transform import Rotation
 
 from emfusion.config import MU0, load_config
 from emfusion.geometry import rot_x, rot_z
-from emfusion.physics.beacon import coil_field_jacobians, coil_fields
+from emfusion.physics.beacon import coil_field_jacobians, coil_fields, finite_coil, loop_fields
 from emfusion.physics.dipole import dipole_field, dipole_jacobian
 from emfusion.physics.loop import loop_field, loop_jacobian
 from emfusion.physics.magnetometer import digitise, excitation, ideal_field_body
@@ -206,6 +206,31 @@ def test_solenoid_jacobian_matches_central_differences(beacon):
     for i in range(len(sol.coils)):
         Jn = central_difference(lambda x, i=i: coil_fields(x, sol, model="loop")[:, i], r, h)
         assert rel_err(Ja[:, i], Jn, (1, 2)).max() < 1e-6
+
+
+@pytest.mark.parametrize("length", [0.0, 0.1])
+def test_finite_coil_point_equals_vectorised_model(beacon, length):
+    # the one-point evaluator of the factors is the vectorised model called on that point,
+    # operation for operation (bit for bit), off the axis, within the near-axis series and
+    # on it; the field alone too. (Over many points at once the quadrature's matrix product
+    # has another shape, and BLAS may round its last bit otherwise: 1e-15 relative.)
+    b = dataclasses.replace(beacon, coils=tuple(dataclasses.replace(c, length_m=length)
+                                                for c in beacon.coils))
+    r = random_points(100, seed=11, rmin=0.15)
+    axis = unit(b.coils[0].axis)
+    r = np.vstack([r, 0.3 * axis, 0.3 * axis + 1e-7 * unit(np.cross(axis, [1.0, 2.0, 3.0]))])
+    fs = [finite_coil(c, b.mu_r) for c in b.coils]
+    for n in range(len(r)):
+        B, J = coil_fields(r[n:n + 1], b, "loop")[0], coil_field_jacobians(r[n:n + 1], b, "loop")[0]
+        for i, f in enumerate(fs):
+            Bn, Jn = f(r[n].copy(), True)
+            assert np.array_equal(Bn, B[i]) and np.array_equal(Jn, J[i])
+            Bf, none = f(r[n].copy(), False)
+            assert none is None and np.array_equal(Bf, B[i])
+        assert np.array_equal(loop_fields(r[n], b), B)
+    Ball = coil_fields(r, b, "loop")
+    one = np.array([loop_fields(x, b) for x in r])
+    assert np.abs(one - Ball).max() <= 1e-14 * np.abs(Ball).max()
 
 
 # ------------------------------------------------------------------ Jacobians

@@ -26,7 +26,6 @@ with J = dB_i/dr, b_B = R_BD B_i, and b_M = R_BM^T b_B.
 
 from __future__ import annotations
 
-import dataclasses
 from functools import lru_cache, partial
 
 import gtsam
@@ -37,7 +36,7 @@ from emfusion.config import Beacon
 from emfusion.errors import EstimationError
 from emfusion.frontend.measurements import axis_mask
 from emfusion.geometry import skew
-from emfusion.physics.beacon import MODELS, coil_field_jacobians, coil_fields
+from emfusion.physics.beacon import MODELS, coil_fields, finite_coil, loop_fields
 from emfusion.physics.point import dipole_point
 
 ROBUST_DEFAULT_K = {"huber": 1.345, "cauchy": 2.3849}  # 95 % efficiency constants
@@ -95,20 +94,13 @@ def _coil_model(beacon: Beacon, coil_index: int, model: str):
         m = tuple(coil.moment * float(a) for a in coil.axis)
         mu_r = beacon.mu_r
         return lambda r, jac: dipole_point(r, m, mu_r, jac)
-    one = dataclasses.replace(beacon, coils=(coil,))
-
-    def field(r: np.ndarray, jac: bool) -> tuple[np.ndarray, np.ndarray | None]:
-        rr = r.reshape(1, 3)
-        B = coil_fields(rr, one, model)[0, 0]
-        return B, (coil_field_jacobians(rr, one, model)[0, 0] if jac else None)
-
-    return field
+    return finite_coil(coil, beacon.mu_r)
 
 
 def model_error(r_hint: np.ndarray, beacon: Beacon) -> float:
     """max over the coils of |B_loop - B_dipole| at r_hint (3,) [m, in D] [T]."""
     rr = np.asarray(r_hint, dtype=float).reshape(1, 3)
-    diff = coil_fields(rr, beacon, "loop")[0] - coil_fields(rr, beacon, "dipole")[0]
+    diff = loop_fields(rr[0], beacon) - coil_fields(rr, beacon, "dipole")[0]
     return float(np.linalg.norm(diff, axis=1).max())
 
 

@@ -12,11 +12,13 @@ from 0.12 m for L <= 0.12 m and the paper's 0.12 m cores; tests/test_physics.py)
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 
-from emfusion.config import Beacon
+from emfusion.config import MU0, Beacon, Coil
 from emfusion.physics.dipole import dipole_field, dipole_jacobian
-from emfusion.physics.loop import loop_field, loop_jacobian
+from emfusion.physics.loop import _basis, loop_field, loop_field_jacobian, loop_jacobian
 
 MODELS = ("dipole", "loop")
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(6)
@@ -33,6 +35,47 @@ def _finite(fn, r: np.ndarray, c, mu_r: float) -> np.ndarray:
     rr = (r[:, None, :] - z[None, :, None] * axis).reshape(-1, 3)
     f = fn(rr, axis, c.radius_m, current, mu_r)
     return np.tensordot(0.5 * _GL_W, f.reshape(len(r), len(z), *f.shape[1:]), axes=(0, 1))
+
+
+def finite_coil(c: Coil, mu_r: float):
+    """Model "loop" of one coil at one point: a function r (3,) [m, D], jac -> (B (3,) [T],
+    dB/dr (3, 3) [T/m] or None), the values of :func:`coil_fields` and
+    :func:`coil_field_jacobians` (the same operations) from one evaluation of the elliptic
+    integrals, the coil's constants precomputed. Cached per (coil, mu_r)."""
+    try:
+        return _finite_coil(c, float(mu_r))
+    except TypeError:  # an unhashable coil
+        return _finite_coil.__wrapped__(c, float(mu_r))
+
+
+@lru_cache(maxsize=64)
+def _finite_coil(c: Coil, mu_r: float):
+    axis = np.asarray(c.axis, dtype=float)
+    U = _basis(axis)
+    cc = MU0 * mu_r * (c.moment / (np.pi * c.radius_m**2))
+    a = float(c.radius_m)
+    if c.length_m <= 0:
+        def one(r: np.ndarray, jac: bool):
+            B, J = loop_field_jacobian(r.reshape(1, 3), U, a, cc, jac)
+            return B[0], (J[0] if J is not None else None)
+
+        return one
+    za = ((0.5 * c.length_m * _GL_X)[:, None] * axis)  # (K, 3) quadrature loop centres [m]
+    k = len(_GL_X)
+    w = (0.5 * _GL_W).reshape(1, k)
+
+    def solenoid(r: np.ndarray, jac: bool):
+        # = _finite's (r[:, None, :] - z[None, :, None] * axis).reshape(-1, 3) and tensordot
+        B, J = loop_field_jacobian(r.reshape(1, 3) - za, U, a, cc, jac)
+        return (np.dot(w, B)[0], np.dot(w, J.reshape(k, 9)).reshape(3, 3) if jac else None)
+
+    return solenoid
+
+
+def loop_fields(r: np.ndarray, beacon: Beacon) -> np.ndarray:
+    """Model "loop": the peak field of each coil (n_coils, 3) [T] at one point r (3,) [m, D]
+    (= ``coil_fields(r[None], beacon, "loop")[0]``, by :func:`finite_coil`)."""
+    return np.array([finite_coil(c, beacon.mu_r)(r, False)[0] for c in beacon.coils])
 
 
 def _check_model(model: str) -> None:

@@ -116,9 +116,11 @@ def _local(a: float, rho: np.ndarray, z: np.ndarray, c: float, want_jac: bool) -
 
     c = mu N I [T m]. Dividing by rho keeps everything finite on the axis.
     """
+    near = rho < _SERIES_RHO * np.sqrt(a * a + z * z)
+    if not near.any():  # every point off the axis (the usual case): no masked copies
+        return _off_axis(a, rho, z, c, want_jac)
     n = len(rho)
     out = {k: np.empty(n) for k in ("bz", "brho_r", "bz_rho_r", "bz_z", "w")}
-    near = rho < _SERIES_RHO * np.sqrt(a * a + z * z)
     far = ~near
 
     if near.any():  # off-axis expansion of B0(z) = c a^2/2 f(z)
@@ -133,57 +135,56 @@ def _local(a: float, rho: np.ndarray, z: np.ndarray, c: float, want_jac: bool) -
         out["w"][near] = k0 * f3 / 8.0
 
     if far.any():
-        rf, zf = rho[far], z[far]
-        C = c / np.pi
-        r2 = rf * rf + zf * zf
-        al2 = (a - rf) ** 2 + zf * zf
-        be2 = (a + rf) ** 2 + zf * zf
-        be = np.sqrt(be2)
-        m = 4.0 * a * rf / be2
-        K, E = ellipk(m), ellipe(m)
-        P = (a * a - r2) * E + al2 * K  # B_z = C P / Q
-        Q = 2.0 * al2 * be
-        S = be2 * _g(m, K, E)  # = (a^2 + r^2) E - alpha^2 K; B_rho = C z S / (Q rho)
-        out["bz"][far] = C * P / Q
-        out["brho_r"][far] = C * zf * S / (Q * rf * rf)
-        if want_jac:
-            dK = (E - (1.0 - m) * K) / (2.0 * m * (1.0 - m))
-            dE = (E - K) / (2.0 * m)
-            m_rho = 4.0 * a * (a * a - rf * rf + zf * zf) / (be2 * be2)
-            m_z = -8.0 * a * rf * zf / (be2 * be2)
-            al2_rho, al2_z = -2.0 * (a - rf), 2.0 * zf
-            be_rho, be_z = (a + rf) / be, zf / be
-            P_rho = -2.0 * rf * E + (a * a - r2) * dE * m_rho + al2_rho * K + al2 * dK * m_rho
-            P_z = -2.0 * zf * E + (a * a - r2) * dE * m_z + al2_z * K + al2 * dK * m_z
-            Q_rho = 2.0 * (al2_rho * be + al2 * be_rho)
-            Q_z = 2.0 * (al2_z * be + al2 * be_z)
-            bz_rho = C * (P_rho * Q - P * Q_rho) / (Q * Q)
-            bz_z = C * (P_z * Q - P * Q_z) / (Q * Q)
-            out["bz_rho_r"][far] = bz_rho / rf
-            out["bz_z"][far] = bz_z
-            brho_rho = -out["brho_r"][far] - bz_z  # div B = 0
-            out["w"][far] = (brho_rho - out["brho_r"][far]) / (rf * rf)
+        for k, v in _off_axis(a, rho[far], z[far], c, want_jac).items():
+            out[k][far] = v
     return out
 
 
-def loop_field(
-    r: np.ndarray, axis: np.ndarray, radius_m: float, current_turns_a: float, mu_r: float = 1.0
-) -> np.ndarray:
-    """Field (N, 3) [T] at points r (N, 3) [m] of a loop of radius ``radius_m`` [m]
-    carrying ``current_turns_a`` = N I [A], centred at the origin with normal ``axis``."""
-    U, rl, rho, z = _cylindrical(r, axis)
-    q = _local(float(radius_m), rho, z, MU0 * mu_r * current_turns_a, want_jac=False)
+def _off_axis(a: float, rf: np.ndarray, zf: np.ndarray, c: float, want_jac: bool) -> dict[str, np.ndarray]:
+    """:func:`_local` at points off the axis (elliptic integrals; elementwise, so the same
+    values whether evaluated on all points or on a subset)."""
+    out = {}
+    C = c / np.pi
+    r2 = rf * rf + zf * zf
+    al2 = (a - rf) ** 2 + zf * zf
+    be2 = (a + rf) ** 2 + zf * zf
+    be = np.sqrt(be2)
+    m = 4.0 * a * rf / be2
+    K, E = ellipk(m), ellipe(m)
+    P = (a * a - r2) * E + al2 * K  # B_z = C P / Q
+    Q = 2.0 * al2 * be
+    S = be2 * _g(m, K, E)  # = (a^2 + r^2) E - alpha^2 K; B_rho = C z S / (Q rho)
+    out["bz"] = C * P / Q
+    out["brho_r"] = C * zf * S / (Q * rf * rf)
+    if want_jac:
+        dK = (E - (1.0 - m) * K) / (2.0 * m * (1.0 - m))
+        dE = (E - K) / (2.0 * m)
+        m_rho = 4.0 * a * (a * a - rf * rf + zf * zf) / (be2 * be2)
+        m_z = -8.0 * a * rf * zf / (be2 * be2)
+        al2_rho, al2_z = -2.0 * (a - rf), 2.0 * zf
+        be_rho, be_z = (a + rf) / be, zf / be
+        P_rho = -2.0 * rf * E + (a * a - r2) * dE * m_rho + al2_rho * K + al2 * dK * m_rho
+        P_z = -2.0 * zf * E + (a * a - r2) * dE * m_z + al2_z * K + al2 * dK * m_z
+        Q_rho = 2.0 * (al2_rho * be + al2 * be_rho)
+        Q_z = 2.0 * (al2_z * be + al2 * be_z)
+        bz_rho = C * (P_rho * Q - P * Q_rho) / (Q * Q)
+        bz_z = C * (P_z * Q - P * Q_z) / (Q * Q)
+        out["bz_rho_r"] = bz_rho / rf
+        out["bz_z"] = bz_z
+        brho_rho = -out["brho_r"] - bz_z  # div B = 0
+        out["w"] = (brho_rho - out["brho_r"]) / (rf * rf)
+    return out
+
+
+def _field_of(q: dict, rl: np.ndarray, U: np.ndarray) -> np.ndarray:
+    """B (N, 3) in D from the local quantities q of :func:`_local` at rl (N, 3)."""
     b_local = np.column_stack([q["brho_r"] * rl[:, 0], q["brho_r"] * rl[:, 1], q["bz"]])
     return b_local @ U.T
 
 
-def loop_jacobian(
-    r: np.ndarray, axis: np.ndarray, radius_m: float, current_turns_a: float, mu_r: float = 1.0
-) -> np.ndarray:
-    """dB_a/dr_b (N, 3, 3) [T/m] of :func:`loop_field` (analytic)."""
-    U, rl, rho, z = _cylindrical(r, axis)
-    q = _local(float(radius_m), rho, z, MU0 * mu_r * current_turns_a, want_jac=True)
-    n = len(rho)
+def _jacobian_of(q: dict, rl: np.ndarray, U: np.ndarray) -> np.ndarray:
+    """dB/dr (N, 3, 3) in D from q (with the partials) at rl (N, 3)."""
+    n = len(rl)
     xy = rl[:, :2]
     # top-left block = (dBrho/drho - Brho/rho) u u^T + Brho/rho I, with rho^2 u u^T = xy xy^T
     J = np.zeros((n, 3, 3))
@@ -194,3 +195,32 @@ def loop_jacobian(
     J[:, 2, :2] = q["bz_rho_r"][:, None] * xy
     J[:, 2, 2] = q["bz_z"]
     return np.einsum("ia,nab,jb->nij", U, J, U)
+
+
+def loop_field(
+    r: np.ndarray, axis: np.ndarray, radius_m: float, current_turns_a: float, mu_r: float = 1.0
+) -> np.ndarray:
+    """Field (N, 3) [T] at points r (N, 3) [m] of a loop of radius ``radius_m`` [m]
+    carrying ``current_turns_a`` = N I [A], centred at the origin with normal ``axis``."""
+    U, rl, rho, z = _cylindrical(r, axis)
+    q = _local(float(radius_m), rho, z, MU0 * mu_r * current_turns_a, want_jac=False)
+    return _field_of(q, rl, U)
+
+
+def loop_jacobian(
+    r: np.ndarray, axis: np.ndarray, radius_m: float, current_turns_a: float, mu_r: float = 1.0
+) -> np.ndarray:
+    """dB_a/dr_b (N, 3, 3) [T/m] of :func:`loop_field` (analytic)."""
+    U, rl, rho, z = _cylindrical(r, axis)
+    q = _local(float(radius_m), rho, z, MU0 * mu_r * current_turns_a, want_jac=True)
+    return _jacobian_of(q, rl, U)
+
+
+def loop_field_jacobian(r: np.ndarray, U: np.ndarray, radius_m: float, c: float,
+                        jac: bool) -> tuple[np.ndarray, np.ndarray | None]:
+    """(:func:`loop_field`, :func:`loop_jacobian` or None) at r (N, 3) [m] from one
+    evaluation of the elliptic integrals; U = the loop's basis (:func:`_basis` of its axis),
+    c = mu N I [T m] (mu0 mu_r times the ampere-turns). The same values as the two calls."""
+    rl = r @ U
+    q = _local(radius_m, np.hypot(rl[:, 0], rl[:, 1]), rl[:, 2], c, want_jac=jac)
+    return _field_of(q, rl, U), (_jacobian_of(q, rl, U) if jac else None)

@@ -86,10 +86,11 @@ def _model_corrected(b: np.ndarray, R_AD: np.ndarray, r: np.ndarray, beacon: Bea
     floor), so a dipole-only gate shut the near field out."""
     if beacon.model == "dipole":
         return b
-    from emfusion.physics.beacon import coil_fields
+    from emfusion.physics.beacon import coil_fields, loop_fields
 
     rr = np.asarray(r, dtype=float).reshape(1, 3)
-    diff = coil_fields(rr, beacon, beacon.model)[0] - coil_fields(rr, beacon, "dipole")[0]
+    model = loop_fields(rr[0], beacon) if beacon.model == "loop" else coil_fields(rr, beacon, beacon.model)[0]
+    diff = model - coil_fields(rr, beacon, "dipole")[0]
     return np.asarray(b, dtype=float) - diff @ R_AD.T
 
 
