@@ -99,3 +99,58 @@ def test_one_pass_replay_gets_the_two_pass_estimates(sim, tmp_path: Path) -> Non
     np.testing.assert_array_equal(a.t_ns, b.t_ns)
     np.testing.assert_array_equal(a.position, b.position)
     np.testing.assert_array_equal(a.cov, b.cov)
+
+
+def _records(dive):
+    """(kind, record) of a dive in stamp order as the reader delivers them, here without
+    its re-sorting (samples out of order reach the smoother)."""
+    from emfusion.io.records import ImuMsg, MagMsg, PressureMsg
+
+    ev = [(int(t), 1, "imu", ImuMsg(int(t), dive.imu.gyro[i], dive.imu.accel[i]))
+          for i, t in enumerate(dive.imu.t_ns)]
+    ev += [(int(t), 0, "mag", MagMsg(int(t), dive.mag.field[i])) for i, t in enumerate(dive.mag.t_ns)]
+    ev += [(int(t), 2, "pressure", PressureMsg(int(t), float(dive.pressure.pressure_pa[i])))
+           for i, t in enumerate(dive.pressure.t_ns)]
+    ev += [(int(f.t_ns), 3, "image", f) for f in dive.images]
+    ev.sort(key=lambda e: e[:2])
+    return [(k, r) for _, _, k, r in ev]
+
+
+def test_record_batcher_gives_the_per_record_estimates(sim) -> None:
+    """Array pushes of the samples between the points where a push does more than buffer
+    (RecordBatcher, as emfusion run): bit-identical estimates and the same counts as one
+    push per record, with an IMU outage (the magnetometer buffer fills: its own trigger),
+    non-finite and out-of-order IMU samples."""
+    from emfusion.io.records import ImuMsg
+    from emfusion.simulation.faults import dropout, nan_burst
+    from emfusion.smoother.online import OnlineSmoother
+    from emfusion.smoother.stream import RecordBatcher
+
+    dive, _ = dropout(sim, None, 3.0, 1.6, stream="imu")
+    dive, _ = nan_burst(dive, None, 1.2, 0.05, stream="imu")
+    recs = _records(dive)
+    imu = [i for i, (k, _) in enumerate(recs) if k == "imu"]
+    a, b = imu[500], imu[501]  # swapped: the later-stamped sample arrives first
+    recs[a], recs[b] = recs[b], recs[a]
+    late = recs[imu[700]][1]
+    recs.insert(imu[700] + 3, ("imu", ImuMsg(late.t_ns, late.gyro, late.accel)))  # a repeat
+    hs = handshake_from_args(_args(), dive, CFG)
+    recs = [(k, r) for k, r in recs if k != "image" or r.t_ns > hs.t_ns]
+    out = []
+    for batched in (False, True):
+        sm = OnlineSmoother(CFG, hs, SmootherParams(), frontend="auto", camera_info=dive.camera_info)
+        push = RecordBatcher(sm) if batched else sm
+        for kind, rec in recs:
+            push.push(kind, rec)
+        if batched:
+            push.flush()
+            assert push.n_chunks < len(recs) / 10
+        sm.finish()
+        out.append(sm)
+    ref, got = out
+    assert ref.counts == got.counts
+    assert ref.counts["imu_bad"] > 0 and ref.counts["imu_out_of_order"] >= 2
+    e, f = ref.estimates(), got.estimates()
+    assert len(e.t_ns) > 40
+    for name in ("t_ns", "position", "quat_DB", "cov", "velocity", "dock_z", "valid"):
+        np.testing.assert_array_equal(getattr(f, name), getattr(e, name))

@@ -184,17 +184,22 @@ def replay_file(args, cfg, params):
     """
     from emfusion.io.dive_reader import DiveIterator
     from emfusion.smoother.online import OnlineSmoother
+    from emfusion.smoother.stream import RecordBatcher
 
     it = DiveIterator(args.dive, cfg.topics)
     early = _Early(str(it.path))
-    sm = hs = None
+    sm = hs = batcher = None
     n = 0
 
     def push(kind, rec):
         if kind == "image" and (args.no_camera or rec.t_ns <= hs.t_ns):
             return 0
-        sm.push(kind, rec)
+        batcher.push(kind, rec)  # samples in chunks, with the effect of sm.push per record
         return 1
+
+    def start(hs):
+        sm = OnlineSmoother(cfg, hs, params, frontend="auto", camera_info=early.dive.camera_info)
+        return sm, RecordBatcher(sm)
 
     for kind, rec in it:
         if sm is not None:
@@ -203,14 +208,14 @@ def replay_file(args, cfg, params):
         early.add(kind, rec)
         hs = early.handshake(args, cfg, kind)
         if hs is not None:
-            sm = OnlineSmoother(cfg, hs, params, frontend="auto",
-                                camera_info=early.dive.camera_info)
+            sm, batcher = start(hs)
             n += sum(push(k, r) for k, r in early.records)
             early = None
     if sm is None:
         hs = early.handshake(args, cfg, "", final=True)
-        sm = OnlineSmoother(cfg, hs, params, frontend="auto", camera_info=early.dive.camera_info)
+        sm, batcher = start(hs)
         n += sum(push(k, r) for k, r in early.records)
+    batcher.flush()
     sm.finish()
     return sm, hs, n, it
 
