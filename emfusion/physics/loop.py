@@ -54,6 +54,7 @@ def _g_coefficients(n_terms: int) -> np.ndarray:
 
 
 _G = _g_coefficients(_N_TERMS)
+_G_REV = tuple(float(x) for x in _G[-2::-1])  # the Horner steps of polyval(m, _G), as floats
 
 
 def _g(m: np.ndarray, K: np.ndarray, E: np.ndarray) -> np.ndarray:
@@ -222,5 +223,62 @@ def loop_field_jacobian(r: np.ndarray, U: np.ndarray, radius_m: float, c: float,
     evaluation of the elliptic integrals; U = the loop's basis (:func:`_basis` of its axis),
     c = mu N I [T m] (mu0 mu_r times the ampere-turns). The same values as the two calls."""
     rl = r @ U
-    q = _local(radius_m, np.hypot(rl[:, 0], rl[:, 1]), rl[:, 2], c, want_jac=jac)
+    rho = np.hypot(rl[:, 0], rl[:, 1])
+    if len(rl) == 1:
+        rf, zf = float(rho[0]), float(rl[0, 2])
+        if not rf < _SERIES_RHO * math.sqrt(radius_m * radius_m + zf * zf):
+            return _one_point(radius_m, rf, zf, c, jac, rl, U)
+    q = _local(radius_m, rho, rl[:, 2], c, want_jac=jac)
     return _field_of(q, rl, U), (_jacobian_of(q, rl, U) if jac else None)
+
+
+def _one_point(a: float, rf: float, zf: float, c: float, jac: bool, rl: np.ndarray,
+               U: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """:func:`loop_field_jacobian` at one point off the axis, rl (1, 3) local: the operations
+    of :func:`_off_axis` on Python floats (IEEE double, the same results as on arrays of
+    one: x * x for the squares, sqrt correctly rounded, the series of :func:`_g` by the same
+    Horner steps as numpy's polyval), then the same matrix products as :func:`_field_of`
+    and :func:`_jacobian_of`."""
+    C = c / math.pi
+    r2 = rf * rf + zf * zf
+    am = a - rf
+    ap = a + rf
+    al2 = am * am + zf * zf
+    be2 = ap * ap + zf * zf
+    be = math.sqrt(be2)
+    m = 4.0 * a * rf / be2
+    K, E = float(ellipk(m)), float(ellipe(m))
+    P = (a * a - r2) * E + al2 * K
+    Q = 2.0 * al2 * be
+    if m < _SERIES_M:
+        g = _G[-1] + m * 0.0
+        for gi in _G_REV:
+            g = gi + g * m
+    else:
+        g = (1.0 - 0.5 * m) * E - (1.0 - m) * K
+    S = be2 * g
+    bz = C * P / Q
+    brho_r = C * zf * S / (Q * rf * rf)
+    x, y = float(rl[0, 0]), float(rl[0, 1])
+    B = np.array([[brho_r * x, brho_r * y, bz]]) @ U.T
+    if not jac:
+        return B, None
+    dK = (E - (1.0 - m) * K) / (2.0 * m * (1.0 - m))
+    dE = (E - K) / (2.0 * m)
+    m_rho = 4.0 * a * (a * a - rf * rf + zf * zf) / (be2 * be2)
+    m_z = -8.0 * a * rf * zf / (be2 * be2)
+    al2_rho, al2_z = -2.0 * am, 2.0 * zf
+    be_rho, be_z = ap / be, zf / be
+    P_rho = -2.0 * rf * E + (a * a - r2) * dE * m_rho + al2_rho * K + al2 * dK * m_rho
+    P_z = -2.0 * zf * E + (a * a - r2) * dE * m_z + al2_z * K + al2 * dK * m_z
+    Q_rho = 2.0 * (al2_rho * be + al2 * be_rho)
+    Q_z = 2.0 * (al2_z * be + al2 * be_z)
+    bz_rho = C * (P_rho * Q - P * Q_rho) / (Q * Q)
+    bz_z = C * (P_z * Q - P * Q_z) / (Q * Q)
+    bz_rho_r = bz_rho / rf
+    w = (-brho_r - bz_z - brho_r) / (rf * rf)
+    wx, wy = w * x, w * y
+    J = np.array([[[wx * x + brho_r, wx * y, bz_rho_r * x],
+                   [wy * x, wy * y + brho_r, bz_rho_r * y],
+                   [bz_rho_r * x, bz_rho_r * y, bz_z]]])
+    return B, np.einsum("ia,nab,jb->nij", U, J, U)
