@@ -50,3 +50,25 @@ def test_sightings_are_decoded_at_the_default_interval_and_hold_the_estimate(hol
     # give about a decimetre here (measured 123 mm)
     assert rms < 0.010
     assert rms < rms_fields / 5
+
+
+def test_shared_sightings_decode_each_frame_once_with_the_same_estimates(hold, monkeypatch):
+    """Two smoothers replaying the same frames with one ``sightings`` dict (the batch
+    smoother's passes): the second decodes nothing and gives the first one's estimates."""
+    from emfusion.smoother import online
+
+    dive, _truth, hs = hold
+    calls = []
+    real = online.sight_markers
+    monkeypatch.setattr(online, "sight_markers", lambda *a: calls.append(1) or real(*a))
+    sights: dict = {}
+    out = []
+    for _ in range(2):
+        sm = OnlineSmoother(CFG, hs, frontend="auto", camera_info=dive.camera_info,
+                            sightings=sights)
+        replay(sm, dive, use_images=True)
+        out.append((sm.estimates(), len(calls)))
+    (a, n1), (b, n2) = out
+    assert n1 >= 15 and n2 == n1 and sm.counts["aruco"] >= 15
+    np.testing.assert_array_equal(a.position, b.position)
+    np.testing.assert_array_equal(a.cov, b.cov)

@@ -262,8 +262,9 @@ def smooth(dive, cfg: Config, handshake, measurements: FieldMeasurements | None 
     if measurement_grid is None and measurements is not None and len(measurements) > 1:
         win = int(np.median(np.diff(measurements.t_ns)))
         measurement_grid = (int(measurements.t_ns[0]), win)
+    sights: dict = {}  # the camera frames decoded once for both passes
     sm = fixed_lag_pass(dive, cfg, handshake, p, measurements, frontend, measurement_grid,
-                        use_images, progress)
+                        use_images, progress, sights)
     graph, vals = sm.recorded()
     tt["online_pass"], tt["online_pass_cpu"] = time.perf_counter() - t, time.process_time() - c
     fit = cfg.dock.fit_sea if fit_sea is None else fit_sea
@@ -276,7 +277,7 @@ def smooth(dive, cfg: Config, handshake, measurements: FieldMeasurements | None 
             t, c = time.perf_counter(), time.process_time()
             p = p2
             sm = fixed_lag_pass(dive, cfg, handshake, p, measurements, None, measurement_grid,
-                                use_images, progress)
+                                use_images, progress, sights)
             graph, vals = sm.recorded()
             tt["online_pass2"], tt["online_pass2_cpu"] = time.perf_counter() - t, time.process_time() - c
     t, c = time.perf_counter(), time.process_time()
@@ -306,16 +307,18 @@ def smooth(dive, cfg: Config, handshake, measurements: FieldMeasurements | None 
 
 
 def fixed_lag_pass(dive, cfg: Config, handshake, p: SmootherParams, measurements, frontend=None,
-                   measurement_grid=None, use_images: bool = False, progress: bool = False) -> OnlineSmoother:
+                   measurement_grid=None, use_images: bool = False, progress: bool = False,
+                   sightings: dict | None = None) -> OnlineSmoother:
     """The recording fixed-lag pass of :func:`smooth` (``batch_lag_s`` lag, batch keyframes;
-    no covariances): ``.recorded()`` gives its graph and values, ``.times`` the keyframes."""
+    no covariances): ``.recorded()`` gives its graph and values, ``.times`` the keyframes.
+    ``sightings``: the marker sightings of the frames, shared between passes."""
     # the fixed-lag pass only initialises Gauss-Newton: a 2 s lag is 20 % cheaper than 5 s
     # (120 s docking: same iterations and result), an infinite one 3x dearer
     pi = dataclasses.replace(p, lag_s=min(p.lag_s, p.batch_lag_s), keyframe_dt_s=p.batch_keyframe_dt_s,
                              online_keyframe_dt_s=p.batch_keyframe_dt_s,
                              slope_factors=p.batch_slope_factors)
     sm = OnlineSmoother(cfg, handshake, pi, frontend=frontend, measurement_grid=measurement_grid,
-                        record=True, keep_history=False)
+                        record=True, keep_history=False, sightings=sightings)
     sm.covariances = False  # only the recorded graph and values are used
     replay(sm, dive, measurements, use_images=use_images, progress=progress)
     return sm

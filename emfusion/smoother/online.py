@@ -75,12 +75,14 @@ class OnlineSmoother:
     keep_history : keep every emitted estimate (for files); poll() works either way.
     aruco_min_interval_s : camera frames closer than this to the last decoded one are
         skipped (0.25 s: docking hold error 17-20 -> 3-5 mm against 1 s; 0.1 s no better).
+    sightings : a dict shared by smoothers replaying the same frames (the batch smoother's
+        passes): each frame object is decoded once, its sighting reused.
     """
 
     def __init__(self, cfg: Config, handshake, params: SmootherParams | None = None, *,
                  frontend=None, measurement_grid: tuple[int, int] | None = None,
                  record: bool = False, keep_history: bool = True, camera_info=None,
-                 aruco_min_interval_s: float = 0.25) -> None:
+                 aruco_min_interval_s: float = 0.25, sightings: dict | None = None) -> None:
         self.cfg = cfg
         self.p = resolve(params, cfg)
         self.hs = handshake
@@ -127,6 +129,7 @@ class OnlineSmoother:
         self._latest = None  # (k, estimates of keyframe k) fetched after its update
         self.covariances = True  # False: emitted covariances stay the first one (batch pass)
         self._camera_info = camera_info
+        self._sightings = sightings  # id(frame) -> (frame, camera info, sighting)
         self._aruco_dt_ns = round(aruco_min_interval_s * 1e9)
         self._last_aruco_t = self.t0
         # magnetometer samples at or above this (T, any axis) are saturated
@@ -289,7 +292,7 @@ class OnlineSmoother:
             self._camera_info = camera_info
         if t - self._last_aruco_t < self._aruco_dt_ns:
             return
-        bid = sight_markers(frame, self.cfg, self._camera_info)
+        bid = self._sight(frame)
         self._last_aruco_t = t
         if bid is None:
             return
@@ -298,6 +301,18 @@ class OnlineSmoother:
             self._future_aruco.append(bid)
         else:
             self._attach_aruco(bid)
+
+    def _sight(self, frame):
+        """:func:`sight_markers` of ``frame``, from ``sightings`` if this frame object was
+        decoded with this camera info before."""
+        if self._sightings is None:
+            return sight_markers(frame, self.cfg, self._camera_info)
+        hit = self._sightings.get(id(frame))
+        if hit is not None and hit[0] is frame and hit[1] is self._camera_info:
+            return hit[2]
+        bid = sight_markers(frame, self.cfg, self._camera_info)
+        self._sightings[id(frame)] = (frame, self._camera_info, bid)
+        return bid
 
     # ----------------------------------------------------------------- output
     def poll(self) -> Estimate | None:
