@@ -133,7 +133,7 @@ class OnlineCalibration:
             return
         if not (np.all(np.isfinite(s)) and np.all(np.isfinite(R.matrix())) and np.all(s > 0)):
             return
-        sm.gate.beacon = scaled_beacon(self.cfg, s)
+        sm.gate.set_scales(self.cfg, s)  # (scaled_beacon, built when the gate next needs it)
         sm.builder.R_BM = R
 
     def marginals(self, isam) -> tuple[np.ndarray, np.ndarray]:

@@ -253,10 +253,31 @@ class WindowGate:
 
         self.p = params
         self.beacon = beacon
+        self._scaled = None  # (cfg, coil scales) of a beacon not built yet (set_scales)
         self._q = {m: float(chi2.ppf(params.gate_prob, m)) for m in (3, 6, 9, 12)}
         self.rejected = 0
         self.rms0 = 0.0  # whitened RMS of the last window at the prediction
         self.pending = None  # (fix in W, vehicle position in W, fix cov in W)
+
+    @property
+    def beacon(self) -> Beacon:
+        """The beacon the gate predicts with (built on first use after :meth:`set_scales`)."""
+        if self._scaled is not None:
+            from emfusion.smoother.calibration import scaled_beacon
+
+            self._beacon = scaled_beacon(*self._scaled)
+            self._scaled = None
+        return self._beacon
+
+    @beacon.setter
+    def beacon(self, beacon: Beacon) -> None:
+        self._beacon, self._scaled = beacon, None
+
+    def set_scales(self, cfg, scales: np.ndarray) -> None:
+        """Predict with ``cfg.beacon``'s coil moments times ``scales`` (n,) from now on
+        (the beacon is built when next used: the estimates change at every update, the
+        gate is asked at every window)."""
+        self._scaled = (cfg, np.array(scales, dtype=float))
 
     def screen(self, x, d, b, cov, valid, r_pred, P_r, R_BM, counts, after_gap: bool = False):
         """("accept" | "reject" | "reacquire", window-only fix r (3,) [m, D] or None, its
