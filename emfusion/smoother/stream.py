@@ -6,11 +6,13 @@ magnetometer samples to :class:`~emfusion.smoother.online.OnlineSmoother` as
 ``push_imu_batch`` / ``push_mag_batch`` chunks (one call per chunk instead of one per
 sample: ``emfusion run`` pushes 400 samples a second). A chunk ends where a per-sample push
 would do more than buffer: at the IMU sample reaching the next keyframe or output stamp
-(the smoother's ``t_next``), at the magnetometer sample filling the front end's buffer, and
-before any other record (pressure, image, camera info), which is pushed as it comes. So
-the smoother sees the same samples buffered at each of those points, in the same order of
+(the smoother's ``t_next``) and at the magnetometer sample filling the front end's buffer.
+Other records (pressure, image, camera info) are pushed as they come: they neither read
+the sample buffers nor change when samples are passed on, and keyframes and updates happen
+only at those two points, so buffering samples across them changes nothing. The smoother
+thus sees the same samples buffered at each point where it acts, in the same order of
 events, as with :meth:`OnlineSmoother.push` per record, and gives the same estimates; no
-estimate uses a sample stamped after it (the chunks never reach past the sample that makes
+estimate uses a sample stamped after it (a chunk never reaches past the sample that makes
 an estimate due).
 """
 
@@ -50,8 +52,7 @@ class RecordBatcher:
             self._mf.append(rec.field)
             if self._feed is not None and len(self._feed.mag) + len(self._mt) >= MAG_FEED_AT:
                 self._flush(mag_first=False)  # push_mag passes the buffer on from here
-        else:
-            self.flush()
+        else:  # pressure, image, camera info: they do not read the sample buffers
             self.sm.push(kind, rec)
 
     def flush(self) -> None:
