@@ -24,6 +24,7 @@ from emfusion.io.estimates import (
     write_estimates,
 )
 from emfusion.io.messages import RosMcapWriter, header
+from emfusion.io.records import KINDS, same_record
 from emfusion.io.tum import read_tum, write_tum
 
 T0 = 1_700_000_000_123_456_789  # ns; float64 seconds could not hold this exactly
@@ -466,3 +467,50 @@ def test_fast_cdr_encoder_matches_generic_encoder(tmp_path: Path, frame: str) ->
             raw[channel.topic] = message.data
     for msgtype in msgs:
         assert raw["/fast" + msgtype] == raw["/generic" + msgtype]
+
+
+KIND_CODE = {k: i for i, k in enumerate(KINDS)}
+
+
+def _same_records(a: list, b: list) -> None:
+    assert [k for k, _ in a] == [k for k, _ in b]
+    for (k, r), (_, s) in zip(a, b, strict=True):
+        assert r.t_ns == s.t_ns
+        if k in ("mag", "imu"):
+            cols = ("field",) if k == "mag" else ("gyro", "accel")
+            for c in cols:
+                np.testing.assert_array_equal(getattr(r, c), getattr(s, c))
+        else:
+            assert type(r) is type(s) and same_record(r, s)
+
+
+def test_iterator_groups_hold_the_same_records_and_reports(tmp_path: Path) -> None:
+    """DiveIterator.groups() (what emfusion run reads): the records of the iterator, in its
+    order, with the same duplicates dropped and the same reports, for a clean dive in many
+    small chunks and for duplicate and late stamps, with and without a reorder window."""
+    from emfusion.io.dive_reader import DiveIterator
+
+    full = tmp_path / "full.mcap"
+    write_dive(full, make_dive(), TOPICS, chunk_size=256)
+    order = tmp_path / "order.mcap"
+    write_messages(order, [(T0, [1.0, 0, 0]), (T0 + 20, [2.0, 0, 0]), (T0 + 10, [3.0, 0, 0]),
+                           (T0 + 20, [2.0, 0, 0]), (T0 + 20, [9.0, 0, 0]), (T0 + 30, [4.0, 0, 0]),
+                           (T0 + 30, [5.0, 0, 0]), (T0 + 30, [6.0, 0, 0])])
+    for path, window in ((full, 10**9), (order, 10**9), (order, 0)):
+        it = DiveIterator(path, TOPICS, reorder_window_ns=window)
+        recs = list(it)
+        ig = DiveIterator(path, TOPICS, reorder_window_ns=window)
+        groups = list(ig.groups())
+        got = [(g.kind(i), g.record(i)) for g in groups for i in range(len(g))]
+        _same_records(recs, got)
+        assert ig.skipped == it.skipped
+        assert {k: vars(v) for k, v in ig.stamps.items()} == {k: vars(v) for k, v in it.stamps.items()}
+        for g in groups:  # columns gathered by position equal the records' rows
+            for code, cols in ((KIND_CODE["mag"], ("field",)), (KIND_CODE["imu"], ("gyro", "accel"))):
+                pos = np.flatnonzero(g.code == code)
+                if not len(pos):
+                    continue
+                for c in cols:
+                    want = np.array([getattr(g.record(i), c) for i in pos]).reshape(len(pos), -1)
+                    np.testing.assert_array_equal(g.column(pos, c).reshape(len(pos), -1), want)
+    assert len(groups) >= 1 and sum(s.count("duplicate") for s in it.skipped) == 4

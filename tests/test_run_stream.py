@@ -77,14 +77,22 @@ def test_no_usable_frame_gives_the_whole_dive_error(sim, tmp_path: Path) -> None
     assert str(streamed.value) == str(whole.value)
 
 
-def test_one_pass_replay_gets_the_two_pass_estimates(sim, tmp_path: Path) -> None:
-    """replay_file == the handshake from read_dive, then every record of iter_dive pushed."""
+@pytest.mark.parametrize("faults", [False, True])
+def test_one_pass_replay_gets_the_two_pass_estimates(sim, tmp_path: Path, faults: bool) -> None:
+    """replay_file == the handshake from read_dive, then every record of iter_dive pushed
+    (replay_file pushes the reader's groups in chunks); ``faults``: an IMU outage (the
+    magnetometer buffer fills) and non-finite IMU samples (dropped by the reader)."""
+    from emfusion.simulation.faults import dropout, nan_burst
     from emfusion.smoother.online import OnlineSmoother
 
+    dive = sim
+    if faults:
+        dive, _ = dropout(dive, None, 3.0, 1.6, stream="imu")
+        dive, _ = nan_burst(dive, None, 1.2, 0.05, stream="imu")
     path = tmp_path / "dive.mcap"
-    write_dive(path, sim, CFG.topics)
+    write_dive(path, dive, CFG.topics)
     args = _args(dive=str(path))
-    sm, hs, n, _ = replay_file(args, CFG, SmootherParams())
+    sm, hs, n, it = replay_file(args, CFG, SmootherParams())
     dive = read_dive(path, CFG.topics)
     ref = OnlineSmoother(CFG, handshake_from_args(args, dive, CFG), SmootherParams(),
                          frontend="auto", camera_info=dive.camera_info)
@@ -95,7 +103,8 @@ def test_one_pass_replay_gets_the_two_pass_estimates(sim, tmp_path: Path) -> Non
             m += 1
     ref.finish()
     a, b = sm.estimates(), ref.estimates()
-    assert n == m and len(a.t_ns) > 20
+    assert n == m and len(a.t_ns) > 20 and sm.counts == ref.counts
+    assert not faults or (len(it.skipped) >= 5 and sm.counts["coast_keyframes"] > 0)
     np.testing.assert_array_equal(a.t_ns, b.t_ns)
     np.testing.assert_array_equal(a.position, b.position)
     np.testing.assert_array_equal(a.cov, b.cov)

@@ -191,8 +191,11 @@ def replay_file(args, cfg, params):
     sm = hs = batcher = None
     n = 0
 
+    def keep(kind, rec):
+        return not (kind == "image" and (args.no_camera or rec.t_ns <= hs.t_ns))
+
     def push(kind, rec):
-        if kind == "image" and (args.no_camera or rec.t_ns <= hs.t_ns):
+        if not keep(kind, rec):
             return 0
         batcher.push(kind, rec)  # samples in chunks, with the effect of sm.push per record
         return 1
@@ -201,16 +204,20 @@ def replay_file(args, cfg, params):
         sm = OnlineSmoother(cfg, hs, params, frontend="auto", camera_info=early.dive.camera_info)
         return sm, RecordBatcher(sm)
 
-    for kind, rec in it:
+    for g in it.groups():  # the reader's groups of records: no record object per sample
         if sm is not None:
-            n += push(kind, rec)
+            n += batcher.push_group(g, keep=keep)
             continue
-        early.add(kind, rec)
-        hs = early.handshake(args, cfg, kind)
-        if hs is not None:
-            sm, batcher = start(hs)
-            n += sum(push(k, r) for k, r in early.records)
-            early = None
+        for i in range(len(g)):
+            kind, rec = g.kind(i), g.record(i)
+            early.add(kind, rec)
+            hs = early.handshake(args, cfg, kind)
+            if hs is not None:
+                sm, batcher = start(hs)
+                n += sum(push(k, r) for k, r in early.records)
+                early = None
+                n += batcher.push_group(g, i + 1, keep=keep)
+                break
     if sm is None:
         hs = early.handshake(args, cfg, "", final=True)
         sm, batcher = start(hs)

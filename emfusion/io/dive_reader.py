@@ -387,6 +387,42 @@ def read_dive(path: str | Path, topics: Topics | None = None, progress: bool = F
                 stamps=stamps)
 
 
+@dataclass
+class Group:
+    """Consecutive records of a :class:`DiveIterator` (:meth:`DiveIterator.groups`), in
+    order: stamps ``t`` (n,) int64 ns, kind codes ``code`` (n,) (indices into ``KINDS``),
+    and where each row lives (``blocks[bid[i]]``, row ``row[i]``)."""
+
+    t: np.ndarray
+    code: np.ndarray
+    bid: np.ndarray
+    row: np.ndarray
+    blocks: dict
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+    def kind(self, i: int) -> str:
+        return KINDS[int(self.code[i])]
+
+    def record(self, i: int) -> Record:
+        """Record i (as the iterator yields it)."""
+        return self.blocks[int(self.bid[i])].record(int(self.row[i]))
+
+    def column(self, pos: np.ndarray, name: str) -> np.ndarray:
+        """Column ``name`` (e.g. "gyro") of the records at positions ``pos`` (all of one
+        array kind), (len(pos), ...) in their order."""
+        b, r = self.bid[pos], self.row[pos]
+        if len(b) and b[0] == b[-1] and (b == b[0]).all():
+            return self.blocks[int(b[0])].cols[name][r]
+        first = self.blocks[int(b[0])].cols[name]
+        out = np.empty((len(pos),) + first.shape[1:], first.dtype)
+        for k in np.unique(b).tolist():
+            m = b == k
+            out[m] = self.blocks[k].cols[name][r[m]]
+        return out
+
+
 class DiveIterator:
     """Records of a dive in global header-stamp order, for online replay.
 
@@ -412,6 +448,15 @@ class DiveIterator:
             _check_summary(self._conv)
 
     def __iter__(self) -> Iterator[tuple[str, Record]]:
+        return self._run(groups=False)
+
+    def groups(self) -> Iterator[Group]:
+        """The same records, as :class:`Group` s of consecutive records (in the same order,
+        with the same drops and reports): one per emitted batch, without a record object
+        per sample. Iterate either this or the iterator itself, once."""
+        return self._run(groups=True)
+
+    def _run(self, groups: bool):
         conv = self._conv
         w = self.window_ns
         blocks: dict[int, Block] = {}
@@ -433,21 +478,28 @@ class DiveIterator:
                 pend = [np.concatenate([p, x]) for p, x in zip(pend, ev, strict=True)]
                 state["newest"] = max(state["newest"], int(t.max()))
                 ready = pend[0] <= state["newest"] - w
-                yield from self._emit([p[ready] for p in pend], blocks, last, state)
+                yield from self._emit([p[ready] for p in pend], blocks, last, state, groups)
                 pend = [p[~ready] for p in pend]
             else:
-                pend = yield from self._one_by_one(pend, ev, blocks, last, state)
+                pend = yield from self._one_by_one(pend, ev, blocks, last, state, groups)
             keep = set(pend[2].tolist())
             for k in [k for k in blocks if k not in keep]:
                 del blocks[k]
-        yield from self._emit(pend, blocks, last, state)
+        yield from self._emit(pend, blocks, last, state, groups)
         self.stamps = conv.stamp_reports()
         for kind in REQUIRED:
             if conv.counts[kind] == 0:
                 raise conv.missing_error(kind)
 
-    def _emit(self, ev: list[np.ndarray], blocks: dict, last: dict, state: dict):
-        """Yield pending records ``ev`` sorted by (stamp, file order), dropping duplicates."""
+    def _emit(self, ev: list[np.ndarray], blocks: dict, last: dict, state: dict,
+              groups: bool = False):
+        """Yield pending records ``ev`` sorted by (stamp, file order), dropping duplicates
+        (``groups``: as one :class:`Group`)."""
+        if groups:
+            g = self._group(ev, blocks, last, state)
+            if g is not None:
+                yield g
+            return
         o = np.lexsort((ev[1], ev[0]))
         for t, bid, row in zip(ev[0][o].tolist(), ev[2][o].tolist(), ev[3][o].tolist(),
                                strict=True):
@@ -461,7 +513,41 @@ class DiveIterator:
             last[b.kind] = rec
             yield b.kind, rec
 
-    def _one_by_one(self, pend: list, ev: list, blocks: dict, last: dict, state: dict):
+    def _group(self, ev: list[np.ndarray], blocks: dict, last: dict, state: dict) -> Group | None:
+        """:meth:`_emit`'s records as one Group: a record of a kind stamped as the previous
+        one of that kind kept is a duplicate (reported, dropped), as there."""
+        o = np.lexsort((ev[1], ev[0]))
+        t, bid, row = ev[0][o], ev[2][o], ev[3][o]
+        if not len(t):
+            return None
+        ub, inv = np.unique(bid, return_inverse=True)
+        code = np.array([_CODE[blocks[b].kind] for b in ub.tolist()], np.int8)[inv]
+        keep = np.ones(len(t), bool)
+        for c in np.unique(code).tolist():
+            kind = KINDS[c]
+            pos = np.flatnonzero(code == c)
+            tk = t[pos]
+            prev = last.get(kind)
+            before = np.concatenate(([prev.t_ns if prev is not None else -(2**63)], tk[:-1]))
+            dup = np.flatnonzero(tk == before)
+            for j in dup.tolist():  # (rare) reported against the last record kept
+                i = int(pos[j])
+                a = j - 1
+                while a >= 0 and not keep[pos[a]]:
+                    a -= 1
+                kept = blocks[int(bid[pos[a]])].record(int(row[pos[a]])) if a >= 0 else prev
+                self._conv.duplicate(kind, blocks[int(bid[i])].record(int(row[i])), kept)
+                keep[i] = False
+            good = pos[keep[pos]]
+            if len(good):
+                last[kind] = blocks[int(bid[good[-1]])].record(int(row[good[-1]]))
+        state["emitted"] = int(t[-1])
+        if not keep.all():
+            t, code, bid, row = t[keep], code[keep], bid[keep], row[keep]
+        return Group(t, code, bid, row, dict(blocks)) if len(t) else None
+
+    def _one_by_one(self, pend: list, ev: list, blocks: dict, last: dict, state: dict,
+                    groups: bool = False):
         """The reorder buffer record by record (a batch with records later than the window)."""
         import heapq
 
@@ -479,7 +565,7 @@ class DiveIterator:
             state["newest"] = max(state["newest"], t)
             while heap and heap[0][0] <= state["newest"] - w:
                 one = heapq.heappop(heap)
-                yield from self._emit([np.array([x]) for x in one], blocks, last, state)
+                yield from self._emit([np.array([x]) for x in one], blocks, last, state, groups)
         return [np.array([h[k] for h in heap], np.int64) for k in range(4)]
 
 
