@@ -23,8 +23,9 @@ process (wall, CPU = user + system of the child, peak RSS; median of ``--repeats
 optionally side by side with an older tree (``--base DIR``: a checkout, e.g. from ``git
 archive``, alternating per repeat); then the stages in this process (CPU, median of the
 repeats): read (the mcap library's bare iteration for reference, read_dive, the streaming
-DiveIterator, and a rosbag2 .db3 / ROS 1 .bag copy of the dive), front end, online
-smoother (records already read), batch smoother, output; the peak RSS of ``emfusion run``
+DiveIterator per record and as groups (run's), and a rosbag2 .db3 / ROS 1 .bag copy of the
+dive), front end, online smoother (records already read, pushed as run pushes them: chunks
+of :class:`~emfusion.smoother.stream.RecordBatcher`), batch smoother, output; the peak RSS of ``emfusion run``
 on ``--short`` (a shorter dive of the same kind: bounded memory); and a cProfile of the
 online replay and the batch smoother by function. Make the dive first, e.g.
 ``python -m emfusion simulate docking --duration 600 --seed 1 -o /tmp/dock600``.
@@ -338,7 +339,7 @@ def stages(dive_path: Path, repeats: int, work: Path) -> dict:
     from emfusion.frontend.handshake import find_handshake
     from emfusion.frontend.pipeline import smoother_measurements
     from emfusion.io.bags import convert_mcap
-    from emfusion.io.dive_reader import iter_dive, read_dive
+    from emfusion.io.dive_reader import DiveIterator, iter_dive, read_dive
 
     def bare():
         with open(dive_path, "rb") as f:
@@ -348,7 +349,9 @@ def stages(dive_path: Path, repeats: int, work: Path) -> dict:
     out["read_bare_mcap_s"], n_msgs = _cpu_median(bare, repeats)
     out["messages"] = n_msgs
     out["read_dive_s"], dive = _cpu_median(lambda: read_dive(dive_path, CFG.topics), repeats)
-    out["iter_dive_s"], recs = _cpu_median(lambda: list(iter_dive(dive_path, CFG.topics)), repeats)
+    out["iter_dive_s"], _ = _cpu_median(lambda: list(iter_dive(dive_path, CFG.topics)), repeats)
+    out["groups_s"], recs = _cpu_median(
+        lambda: list(DiveIterator(dive_path, CFG.topics).groups()), repeats)
     for fmt, path in (("db3", work / "dive_db3"), ("bag", work / "dive.bag")):
         if not path.exists():
             convert_mcap(dive_path, path, ros1=fmt == "bag")
@@ -358,13 +361,7 @@ def stages(dive_path: Path, repeats: int, work: Path) -> dict:
     out["frontend_s"], fm = _cpu_median(lambda: smoother_measurements(dive, CFG, hs), repeats)
 
     def online():
-        sm = OnlineSmoother(CFG, hs, SmootherParams(), frontend="auto",
-                            camera_info=dive.camera_info)
-        for kind, rec in recs:
-            if kind != "image" or rec.t_ns > hs.t_ns:
-                sm.push(kind, rec)
-        sm.finish()
-        return sm
+        return _replay(hs, dive, recs)
 
     out["online_s"], sm = _cpu_median(online, repeats)
     out["update_p99_ms"] = float(np.percentile(sm.latency_s, 99) * 1e3)
@@ -375,8 +372,22 @@ def stages(dive_path: Path, repeats: int, work: Path) -> dict:
     return out
 
 
+def _replay(hs, dive, groups) -> OnlineSmoother:
+    """The online smoother fed the reader's groups as ``emfusion run`` feeds them
+    (:class:`~emfusion.smoother.stream.RecordBatcher`; frames after the handshake)."""
+    from emfusion.smoother.stream import RecordBatcher
+
+    sm = OnlineSmoother(CFG, hs, SmootherParams(), frontend="auto", camera_info=dive.camera_info)
+    b = RecordBatcher(sm)
+    for g in groups:
+        b.push_group(g, keep=lambda kind, rec: kind != "image" or rec.t_ns > hs.t_ns)
+    b.flush()
+    sm.finish()
+    return sm
+
+
 def profile(hs, dive, recs, fm, top: int = 25) -> dict[str, list]:
-    """cProfile of the online replay (records read) and of the batch smoother: the
+    """cProfile of the online replay (records read, pushed as run does) and of the batch smoother: the
     functions with the most own CPU time, as (function, own s, cumulative s, calls)."""
     import cProfile
     import pstats
@@ -391,11 +402,7 @@ def profile(hs, dive, recs, fm, top: int = 25) -> dict[str, list]:
     out = {}
     pr = cProfile.Profile(time.process_time)  # CPU, not wall: the VM is shared
     pr.enable()
-    sm = OnlineSmoother(CFG, hs, SmootherParams(), frontend="auto", camera_info=dive.camera_info)
-    for kind, rec in recs:
-        if kind != "image" or rec.t_ns > hs.t_ns:
-            sm.push(kind, rec)
-    sm.finish()
+    _replay(hs, dive, recs)
     pr.disable()
     out["online"] = rows(pr)
     pr = cProfile.Profile(time.process_time)
@@ -437,11 +444,12 @@ def whole_section(res: dict, cmd: str, commit: str, base_commit: str | None) -> 
               "| stage | CPU s | x real time |", "|---|---|---|"]
     names = [("read: mcap library's bare iteration (reference)", "read_bare_mcap_s"),
              ("read: read_dive (MCAP)", "read_dive_s"),
-             ("read: DiveIterator, every record (MCAP, as run)", "iter_dive_s"),
+             ("read: DiveIterator, every record (MCAP)", "iter_dive_s"),
+             ("read: DiveIterator.groups, every record (MCAP, as run)", "groups_s"),
              ("read: read_dive (rosbag2 sqlite3 .db3)", "read_dive_db3_s"),
              ("read: read_dive (ROS 1 .bag)", "read_dive_bag_s"),
              ("front end: smoother_measurements (smooth's)", "frontend_s"),
-             ("online smoother incl. its streaming front end (run's, records read)", "online_s"),
+             ("online smoother incl. its streaming front end (run's, records read, pushed as run pushes them)", "online_s"),
              ("batch smoother: smooth(dive, fm) (smooth's)", "batch_s"),
              ("output: estimates.mcap + .tum + summary (run's)", "output_s")]
     for label, k in names:
