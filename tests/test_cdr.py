@@ -241,3 +241,21 @@ def test_truncated_and_big_endian_messages_in_a_file(tmp_path: Path) -> None:
     it = iter_dive(path, topics)
     np.testing.assert_array_equal([r.field for k, r in it if k == "mag"], fields)
     assert it.skipped == dive.skipped
+
+
+def test_known_schema_texts_are_the_writers_and_match_by_the_full_comparison() -> None:
+    """KNOWN_SCHEMAS (recognised without parsing) hold exactly the schema texts the writer
+    stores, and each of those passes the full field comparison; a changed text does not
+    take the shortcut (a field renamed: no match)."""
+    import hashlib
+
+    from emfusion.io.cdr import HEADER_F64, KNOWN_SCHEMAS, SEQUENTIAL, compare_layout
+    from emfusion.io.messages import msgdef
+
+    assert set(KNOWN_SCHEMAS) == set(HEADER_F64) | set(SEQUENTIAL)
+    for t, h in KNOWN_SCHEMAS.items():
+        text = msgdef(t)
+        assert hashlib.sha256(text.encode()).hexdigest() == h
+        assert compare_layout(t, text) and layout_matches(t, text)
+    bad = msgdef("sensor_msgs/msg/Imu").replace("angular_velocity", "angular_rate")
+    assert not layout_matches("sensor_msgs/msg/Imu", bad)

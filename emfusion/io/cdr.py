@@ -16,6 +16,7 @@ unaligned, the Header with a leading uint32 ``seq`` and strings without the NUL.
 from __future__ import annotations
 
 import functools
+import hashlib
 import struct
 from dataclasses import dataclass
 from types import SimpleNamespace
@@ -59,13 +60,36 @@ def _fields(defs: dict, name: str) -> list:
     return [(f, _shape(node)) for f, node in defs[name][1]]
 
 
+# SHA-256 of the schema texts emfusion's own writer stores (emfusion.io.messages.msgdef,
+# ROS 2 Jazzy). They have the contract's layout, so a file carrying them is recognised
+# without parsing them against rosbags' type store (~0.25 s CPU to load);
+# tests/test_cdr.py recomputes them and checks them by the full comparison.
+KNOWN_SCHEMAS = {
+    "sensor_msgs/msg/CameraInfo": "6eab3d5588ff85a83835e17f80dfde40f1f55bcb959126c3418b1859c8c55bab",
+    "sensor_msgs/msg/CompressedImage": "807b0566d5903f6e0a6fcad95e66e397bef4f992480d6db3d0d84b28044d65ad",
+    "sensor_msgs/msg/FluidPressure": "c599e34f1571ed664faf3e6c598dc30f3ccba92ace7a95f205ba3ae71cf03b68",
+    "sensor_msgs/msg/Imu": "f2f4c5b5c6c19cba83d23e3101a750aa1641112ba9839b0d7b2fcaea46f0961c",
+    "sensor_msgs/msg/MagneticField": "521f0c485e0b83ffeb44e40d2dd5ad27dcb8130dc8c93abf2cfa46e643566ddf",
+}
+
+
 @functools.cache
 def layout_matches(msgtype: str, text: str, ros1: bool = False) -> bool:
     """Whether the schema ``text`` of ``msgtype`` defines the contract's layout.
 
     The fields of the type and of every type it uses are compared with ROS 2 Jazzy's
     (for ``ros1``: with ROS 1's Header, which adds ``seq``). Unparsable text: False.
+    The texts of :data:`KNOWN_SCHEMAS` (emfusion's own) are known to match.
     """
+    if msgtype not in HEADER_F64 and msgtype not in SEQUENTIAL:
+        return False
+    if not ros1 and KNOWN_SCHEMAS.get(msgtype) == hashlib.sha256(text.encode()).hexdigest():
+        return True
+    return compare_layout(msgtype, text, ros1)
+
+
+def compare_layout(msgtype: str, text: str, ros1: bool = False) -> bool:
+    """:func:`layout_matches` by parsing ``text`` and comparing its fields (no shortcut)."""
     if msgtype not in HEADER_F64 and msgtype not in SEQUENTIAL:
         return False
     from rosbags.typesys import get_types_from_msg
