@@ -60,8 +60,11 @@ def matrix_to_rpy(R: np.ndarray) -> np.ndarray:
 
 def skew(v: np.ndarray) -> np.ndarray:
     """[v]x (3, 3): skew(v) @ u = v x u."""
-    x, y, z = np.asarray(v, dtype=float).reshape(3).tolist()  # (floats: faster than indexing)
-    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    if type(v) is np.ndarray and v.shape == (3,) and v.dtype == np.float64:  # the hot path
+        x, y, z = v.tolist()
+    else:
+        x, y, z = np.asarray(v, dtype=float).reshape(3).tolist()  # (floats: faster than indexing)
+    return np.array(((0.0, -z, y), (z, 0.0, -x), (-y, x, 0.0)))
 
 
 def so3_exp(w: np.ndarray) -> np.ndarray:
