@@ -273,14 +273,17 @@ def write_section(text: str) -> None:
 # ----------------------------------------------------------------- whole process
 
 def _child(cmd: list[str], pythonpath: str | None) -> dict:
-    """Run ``cmd``; its wall time, CPU (user + system) and peak RSS (MB)."""
+    """Run ``cmd`` (in the directory ``pythonpath`` when given: ``python -m`` puts the
+    working directory ahead of PYTHONPATH, so the tree must be both); its wall time, CPU
+    (user + system) and peak RSS (MB)."""
     import subprocess
 
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
     if pythonpath:
         env["PYTHONPATH"] = pythonpath
     t = time.perf_counter()
-    p = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    p = subprocess.Popen(cmd, env=env, cwd=pythonpath or None, stdout=subprocess.DEVNULL,
+                         stderr=subprocess.PIPE)
     _, status, ru = os.wait4(p.pid, 0)
     wall = time.perf_counter() - t
     err = p.stderr.read().decode(errors="replace")
@@ -488,7 +491,7 @@ def main_whole(args) -> None:
     import subprocess
     import tempfile
 
-    dive = Path(args.whole) / "dive.mcap"
+    dive = (Path(args.whole) / "dive.mcap").resolve()
     if args.from_json:
         with open(args.from_json, encoding="utf-8") as f:
             res = json.load(f)
@@ -506,9 +509,9 @@ def main_whole(args) -> None:
 
             from emfusion.io.dive_reader import read_dive
 
-            short = Path(args.short) / "dive.mcap"
+            short = (Path(args.short) / "dive.mcap").resolve()
             r = _child([sys.executable, "-m", "emfusion", "run", str(short), "-o",
-                        str(work / "short")], None)
+                        str(work / "short")], str(Path(__file__).resolve().parents[1]))
             res["short"] = dict(r, dive_s=read_dive(short, CFG.topics).duration_s)
         st = stages(dive, args.repeats, work)
         hs, d, recs, fm = st.pop("_replay")
