@@ -91,47 +91,47 @@ class RecordBatcher:
         """Records ``start:`` of a :class:`~emfusion.io.dive_reader.Group`, as :meth:`push`
         of each in order; ``keep(kind, record)`` may refuse records of other kinds than IMU
         and magnetometer. Returns the number of records pushed."""
-        t, code = g.t, g.code
-        n = len(t)
-        if start >= n:
+        code = g.code[start:]
+        n = len(code)
+        if not n:
             return 0
-        imu_pos = np.flatnonzero(code == _IMU)
-        mag_pos = np.flatnonzero(code == _MAG)
-        other = np.flatnonzero((code != _IMU) & (code != _MAG))
-        pushed = 0
-        i = start
+        ip = np.flatnonzero(code == _IMU)  # positions (from start) of each kind
+        mp = np.flatnonzero(code == _MAG)
+        op = np.flatnonzero((code != _IMU) & (code != _MAG))
+        # the group's samples as arrays once; chunks are slices of them
+        it = g.t[start:][ip]
+        imu = (it, g.column(ip + start, "gyro"), g.column(ip + start, "accel")) if len(ip) else ()
+        mag = (g.t[start:][mp], g.column(mp + start, "field")) if len(mp) else ()
+        ni, nm, no = len(ip), len(mp), len(op)
+        pushed = ai = mi = oi = 0
+        i = 0
         while i < n:
-            j = int(other[np.searchsorted(other, i)]) if len(other) and other[-1] >= i else n
+            j = int(op[oi]) if oi < no else n  # the next record of another kind
             # the IMU sample reaching t_next, the magnetometer sample filling the buffer
-            a = int(np.searchsorted(imu_pos, max(i, int(np.searchsorted(t, self._state.t_next)))))
-            cut_imu = int(imu_pos[a]) if a < len(imu_pos) else n
-            m0 = int(np.searchsorted(mag_pos, i))
-            k = m0 + max(self._mag_room() - 1, 0)
-            cut_mag = int(mag_pos[k]) if k < len(mag_pos) else n
+            a = max(ai, int(np.searchsorted(it, self._state.t_next))) if ai < ni else ni
+            cut_imu = int(ip[a]) if a < ni else n
+            k = mi + max(self._mag_room() - 1, 0)
+            cut_mag = int(mp[k]) if k < nm else n
             cut = min(cut_imu, cut_mag, j)
             end = cut + 1 if cut < j else j  # samples [i, end)
-            self._take(g, imu_pos, mag_pos, i, end)
+            a_end = int(np.searchsorted(ip, end)) if ai < ni else ai
+            m_end = int(np.searchsorted(mp, end)) if mi < nm else mi
+            if a_end > ai:
+                self._imu.add(*(c[ai:a_end] for c in imu))
+            if m_end > mi:
+                self._mag.add(*(c[mi:m_end] for c in mag))
             pushed += end - i
-            if cut == cut_imu and cut < j:
-                self._flush(mag_first=True)
-            elif cut == cut_mag and cut < j:
-                self._flush(mag_first=False)
+            ai, mi = a_end, m_end
+            if cut < j:
+                self._flush(mag_first=cut == cut_imu)
             elif j < n:
-                rec = g.record(j)
-                kind = g.kind(j)
+                rec, kind = g.record(start + j), g.kind(start + j)
                 if keep is None or keep(kind, rec):
                     self.sm.push(kind, rec)
                     pushed += 1
-                end = j + 1
+                end, oi = j + 1, oi + 1
             i = end
         return pushed
-
-    def _take(self, g, imu_pos, mag_pos, i: int, end: int) -> None:
-        """Buffer the samples at positions [i, end) of group g."""
-        for pos, buf, cols in ((imu_pos, self._imu, ("gyro", "accel")), (mag_pos, self._mag, ("field",))):
-            p = pos[np.searchsorted(pos, i):np.searchsorted(pos, end)]
-            if len(p):
-                buf.add(g.t[p], *(g.column(p, c) for c in cols))
 
     def _mag_room(self) -> int:
         """Magnetometer samples that can still be buffered before push_mag passes them on."""
