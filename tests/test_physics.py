@@ -226,25 +226,12 @@ def test_sectioned_winding_matches_magpylib(beacon, sections):
         assert off > (0.05 if sections == 2 else 0.02)
 
 
-def test_sectioned_winding_jacobian_matches_central_differences(beacon):
+@pytest.mark.parametrize("sections", [0, 3])
+def test_solenoid_jacobian_matches_central_differences(beacon, sections):
     import dataclasses
 
-    sec = dataclasses.replace(beacon, coils=tuple(dataclasses.replace(c, length_m=0.1, sections=3)
-                                                  for c in beacon.coils))
-    r = random_points(200, seed=9)
-    r = r[np.linalg.norm(r, axis=1) >= 0.15]
-    h = 1e-5 * (np.linalg.norm(r, axis=1) - 0.1)
-    Ja = coil_field_jacobians(r, sec, model="loop")
-    for i in range(len(sec.coils)):
-        Jn = central_difference(lambda x, i=i: coil_fields(x, sec, model="loop")[:, i], r, h)
-        assert rel_err(Ja[:, i], Jn, (1, 2)).max() < 1e-6
-
-
-def test_solenoid_jacobian_matches_central_differences(beacon):
-    import dataclasses
-
-    sol = dataclasses.replace(beacon, coils=tuple(dataclasses.replace(c, length_m=0.1)
-                                                  for c in beacon.coils))
+    sol = dataclasses.replace(beacon, coils=tuple(
+        dataclasses.replace(c, length_m=0.1, sections=sections) for c in beacon.coils))
     r = random_points(200, seed=6)
     r = r[np.linalg.norm(r, axis=1) >= 0.15]
     h = 1e-5 * (np.linalg.norm(r, axis=1) - 0.1)
