@@ -342,7 +342,8 @@ def stages(dive_path: Path, repeats: int, work: Path) -> dict:
     from emfusion.frontend.handshake import find_handshake
     from emfusion.frontend.pipeline import smoother_measurements
     from emfusion.io.bags import convert_mcap
-    from emfusion.io.dive_reader import DiveIterator, iter_dive, read_dive
+    from emfusion.io.dive_reader import read_dive
+    from emfusion.io.dive_stream import DiveIterator, iter_dive
 
     def bare():
         with open(dive_path, "rb") as f:

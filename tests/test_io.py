@@ -488,7 +488,7 @@ def test_iterator_groups_hold_the_same_records_and_reports(tmp_path: Path) -> No
     """DiveIterator.groups() (what emfusion run reads): the records of the iterator, in its
     order, with the same duplicates dropped and the same reports, for a clean dive in many
     small chunks and for duplicate and late stamps, with and without a reorder window."""
-    from emfusion.io.dive_reader import DiveIterator
+    from emfusion.io.dive_stream import DiveIterator
 
     full = tmp_path / "full.mcap"
     write_dive(full, make_dive(), TOPICS, chunk_size=256)

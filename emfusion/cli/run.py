@@ -182,7 +182,7 @@ def replay_file(args, cfg, params):
 
     Returns (smoother, handshake, records pushed, the DiveIterator).
     """
-    from emfusion.io.dive_reader import DiveIterator
+    from emfusion.io.dive_stream import DiveIterator
     from emfusion.smoother.online import OnlineSmoother
     from emfusion.smoother.stream import RecordBatcher
 

@@ -25,7 +25,8 @@ import numpy as np
 from emfusion.config import Topics
 from emfusion.dive import CameraInfo, Dive, ImageFrame
 from emfusion.errors import DiveError
-from emfusion.io.dive_reader import DiveIterator, iter_dive, read_dive
+from emfusion.io.dive_reader import read_dive
+from emfusion.io.dive_stream import DiveIterator, iter_dive
 from emfusion.io.messages import RosMcapWriter, header, header_f64_messages
 from emfusion.io.records import (
     COMPRESSED_FORMATS,

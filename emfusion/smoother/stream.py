@@ -1,6 +1,6 @@
 """Records of a dive into the online smoother as array pushes, with the effect of one push each.
 
-:class:`RecordBatcher` takes the records of :class:`~emfusion.io.dive_reader.DiveIterator`
+:class:`RecordBatcher` takes the records of :class:`~emfusion.io.dive_stream.DiveIterator`
 in arrival order, one at a time (:meth:`~RecordBatcher.push`) or as the reader's groups
 (:meth:`~RecordBatcher.push_group`), and hands IMU and magnetometer samples to
 :class:`~emfusion.smoother.online.OnlineSmoother` as ``push_imu_batch`` / ``push_mag_batch``
@@ -88,7 +88,7 @@ class RecordBatcher:
             self.sm.push(kind, rec)
 
     def push_group(self, g, start: int = 0, keep=None) -> int:
-        """Records ``start:`` of a :class:`~emfusion.io.dive_reader.Group`, as :meth:`push`
+        """Records ``start:`` of a :class:`~emfusion.io.dive_stream.Group`, as :meth:`push`
         of each in order; ``keep(kind, record)`` may refuse records of other kinds than IMU
         and magnetometer. Returns the number of records pushed."""
         code = g.code[start:]
