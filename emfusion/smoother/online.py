@@ -47,7 +47,7 @@ from emfusion.smoother.feed import (
 from emfusion.smoother.graph import GraphBuilder
 from emfusion.smoother.keys import M_KEY, O_KEY, X, keyframe_keys
 from emfusion.smoother.output import Estimate, EstimateLog
-from emfusion.smoother.params import SmootherParams, resolve
+from emfusion.smoother.params import SmootherParams, isam2_params, resolve
 from emfusion.smoother.predict import Predictor
 from emfusion.smoother.record import Recorder
 from emfusion.smoother.schedule import Schedule
@@ -142,29 +142,8 @@ class OnlineSmoother:
         self._update(g, v, {k: 0.0 for k in keyframe_keys(0)})
         self._emit(0)
 
-    def _relinearize_thresholds(self):
-        """iSAM2's relinearisation thresholds per variable type (see SmootherParams)."""
-        th, tp = self.p.relinearize_threshold, self.p.relinearize_position_m
-        if tp is None or tp == th:
-            return th
-        m = gtsam.ISAM2ThresholdMap()
-        pose = np.array([th] * 3 + [tp] * 3)  # Pose3 tangent: rotation, then translation
-        dims = {"v": 3, "b": 6, "h": self.p.heave.state_dim, "o": 1, "m": 1, "q": 3, "s": 1}
-        m.insert(("x", pose))
-        m.insert(("d", pose))
-        for c, n in dims.items():
-            m.insert((c, np.full(n, th)))
-        return m
-
     def new_smoother(self) -> None:
-        ip = gtsam.ISAM2Params()
-        ip.setRelinearizeThreshold(self._relinearize_thresholds())
-        ip.relinearizeSkip = self.p.relinearize_skip
-        gn = gtsam.ISAM2GaussNewtonParams()
-        # biases (1e-3 m/s^2) are below the default wildfire threshold (1e-3): without
-        # this, their updates stop propagating and consecutive biases jump (50 sigma)
-        gn.setWildfireThreshold(self.p.wildfire_threshold)
-        ip.setOptimizationParams(gn)
+        ip = isam2_params(self.p)
         lag = self.p.lag_s if math.isfinite(self.p.lag_s) else 1e9
         self.smoother = gtsam.IncrementalFixedLagSmoother(lag, ip)
         self.state.isam = self.smoother.getISAM2()  # a reference (checked in the tests)

@@ -5,6 +5,9 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
+import gtsam
+import numpy as np
+
 from emfusion.config import Config
 from emfusion.errors import ArgumentError
 from emfusion.factors.heave import HeaveParams, heave_from_config
@@ -52,7 +55,7 @@ class SmootherParams:
     # 0.05 m a state 1-3 cm off its linearisation point drifted away in contact while still
     # accepting windows (independent bench seed 14: online inside 0.3 m 31.6 -> 3.5 mm)
     relinearize_threshold: float = 0.05
-    relinearize_position_m: float = 0.005
+    relinearize_position_m: float | None = 0.005  # None: relinearize_threshold for all
     relinearize_skip: int = 1
     marginalise_every_s: float = 5.0  # block: 1 s cost 33 ms each second, 2 s 10 ms, 5 s p99 8 ms
     wildfire_threshold: float = 1e-6
@@ -129,3 +132,29 @@ def resolve(params: SmootherParams | None, cfg: Config) -> SmootherParams:
     if p.calibrate is None:
         p = dataclasses.replace(p, calibrate=has_priors(cfg))
     return p
+
+
+def isam2_params(p: SmootherParams) -> gtsam.ISAM2Params:
+    """The online smoother's iSAM2 parameters: relinearisation thresholds per variable type
+    (``relinearize_threshold``, the positions of X and D at ``relinearize_position_m``),
+    ``relinearize_skip`` and Gauss-Newton with ``wildfire_threshold``."""
+    ip = gtsam.ISAM2Params()
+    th, tp = p.relinearize_threshold, p.relinearize_position_m
+    if tp is None or tp == th:
+        ip.setRelinearizeThreshold(th)
+    else:
+        m = gtsam.ISAM2ThresholdMap()
+        pose = np.array([th] * 3 + [tp] * 3)  # Pose3 tangent: rotation, then translation
+        m.insert(("x", pose))
+        m.insert(("d", pose))
+        dims = {"v": 3, "b": 6, "h": p.heave.state_dim, "o": 1, "m": 1, "q": 3, "s": 1}
+        for c, n in dims.items():
+            m.insert((c, np.full(n, th)))
+        ip.setRelinearizeThreshold(m)
+    ip.relinearizeSkip = p.relinearize_skip
+    gn = gtsam.ISAM2GaussNewtonParams()
+    # biases (1e-3 m/s^2) are below the default wildfire threshold (1e-3): without this,
+    # their updates stop propagating and consecutive biases jump (50 sigma)
+    gn.setWildfireThreshold(p.wildfire_threshold)
+    ip.setOptimizationParams(gn)
+    return ip
