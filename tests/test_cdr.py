@@ -17,7 +17,7 @@ from emfusion.io.cdr import (
     layout_matches,
 )
 from emfusion.io.dive_mcap import iter_dive, read_dive
-from emfusion.io.messages import RosMcapWriter, msgdef
+from emfusion.io.mcap_writer import RosMcapWriter, msgdef
 
 ROS2 = get_typestore(Stores.ROS2_JAZZY)
 ROS1 = get_typestore(Stores.ROS1_NOETIC)
@@ -250,7 +250,7 @@ def test_known_schema_texts_are_the_writers_and_match_by_the_full_comparison() -
     import hashlib
 
     from emfusion.io.cdr import HEADER_F64, KNOWN_SCHEMAS, SEQUENTIAL, compare_layout
-    from emfusion.io.messages import msgdef
+    from emfusion.io.mcap_writer import msgdef
 
     assert set(KNOWN_SCHEMAS) == set(HEADER_F64) | set(SEQUENTIAL)
     for t, h in KNOWN_SCHEMAS.items():

@@ -23,7 +23,7 @@ from emfusion.io.estimates import (
     ros_cov_to_gtsam,
     write_estimates,
 )
-from emfusion.io.messages import RosMcapWriter, header
+from emfusion.io.mcap_writer import RosMcapWriter, header
 from emfusion.io.records import KINDS, same_record
 from emfusion.io.tum import read_tum, write_tum
 
@@ -438,7 +438,7 @@ def test_tum_refuses_non_finite_rows(tmp_path: Path) -> None:
 def test_fast_cdr_encoder_matches_generic_encoder(tmp_path: Path, frame: str) -> None:
     from mcap.reader import make_reader
 
-    from emfusion.io.messages import header_f64_messages
+    from emfusion.io.mcap_writer import header_f64_messages
 
     rng = np.random.default_rng(5)
     v = rng.normal(size=40)

@@ -43,7 +43,7 @@ def run(args: argparse.Namespace) -> int:
     from emfusion.frontend.lockin import lockin_batch
     from emfusion.geometry import rpy_to_matrix
     from emfusion.io.dive_mcap import read_dive
-    from emfusion.io.messages import RosMcapWriter, header_f64_messages
+    from emfusion.io.mcap_writer import RosMcapWriter, header_f64_messages
 
     cfg = load_config(args.config)
     dive = read_dive(args.dive, cfg.topics)

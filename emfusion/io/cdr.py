@@ -60,7 +60,7 @@ def _fields(defs: dict, name: str) -> list:
     return [(f, _shape(node)) for f, node in defs[name][1]]
 
 
-# SHA-256 of the schema texts emfusion's own writer stores (emfusion.io.messages.msgdef,
+# SHA-256 of the schema texts emfusion's own writer stores (emfusion.io.mcap_writer.msgdef,
 # ROS 2 Jazzy). They have the contract's layout, so a file carrying them is recognised
 # without parsing them against rosbags' type store (~0.25 s CPU to load);
 # tests/test_cdr.py recomputes them and checks them by the full comparison.

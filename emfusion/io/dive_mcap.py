@@ -27,7 +27,7 @@ from emfusion.dive import CameraInfo, Dive, ImageFrame
 from emfusion.errors import DiveError
 from emfusion.io.dive_reader import read_dive
 from emfusion.io.dive_stream import DiveIterator, iter_dive
-from emfusion.io.messages import RosMcapWriter, header, header_f64_messages
+from emfusion.io.mcap_writer import RosMcapWriter, header, header_f64_messages
 from emfusion.io.records import (
     COMPRESSED_FORMATS,
     FRAME_IDS,

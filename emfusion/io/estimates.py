@@ -23,7 +23,8 @@ from pathlib import Path
 import numpy as np
 
 from emfusion.errors import DiveError
-from emfusion.io.messages import RosMcapReader, RosMcapWriter, header_f64_messages, stamp_to_ns
+from emfusion.io.mcap_writer import RosMcapWriter, header_f64_messages
+from emfusion.io.messages import RosMcapReader, stamp_to_ns
 
 logger = logging.getLogger(__name__)
 
