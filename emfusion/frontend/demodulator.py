@@ -35,6 +35,7 @@ the other two still carry the estimate.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 from dataclasses import dataclass
 
@@ -73,7 +74,9 @@ class WindowedDemod:
     With ``ls_amplitude_slope``: dz (W, nc, 3) complex amplitude slope Z' per coil and axis
     [T per half window: Z(t_end) - Z(t_c) of the linear model], cov_dz (W, 3, 2 nc, 2 nc)
     its covariance and cov_zdz (W, 3, 2 nc, 2 nc) the centre-slope cross-covariance
-    (rows: centre (Re, Im) per coil, columns: slope) [T^2]; else None.
+    (rows: centre (Re, Im) per coil, columns: slope) [T^2]; else None. psi_c (W, nc): the
+    reference phase psi (the pushed ``carrier_phase``) at the window centre [rad],
+    interpolated between the window's samples.
     """
 
     t_ns: np.ndarray
@@ -86,6 +89,7 @@ class WindowedDemod:
     dz: np.ndarray | None = None
     cov_dz: np.ndarray | None = None
     cov_zdz: np.ndarray | None = None
+    psi_c: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.t_ns)
@@ -109,7 +113,9 @@ class WindowedDemod:
         fields = ("t_ns", "z", "cov", "sigma", "n", "flags", "axes")
         if all(p.dz is not None for p in parts):
             fields += ("dz", "cov_dz", "cov_zdz")
-        return WindowedDemod(*(np.concatenate([getattr(p, f) for p in parts]) for f in fields))
+        if all(p.psi_c is not None for p in parts):
+            fields += ("psi_c",)
+        return WindowedDemod(**{f: np.concatenate([getattr(p, f) for p in parts]) for f in fields})
 
 
 class WindowedDemodulator:
@@ -261,14 +267,21 @@ class WindowedDemodulator:
               np.zeros((0, 3, m, m))) if self.slope else ()
         return WindowedDemod(np.zeros(0, np.int64), np.zeros((0, self.nc, 3), complex),
                              np.zeros((0, 3, m, m)), np.zeros((0, 3)), np.zeros(0, int),
-                             np.zeros(0, np.uint16), np.zeros((0, 3), bool), *sl)
+                             np.zeros(0, np.uint16), np.zeros((0, 3), bool), *sl,
+                             psi_c=np.zeros((0, self.nc)))
 
     def _solve(self) -> tuple[WindowedDemod, ...]:
-        """Fit the buffered window; one result per frame (the buffer's columns in threes)."""
+        """Fit the buffered window; one result per frame (the buffer's columns in threes),
+        each with the references' phase psi at the window centre."""
         t, x, psi, acc, clip = (np.concatenate(c) for c in zip(*self._buf, strict=True))
         self._buf = []
-        w = self._cur
-        tc = self.t0_ns + w * self.win_ns + self.win_ns // 2
+        tc = self.t0_ns + self._cur * self.win_ns + self.win_ns // 2
+        u, tu = (t - t[0]).astype(float), float(tc - t[0])
+        psi_c = np.array([[np.interp(tu, u, psi[:, i]) for i in range(self.nc)]])
+        return tuple(dataclasses.replace(o, psi_c=psi_c)
+                     for o in self._solve_frames(t, x, psi, acc, clip, tc))
+
+    def _solve_frames(self, t, x, psi, acc, clip, tc: int) -> tuple[WindowedDemod, ...]:
         nf = x.shape[1] // 3
         finite = np.isfinite(x).reshape(-1, nf, 3).all(axis=2)  # (n, nf)
         sat = finite & clip.any(axis=1)[:, None]  # (n, nf): some raw axis clipped

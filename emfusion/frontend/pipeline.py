@@ -167,8 +167,6 @@ class FieldFrontend:
         self.impulses = ImpulseFilter(cfg, k=fe.impulse_k) if fe.impulse_k > 0 else None
         sig = _window_sigma(cfg)
         self.tracker = WindowCarrierTracker(cfg.beacon.moments, sig, WINDOW_TRACKER)
-        self._psi_t = np.zeros(0, np.int64)  # recent stamps and references psi (for window centres)
-        self._psi_v = np.zeros((0, self.n))
         self._min_snr = cfg.frontend.fusion_min_snr
         self._hold_ns = round(cfg.frontend.fusion_hold_s * 1e9)
         self._strong_ns = np.full(self.n, int(hs.t_ns), np.int64)  # signed at the handshake
@@ -252,19 +250,7 @@ class FieldFrontend:
         if self.captured is not None:
             self.captured.append((lo.t_ns, lo.carrier_phase, lo.locked))
         psi, self._psi0 = continuous_phase(lo.carrier_phase, self._psi0)
-        n_keep = len(t) + int(2 * self.demod.expected) + 2  # this chunk and two windows more
-        self._psi_t = np.concatenate([self._psi_t, t])[-n_keep:]
-        self._psi_v = np.concatenate([self._psi_v, psi])[-n_keep:]
         return self._measure(*self.demod.push_pair(t, b, R_HM, psi))
-
-    def _psi_at(self, t_ns: int) -> np.ndarray:
-        """The demodulator's reference phase psi (n,) [rad] at t_ns (interpolated)."""
-        ts = self._psi_t
-        if len(ts) == 0:
-            return np.zeros(self.n)
-        x = (ts - ts[0]).astype(float)
-        u = float(t_ns - ts[0])
-        return np.array([np.interp(u, x, self._psi_v[:, i]) for i in range(self.n)])
 
     def flush(self) -> FieldMeasurements:
         """Emit the last (partial) window."""
@@ -292,7 +278,7 @@ class FieldFrontend:
                 # output is an invalid zero
                 b[w] = 0.0
                 continue
-            psi_c = self._psi_at(int(wM.t_ns[w]))
+            psi_c = wM.psi_c[w]
             if clipped:
                 # the H fit lost its clipped samples: the carrier phase from the M axes that
                 # kept theirs (sum_j Z_j^2 and |Z|^2 are rotation invariant), without the

@@ -49,8 +49,10 @@ class WindowCarrierTracker(CarrierSignTracker):
         self.P = np.zeros((self.n, 2, 2))  # covariance of (theta_res, rate)
         self._psi = None  # psi at the previous update [rad]
         self._t_kf: int | None = None
+        # this update's inputs, for _loop (called from the base class's update)
         self._psi_c = None
         self._noise_var = None
+        self._dt_kf = 0.0  # the true spacing [s] (the base class clamps its dt at 1 s)
         wn = 2.0 * np.pi * config.loop_bandwidth_hz
         self._q_per_dt = wn**4 * 2.0 / (3.0 * config.snr0**2)  # q = this x dt [rad^2/s^3]
 
@@ -64,7 +66,7 @@ class WindowCarrierTracker(CarrierSignTracker):
 
     def _loop(self, w, total, snr2, dt) -> None:
         cfg = self.cfg
-        dt = self._dt_kf  # the true spacing (the base class clamps it at 1 s)
+        dt = self._dt_kf
         dpsi = np.zeros(self.n)
         if self._psi_c is not None:
             if self._psi is not None:

@@ -30,7 +30,7 @@ _GL_X, _GL_W = np.polynomial.legendre.leggauss(6)
 def winding(c) -> tuple[np.ndarray, np.ndarray] | None:
     """The loops standing for coil c's winding: (axial offsets z (K,) [m], weights (K,),
     summing to 1), or None for one flat loop (``length_m`` 0, or a single section)."""
-    L, n = float(c.length_m), int(getattr(c, "sections", 0))
+    L, n = float(c.length_m), int(c.sections)
     if L <= 0 or n == 1:
         return None
     if 1 < n <= len(_GL_X):  # the sections themselves
