@@ -314,3 +314,17 @@ def test_window_that_cannot_separate_the_tones_is_refused(tmp_path, window, slop
                        r" 16, 20, 25 Hz.*use window_s >= 0\.(2|35)\b") as e:
         load_config(p)
     assert str(p) in str(e.value)
+
+
+def test_relinearisation_position_threshold_is_positive_or_none():
+    """SmootherParams.relinearize_position_m is > 0 or None (relinearize_threshold for all);
+    the iSAM2 parameters build either way."""
+    from emfusion.errors import ArgumentError
+    from emfusion.factors.heave import FIXED_DOCK
+    from emfusion.smoother.params import SmootherParams, isam2_params
+
+    for bad in (0.0, -0.01, float("nan")):
+        with pytest.raises(ArgumentError, match="relinearize_position_m"):
+            SmootherParams(relinearize_position_m=bad)
+    for value in (None, 0.005, 0.05):
+        assert isam2_params(SmootherParams(heave=FIXED_DOCK, relinearize_position_m=value)).relinearizeSkip == 1

@@ -135,7 +135,7 @@ def test_online_equals_batch_with_full_lag(dyn, batch):
     """Lag covering the run and every variable relinearised: iSAM2 is Gauss-Newton on the
     same graph as the batch, so the last keyframe agrees to a small fraction of its std
     (the residual is GN's stopping rule, relative error change 1e-4). With the default
-    relinearisation threshold (0.01) iSAM2 stops short (error 208 vs 200.7 on this dive:
+    relinearisation thresholds iSAM2 stops short (error 208 vs 200.7 on this dive:
     measured ~0.25 sigma) -- that is the online engine's approximation, not a bug."""
     import gtsam
 
@@ -144,6 +144,7 @@ def test_online_equals_batch_with_full_lag(dyn, batch):
     # the online graph on the batch graph's keyframes (the batch outputs in between are
     # IMU predictions; compare at the last keyframe)
     sm = online_replay(dyn, lag_s=float("inf"), relinearize_threshold=1e-9,
+                       relinearize_position_m=None,
                        online_keyframe_dt_s=SmootherParams().batch_keyframe_dt_s)
     for _ in range(3):  # no new data: let iSAM2 iterate to convergence
         sm._update(gtsam.NonlinearFactorGraph(), gtsam.Values(), {})

@@ -115,6 +115,9 @@ class SmootherParams:
                      "batch_lag_s", "batch_keyframe_dt_s"):
             if not getattr(self, name) > 0:
                 raise ArgumentError(f"SmootherParams.{name} must be > 0, got {getattr(self, name)}")
+        if self.relinearize_position_m is not None and not self.relinearize_position_m > 0:
+            raise ArgumentError(f"SmootherParams.relinearize_position_m must be > 0 or None, "
+                                f"got {self.relinearize_position_m}")
 
 
 def has_priors(cfg: Config) -> bool:
