@@ -31,7 +31,7 @@ from emfusion.errors import EstimationError
 from emfusion.frontend.measurements import FieldMeasurements
 from emfusion.smoother.interpolate import output_rows
 from emfusion.smoother.keys import D, H, V, X
-from emfusion.smoother.marginals import XD_INDEX, keyframe_marginals
+from emfusion.smoother.marginals import XD_INDEX, chain_marginals
 from emfusion.smoother.online import OnlineSmoother
 from emfusion.smoother.output import Estimate, make_estimate, to_pose_estimates
 from emfusion.smoother.params import SmootherParams, resolve
@@ -197,6 +197,8 @@ class BatchResult:
     graph: gtsam.NonlinearFactorGraph | None = None  # the polished graph and its solution
     values: gtsam.Values | None = None
     sea: SeaFit | None = None  # the sea fit used, if fitted
+    # the solution's marginals: ChainMarginals (globals by key), else gtsam.Marginals
+    marginals: object | None = None
 
     def estimates(self, label: str = "batch"):
         return to_pose_estimates(self.rows, label)
@@ -282,7 +284,7 @@ def smooth(dive, cfg: Config, handshake, measurements: FieldMeasurements | None 
             tt["online_pass2"], tt["online_pass2_cpu"] = time.perf_counter() - t, time.process_time() - c
     t, c = time.perf_counter(), time.process_time()
     try:
-        rows, it, e0, e1, vals, covs = _polish(graph, vals, sm.times, p, max_iter, tt)
+        rows, it, e0, e1, vals, covs, marg = _polish(graph, vals, sm.times, p, max_iter, tt)
         if p.batch_keyframe_dt_s != p.keyframe_dt_s:  # the output schedule of the online smoother
             t, c = time.perf_counter(), time.process_time()
             out = Schedule.keyframes(sm.t0, round(p.keyframe_dt_s * 1e9), sm.measurement_grid)
@@ -303,7 +305,7 @@ def smooth(dive, cfg: Config, handshake, measurements: FieldMeasurements | None 
         return BatchResult(on.log.rows, 0, math.nan, math.nan, tt, on, fallback=str(exc))
     log.info("batch: %d keyframes, %d estimates, GN %d iterations, error %.4g -> %.4g",
              len(sm.times), len(rows), it, e0, e1)
-    return BatchResult(rows, it, e0, e1, tt, sm, graph=graph, values=vals, sea=sea)
+    return BatchResult(rows, it, e0, e1, tt, sm, graph=graph, values=vals, sea=sea, marginals=marg)
 
 
 def fixed_lag_pass(dive, cfg: Config, handshake, p: SmootherParams, measurements, frontend=None,
@@ -365,14 +367,14 @@ def _fit_sea(sm: OnlineSmoother, p: SmootherParams):
 
 def _polish(graph, vals, times: list[int], p: SmootherParams, max_iter: int, tt: dict):
     """Gauss-Newton on the recorded graph, then marginals; (rows, iterations, e0, e1,
-    values, (22, 22) (X, V, B, D, H) marginal per keyframe)."""
+    values, (22, 22) (X, V, B, D, H) marginal per keyframe, the marginals object)."""
     t, c = time.perf_counter(), time.process_time()
     vals, it, e0, e1 = gauss_newton(graph, vals, max_iter)
     tt["gauss_newton"], tt["gauss_newton_cpu"] = time.perf_counter() - t, time.process_time() - c
     t, c = time.perf_counter(), time.process_time()
-    sig = keyframe_marginals(graph, vals, len(times), p.heave.state_dim)  # every keyframe, O(n)
-    marg = None
-    if sig is None:
+    marg = chain_marginals(graph, vals, len(times), p.heave.state_dim)  # every keyframe, O(n)
+    sig = None if marg is None else marg.keyframes
+    if marg is None:
         try:
             marg = gtsam.Marginals(graph, vals)
         except RuntimeError as exc:
@@ -389,4 +391,4 @@ def _polish(graph, vals, times: list[int], p: SmootherParams, max_iter: int, tt:
         rows.append(make_estimate(tk, x, d, vals.atVector(V(k)), float(vals.atVector(H(k))[0]),
                                   cov[XD_INDEX][:, XD_INDEX], p.valid_max_std_m))
     tt["marginals"], tt["marginals_cpu"] = time.perf_counter() - t, time.process_time() - c
-    return rows, it, e0, e1, vals, covs
+    return rows, it, e0, e1, vals, covs, marg

@@ -245,13 +245,15 @@ def online_estimate(sm) -> OnlineCalibrationEstimate | None:
 
 def batch_estimate(res) -> OnlineCalibrationEstimate | None:
     """Calibration estimate of a batch result (:func:`emfusion.smoother.batch.smooth`): its
-    solution and the marginals of the calibration variables in its graph."""
+    solution and the marginals of the calibration variables in its graph (the result's own,
+    else computed here)."""
     sm = res.online
     cal = sm.builder.calib if sm is not None else None
     if cal is None or res.fallback is not None or res.values is None:
         return None
     try:
-        return cal.estimate_from(res.values, gtsam.Marginals(res.graph, res.values))
+        marg = res.marginals if res.marginals is not None else gtsam.Marginals(res.graph, res.values)
+        return cal.estimate_from(res.values, marg)
     except RuntimeError as exc:
         raise EstimationError(f"calibration: batch marginals failed: {exc}") from exc
 

@@ -2,7 +2,8 @@
 
 The smoother's graph is a chain: every factor touches the variables of one keyframe k
 (X, V, B, D, H: 22 tangent dimensions), of two consecutive keyframes, and/or the global
-variables (origin depth O, dock mean depth M). Its information matrix Lambda = A^T A (A the
+variables (origin depth O, dock mean depth M, and under calibration the coil-moment scales
+S and the misalignment Q). Its information matrix Lambda = A^T A (A the
 whitened Jacobian at the solution, robust weights included, as ``gtsam.Marginals`` uses)
 is then block-tridiagonal plus a thin border for the globals:
 
@@ -11,15 +12,16 @@ is then block-tridiagonal plus a thin border for the globals:
 The diagonal blocks of Lambda^-1 follow from the recursive Green's function algorithm on
 T (left-connected inverses g_k = (T_kk - T_k,k-1 g_k-1 T_k-1,k)^-1, then
 Sigma_kk = g_k + g_k T_k,k+1 Sigma_k+1 T_k+1,k g_k) and the Schur complement of the
-globals (Sigma_TT = T^-1 + W S^-1 W^T, W = T^-1 U, S = G - U^T W): O(n) small dense
-operations instead of one Bayes-tree joint query per keyframe (10-minute dive: ~0.5 s
-for every keyframe instead of ~8 s for every fifth). :func:`keyframe_marginals` returns None
-when the graph is not of that form (the caller then uses ``gtsam.Marginals``).
+globals (Sigma_TT = T^-1 + W S^-1 W^T, W = T^-1 U, S = G - U^T W; Sigma_GG = S^-1): O(n)
+small dense operations instead of one Bayes-tree joint query per keyframe (10-minute dive:
+~0.5 s for every keyframe instead of ~8 s for every fifth). :func:`chain_marginals` returns
+None when the graph is not of that form (the caller then uses ``gtsam.Marginals``).
 """
 
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 
 import gtsam
 import numpy as np
@@ -35,17 +37,19 @@ for _c, _n in _LAYOUT:
     _OFF[_c] = _o
     _o += _n
 NB = _o  # 22 (with a 1-dimensional H)
-_GLOBAL_DIM = {"o": 1, "m": 1}
+# global variables (never per keyframe): O, M, the coil-moment scales S(i), the misalignment Q
+_GLOBAL_DIM = {"o": 1, "m": 1, "s": 1, "q": 3}
 XD_INDEX = np.r_[_OFF["x"]:_OFF["x"] + 6, _OFF["d"]:_OFF["d"] + 6]
 
 
-def _column_map(keys: list[int], n: int, h_dim: int = 1) -> tuple[np.ndarray, int] | None:
-    """(new column of every old column, number of global dims) for the natural (sorted-key)
-    column order of ``sparseJacobian_``, or None for an unknown variable. ``h_dim``: the
-    dimension of H (the last block of a keyframe)."""
+def _column_map(keys: list[int], n: int, h_dim: int = 1) -> tuple[np.ndarray, dict] | None:
+    """(new column of every old column, {global key: its slice of the global block}) for the
+    natural (sorted-key) column order of ``sparseJacobian_``, or None for an unknown
+    variable. ``h_dim``: the dimension of H (the last block of a keyframe)."""
     dims = {**dict(_LAYOUT), **_GLOBAL_DIM, "h": h_dim}
     nb = NB - 1 + h_dim
     new = []
+    glob = {}
     g = 0
     for key in sorted(keys):
         s = gtsam.Symbol(key)
@@ -54,37 +58,85 @@ def _column_map(keys: list[int], n: int, h_dim: int = 1) -> tuple[np.ndarray, in
             new.append(k * nb + _OFF[c] + np.arange(dims[c]))
         elif c in _GLOBAL_DIM:
             new.append(n * nb + g + np.arange(dims[c]))
+            glob[key] = slice(g, g + dims[c])
             g += dims[c]
         else:
             return None
-    return np.concatenate(new), g
+    return np.concatenate(new), glob
 
 
 def _information(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n: int, h_dim: int = 1):
-    """Lambda permuted to keyframe-block order (scipy COO), and the global dimension."""
+    """Lambda permuted to keyframe-block order (scipy COO), and the global variables' slices
+    of the global block (:func:`_column_map`); None for an unknown variable."""
     gfg = graph.linearize(values)
     cmap = _column_map(list(gfg.keys()), n, h_dim)
     if cmap is None:
         return None
-    perm, g = cmap
+    perm, glob = cmap
+    g = sum(sl.stop - sl.start for sl in glob.values())
     S = gfg.sparseJacobian_()
     i, j, s = S[0].astype(np.int64) - 1, S[1].astype(np.int64) - 1, S[2]
     keep = j < len(perm)  # the last column is the right-hand side
     N = n * (NB - 1 + h_dim) + g
     A = sparse.csr_matrix((s[keep], (i[keep], perm[j[keep]])), shape=(int(i.max()) + 1, N))
-    return (A.T @ A).tocoo(), g
+    return (A.T @ A).tocoo(), glob
+
+
+@dataclass(frozen=True)
+class ChainMarginals:
+    """Marginals of a keyframe-chain graph: ``keyframes`` (n, 21 + h_dim, 21 + h_dim), each
+    keyframe's (X, V, B, D, H) tangent covariance (GTSAM order), and the joint covariance
+    ``global_cov`` of the global variables, ``global_slices`` their rows. The global part
+    answers as ``gtsam.Marginals`` does (:meth:`marginalCovariance`,
+    :meth:`jointMarginalCovariance` ``.at(i, j)``)."""
+
+    keyframes: np.ndarray
+    global_cov: np.ndarray
+    global_slices: dict
+
+    def marginalCovariance(self, key: int) -> np.ndarray:
+        sl = self._slice(key)
+        return self.global_cov[sl, sl].copy()
+
+    def jointMarginalCovariance(self, keys) -> _GlobalJoint:
+        for key in keys:
+            self._slice(key)
+        return _GlobalJoint(self)
+
+    def _slice(self, key: int) -> slice:
+        if key not in self.global_slices:
+            raise KeyError(f"{gtsam.DefaultKeyFormatter(key)} is not a global variable of this graph")
+        return self.global_slices[key]
+
+
+@dataclass(frozen=True)
+class _GlobalJoint:
+    marginals: ChainMarginals
+
+    def at(self, ki: int, kj: int) -> np.ndarray:
+        m = self.marginals
+        return m.global_cov[m._slice(ki), m._slice(kj)].copy()
 
 
 def keyframe_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n: int,
                        h_dim: int = 1) -> np.ndarray | None:
     """(n, 21 + h_dim, 21 + h_dim) marginal covariance of each keyframe's (X, V, B, D, H)
-    tangent (GTSAM order, as ``gtsam.Marginals``; H of dimension ``h_dim``) at ``values``;
-    None if the graph is not a keyframe chain (a factor spanning non-consecutive keyframes,
-    unknown variables) or a block is singular."""
+    tangent (:attr:`ChainMarginals.keyframes`); None as :func:`chain_marginals`."""
+    cm = chain_marginals(graph, values, n, h_dim)
+    return None if cm is None else cm.keyframes
+
+
+def chain_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n: int,
+                    h_dim: int = 1) -> ChainMarginals | None:
+    """The :class:`ChainMarginals` of ``graph`` at ``values`` (its n keyframes, H of dimension
+    ``h_dim``; the whitened Jacobian with robust weights, as ``gtsam.Marginals``); None if
+    the graph is not a keyframe chain (a factor spanning non-consecutive keyframes, unknown
+    variables) or a block is singular."""
     info = _information(graph, values, n, h_dim)
     if info is None:
         return None
-    L, g = info
+    L, glob = info
+    g = sum(sl.stop - sl.start for sl in glob.values())
     NB = _OFF["h"] + h_dim  # this graph's keyframe block size
     r, c, v = L.row, L.col, L.data
     nT = n * NB
@@ -126,16 +178,21 @@ def keyframe_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, 
             for k in range(n - 2, -1, -1):
                 W[k] = gl[k] @ (rp[k] - Up[k] @ W[k + 1])
             Sg = G - np.einsum("kia,kib->ab", U, W)
-            sig += np.einsum("kia,ab,kjb->kij", W, np.linalg.inv(Sg), W)
+            gcov = np.linalg.inv(Sg)
+            sig += np.einsum("kia,ab,kjb->kij", W, gcov, W)
+        else:
+            gcov = np.zeros((0, 0))
     except np.linalg.LinAlgError as exc:
         log.info("batch marginals: singular block (%s); using gtsam.Marginals", exc)
         return None
     sig = 0.5 * (sig + np.transpose(sig, (0, 2, 1)))
     d = np.einsum("kii->ki", sig)
-    if not (np.all(np.isfinite(sig)) and np.all(d > 0)):
+    gcov = 0.5 * (gcov + gcov.T)
+    if not (np.all(np.isfinite(sig)) and np.all(d > 0)
+            and np.all(np.isfinite(gcov)) and np.all(np.diag(gcov) > 0)):
         log.info("batch marginals: non-positive variances; using gtsam.Marginals")
         return None
-    return sig
+    return ChainMarginals(sig, gcov, glob)
 
 
 def joint_xd_blocks(sig: np.ndarray) -> np.ndarray:
