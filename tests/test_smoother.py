@@ -5,6 +5,7 @@ online/batch agreement, saturation handling, CLI end to end. The dive: tests/smo
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -300,3 +301,87 @@ def test_per_sample_pushes_equal_the_chunked_replay(dyn):
     np.testing.assert_array_equal(ea.t_ns, eb.t_ns)
     np.testing.assert_array_equal(ea.position, eb.position)
     np.testing.assert_array_equal(ea.cov, eb.cov)
+
+
+def _push_records(dyn, params, T, late_fields=False, extra_pressure=None, field_offset=None):
+    """OnlineSmoother(params) fed one record at a time up to T: IMU, pressure and windows
+    in stamp order (a window at its end stamp, before the IMU sample there, as a front end
+    running ahead would give it; ``late_fields``: after it, as the magnetometer sample
+    completing it usually arrives). ``extra_pressure``: (stamp, Pa) of one more pressure
+    sample; ``field_offset``: (end stamp, T) added to the window ending there."""
+    dive, _truth, fm, hs = dyn
+    sm = OnlineSmoother(CFG, hs, params, measurement_grid=(int(fm.t_ns[0]), WIN))
+    half = round(CFG.frontend.window_s * 1e9) // 2
+    ev = [(int(t), 1, "imu", i) for i, t in enumerate(dive.imu.t_ns)]
+    ev += [(int(t), 2, "pressure", float(p)) for t, p in zip(dive.pressure.t_ns, dive.pressure.pressure_pa,
+                                                                 strict=True)]
+    if extra_pressure is not None:
+        ev.append((int(extra_pressure[0]), 2, "pressure", float(extra_pressure[1])))
+    ev += [(int(t) + half, 1.5 if late_fields else 0, "field", i) for i, t in enumerate(fm.t_ns)]
+    for t, _rank, kind, x in sorted(ev):
+        if t > T:
+            break
+        if kind == "imu" and t >= sm.t0 - 10**9:
+            sm.push_imu(t, dive.imu.gyro[x], dive.imu.accel[x])
+        elif kind == "pressure":
+            sm.push_pressure(t, x)
+        elif kind == "field":
+            w = fm.select(np.array([x]))
+            if field_offset and field_offset[0] == t:
+                w = dataclasses.replace(w, b=w.b + field_offset[1])
+            sm.push_field(w)
+    sm.finish()
+    return sm
+
+
+def test_window_arriving_after_the_imu_sample_at_its_end_joins_that_keyframe(dyn):
+    """The magnetometer sample that completes a window (at its end, a keyframe stamp) usually
+    arrives just after the IMU's sample there. The keyframe waits ``stamp_wait_s`` of IMU
+    time for it: one iSAM2 update per keyframe and the same estimates as when the window
+    comes first; without the wait every window cost a second update."""
+    _dive, _truth, _fm, hs = dyn
+    T = int(hs.t_ns) + 8_000_000_000
+    first = _push_records(dyn, SmootherParams(), T)
+    late = _push_records(dyn, SmootherParams(), T, late_fields=True)
+    late_nowait = _push_records(dyn, SmootherParams(stamp_wait_s=0.0), T, late_fields=True)
+    ea, eb = first.estimates(), late.estimates()
+    assert len(ea.t_ns) > 70
+    np.testing.assert_array_equal(ea.t_ns, eb.t_ns)
+    np.testing.assert_array_equal(ea.position, eb.position)
+    n_windows = first.counts["field_factors"] // len(CFG.beacon.coils)
+    assert n_windows > 10
+    assert len(late.cpu_s) == len(first.cpu_s) == len(first.times)  # one update per keyframe
+    assert len(late_nowait.cpu_s) >= len(first.cpu_s) + n_windows - 2
+
+
+@pytest.mark.parametrize("what", ["pressure", "field"])
+def test_an_input_reaches_no_estimate_stamped_before_it(dyn, what):
+    """With the wait, inputs stamped up to stamp_wait_s after a stamp have arrived when its
+    estimate is made; they are held until then: an input changes no estimate stamped before
+    it, and does change later ones. A pressure sample 10 ms after a keyframe with an
+    estimate (between the regular samples: that keyframe's depth interpolates); a window
+    (by its end) with 0.2 s keyframes and a 60 ms wait, where the 0.5 s windows end 50 ms
+    after an output stamp."""
+    dive, _truth, fm, hs = dyn
+    T = int(hs.t_ns) + 8_000_000_000
+    if what == "pressure":
+        p, wait = SmootherParams(), 20_000_000
+        sm0 = _push_records(dyn, p, T)
+        kf = np.intersect1d(sm0.times, sm0.estimates().t_ns)  # keyframes that are output stamps
+        s = int(kf[np.searchsorted(kf, int(hs.t_ns) + 5_000_000_000)])  # one after 5 s
+        t_in = s + 10_000_000
+        depth_pa = float(np.interp(s, dive.pressure.t_ns, dive.pressure.pressure_pa))
+        a = sm0.estimates()
+        b = _push_records(dyn, p, T, extra_pressure=(t_in, depth_pa + 2000.0)).estimates()  # 0.2 m
+    else:
+        p, wait = SmootherParams(stamp_wait_s=0.06, online_keyframe_dt_s=0.2), 60_000_000
+        ends = fm.t_ns + round(CFG.frontend.window_s * 1e9) // 2
+        t_in = int(ends[np.searchsorted(ends, int(hs.t_ns) + 5_000_000_000)])
+        a = _push_records(dyn, p, T).estimates()
+        b = _push_records(dyn, p, T, field_offset=(t_in, 3e-7)).estimates()  # 10 sigma per component
+    np.testing.assert_array_equal(a.t_ns, b.t_ns)
+    before = a.t_ns < t_in
+    assert before.sum() > 40 and (~before).sum() > 10
+    assert np.any(a.t_ns[before] >= t_in - wait)  # an estimate made after the input arrived
+    np.testing.assert_array_equal(a.position[before], b.position[before])
+    assert np.abs(a.position[~before] - b.position[~before]).max() > 1e-4

@@ -263,12 +263,15 @@ def test_online_recovers_from_a_failed_update_without_a_new_keyframe():
     """2 ms rms magnetometer stamp jitter (seed 2) once made an iSAM2 update that only added
     field factors fail (indeterminate system; with 0.1 s keyframes); such a failure (injected
     here into the first field-only update after 10 s) restarts the smoother from its last
-    good state and it runs on instead of raising."""
+    good state and it runs on instead of raising. Without the stamp wait, so that windows
+    (arriving after the IMU sample at their end) come in updates of their own, as any window
+    arriving later than the wait still does."""
     from emfusion.simulation import faults
 
     dive, truth = simulate("dynamic", CFG, seed=2, options=SimOptions(duration_s=20.0, camera=False))
     jittered, _ = faults.jitter(dive, truth, 0.002, stream="mag", seed=2)
-    sm = OnlineSmoother(CFG, truth_handshake(truth, 0.0, np.random.default_rng(2)), frontend="auto")
+    sm = OnlineSmoother(CFG, truth_handshake(truth, 0.0, np.random.default_rng(2)),
+                        SmootherParams(stamp_wait_s=0.0), frontend="auto")
     inner, failed = sm.smoother, []
 
     class _FailFieldUpdate:

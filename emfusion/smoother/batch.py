@@ -103,7 +103,7 @@ def _replay_chunks(sm: OnlineSmoother, dive, fm, events, use_images: bool, bar, 
     done = [0] * len(_KINDS)  # events of each kind pushed so far
     at, last_s = 0, 0
     while at < n:
-        j = max(int(imu_t.searchsorted(max(sm.state.t_next, t_min), side="left")), done[2])
+        j = max(int(imu_t.searchsorted(max(sm.state.t_next + sm.wait_ns, t_min), side="left")), done[2])
         end = int(imu_pos[j]) + 1 if j < len(imu_pos) else n
         lo, hi = [], []
         for c in range(len(_KINDS)):

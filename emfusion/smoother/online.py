@@ -125,6 +125,8 @@ class OnlineSmoother:
         self._depth = DepthBuffer(3.0 / cfg.depth.rate_hz)
         self.feed = FrontendFeed(frontend, handshake, self.t0) if frontend is not None else None
         self.state.t_next = min(self.schedule.after(self.t0), self.out_schedule.after(self.t0))
+        self.state.t_done = self.t0
+        self.wait_ns = round(self.p.stamp_wait_s * 1e9)  # stamps are made this IMU time late
         self.gate = reacquire.WindowGate(self.p, cfg.beacon)
         self._latest = None  # (k, estimates of keyframe k) fetched after its update
         self.covariances = True  # False: emitted covariances stay the first one (batch pass)
@@ -179,7 +181,7 @@ class OnlineSmoother:
         if t < self.t0 - 10**9:  # long before the handshake: only the front end needs it
             return
         self.state.imu.append(t, g, a)
-        if t >= self.state.t_next:
+        if t >= self.state.t_next + self.wait_ns:
             self._feed_frontend()
             self._advance(t)
 
@@ -194,13 +196,18 @@ class OnlineSmoother:
         self._imu_last = int(t[-1])
         if self.feed is not None:
             self.feed.imu.extend(t, g)
-        if self.state.imu.extend_from(self.t0 - 10**9, t, g, a) and int(t[-1]) >= self.state.t_next:
+        if (self.state.imu.extend_from(self.t0 - 10**9, t, g, a)
+                and int(t[-1]) >= self.state.t_next + self.wait_ns):
             self._feed_frontend()
             self._advance(int(t[-1]))
 
-    def _advance(self, t: int) -> None:
-        """Keyframes and estimates at every output stamp <= t, in order."""
-        while t >= (s := self.state.t_next):
+    def _advance(self, t: int, wait: int | None = None) -> None:
+        """Keyframes and estimates at every output stamp <= t - wait (default
+        ``wait_ns``), in order, each after the held inputs stamped at or before it."""
+        wait = self.wait_ns if wait is None else wait
+        while t >= (s := self.state.t_next) + wait:
+            if self.state.held:
+                self._release(s)
             out = s == self.out_schedule.after(s - 1)
             if s == self.schedule.after(self.times[-1]):
                 self._emit_keyframe = out
@@ -210,7 +217,20 @@ class OnlineSmoother:
                     self._update(gtsam.NonlinearFactorGraph(), gtsam.Values(), {})
                     emit.refresh(self, len(self.times) - 1, fresh=True)
                 emit.output(self, s)
+            self.state.t_done = s
             self.state.t_next = min(self.schedule.after(s), self.out_schedule.after(s))
+
+    def _release(self, s: int) -> None:
+        """Apply the held inputs stamped <= s, in arrival order."""
+        held = self.state.held
+        self.state.held = [h for h in held if h[0] > s]
+        for stamp, is_field, x in held:
+            if stamp > s:
+                continue
+            if is_field:
+                self._take_field(x)
+            else:
+                self._take_depth(stamp, x)
 
     def push_mag(self, t_ns: int, field) -> None:
         """One magnetometer sample (T, frame M): saturation check, then the front end."""
@@ -241,7 +261,13 @@ class OnlineSmoother:
         if not math.isfinite(d):
             self.counts["pressure_nonfinite"] += 1
             return
-        if not self._depth.push(int(t_ns), d):
+        if int(t_ns) > self.state.t_done:  # for the first stamp at or after it
+            self.state.held.append((int(t_ns), False, d))
+        else:
+            self._take_depth(int(t_ns), d)
+
+    def _take_depth(self, t_ns: int, d: float) -> None:
+        if not self._depth.push(t_ns, d):
             self.counts["pressure_out_of_order"] += 1
             return
         keep = []
@@ -272,10 +298,17 @@ class OnlineSmoother:
             sl = ((np.asarray(fm.slope[w]), np.asarray(fm.slope_cov[w]))
                   if self._slopes and fm.slope is not None and fm.frame == "M" else None)
             item = (t, np.asarray(fm.b[w]), np.asarray(fm.cov[w]), valid, fm.frame, sl)
-            if t > self.times[-1]:
-                self._future_fields.append(item)
+            end = t + self.win_ns // 2  # the window holds samples up to its end
+            if end > self.state.t_done:  # for the first stamp at or after its end
+                self.state.held.append((end, True, item))
             else:
-                self._attach_field(item)
+                self._take_field(item)
+
+    def _take_field(self, item) -> None:
+        if item[0] > self.times[-1]:
+            self._future_fields.append(item)
+        else:
+            self._attach_field(item)
 
     def push_image(self, frame, camera_info=None) -> None:
         """Camera frame: after the handshake, a marker sighting becomes an ArUco prior
@@ -325,8 +358,14 @@ class OnlineSmoother:
                 self.push_field(fm)
 
     def finish(self) -> None:
-        """Flush the front end (its last window) and apply pending factors."""
+        """The stamps up to the last IMU sample (no input can come for them now), then the
+        front end's last window and everything held; pending factors are applied."""
+        if self._imu_last is not None:
+            self._feed_frontend()
+            self._advance(self._imu_last, wait=0)
         self._feed_frontend(flush=True)
+        if self.state.held:
+            self._release(max(h[0] for h in self.state.held))
         if self.state.pending.size():
             self._update(gtsam.NonlinearFactorGraph(), gtsam.Values(), {})
 

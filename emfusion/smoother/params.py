@@ -83,6 +83,13 @@ class SmootherParams:
     max_rejections: int = 2  # ... after this many in a row, confirmed window-only re-fixes
     reacquire_confirm_m: float = 0.1  # two consecutive fixes agree within 3 sigma + this
     imu_gap_s: float = 0.05  # an IMU sample is held at most this long; beyond: coasting
+    # a keyframe or estimate at stamp s is made when the IMU reaches s + stamp_wait_s, with
+    # the inputs stamped <= s (later ones are held until their stamp is processed): the
+    # magnetometer sample at s that completes a field window usually arrives just after the
+    # IMU's, and without the wait its window took a second iSAM2 update 1 output step later
+    # (600 s docking, `run`: 3605 -> 2405 updates, -13 % CPU, RMSE equal). 20 ms covers
+    # magnetometers of 50 Hz and faster; every estimate comes that much later.
+    stamp_wait_s: float = 0.02
     gap_accel_sigma: float = 0.1  # coasting: vehicle acceleration as white noise [m/s^2/sqrt(Hz)]
     gap_gyro_sigma: float = 0.1  # coasting: roll/pitch rate as white noise [rad/s/sqrt(Hz)]
     gap_yaw_sigma: float = 0.01  # coasting: yaw rate (body z) as white noise [rad/s/sqrt(Hz)]
@@ -115,6 +122,8 @@ class SmootherParams:
                      "batch_lag_s", "batch_keyframe_dt_s"):
             if not getattr(self, name) > 0:
                 raise ArgumentError(f"SmootherParams.{name} must be > 0, got {getattr(self, name)}")
+        if not self.stamp_wait_s >= 0:
+            raise ArgumentError(f"SmootherParams.stamp_wait_s must be >= 0, got {self.stamp_wait_s}")
         if self.relinearize_position_m is not None and not self.relinearize_position_m > 0:
             raise ArgumentError(f"SmootherParams.relinearize_position_m must be > 0 or None, "
                                 f"got {self.relinearize_position_m}")

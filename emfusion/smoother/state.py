@@ -42,3 +42,7 @@ class SmootherState:
     has_origin: bool = False  # the origin depth O (m below the surface) is in the graph
     origin_values: gtsam.Values | None = None  # O's initial value
     t_next: int = 0  # next keyframe or output stamp [ns]
+    t_done: int = 0  # the last keyframe or output stamp made [ns]
+    # inputs stamped after t_done, held until a stamp >= theirs is made, in arrival order:
+    # (window end ns, True, attach.field item) and (stamp ns, False, depth m)
+    held: list = field(default_factory=list)

@@ -6,7 +6,7 @@ in arrival order, one at a time (:meth:`~RecordBatcher.push`) or as the reader's
 :class:`~emfusion.smoother.online.OnlineSmoother` as ``push_imu_batch`` / ``push_mag_batch``
 chunks (one call per chunk instead of one per sample: ``emfusion run`` pushes 400 samples a
 second). A chunk ends where a per-sample push would do more than buffer: at the IMU sample
-reaching the next keyframe or output stamp (the smoother's ``t_next``) and at the
+making the next keyframe or output stamp (the smoother's ``t_next`` plus its ``wait_ns``) and at the
 magnetometer sample filling the front end's buffer. Other records (pressure, image, camera
 info) are pushed as they come: they neither read the sample buffers nor change when samples
 are passed on, and keyframes and updates happen only at those two points, so buffering
@@ -70,6 +70,7 @@ class RecordBatcher:
         self.sm = sm
         self._state = sm.state
         self._feed = sm.feed
+        self._wait = sm.wait_ns  # the IMU sample at t_next + wait makes the stamp t_next
         self._imu = _Pending(2)
         self._mag = _Pending(1)
         self.n_chunks = 0  # array pushes made
@@ -78,7 +79,7 @@ class RecordBatcher:
         """One record of the given kind (as :meth:`OnlineSmoother.push`)."""
         if kind == "imu":
             self._imu.add_row(rec.t_ns, rec.gyro, rec.accel)
-            if rec.t_ns >= self._state.t_next:  # may make a keyframe or an estimate
+            if rec.t_ns >= self._state.t_next + self._wait:  # may make a keyframe or an estimate
                 self._flush(mag_first=True)
         elif kind == "mag":
             self._mag.add_row(rec.t_ns, rec.field)
@@ -108,7 +109,7 @@ class RecordBatcher:
         while i < n:
             j = int(op[oi]) if oi < no else n  # the next record of another kind
             # the IMU sample reaching t_next, the magnetometer sample filling the buffer
-            a = max(ai, int(np.searchsorted(it, self._state.t_next))) if ai < ni else ni
+            a = max(ai, int(np.searchsorted(it, self._state.t_next + self._wait))) if ai < ni else ni
             cut_imu = int(ip[a]) if a < ni else n
             k = mi + max(self._mag_room() - 1, 0)
             cut_mag = int(mp[k]) if k < nm else n
