@@ -328,3 +328,14 @@ def test_relinearisation_position_threshold_is_positive_or_none():
             SmootherParams(relinearize_position_m=bad)
     for value in (None, 0.005, 0.05):
         assert isam2_params(SmootherParams(heave=FIXED_DOCK, relinearize_position_m=value)).relinearizeSkip == 1
+
+
+@pytest.mark.parametrize("field", ["stamp_wait_s", "near_iteration_m"])
+def test_stamp_wait_and_near_iteration_range_are_not_negative(field):
+    from emfusion.errors import ArgumentError
+    from emfusion.smoother.params import SmootherParams
+
+    assert getattr(SmootherParams(**{field: 0.0}), field) == 0.0  # 0: off
+    for bad in (-0.01, float("nan")):
+        with pytest.raises(ArgumentError, match=field):
+            SmootherParams(**{field: bad})

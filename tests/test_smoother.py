@@ -354,6 +354,23 @@ def test_window_arriving_after_the_imu_sample_at_its_end_joins_that_keyframe(dyn
     assert len(late_nowait.cpu_s) >= len(first.cpu_s) + n_windows - 2
 
 
+def test_near_iteration_steps_again_only_updates_with_fields_in_range(dyn):
+    """A keyframe update bringing windows with the vehicle predicted inside
+    near_iteration_m takes a second Gauss-Newton step: none with 0, one per keyframe with
+    windows (one window per 0.5 s: every second keyframe) with a range covering the dive."""
+    _dive, _truth, _fm, hs = dyn
+    T = int(hs.t_ns) + 8_000_000_000
+    off = online_replay(dyn, t_end=T, near_iteration_m=0.0)
+    on = online_replay(dyn, t_end=T, near_iteration_m=100.0)
+    assert off.counts["near_iterations"] == 0
+    n_windows = on.counts["field_factors"] // len(CFG.beacon.coils)
+    assert abs(on.counts["near_iterations"] - n_windows) <= 2 and n_windows > 10
+    assert len(on.cpu_s) == len(off.cpu_s)  # the step is inside the keyframe's update
+    a, b = off.estimates(), on.estimates()
+    np.testing.assert_array_equal(a.t_ns, b.t_ns)
+    assert 0 < np.abs(a.position - b.position).max() < 0.01
+
+
 @pytest.mark.parametrize("what", ["pressure", "field"])
 def test_an_input_reaches_no_estimate_stamped_before_it(dyn, what):
     """With the wait, inputs stamped up to stamp_wait_s after a stamp have arrived when its

@@ -45,7 +45,7 @@ from emfusion.smoother.feed import (
     window_valid,
 )
 from emfusion.smoother.graph import GraphBuilder
-from emfusion.smoother.keys import M_KEY, O_KEY, X, keyframe_keys
+from emfusion.smoother.keys import D, M_KEY, O_KEY, X, keyframe_keys
 from emfusion.smoother.output import Estimate, EstimateLog
 from emfusion.smoother.params import SmootherParams, isam2_params, resolve
 from emfusion.smoother.predict import Predictor
@@ -447,6 +447,7 @@ class OnlineSmoother:
         start, cpu = time.perf_counter(), time.process_time()
         g.push_back(self.state.pending)
         self.state.pending = gtsam.NonlinearFactorGraph()
+        had_fields = self.state.fields_pending
         self.state.fields_pending = False
         if new_k is not None and depth is not None and depth.status is not DepthStatus.NONE:
             if depth.status is DepthStatus.LATER:
@@ -470,6 +471,10 @@ class OnlineSmoother:
             self.recorder.add(g, v)
         try:
             self.smoother.update(g, v, ts)
+            if had_fields and new_k and self._near(v, new_k):
+                # one more Gauss-Newton step where the field bends fast (see SmootherParams)
+                self.counts["near_iterations"] += 1
+                self.smoother.update()
         except RuntimeError as exc:  # IndeterminantLinearSystemException and friends
             self.counts["indeterminant"] += 1
             if new_k == 0:
@@ -498,6 +503,15 @@ class OnlineSmoother:
             self._latest = (new_k, st)
         self.latency_s.append(time.perf_counter() - start)
         self.cpu_s.append(time.process_time() - cpu)
+
+    def _near(self, v, k: int) -> bool:
+        """True if keyframe k's initial values in ``v`` put the vehicle within
+        ``near_iteration_m`` of the beacon."""
+        lim = self.p.near_iteration_m
+        if not lim or not (v.exists(X(k)) and v.exists(D(k))):
+            return False
+        r = v.atPose3(D(k)).transformTo(v.atPose3(X(k)).translation())
+        return float(np.linalg.norm(r)) < lim
 
     def _depth_factors(self, g, k: int, depth: float, z: float) -> None:
         """Depth factor of keyframe k (and, first, the origin prior; z = z_WB estimate) into g."""

@@ -90,6 +90,12 @@ class SmootherParams:
     # (600 s docking, `run`: 3605 -> 2405 updates, -13 % CPU, RMSE equal). 20 ms covers
     # magnetometers of 50 Hz and faster; every estimate comes that much later.
     stamp_wait_s: float = 0.02
+    # a keyframe update that brings field windows with the vehicle predicted within this
+    # range of the beacon [m] gets a second iSAM2 (Gauss-Newton) step: the field bends within
+    # millimetres there, and one step per window fell short when the window stopped coming
+    # in an update of its own (own docking seeds 1-4, `run`, 0-0.3 m mean 2.00 -> 2.28 mm
+    # with one step, 1.97 with the second; 45-55 of 600 keyframes per 150 s dive); 0: never
+    near_iteration_m: float = 0.6
     gap_accel_sigma: float = 0.1  # coasting: vehicle acceleration as white noise [m/s^2/sqrt(Hz)]
     gap_gyro_sigma: float = 0.1  # coasting: roll/pitch rate as white noise [rad/s/sqrt(Hz)]
     gap_yaw_sigma: float = 0.01  # coasting: yaw rate (body z) as white noise [rad/s/sqrt(Hz)]
@@ -122,8 +128,9 @@ class SmootherParams:
                      "batch_lag_s", "batch_keyframe_dt_s"):
             if not getattr(self, name) > 0:
                 raise ArgumentError(f"SmootherParams.{name} must be > 0, got {getattr(self, name)}")
-        if not self.stamp_wait_s >= 0:
-            raise ArgumentError(f"SmootherParams.stamp_wait_s must be >= 0, got {self.stamp_wait_s}")
+        for name in ("stamp_wait_s", "near_iteration_m"):
+            if not getattr(self, name) >= 0:
+                raise ArgumentError(f"SmootherParams.{name} must be >= 0, got {getattr(self, name)}")
         if self.relinearize_position_m is not None and not self.relinearize_position_m > 0:
             raise ArgumentError(f"SmootherParams.relinearize_position_m must be > 0 or None, "
                                 f"got {self.relinearize_position_m}")
