@@ -87,8 +87,9 @@ class SmootherParams:
     # the inputs stamped <= s (later ones are held until their stamp is processed): the
     # magnetometer sample at s that completes a field window usually arrives just after the
     # IMU's, and without the wait its window took a second iSAM2 update 1 output step later
-    # (600 s docking, `run`: 3605 -> 2405 updates, -13 % CPU, RMSE equal). 20 ms covers
-    # magnetometers of 50 Hz and faster; every estimate comes that much later.
+    # (120 s docking, `run`: 720 -> 480 updates; 600 s: 27.2 -> 23.5 s CPU with the near
+    # iteration below). 20 ms covers magnetometers of 50 Hz and faster; every estimate
+    # comes that much later.
     stamp_wait_s: float = 0.02
     # a keyframe update that brings field windows with the vehicle predicted within this
     # range of the beacon [m] gets a second iSAM2 (Gauss-Newton) step: the field bends within
