@@ -10,9 +10,14 @@ from emfusion.config import load_config
 from emfusion.frontend.handshake import truth_handshake
 from emfusion.simulation.simulate import SimOptions, simulate
 from emfusion.smoother.batch import gauss_newton, replay
-from emfusion.smoother.keys import D, X
 from emfusion.smoother.calibration import Q_KEY, S
-from emfusion.smoother.marginals import chain_marginals, joint_xd, joint_xd_blocks, keyframe_marginals
+from emfusion.smoother.keys import D, X
+from emfusion.smoother.marginals import (
+    chain_marginals,
+    joint_xd,
+    joint_xd_blocks,
+    keyframe_marginals,
+)
 from emfusion.smoother.online import OnlineSmoother
 from emfusion.smoother.params import SmootherParams
 from emfusion.smoother.synthetic import synthetic_measurements

@@ -45,7 +45,7 @@ from emfusion.smoother.feed import (
     window_valid,
 )
 from emfusion.smoother.graph import GraphBuilder
-from emfusion.smoother.keys import D, M_KEY, O_KEY, X, keyframe_keys
+from emfusion.smoother.keys import M_KEY, O_KEY, D, X, keyframe_keys
 from emfusion.smoother.output import Estimate, EstimateLog
 from emfusion.smoother.params import SmootherParams, isam2_params, resolve
 from emfusion.smoother.predict import Predictor
