@@ -85,11 +85,11 @@ class SmootherParams:
     imu_gap_s: float = 0.05  # an IMU sample is held at most this long; beyond: coasting
     # a keyframe or estimate at stamp s is made when the IMU reaches s + stamp_wait_s, with
     # the inputs stamped <= s (later ones are held until their stamp is processed): the
-    # magnetometer sample at s that completes a field window usually arrives just after the
-    # IMU's, and without the wait its window took a second iSAM2 update 1 output step later
-    # (120 s docking, `run`: 720 -> 480 updates; 600 s: 27.2 -> 23.5 s CPU with the near
-    # iteration below). 20 ms covers magnetometers of 50 Hz and faster; every estimate
-    # comes that much later.
+    # magnetometer sample at s that completes a field window can arrive just after the IMU's
+    # (it does in the simulator's recordings), and without the wait its window took a
+    # second iSAM2 update 1 output step later (120 s docking, `run`: 720 -> 480 updates;
+    # 600 s: 27.2 -> 23.5 s CPU with the near iteration below). 20 ms covers magnetometers
+    # of 50 Hz and faster; every estimate comes that much later.
     stamp_wait_s: float = 0.02
     # a keyframe update that brings field windows with the vehicle predicted within this
     # range of the beacon [m] gets a second iSAM2 (Gauss-Newton) step: the field bends within
