@@ -141,6 +141,22 @@ def _local(a: float, rho: np.ndarray, z: np.ndarray, c: float, want_jac: bool) -
     return out
 
 
+def _bz_gradient(a, rf, zf, C, r2, al2, be, be2, m, K, E, P, Q):
+    """(dB_z/drho, dB_z/dz) off the axis from the terms of B_z = C P / Q (arrays or Python
+    floats: the same operations either way, so :func:`_one_point` stays bit for bit)."""
+    dK = (E - (1.0 - m) * K) / (2.0 * m * (1.0 - m))
+    dE = (E - K) / (2.0 * m)
+    m_rho = 4.0 * a * (a * a - rf * rf + zf * zf) / (be2 * be2)
+    m_z = -8.0 * a * rf * zf / (be2 * be2)
+    al2_rho, al2_z = -2.0 * (a - rf), 2.0 * zf
+    be_rho, be_z = (a + rf) / be, zf / be
+    P_rho = -2.0 * rf * E + (a * a - r2) * dE * m_rho + al2_rho * K + al2 * dK * m_rho
+    P_z = -2.0 * zf * E + (a * a - r2) * dE * m_z + al2_z * K + al2 * dK * m_z
+    Q_rho = 2.0 * (al2_rho * be + al2 * be_rho)
+    Q_z = 2.0 * (al2_z * be + al2 * be_z)
+    return C * (P_rho * Q - P * Q_rho) / (Q * Q), C * (P_z * Q - P * Q_z) / (Q * Q)
+
+
 def _off_axis(a: float, rf: np.ndarray, zf: np.ndarray, c: float, want_jac: bool) -> dict[str, np.ndarray]:
     """:func:`_local` at points off the axis (elliptic integrals; elementwise, so the same
     values whether evaluated on all points or on a subset)."""
@@ -158,18 +174,7 @@ def _off_axis(a: float, rf: np.ndarray, zf: np.ndarray, c: float, want_jac: bool
     out["bz"] = C * P / Q
     out["brho_r"] = C * zf * S / (Q * rf * rf)
     if want_jac:
-        dK = (E - (1.0 - m) * K) / (2.0 * m * (1.0 - m))
-        dE = (E - K) / (2.0 * m)
-        m_rho = 4.0 * a * (a * a - rf * rf + zf * zf) / (be2 * be2)
-        m_z = -8.0 * a * rf * zf / (be2 * be2)
-        al2_rho, al2_z = -2.0 * (a - rf), 2.0 * zf
-        be_rho, be_z = (a + rf) / be, zf / be
-        P_rho = -2.0 * rf * E + (a * a - r2) * dE * m_rho + al2_rho * K + al2 * dK * m_rho
-        P_z = -2.0 * zf * E + (a * a - r2) * dE * m_z + al2_z * K + al2 * dK * m_z
-        Q_rho = 2.0 * (al2_rho * be + al2 * be_rho)
-        Q_z = 2.0 * (al2_z * be + al2 * be_z)
-        bz_rho = C * (P_rho * Q - P * Q_rho) / (Q * Q)
-        bz_z = C * (P_z * Q - P * Q_z) / (Q * Q)
+        bz_rho, bz_z = _bz_gradient(a, rf, zf, C, r2, al2, be, be2, m, K, E, P, Q)
         out["bz_rho_r"] = bz_rho / rf
         out["bz_z"] = bz_z
         brho_rho = -out["brho_r"] - bz_z  # div B = 0
@@ -263,18 +268,7 @@ def _one_point(a: float, rf: float, zf: float, c: float, jac: bool, rl: np.ndarr
     B = np.array([[brho_r * x, brho_r * y, bz]]) @ U.T
     if not jac:
         return B, None
-    dK = (E - (1.0 - m) * K) / (2.0 * m * (1.0 - m))
-    dE = (E - K) / (2.0 * m)
-    m_rho = 4.0 * a * (a * a - rf * rf + zf * zf) / (be2 * be2)
-    m_z = -8.0 * a * rf * zf / (be2 * be2)
-    al2_rho, al2_z = -2.0 * am, 2.0 * zf
-    be_rho, be_z = ap / be, zf / be
-    P_rho = -2.0 * rf * E + (a * a - r2) * dE * m_rho + al2_rho * K + al2 * dK * m_rho
-    P_z = -2.0 * zf * E + (a * a - r2) * dE * m_z + al2_z * K + al2 * dK * m_z
-    Q_rho = 2.0 * (al2_rho * be + al2 * be_rho)
-    Q_z = 2.0 * (al2_z * be + al2 * be_z)
-    bz_rho = C * (P_rho * Q - P * Q_rho) / (Q * Q)
-    bz_z = C * (P_z * Q - P * Q_z) / (Q * Q)
+    bz_rho, bz_z = _bz_gradient(a, rf, zf, C, r2, al2, be, be2, m, K, E, P, Q)
     bz_rho_r = bz_rho / rf
     w = (-brho_r - bz_z - brho_r) / (rf * rf)
     wx, wy = w * x, w * y
