@@ -16,7 +16,6 @@ from emfusion.smoother.marginals import (
     chain_marginals,
     joint_xd,
     joint_xd_blocks,
-    keyframe_marginals,
 )
 from emfusion.smoother.online import OnlineSmoother
 from emfusion.smoother.params import SmootherParams
@@ -42,7 +41,8 @@ def solved():
 
 def test_keyframe_marginals_equal_gtsam(solved):
     graph, vals, n = solved
-    sig = keyframe_marginals(graph, vals, n)
+    cm = chain_marginals(graph, vals, n)
+    sig = None if cm is None else cm.keyframes
     assert sig is not None and sig.shape == (n, 22, 22)
     marg = gtsam.Marginals(graph, vals)
     J = joint_xd_blocks(sig)
@@ -62,7 +62,7 @@ def test_non_chain_graph_is_declined(solved):
     g = gtsam.NonlinearFactorGraph(graph)
     g.add(gtsam.BetweenFactorPose3(X(0), X(2), vals.atPose3(X(0)).between(vals.atPose3(X(2))),
                                    gtsam.noiseModel.Isotropic.Sigma(6, 1.0)))
-    assert keyframe_marginals(g, vals, n) is None
+    assert chain_marginals(g, vals, n) is None
 
 
 @pytest.fixture(scope="module")

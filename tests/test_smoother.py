@@ -279,24 +279,9 @@ def test_gauss_newton_step_halving_path():
 def test_per_sample_pushes_equal_the_chunked_replay(dyn):
     """A navigation stack pushing one sample at a time (push_imu, push_pressure, push_field
     in arrival order) gets exactly the estimates of replay's chunked array pushes."""
-    from emfusion.smoother.batch import _KINDS, _merged
-
-    dive, _truth, fm, hs = dyn
+    _dive, _truth, _fm, hs = dyn
     T = int(hs.t_ns) + 8_000_000_000
-    a = online_replay(dyn, t_end=T)
-    sm = OnlineSmoother(CFG, hs, SmootherParams(), measurement_grid=(int(fm.t_ns[0]), WIN))
-    t_all, kind, idx = _merged(dive, fm, CFG.frontend.window_s, sm.t0, False)
-    for t, k, i in zip(t_all.tolist(), kind.tolist(), idx.tolist(), strict=True):
-        if t > T:
-            break
-        if _KINDS[k] == "imu" and t >= sm.t0 - 10**9:
-            sm.push_imu(t, dive.imu.gyro[i], dive.imu.accel[i])
-        elif _KINDS[k] == "pressure":
-            sm.push_pressure(t, dive.pressure.pressure_pa[i])
-        elif _KINDS[k] == "field":
-            sm.push_field(fm.select(np.array([i])))
-    sm.finish()
-    ea, eb = a.estimates(), sm.estimates()
+    ea, eb = online_replay(dyn, t_end=T).estimates(), _push_records(dyn, SmootherParams(), T).estimates()
     assert len(ea.t_ns) > 70
     np.testing.assert_array_equal(ea.t_ns, eb.t_ns)
     np.testing.assert_array_equal(ea.position, eb.position)
@@ -305,8 +290,8 @@ def test_per_sample_pushes_equal_the_chunked_replay(dyn):
 
 def _push_records(dyn, params, T, late_fields=False, extra_pressure=None, field_offset=None):
     """OnlineSmoother(params) fed one record at a time up to T: IMU, pressure and windows
-    in stamp order (a window at its end stamp, before the IMU sample there, as a front end
-    running ahead would give it; ``late_fields``: after it, as the magnetometer sample
+    in stamp order, ties as replay orders them (a window at its end stamp, before the IMU
+    sample there, as a front end running ahead would give it; ``late_fields``: after it, as the magnetometer sample
     completing it usually arrives). ``extra_pressure``: (stamp, Pa) of one more pressure
     sample; ``field_offset``: (end stamp, T) added to the window ending there."""
     dive, _truth, fm, hs = dyn

@@ -118,14 +118,6 @@ class _GlobalJoint:
         return m.global_cov[m._slice(ki), m._slice(kj)].copy()
 
 
-def keyframe_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n: int,
-                       h_dim: int = 1) -> np.ndarray | None:
-    """(n, 21 + h_dim, 21 + h_dim) marginal covariance of each keyframe's (X, V, B, D, H)
-    tangent (:attr:`ChainMarginals.keyframes`); None as :func:`chain_marginals`."""
-    cm = chain_marginals(graph, values, n, h_dim)
-    return None if cm is None else cm.keyframes
-
-
 def chain_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n: int,
                     h_dim: int = 1) -> ChainMarginals | None:
     """The :class:`ChainMarginals` of ``graph`` at ``values`` (its n keyframes, H of dimension
@@ -196,7 +188,7 @@ def chain_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n: 
 
 
 def joint_xd_blocks(sig: np.ndarray) -> np.ndarray:
-    """(n, 12, 12) joint (X, D) covariances (that order) from :func:`keyframe_marginals`."""
+    """(n, 12, 12) joint (X, D) covariances (that order) from :attr:`ChainMarginals.keyframes`."""
     return sig[:, XD_INDEX][:, :, XD_INDEX]
 
 
