@@ -7,6 +7,9 @@ first. Its factors wait in the smoother's pending graph for the next iSAM2 updat
 ``[frontend] slope_factors``, a window whose centre factors were added also gets
 window-slope factors (:mod:`emfusion.factors.field_slope`) from its start (or centre)
 keyframe to its end keyframe, for the same coils, once the end keyframe exists.
+Inputs stamped after the newest stamp made wait in the state's held list until a stamp
+reaches theirs (:func:`release`); windows and sightings ahead of the keyframes wait for
+the keyframe that reaches them (:func:`due`).
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ import numpy as np
 
 from emfusion.frontend.measurements import split_coils
 from emfusion.smoother import reacquire
+from emfusion.smoother.depth import take_depth
 from emfusion.smoother.keys import D, X
 
 log = logging.getLogger(__name__)
@@ -116,3 +120,48 @@ def aruco(sm, bid, k_new: int | None = None) -> None:
         return
     sm.state.pending.add(sm.builder.aruco_factor(k, bid.r_D, bid.R_DB, bid.cov, off * 1e-9))
     sm.state.fields_pending = True
+
+
+def take_field(sm, item) -> None:
+    """Window ``item`` on its keyframe, or waiting for it if its centre is after the newest."""
+    if item[0] > sm.times[-1]:
+        sm.state.future_fields.append(item)
+    else:
+        field(sm, item)
+
+
+def release(sm, s: int) -> None:
+    """Apply the held inputs (``state.held``) stamped <= s, in arrival order."""
+    held = sm.state.held
+    sm.state.held = [h for h in held if h[0] > s]
+    for stamp, is_field, x in held:
+        if stamp > s:
+            continue
+        if is_field:
+            take_field(sm, x)
+        else:
+            take_depth(sm, stamp, x)
+
+
+def due(sm, k: int, v) -> None:
+    """The windows, slopes and sightings waiting for keyframe k, which is being created:
+    its values ``v`` are not in iSAM2 yet, so they attach using the prediction."""
+    state, tk = sm.state, sm.times[k]
+    fut, state.future_fields = state.future_fields, []
+    for item in fut:
+        if item[0] <= tk:
+            field(sm, item, k, v)
+        else:
+            state.future_fields.append(item)
+    if state.future_slopes:
+        half = sm.win_ns // 2
+        ready = [it for it in state.future_slopes if it[0] + half <= tk]
+        state.future_slopes = [it for it in state.future_slopes if it[0] + half > tk]
+        for it in ready:
+            slope(sm, it, k)
+    fa, state.future_aruco = state.future_aruco, []
+    for bid in fa:
+        if bid.t_ns <= tk:
+            aruco(sm, bid, k)
+        else:
+            state.future_aruco.append(bid)

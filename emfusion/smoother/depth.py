@@ -1,4 +1,5 @@
-"""Pressure-depth buffer of the online smoother: depth interpolated to keyframe stamps."""
+"""Pressure depth in the online smoother: the buffer interpolating it to keyframe stamps, and
+the depth factors it gives the keyframes (:func:`take_depth`, :func:`depth_factors`)."""
 
 from __future__ import annotations
 
@@ -7,6 +8,11 @@ import collections
 import math
 from dataclasses import dataclass
 from enum import Enum
+
+import gtsam
+import numpy as np
+
+from emfusion.smoother.keys import O_KEY, X
 
 
 def depth_m(pressure_pa: float, depth) -> float:
@@ -70,3 +76,33 @@ class DepthBuffer:
             return _NONE  # gap: no depth here
         w = (tk - ta) / (tb - ta)
         return DepthAt(DepthStatus.FOUND, (1.0 - w) * da + w * db)
+
+
+def take_depth(sm, t_ns: int, d: float) -> None:
+    """Depth sample d [m] at t_ns into the online smoother ``sm``'s buffer; keyframes that
+    waited for it get their depth factors (in the pending graph)."""
+    buf, state = sm.depth, sm.state
+    if not buf.push(t_ns, d):
+        sm.counts["pressure_out_of_order"] += 1
+        return
+    keep = []
+    for k in state.await_depth:
+        r = buf.at(sm.times[k])
+        if r.status is DepthStatus.LATER:
+            keep.append(k)
+        elif r.status is DepthStatus.FOUND and sm.alive(k):
+            x = state.isam.calculateEstimatePose3(X(k)) if k else sm.cur["x"]
+            depth_factors(sm, state.pending, k, r.depth_m, float(x.translation()[2]))
+    state.await_depth = keep
+
+
+def depth_factors(sm, g, k: int, depth: float, z: float) -> None:
+    """Depth factor of keyframe k (and, first, the origin prior; z = z_WB estimate) into g."""
+    state = sm.state
+    if not state.has_origin:
+        g.add(sm.builder.origin_prior(depth, z))
+        state.origin_values = gtsam.Values()
+        state.origin_values.insert(O_KEY, np.array([depth + z]))
+        state.has_origin = True
+    g.add(sm.builder.depth_factor(k, depth))
+    sm.counts["depth_factors"] += 1

@@ -35,7 +35,14 @@ from emfusion.errors import EstimationError
 from emfusion.estimator import dispatch
 from emfusion.frontend.measurements import FieldMeasurements
 from emfusion.smoother import attach, emit, reacquire, recovery
-from emfusion.smoother.depth import DepthAt, DepthBuffer, DepthStatus, depth_m
+from emfusion.smoother.depth import (
+    DepthAt,
+    DepthBuffer,
+    DepthStatus,
+    depth_factors,
+    depth_m,
+    take_depth,
+)
 from emfusion.smoother.feed import (
     FrontendFeed,
     floats,
@@ -119,10 +126,8 @@ class OnlineSmoother:
         self._imu_last: int | None = None  # newest IMU stamp accepted
         self.pred = Predictor(self.builder.pim_params, self.builder.coast_params, self.p.heave,
                               round(self.p.imu_gap_s * 1e9))
-        self._future_fields: list[tuple] = []  # windows (attach.field items) ahead of the keyframes
         self._slopes = cfg.frontend.slope_factors and self.p.slope_factors
-        self._future_aruco: list = []
-        self._depth = DepthBuffer(3.0 / cfg.depth.rate_hz)
+        self.depth = DepthBuffer(3.0 / cfg.depth.rate_hz)  # pressure depths to keyframe stamps
         self.feed = FrontendFeed(frontend, handshake, self.t0) if frontend is not None else None
         self.state.t_next = min(self.schedule.after(self.t0), self.out_schedule.after(self.t0))
         self.state.t_done = self.t0
@@ -207,7 +212,7 @@ class OnlineSmoother:
         wait = self.wait_ns if wait is None else wait
         while t >= (s := self.state.t_next) + wait:
             if self.state.held:
-                self._release(s)
+                attach.release(self, s)
             out = s == self.out_schedule.after(s - 1)
             if s == self.schedule.after(self.times[-1]):
                 self._emit_keyframe = out
@@ -219,18 +224,6 @@ class OnlineSmoother:
                 emit.output(self, s)
             self.state.t_done = s
             self.state.t_next = min(self.schedule.after(s), self.out_schedule.after(s))
-
-    def _release(self, s: int) -> None:
-        """Apply the held inputs stamped <= s, in arrival order."""
-        held = self.state.held
-        self.state.held = [h for h in held if h[0] > s]
-        for stamp, is_field, x in held:
-            if stamp > s:
-                continue
-            if is_field:
-                self._take_field(x)
-            else:
-                self._take_depth(stamp, x)
 
     def push_mag(self, t_ns: int, field) -> None:
         """One magnetometer sample (T, frame M): saturation check, then the front end."""
@@ -264,22 +257,7 @@ class OnlineSmoother:
         if int(t_ns) > self.state.t_done:  # for the first stamp at or after it
             self.state.held.append((int(t_ns), False, d))
         else:
-            self._take_depth(int(t_ns), d)
-
-    def _take_depth(self, t_ns: int, d: float) -> None:
-        if not self._depth.push(t_ns, d):
-            self.counts["pressure_out_of_order"] += 1
-            return
-        keep = []
-        for k in self.state.await_depth:
-            r = self._depth.at(self.times[k])
-            if r.status is DepthStatus.LATER:
-                keep.append(k)
-            elif r.status is DepthStatus.FOUND and self.alive(k):
-                x = self.state.isam.calculateEstimatePose3(X(k)) if k else self.cur["x"]
-                z = x.translation()[2]
-                self._depth_factors(self.state.pending, k, r.depth_m, float(z))
-        self.state.await_depth = keep
+            take_depth(self, int(t_ns), d)
 
     def push_field(self, fm: FieldMeasurements) -> None:
         """Field windows (signed coil fields with covariance) at their centre stamps."""
@@ -302,13 +280,7 @@ class OnlineSmoother:
             if end > self.state.t_done:  # for the first stamp at or after its end
                 self.state.held.append((end, True, item))
             else:
-                self._take_field(item)
-
-    def _take_field(self, item) -> None:
-        if item[0] > self.times[-1]:
-            self._future_fields.append(item)
-        else:
-            self._attach_field(item)
+                attach.take_field(self, item)
 
     def push_image(self, frame, camera_info=None) -> None:
         """Camera frame: after the handshake, a marker sighting becomes an ArUco prior
@@ -324,9 +296,9 @@ class OnlineSmoother:
             return
         self.counts["aruco"] += 1
         if t > self.times[-1]:
-            self._future_aruco.append(bid)
+            self.state.future_aruco.append(bid)
         else:
-            self._attach_aruco(bid)
+            attach.aruco(self, bid)
 
     def _sight(self, frame):
         """:func:`sight_markers` of ``frame``, from ``sightings`` if this frame object was
@@ -365,7 +337,7 @@ class OnlineSmoother:
             self._advance(self._imu_last, wait=0)
         self._feed_frontend(flush=True)
         if self.state.held:
-            self._release(max(h[0] for h in self.state.held))
+            attach.release(self, max(h[0] for h in self.state.held))
         if self.state.pending.size():
             self._update(gtsam.NonlinearFactorGraph(), gtsam.Values(), {})
 
@@ -384,12 +356,6 @@ class OnlineSmoother:
         return self.state.isam.valueExists(X(k)) and (
             (self.times[-1] - self.times[k]) * 1e-9 < self.p.lag_s - self.kf_dt_s)
 
-    def _attach_field(self, item, k_new: int | None = None, v=None) -> None:
-        attach.field(self, item, k_new, v)
-
-    def _attach_aruco(self, bid, k_new: int | None = None) -> None:
-        attach.aruco(self, bid, k_new)
-
     def _keyframe(self, t1: int) -> None:
         k = len(self.times)
         t0 = self.times[-1]
@@ -406,28 +372,8 @@ class OnlineSmoother:
 
     def _update_new(self, k: int, g, v) -> None:
         tk = self.times[k]
-        still = []
-        fut, self._future_fields = self._future_fields, []
-        # the new keyframe's values are not in iSAM2 yet: attach using the prediction
-        for item in fut:
-            if item[0] <= tk:
-                self._attach_field(item, k, v)
-            else:
-                still.append(item)
-        self._future_fields = still
-        if self.state.future_slopes:
-            half = self.win_ns // 2
-            due = [it for it in self.state.future_slopes if it[0] + half <= tk]
-            self.state.future_slopes = [it for it in self.state.future_slopes if it[0] + half > tk]
-            for it in due:
-                attach.slope(self, it, k)
-        fa, self._future_aruco = self._future_aruco, []
-        for bid in fa:
-            if bid.t_ns <= tk:
-                self._attach_aruco(bid, k)
-            else:
-                self._future_aruco.append(bid)
-        r = self._depth.at(tk)
+        attach.due(self, k, v)
+        r = self.depth.at(tk)
         stamps = dict.fromkeys(keyframe_keys(k), self.stamp(tk))
         self._update(g, v, stamps, new_k=k, depth=r)
         self._emit(k)
@@ -454,7 +400,7 @@ class OnlineSmoother:
                 self.state.await_depth.append(new_k)
             else:
                 z = float(v.atPose3(X(new_k)).translation()[2])
-                self._depth_factors(g, new_k, depth.depth_m, z)
+                depth_factors(self, g, new_k, depth.depth_m, z)
         latest = max(stamps.values(), default=self.stamp(self.times[-1]))
         if self.state.has_origin:
             if not self.state.isam.valueExists(O_KEY) and not v.exists(O_KEY):
@@ -512,16 +458,6 @@ class OnlineSmoother:
             return False
         r = v.atPose3(D(k)).transformTo(v.atPose3(X(k)).translation())
         return float(np.linalg.norm(r)) < lim
-
-    def _depth_factors(self, g, k: int, depth: float, z: float) -> None:
-        """Depth factor of keyframe k (and, first, the origin prior; z = z_WB estimate) into g."""
-        if not self.state.has_origin:
-            g.add(self.builder.origin_prior(depth, z))
-            self.state.origin_values = gtsam.Values()
-            self.state.origin_values.insert(O_KEY, np.array([depth + z]))
-            self.state.has_origin = True
-        g.add(self.builder.depth_factor(k, depth))
-        self.counts["depth_factors"] += 1
 
     def _emit(self, k: int) -> None:
         """After keyframe k's update: anchor the predictor there, emit its estimate (if k's

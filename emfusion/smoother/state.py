@@ -37,7 +37,9 @@ class SmootherState:
     imu: ImuBuffer = field(default_factory=ImuBuffer)  # samples since the newest keyframe
     sat: collections.deque = field(  # saturated magnetometer stamps [ns], ascending
         default_factory=lambda: collections.deque(maxlen=4096))
+    future_fields: list = field(default_factory=list)  # windows (attach.field items) ahead of the keyframes
     future_slopes: list = field(default_factory=list)  # window slopes waiting for their end keyframe
+    future_aruco: list = field(default_factory=list)  # marker sightings ahead of the keyframes
     await_depth: list[int] = field(default_factory=list)  # keyframes waiting for a depth
     has_origin: bool = False  # the origin depth O (m below the surface) is in the graph
     origin_values: gtsam.Values | None = None  # O's initial value
