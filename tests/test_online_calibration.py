@@ -188,7 +188,7 @@ def test_batch_smoother_polishes_with_the_calibration(dive):
     graph, _ = res.online.recorded()
     n_cal = sum(1 for i in range(graph.size()) if graph.at(i) is not None
                 and Q_KEY in list(graph.at(i).keys()))
-    assert n_cal > 100  # field factors (3 per window) + the prior
+    assert n_cal > 40  # window factors (one per window, its 3 coils in it) + the prior
     rmse, nees = _errors(res.estimates(), truth)
     nominal, _ = _errors(smooth(d, CFG, hs, fm, SmootherParams(calibrate=False)).estimates(), truth)
     assert rmse < 0.015 and rmse < 0.5 * nominal
@@ -265,7 +265,8 @@ def test_frequency_errors_tracked_calibrated_and_flown():
 
 
 def _slope_keys(graph):
-    """Key lists of the recorded graph's window-slope factors (two poses and two docks)."""
+    """Key lists of the recorded graph's window-slope factors (two poses and two docks,
+    then the scales and Q)."""
     out = []
     for i in range(graph.size()):
         f = graph.at(i)
@@ -295,9 +296,9 @@ def test_online_calibration_takes_the_window_slope_factors(dive):
     n, nf = sm.counts["slope_factors"], sm.counts["field_factors"]
     assert nf > 100 and 0.95 * nf <= n <= nf
     graph, _ = sm.recorded()
-    keys = _slope_keys(graph)
-    assert len(keys) == n
-    assert all(k[-1] == Q_KEY and k[-2] in (S(0), S(1), S(2)) for k in keys)
+    keys = _slope_keys(graph)  # one window factor per window: its coils' scales, then Q
+    assert sum(len(k) - 5 for k in keys) == n
+    assert all(k[-1] == Q_KEY and set(k[4:-1]) <= {S(0), S(1), S(2)} for k in keys)
     est = sm.estimates()
     assert np.all(np.isfinite(est.position)) and np.all(np.isfinite(est.cov))
     rmse, nees = _errors(est, truth)
@@ -318,7 +319,7 @@ def test_batch_calibration_takes_slope_factors_only_when_asked(dive):
         res = smooth(d, CFG, hs, fm, SmootherParams(calibrate=True, batch_slope_factors=on))
         assert res.fallback is None
         keys = _slope_keys(res.graph)
-        assert (len(keys) > 100) if on else not keys
+        assert (len(keys) > 40) if on else not keys  # one per window
         assert all(k[-1] == Q_KEY for k in keys)
         rmse, _ = _errors(res.estimates(), truth)
         assert rmse < 0.005

@@ -109,14 +109,15 @@ class _RecordingBuilder(GraphBuilder):
         self.windows: list[tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray, str]] = []
 
     def field_factors(self, k, b, cov, valid, r_hint, frame="M"):
-        out = super().field_factors(k, b, cov, valid, r_hint, frame)
+        out, n = super().field_factors(k, b, cov, valid, r_hint, frame)
         if out:
             self.windows.append((k, np.array(b), np.array(cov), np.array(valid), np.array(r_hint), frame))
-        return out
+        return out, n
 
 
 def _is_field_factor(f, keys: list[int]) -> bool:
-    """The nominal dipole factors are the only CustomFactors keyed exactly (X_k, D_k)."""
+    """The nominal field factors (a window's, :mod:`emfusion.factors.window`) are the only
+    CustomFactors keyed exactly (X_k, D_k)."""
     if len(keys) != 2:
         return False
     a, b = gtsam.Symbol(keys[0]), gtsam.Symbol(keys[1])
@@ -288,8 +289,9 @@ def calibrate(dive, cfg: Config, handshake, measurements: FieldMeasurements | No
         for k in np.flatnonzero(is_rest):
             graph.add(gtsam.PriorFactorVector(V(int(k)), np.zeros(3), zn))
         log.info("calibration: zero-velocity prior on %d of %d keyframes", is_rest.sum(), len(t_kf))
-    if added != dropped:
-        log.warning("calibration: replaced %d nominal field factors by %d calibration factors", dropped, added)
+    if dropped != len(rec.windows):
+        log.warning("calibration: replaced %d nominal window factors (of %d windows) by %d "
+                    "calibration factors", dropped, len(rec.windows), added)
     vals, it, e0, e1 = gauss_newton(graph, vals, max_iter, rel_tol)
     try:
         marg = gtsam.Marginals(graph, vals)

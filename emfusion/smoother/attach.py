@@ -67,11 +67,11 @@ def field(sm, item, k_new: int | None = None, v=None) -> None:
         if weak.any():
             weak = reacquire.weak_consistent(sm, k, x, d, b, cov, weak, r)
         valid = strong | weak
-    fs = sm.builder.field_factors(k, b, cov, valid, r, frame)
+    fs, n = sm.builder.field_factors(k, b, cov, valid, r, frame)
     for f in fs:
         sm.state.pending.add(f)
     if fs:
-        _note(sm, t, len(fs))
+        _note(sm, t, n)
         if sl is not None:
             item = (t, sl[0], sl[1], valid, r)
             if t + sm.win_ns // 2 > sm.times[-1]:
@@ -95,11 +95,11 @@ def slope(sm, item, k_new: int | None = None) -> None:
             sm.counts["slope_no_keyframe"] += 1
             return
         ends.append(k)
-    fs = sm.builder.slope_factors(ends[0], ends[1], 2.0 if sm.p.slope_from_start else 1.0,
+    fs, n = sm.builder.slope_factors(ends[0], ends[1], 2.0 if sm.p.slope_from_start else 1.0,
                                   dz, cov, valid, r)
     for f in fs:
         sm.state.pending.add(f)
-    sm.counts["slope_factors"] += len(fs)
+    sm.counts["slope_factors"] += n  # coils (in one window factor)
     sm.state.fields_pending |= bool(fs)
 
 

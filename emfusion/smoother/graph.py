@@ -32,8 +32,8 @@ import gtsam
 import numpy as np
 
 from emfusion.config import Config
-from emfusion.factors.dipole import choose_model, make_dipole_factor
-from emfusion.factors.field_slope import make_slope_factor
+from emfusion.errors import EstimationError
+from emfusion.factors.dipole import choose_model, coil_model, make_dipole_factor
 from emfusion.factors.heave import (
     HeaveParams,
     make_dock_anchor,
@@ -52,10 +52,11 @@ from emfusion.factors.motion import (
     make_speed_limit_factor,
 )
 from emfusion.factors.sighting import make_sighting_factor
+from emfusion.factors.window import CoilTerm, make_window_factor, make_window_slope_factor
 from emfusion.frontend.measurements import axis_mask
 from emfusion.geometry import rpy_to_matrix
 from emfusion.io.estimates import ros_cov_to_gtsam
-from emfusion.smoother.calibration import OnlineCalibration
+from emfusion.smoother.calibration import Q_KEY, S, OnlineCalibration
 from emfusion.smoother.keys import M_KEY, O_KEY, B, D, H, V, X
 from emfusion.smoother.params import SmootherParams, resolve
 
@@ -167,12 +168,14 @@ class GraphBuilder:
 
     # ------------------------------------------------------------- measurements
     def field_factors(self, k: int, b: np.ndarray, cov: np.ndarray, valid: np.ndarray,
-                      r_hint: np.ndarray, frame: str = "M") -> list:
-        """Dipole-field factors of one window (b (n, 3), cov (n, 3, 3), valid (n,)) on
-        keyframe k."""
-        out = []
+                      r_hint: np.ndarray, frame: str = "M") -> tuple[list, int]:
+        """(factors, coils measured) of one window (b (n, 3), cov (n, 3, 3), valid (n,)) on
+        keyframe k: one window factor (:mod:`emfusion.factors.window`) for the coils of a
+        magnetometer-frame window, one dipole factor per coil for a world-frame one."""
+        out, terms = [], []
         beacon = self.cfg.beacon
         cache: dict = {}  # the dipole's error at r_hint, the same for every coil
+        world = frame in ("W", "H")
         for i in range(len(beacon.coils)):
             if not valid[i] or not np.isfinite(b[i]).all():
                 continue
@@ -190,22 +193,27 @@ class GraphBuilder:
             model = ("dipole" if beacon.model == "dipole"
                      else choose_model(r_hint, beacon, ci, self.p.loop_ratio, cache))
             self.models_used[model] += 1
-            if self.calib is not None:
+            if not world:
+                terms.append(CoilTerm(coil_model(beacon, i, model), b[i], ci, self._scale_key(i)))
+            elif self.calib is not None:
                 out.append(self.calib.factor(X(k), D(k), i, b[i], ci, model, self.p.robust,
-                                             self.p.robust_k, "W" if frame in ("W", "H") else "M"))
-                continue
-            out.append(make_dipole_factor(X(k), D(k), i, b[i], ci, beacon, model=model,
-                                          robust=self.p.robust, k=self.p.robust_k,
-                                          R_BM=self.R_BM,
-                                          frame="W" if frame in ("W", "H") else "M"))
-        return out
+                                             self.p.robust_k, "W"))
+            else:
+                out.append(make_dipole_factor(X(k), D(k), i, b[i], ci, beacon, model=model,
+                                              robust=self.p.robust, k=self.p.robust_k, frame="W"))
+        if terms:
+            out.append(make_window_factor(X(k), D(k), terms, self.p.robust, self.p.robust_k,
+                                          **self._misalignment()))
+        return out, len(out) if world else len(terms)
 
     def slope_factors(self, ka: int, kb: int, span: float, slope: np.ndarray, cov: np.ndarray,
-                      valid: np.ndarray, r_hint: np.ndarray) -> list:
-        """Window-slope factors (slope (n, 3) [T], cov (n, 3, 3) [T^2], valid (n,)) between
-        keyframes ka and kb, ``span`` half windows apart (frame M); with calibration on the
-        calibration variables too, as the field factors."""
-        out = []
+                      valid: np.ndarray, r_hint: np.ndarray) -> tuple[list, int]:
+        """([the window-slope factor], coils in it) (slope (n, 3) [T], cov (n, 3, 3) [T^2], valid (n,); frame
+        M) of the valid coils between keyframes ka and kb, ``span`` half windows apart; with
+        calibration on the calibration variables too, as the field factors. ([], 0) if no coil."""
+        if not span > 0:
+            raise EstimationError(f"slope span must be > 0, got {span}")
+        terms = []
         beacon = self.cfg.beacon
         cache: dict = {}
         for i in range(len(beacon.coils)):
@@ -216,15 +224,25 @@ class GraphBuilder:
                 ci = ci + (self.p.slope_rel_floor**2 * float(slope[i] @ slope[i])) * np.eye(3)
             model = ("dipole" if beacon.model == "dipole"
                      else choose_model(r_hint, beacon, ci, self.p.loop_ratio, cache))
-            if self.calib is not None:
-                out.append(self.calib.slope_factor((X(ka), D(ka)), (X(kb), D(kb)), i, slope[i],
-                                                   ci, span, model, self.p.robust,
-                                                   self.p.robust_k))
-                continue
-            out.append(make_slope_factor(X(ka), D(ka), X(kb), D(kb), i, slope[i], ci, beacon,
-                                         span=span, model=model, robust=self.p.robust,
-                                         k=self.p.robust_k, R_BM=self.R_BM))
-        return out
+            terms.append(CoilTerm(coil_model(beacon, i, model), span * np.asarray(slope[i], float),
+                                  span * span * ci, self._scale_key(i)))
+        if not terms:
+            return [], 0
+        return [make_window_slope_factor(X(ka), D(ka), X(kb), D(kb), terms, self.p.robust,
+                                         self.p.robust_k, **self._misalignment())], len(terms)
+
+    def _scale_key(self, i: int) -> int | None:
+        """Coil i's moment-scale key under online calibration, else None."""
+        return S(i) if self.calib is not None and i in self.calib.coils else None
+
+    def _misalignment(self) -> dict:
+        """The window factors' misalignment: the variable Q under calibration with it, else
+        the configured R_BM (the calibration's prior mean when Q is held fixed)."""
+        if self.calib is None:
+            return {"R_BM": self.R_BM}
+        if self.calib.has_q:
+            return {"key_misalignment": Q_KEY}
+        return {"R_BM": self.calib.R_BM0}
 
     def depth_factor(self, k: int, depth_m: float, sigma_m: float | None = None):
         return make_depth_factor(X(k), float(depth_m), sigma_m or self.depth_sigma,
