@@ -12,6 +12,7 @@ from gtsam.utils.numerical_derivative import (
     numericalDerivative21,
     numericalDerivative22,
 )
+from jacobians import check_jacobians
 
 from emfusion.calibration.factors import make_calibration_factor, make_calibration_slope_factor
 from emfusion.config import load_config
@@ -20,7 +21,6 @@ from emfusion.factors.dipole import coil_model, make_dipole_factor
 from emfusion.factors.field_slope import make_slope_factor
 from emfusion.factors.window import CoilTerm, make_window_factor, make_window_slope_factor
 from emfusion.frontend.measurements import CLIPPED_VAR
-from jacobians import check_jacobians
 
 CFG = load_config()
 BEACON = CFG.beacon

@@ -56,7 +56,7 @@ from emfusion.factors.window import CoilTerm, make_window_factor, make_window_sl
 from emfusion.frontend.measurements import axis_mask
 from emfusion.geometry import rpy_to_matrix
 from emfusion.io.estimates import ros_cov_to_gtsam
-from emfusion.smoother.calibration import Q_KEY, S, OnlineCalibration
+from emfusion.smoother.calibration import Q_KEY, OnlineCalibration, S
 from emfusion.smoother.keys import M_KEY, O_KEY, B, D, H, V, X
 from emfusion.smoother.params import SmootherParams, resolve
 
