@@ -36,9 +36,10 @@ import numpy as np
 from emfusion.errors import EstimationError
 from emfusion.factors.dipole import ROBUST_DEFAULT_K, gaussian_noise, informative_rows
 
-_SKEW_IDX = (np.array([0, 0, 1, 1, 2, 2]), np.array([1, 2, 0, 2, 0, 1]))
-_SKEW_SRC = np.array([2, 1, 2, 0, 1, 0])
-_SKEW_SIGN = np.array([-1.0, 1.0, 1.0, -1.0, -1.0, 1.0])
+# [v]x = v @ _GEN reshaped: the three generators of so(3) side by side (3, 9)
+_GEN = np.array([[0, 0, 0, 0, 0, -1, 0, 1, 0],
+                 [0, 0, 1, 0, 0, 0, -1, 0, 0],
+                 [0, -1, 0, 1, 0, 0, 0, 0, 0]], dtype=float)
 
 
 @dataclass(frozen=True)
@@ -67,9 +68,7 @@ def _estimator(robust: str | None, k: float | None):
 
 def _skew_stack(v: np.ndarray) -> np.ndarray:
     """[v_i]x for the rows of v (n, 3): (n, 3, 3)."""
-    out = np.zeros((v.shape[0], 3, 3))
-    out[:, _SKEW_IDX[0], _SKEW_IDX[1]] = v[:, _SKEW_SRC] * _SKEW_SIGN
-    return out
+    return (v @ _GEN).reshape(-1, 3, 3)
 
 
 class _Window:
@@ -108,34 +107,48 @@ class _Window:
         self.scale_keys = [t.key_scale for t in terms]
         self.dim = m
 
-    def finish(self, e: np.ndarray, H: np.ndarray | None) -> np.ndarray:
-        """Whitened, robustly weighted error (and system, filled into H's place) of the
-        stacked raw error e (3n,) and Jacobian H (3n, cols)."""
+    def columns(self, base: int, has_q: bool) -> None:
+        """Lay out the Jacobian: ``base`` pose columns (12 per keyframe), one per distinct
+        scale key (coil i's rows), then Q's three."""
+        keys = list(dict.fromkeys(kk for kk in self.scale_keys if kk is not None))
+        self.scale_cols = [(3 * i, base + keys.index(kk)) for i, kk in enumerate(self.scale_keys)
+                           if kk is not None]
+        self.q_col = base + len(keys) if has_q else None
+        self.widths = [6] * (base // 6) + [1] * len(keys) + ([3] if has_q else [])
+        self.cols = sum(self.widths)
+
+    def finish(self, e: np.ndarray, H: np.ndarray | None, jacobians) -> np.ndarray:
+        """The whitened, robustly weighted error of the stacked raw error e (3n,); with H
+        (3n, cols) the Jacobian, its whitened, weighted blocks into ``jacobians``."""
         if not self.all_rows:
             e = e[self.keep]
             if H is not None:
                 H = H[self.keep]
         ew = self.W @ e
-        if self.est is None:
-            if H is not None:
-                return ew, self.W @ H
-            return ew, None
-        d = np.sqrt(np.add.reduceat(ew * ew, self.starts))
         est = self.est
+        f = None
+        if est is not None:
+            d = np.sqrt(np.add.reduceat(ew * ew, self.starts)).tolist()
+            if H is not None:
+                f = np.sqrt([est.weight(di) for di in d])
+            else:
+                f = np.array([(2.0 * est.loss(di)) ** 0.5 / di if di > 0 else 1.0 for di in d])
+            f = np.repeat(f, self.sizes)
+            ew = ew * f
         if H is not None:
-            f = np.sqrt([est.weight(di) for di in d.tolist()])
-        else:
-            f = np.array([(2.0 * est.loss(di)) ** 0.5 / di if di > 0 else 1.0 for di in d.tolist()])
-        f = np.repeat(f, self.sizes)
-        ew = ew * f
-        if H is None:
-            return ew, None
-        return ew, (self.W @ H) * f[:, None]
+            A = self.W @ H
+            if f is not None:
+                A *= f[:, None]
+            o = 0
+            for j, wd in enumerate(self.widths):  # (GTSAM copies any strides into its matrices)
+                jacobians[j] = A[:, o:o + wd]
+                o += wd
+        return ew
 
 
-def _prediction(fields, values, kx, kd, QT, R_MB, scales, jac: bool):
-    """Unit-scale fields U (n, 3), scaled predictions b (n, 3) in M and, if ``jac``, the
-    Jacobian blocks w.r.t. X and D (n, 3, 6) each."""
+def _prediction(fields, values, kx, kd, QT, R_MB, scales, H, c0: int):
+    """Unit-scale fields U (n, 3), scaled predictions b (n, 3) in M and, with H (3n, cols),
+    their skew matrices [b_i]x (n, 3, 3), the X and D blocks written into columns c0..c0+12."""
     TX = values.atPose3(kx).matrix()
     TD = values.atPose3(kd).matrix()
     R_WB = TX[:3, :3]
@@ -144,82 +157,57 @@ def _prediction(fields, values, kx, kd, QT, R_MB, scales, jac: bool):
     R_BD = R_WB.T @ R_WD
     R_MA = QT if QT is not None else R_MB  # M from B (None: M = B)
     R_AD = R_BD if R_MA is None else R_MA @ R_BD
-    out = [f(r, jac) for f in fields]
-    B = np.array([o[0] for o in out])
-    U = B @ R_AD.T
+    out = [f(r, H is not None) for f in fields]
+    U = np.array([o[0] for o in out]) @ R_AD.T
     b = U * scales[:, None]
-    if not jac:
-        return U, b, None, None
+    if H is None:
+        return U, b, None
     JA = (R_AD @ np.array([o[1] for o in out])) * scales[:, None, None]
-    n = len(fields)
     Sb = _skew_stack(b)
-    HX = np.empty((n, 3, 6))
-    HX[:, :, :3] = Sb if R_MA is None else Sb @ R_MA
-    HX[:, :, 3:] = JA @ R_AD.T if R_MA is None else JA @ R_BD.T
-    HD = np.empty((n, 3, 6))
-    rx = np.array([[0.0, -r[2], r[1]], [r[2], 0.0, -r[0]], [-r[1], r[0], 0.0]])
-    HD[:, :, :3] = JA @ rx - Sb @ R_AD
-    HD[:, :, 3:] = -JA
-    return U, b, HX, HD
+    Hv = H.reshape(len(fields), 3, -1)  # a view: coil, axis, column
+    Hv[:, :, c0:c0 + 3] = Sb if R_MA is None else Sb @ R_MA
+    Hv[:, :, c0 + 3:c0 + 6] = JA @ R_BD.T
+    Hv[:, :, c0 + 6:c0 + 9] = JA @ _skew_stack(r[None])[0] - Sb @ R_AD
+    Hv[:, :, c0 + 9:c0 + 12] = -JA
+    return U, b, Sb
 
 
 def _scales(values, keys) -> np.ndarray:
     return np.array([1.0 if k is None else values.atVector(k)[0] for k in keys])
 
 
-def _extra_columns(w: _Window, U: np.ndarray, b: np.ndarray, has_q: bool) -> list[np.ndarray]:
-    """Jacobian columns of the distinct scale keys (each (3n, 1)) and of Q ((3n, 3))."""
-    n = len(w.fields)
-    cols = []
-    for key in dict.fromkeys(kk for kk in w.scale_keys if kk is not None):
-        c = np.zeros((n, 3))
-        for i, kk in enumerate(w.scale_keys):
-            if kk == key:
-                c[i] = U[i]
-        cols.append(c.reshape(-1, 1))
-    if has_q:
-        cols.append(_skew_stack(b).reshape(-1, 3))
-    return cols
-
-
-def _split(A: np.ndarray, widths: list[int], jacobians) -> None:
-    o = 0
-    for j, wd in enumerate(widths):
-        jacobians[j] = np.ascontiguousarray(A[:, o:o + wd])
-        o += wd
+def _extras(w: _Window, H: np.ndarray, U: np.ndarray, Sb: np.ndarray) -> None:
+    """The scale columns (coil i's rows: U_i) and Q's ([b_i]x) into H."""
+    for row, col in w.scale_cols:
+        H[row:row + 3, col] = U[row // 3]
+    if w.q_col is not None:
+        H[:, w.q_col:w.q_col + 3] = Sb.reshape(-1, 3)
 
 
 def _centre_error(w: _Window, kx, kd, kq, R_MB, this, values, jacobians):
     QT = values.atRot3(kq).matrix().T if kq is not None else None
     s = _scales(values, w.scale_keys)
-    jac = jacobians is not None
-    U, b, HX, HD = _prediction(w.fields, values, kx, kd, QT, R_MB, s, jac)
+    H = None if jacobians is None else np.zeros((3 * len(w.fields), w.cols))
+    U, b, Sb = _prediction(w.fields, values, kx, kd, QT, R_MB, s, H, 0)
     e = b.reshape(-1) - w.z
-    if not jac:
-        return w.finish(e, None)[0]
-    extra = _extra_columns(w, U, b, kq is not None)
-    H = np.hstack([HX.reshape(-1, 6), HD.reshape(-1, 6)] + extra)
-    ew, A = w.finish(e, H)
-    _split(A, [6, 6] + [c.shape[1] for c in extra], jacobians)
-    return ew
+    if H is not None:
+        _extras(w, H, U, Sb)
+    return w.finish(e, H, jacobians)
 
 
 def _slope_error(w: _Window, keys, R_MB, this, values, jacobians):
     xa, da, xb, db, kq = keys
     QT = values.atRot3(kq).matrix().T if kq is not None else None
     s = _scales(values, w.scale_keys)
-    jac = jacobians is not None
-    Ua, ba, HXa, HDa = _prediction(w.fields, values, xa, da, QT, R_MB, s, jac)
-    Ub, bb, HXb, HDb = _prediction(w.fields, values, xb, db, QT, R_MB, s, jac)
+    H = None if jacobians is None else np.zeros((3 * len(w.fields), w.cols))
+    Ua, ba, Sa = _prediction(w.fields, values, xa, da, QT, R_MB, s, H, 0)
+    if H is not None:
+        H[:, :12] *= -1.0  # the window's start: d(b_b - b_a) = -d b_a
+    Ub, bb, Sbb = _prediction(w.fields, values, xb, db, QT, R_MB, s, H, 12)
     e = (bb - ba).reshape(-1) - w.z
-    if not jac:
-        return w.finish(e, None)[0]
-    extra = _extra_columns(w, Ub - Ua, bb - ba, kq is not None)
-    H = np.hstack([-HXa.reshape(-1, 6), -HDa.reshape(-1, 6), HXb.reshape(-1, 6),
-                   HDb.reshape(-1, 6)] + extra)
-    ew, A = w.finish(e, H)
-    _split(A, [6, 6, 6, 6] + [c.shape[1] for c in extra], jacobians)
-    return ew
+    if H is not None:
+        _extras(w, H, Ub - Ua, Sbb - Sa)  # ([.]x is linear)
+    return w.finish(e, H, jacobians)
 
 
 def _keys(base: list[int], terms: list[CoilTerm], key_misalignment: int | None) -> list[int]:
@@ -246,6 +234,7 @@ def make_window_factor(key_pose: int, key_dock: int, terms: list[CoilTerm],
     Keys: X, D, the distinct scale keys in coil order, then Q.
     """
     w = _Window(terms, robust, k, "window field factor")
+    w.columns(12, key_misalignment is not None)
     R_MB = _fixed_R_MB(R_BM, key_misalignment)
 
     def error(this, values, jacobians):
@@ -264,6 +253,7 @@ def make_window_slope_factor(key_pose_a: int, key_dock_a: int, key_pose_b: int, 
     covariance (:func:`~emfusion.factors.field_slope.slope_measurement`); the rest as
     :func:`make_window_factor`."""
     w = _Window(terms, robust, k, "window slope factor")
+    w.columns(24, key_misalignment is not None)
     R_MB = _fixed_R_MB(R_BM, key_misalignment)
     keys = (key_pose_a, key_dock_a, key_pose_b, key_dock_b, key_misalignment)
 
