@@ -326,41 +326,38 @@ def test_batch_calibration_takes_slope_factors_only_when_asked(dive):
 
 
 def test_calibration_slope_factor_with_fixed_misalignment():
-    """Q held fixed (misalignment sigmas 0): the slope factor is the plain one at the
-    configured R_BM with the coil's scale key, or without one for a coil held fixed."""
+    """Q held fixed (misalignment sigmas 0): the graph's window-slope factor is the plain
+    per-coil slope factors at the configured R_BM with the coils' scale keys (none for a coil
+    held fixed): the same keys and the same robust error."""
     import dataclasses
 
     from emfusion.factors.field_slope import make_slope_factor
     from emfusion.geometry import rpy_to_matrix
-    from emfusion.smoother.calibration import OnlineCalibration
+    from emfusion.smoother.graph import GraphBuilder
+    from emfusion.smoother.keys import D, X
 
     coils = tuple(dataclasses.replace(c, moment_sigma=0.0 if i == 1 else c.moment_sigma)
                   for i, c in enumerate(CFG.beacon.coils))
-    cfg = CFG.replace(beacon=dataclasses.replace(CFG.beacon, coils=coils),
+    cfg = CFG.replace(beacon=dataclasses.replace(CFG.beacon, coils=coils, model="dipole"),
                       magnetometer=dataclasses.replace(CFG.magnetometer, misalignment_rpy_deg=(2.0, -1.0, 3.0),
                                                        misalignment_sigma_deg=(0.0, 0.0, 0.0)))
-    cal = OnlineCalibration(cfg)
+    p = SmootherParams(calibrate=True, slope_rel_floor=0.0)
+    builder = GraphBuilder(cfg, p)
     R = gtsam.Rot3(rpy_to_matrix(*np.radians([2.0, -1.0, 3.0])))
     rng = np.random.default_rng(4)
-    D = gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3) * 0.2), rng.normal(size=3) * 0.2)
-    Xa = gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3)), D.transformFrom([0.3, -0.2, 0.25]))
+    Dk = gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3) * 0.2), rng.normal(size=3) * 0.2)
+    Xa = gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3)), Dk.transformFrom([0.3, -0.2, 0.25]))
     Xb = Xa.compose(gtsam.Pose3(gtsam.Rot3.Expmap([0.02, 0.01, -0.03]), [0.02, 0.0, 0.01]))
-    cov = np.eye(3) * 1e-14
-    dz = rng.normal(size=3) * 1e-7
-    for i in range(3):
-        f = cal.slope_factor((1, 2), (3, 4), i, dz, cov, 2.0, "dipole", None, None)
-        ks = None if i == 1 else S(i)
-        assert list(f.keys()) == [1, 2, 3, 4] + ([] if ks is None else [ks])
-        v = gtsam.Values()
-        for k, x in ((1, Xa), (2, D), (3, Xb), (4, D)):
-            v.insert(k, x)
-        if ks is not None:
-            v.insert(ks, np.array([1.05]))
-        g = make_slope_factor(1, 2, 3, 4, i, dz, cov, cfg.beacon, span=2.0, model="dipole",
-                              robust=None, R_BM=R, key_scale=ks)
-        np.testing.assert_allclose(f.unwhitenedError(v), g.unwhitenedError(v), rtol=1e-12)
-        plain = make_slope_factor(1, 2, 3, 4, i, dz, cov, cfg.beacon, span=2.0, model="dipole",
-                                  robust=None, R_BM=R)
-        s = 1.0 if ks is None else 1.05
-        np.testing.assert_allclose(f.unwhitenedError(v) + 2.0 * dz,
-                                   s * (plain.unwhitenedError(v) + 2.0 * dz), rtol=1e-9)
+    cov = np.tile(np.eye(3) * 1e-14, (3, 1, 1))
+    dz = rng.normal(size=(3, 3)) * 1e-7
+    (f,), n = builder.slope_factors(1, 2, 2.0, dz, cov, np.ones(3, bool), np.array([0.3, -0.2, 0.25]))
+    assert n == 3 and list(f.keys()) == [X(1), D(1), X(2), D(2), S(0), S(2)]
+    v = gtsam.Values()
+    for k, x in ((X(1), Xa), (D(1), Dk), (X(2), Xb), (D(2), Dk)):
+        v.insert(k, x)
+    v.insert(S(0), np.array([1.05]))
+    v.insert(S(2), np.array([0.97]))
+    ref = [make_slope_factor(X(1), D(1), X(2), D(2), i, dz[i], cov[i], cfg.beacon, span=2.0,
+                             model="dipole", robust=p.robust, R_BM=R,
+                             key_scale=None if i == 1 else S(i)) for i in range(3)]
+    assert f.error(v) == pytest.approx(sum(g.error(v) for g in ref), rel=1e-10)

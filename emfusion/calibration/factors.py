@@ -14,7 +14,8 @@ w.r.t. X, D, s are Q^T times the body-frame ones. The window-slope factor
     e = Q^T s [b_B(X_b, D_b) - b_B(X_a, D_a)] - span X'   [T, frame M].
 
 Axes lost to saturation (variance ``CLIPPED_VAR``) are axes of M: the body-frame
-prediction is computed in full, rotated, and only the informative rows are kept.
+prediction is computed in full, rotated, and only the informative rows are kept. The
+smoothers put all coils of a window in one factor (:mod:`emfusion.factors.window`).
 """
 
 from __future__ import annotations

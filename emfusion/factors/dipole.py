@@ -21,7 +21,8 @@ GTSAM's Pose3 tangent order (rotation, translation; right perturbation T Exp(xi)
     dr/dX = [0, R_DB],  dr/dD = [[r]x, -I]
     d b_B/dX = [[b_B]x, R_BD J R_DB],  d b_B/dD = [R_BD (J [r]x - [B]x), -R_BD J]
 
-with J = dB_i/dr, b_B = R_BD B_i, and b_M = R_BM^T b_B.
+with J = dB_i/dr, b_B = R_BD B_i, and b_M = R_BM^T b_B. The smoothers put all coils of a
+magnetometer-frame window in one factor (:mod:`emfusion.factors.window`, the same model).
 """
 
 from __future__ import annotations

@@ -17,7 +17,8 @@ change per half window ~9 % of the slope against ~0.3 %). Either way the window'
 keyframe gets a field constraint when the window completes, without counting the centre
 value twice. Under online calibration a coil-moment scale s multiplies both predictions
 (``key_scale``), and :func:`emfusion.calibration.factors.make_calibration_slope_factor`
-takes the misalignment R_BM as a variable too.
+takes the misalignment R_BM as a variable too. The smoothers put all coils of a window in
+one factor (:func:`emfusion.factors.window.make_window_slope_factor`, the same model).
 """
 
 from __future__ import annotations

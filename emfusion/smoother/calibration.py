@@ -5,10 +5,9 @@ With ``SmootherParams.calibrate`` the graph holds, next to the trajectory, one V
 S_i per coil (true moment / configured, prior N(1, ``Coil.moment_sigma``^2); a coil with
 sigma 0 keeps its configured moment and gets no variable) and Q = R_BM (Rot3, prior at
 the configured ``misalignment_rpy_deg`` with ``Magnetometer.misalignment_sigma_deg`` per
-tangent axis; all zero = held fixed, no variable). Field windows then use
-:func:`emfusion.calibration.factors.make_calibration_factor` (or the dipole factor with a
-scale key when Q is fixed), and window slopes (``[frontend] slope_factors``) the matching
-slope factors (:meth:`OnlineCalibration.slope_factor`). The variables are never marginalised (they get the newest
+tangent axis; all zero = held fixed, no variable). The graph's window factors
+(:mod:`emfusion.factors.window`, centre values and ``[frontend] slope_factors``) then take
+the scale keys and Q (or the configured R_BM when Q is fixed). The variables are never marginalised (they get the newest
 smoother stamp at each update, like the origin depth O), so the fixed-lag smoother keeps
 everything it has learnt about them; a reset of the smoother restarts them at their last
 estimate under their last marginal std (else their prior). The window gate
@@ -80,40 +79,6 @@ class OnlineCalibration:
                      else gtsam.noiseModel.Gaussian.Covariance(q_cov))
             g.add(gtsam.PriorFactorRot3(Q_KEY, R, noise))
             v.insert(Q_KEY, R)
-
-    def factor(self, k_pose: int, k_dock: int, i: int, b, cov, model: str, robust, rk, frame="M"):
-        """Field factor of coil i's window measurement b (3,) [T] on (X, D, S_i, Q) (frame
-        "M"), or on (X, D, S_i) for fields the front end rotated into W ("W")."""
-        from emfusion.calibration.factors import make_calibration_factor
-        from emfusion.factors.dipole import make_dipole_factor
-
-        ks = S(i) if i in self.coils else None
-        if frame != "M":  # fields already rotated by the front end: no misalignment in them
-            return make_dipole_factor(k_pose, k_dock, i, b, cov, self.cfg.beacon, model=model,
-                                      robust=robust, k=rk, frame="W", key_scale=ks)
-        if self.has_q:
-            return make_calibration_factor(k_pose, k_dock, ks, Q_KEY, i, b, cov, self.cfg.beacon,
-                                           model=model, robust=robust, k=rk)
-        R = None if np.allclose(self.R_BM0.matrix(), np.eye(3)) else self.R_BM0
-        return make_dipole_factor(k_pose, k_dock, i, b, cov, self.cfg.beacon, model=model,
-                                  robust=robust, k=rk, R_BM=R, key_scale=ks)
-
-    def slope_factor(self, ka: tuple[int, int], kb: tuple[int, int], i: int, slope, cov,
-                     span: float, model: str, robust, rk):
-        """Window-slope factor of coil i's slope (3,) [T, frame M] between the (pose, dock)
-        keys ``ka`` and ``kb`` on (X_a, D_a, X_b, D_b, S_i, Q), or with the configured
-        R_BM when Q is fixed (:mod:`emfusion.factors.field_slope`)."""
-        from emfusion.calibration.factors import make_calibration_slope_factor
-        from emfusion.factors.field_slope import make_slope_factor
-
-        ks = S(i) if i in self.coils else None
-        if self.has_q:
-            return make_calibration_slope_factor(*ka, *kb, ks, Q_KEY, i, slope, cov,
-                                                 self.cfg.beacon, span=span, model=model,
-                                                 robust=robust, k=rk)
-        R = None if np.allclose(self.R_BM0.matrix(), np.eye(3)) else self.R_BM0
-        return make_slope_factor(*ka, *kb, i, slope, cov, self.cfg.beacon, span=span,
-                                 model=model, robust=robust, k=rk, R_BM=R, key_scale=ks)
 
     # ----------------------------------------------------------------- read-back
     def current(self, isam) -> tuple[np.ndarray, gtsam.Rot3]:

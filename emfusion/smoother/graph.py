@@ -193,14 +193,12 @@ class GraphBuilder:
             model = ("dipole" if beacon.model == "dipole"
                      else choose_model(r_hint, beacon, ci, self.p.loop_ratio, cache))
             self.models_used[model] += 1
-            if not world:
-                terms.append(CoilTerm(coil_model(beacon, i, model), b[i], ci, self._scale_key(i)))
-            elif self.calib is not None:
-                out.append(self.calib.factor(X(k), D(k), i, b[i], ci, model, self.p.robust,
-                                             self.p.robust_k, "W"))
-            else:
+            if world:  # (fields the front end rotated into W: no misalignment in them)
                 out.append(make_dipole_factor(X(k), D(k), i, b[i], ci, beacon, model=model,
-                                              robust=self.p.robust, k=self.p.robust_k, frame="W"))
+                                              robust=self.p.robust, k=self.p.robust_k, frame="W",
+                                              key_scale=self._scale_key(i)))
+            else:
+                terms.append(CoilTerm(coil_model(beacon, i, model), b[i], ci, self._scale_key(i)))
         if terms:
             out.append(make_window_factor(X(k), D(k), terms, self.p.robust, self.p.robust_k,
                                           **self._misalignment()))
