@@ -9,6 +9,7 @@ from numpy.polynomial import legendre
 
 from emfusion.config import load_config
 from emfusion.frontend import demodulator as D
+from emfusion.frontend import windows as W
 from emfusion.frontend.lockin import lockin_batch
 from emfusion.geometry import rpy_to_matrix_batch
 from emfusion.physics.beacon import coil_fields
@@ -84,15 +85,15 @@ def test_streaming_equals_batch_with_bad_samples():
         parts.append(dm.push(t_ns[k:k + m], b[k:k + m]))
         k += m
     parts.append(dm.flush())
-    s = D.WindowedDemod.concatenate(parts)
+    s = W.WindowedDemod.concatenate(parts)
     np.testing.assert_array_equal(s.t_ns, batch.t_ns)
     np.testing.assert_allclose(s.z, batch.z, rtol=0, atol=1e-12 * np.abs(batch.z).max())
     np.testing.assert_allclose(s.cov, batch.cov, rtol=0, atol=1e-12 * np.abs(batch.cov).max())
     np.testing.assert_array_equal(s.flags, batch.flags)
     w = np.floor_divide(np.array([510, 900, 1990]) * 5_000_000, 500_000_000)
-    assert batch.flags[w[0]] & D.FLAG_DROPPED and batch.flags[w[1]] & D.FLAG_SATURATED
+    assert batch.flags[w[0]] & W.FLAG_DROPPED and batch.flags[w[1]] & W.FLAG_SATURATED
     # one clipped sample: dropped from its axes' fits, the window stays valid (per-axis saturation)
-    assert batch.valid[w[1]] and batch.axes[w[1]].all() and batch.flags[w[2]] & D.FLAG_DROPPED
+    assert batch.valid[w[1]] and batch.axes[w[1]].all() and batch.flags[w[2]] & W.FLAG_DROPPED
     assert np.isfinite(batch.z).all()
 
 
@@ -131,9 +132,9 @@ def test_residual_and_fill_flags():
     keep = np.ones(len(t_ns), bool)
     keep[520:600] = False  # window 5 keeps 20 of 100 samples
     d = D.demodulate_windows(CFG, t_ns[keep], b[keep], t0_ns=T0)
-    assert d.flags[2] & D.FLAG_OUTLIERS and d.valid[2]
-    assert d.flags[3] & D.FLAG_RESIDUAL and not d.valid[3]
-    assert d.flags[5] & D.FLAG_FEW and d.n[5] == 20
+    assert d.flags[2] & W.FLAG_OUTLIERS and d.valid[2]
+    assert d.flags[3] & W.FLAG_RESIDUAL and not d.valid[3]
+    assert d.flags[5] & W.FLAG_FEW and d.n[5] == 20
     assert d.valid[[0, 1, 2, 4, 6]].all()
 
 
@@ -200,13 +201,13 @@ def test_pair_fit_equals_two_separate_fits(jitter_ns, regularise):
                      dH.push(t_ns[s], b[s], R[s], psi[s]), dM.push(t_ns[s], b[s], None, psi[s])))
         k += m
     outs.append((*pair.flush_pair(), dH.flush(), dM.flush()))
-    pH, pM, sH, sM = (D.WindowedDemod.concatenate(list(c)) for c in zip(*outs, strict=True))
+    pH, pM, sH, sM = (W.WindowedDemod.concatenate(list(c)) for c in zip(*outs, strict=True))
     # the clipped window differs between the frames (H drops the samples, M only their x):
     # fitted per frame, and per axis in M
     w_sat = int(np.searchsorted(pH.t_ns, T0 + (t_ns[906] - T0) // 500_000_000 * 500_000_000 + 250_000_000))
-    assert pH.flags[w_sat] & D.FLAG_SATURATED and pM.flags[w_sat] & D.FLAG_SATURATED
+    assert pH.flags[w_sat] & W.FLAG_SATURATED and pM.flags[w_sat] & W.FLAG_SATURATED
     assert pH.n[w_sat] == pM.n[w_sat] - 3 and pM.axes[w_sat].all() and pM.valid[w_sat]
-    assert np.count_nonzero(pM.flags & D.FLAG_OUTLIERS) >= 3
+    assert np.count_nonzero(pM.flags & W.FLAG_OUTLIERS) >= 3
     for p, s in ((pH, sH), (pM, sM)):
         np.testing.assert_array_equal(p.t_ns, s.t_ns)
         np.testing.assert_array_equal(p.flags, s.flags)
@@ -240,7 +241,7 @@ def test_fit_equals_textbook_least_squares(jitter_ns):
     good = np.isfinite(b).all(axis=1) & (np.arange(len(t_ns)) < 900)  # before the saturation
     t_ns, b, R, psi = t_ns[good], b[good], R[good], psi[good]
     dm = D.WindowedDemodulator(CFG, t0_ns=T0)
-    wH, wM = (D.WindowedDemod.concatenate(list(c)) for c in
+    wH, wM = (W.WindowedDemod.concatenate(list(c)) for c in
               zip(dm.push_pair(t_ns, b, R, psi), dm.flush_pair(), strict=True))
     xH = np.einsum("nij,nj->ni", R, b)
     spikes = np.searchsorted(t_ns, dive(6.0, seed=11, jitter_ns=jitter_ns)[0][[130, 455, 777]])
@@ -269,7 +270,7 @@ def test_clipped_axis_is_lost_and_the_others_keep_their_fit():
     ref = D.demodulate_windows(CFG, t_ns, b, t0_ns=T0)
     d = D.demodulate_windows(CFG, t_ns, bz, t0_ns=T0)
     assert ref.axes.all() and ref.valid.all()
-    assert (d.flags & D.FLAG_SATURATED).all() and d.valid.all()
+    assert (d.flags & W.FLAG_SATURATED).all() and d.valid.all()
     np.testing.assert_array_equal(d.axes, np.tile([True, True, False], (len(d), 1)))
     # x, y: the same fit as without the clipped z (each axis is its own least squares)
     np.testing.assert_allclose(d.z[:, :, :2], ref.z[:, :, :2], rtol=0, atol=1e-15)

@@ -151,7 +151,7 @@ def test_spikes_are_removed_not_flagged(clean):
     spikes, the signs stay right, and the filter's error stays within 2x the clean run's
     (before the iterative removal, 70 % of these windows were flagged RESIDUAL and the EKF
     diverged to > 1 m)."""
-    from emfusion.frontend.demodulator import FLAG_DROPPED, FLAG_OUTLIERS
+    from emfusion.frontend.windows import FLAG_DROPPED, FLAG_OUTLIERS
 
     dive, truth, hs, fm0 = clean
     d, _ = FAULTS["spikes"](dive, truth)

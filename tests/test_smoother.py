@@ -205,7 +205,7 @@ def test_residual_flagged_windows_used_only_when_repairable(dyn):
     left); one flagged short is not."""
     import dataclasses
 
-    from emfusion.frontend.demodulator import FLAG_FEW, FLAG_RESIDUAL, FLAG_SATURATED
+    from emfusion.frontend.windows import FLAG_FEW, FLAG_RESIDUAL, FLAG_SATURATED
 
     dive, _truth, fm, hs = dyn
     sel = fm.select(np.array([1, 2, 3]))

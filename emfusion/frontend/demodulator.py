@@ -30,92 +30,38 @@ samples (one design matrix per axis where the masks differ); an axis keeping few
 keep their fit and their own covariance. In the H frame every axis mixes all raw axes,
 so a sample clipped on any axis is dropped there (the window is then FEW-flagged when too
 few remain). Near the beacon (inside ~0.15-0.2 m at +-2.5 G) the strongest axis clips and
-the other two still carry the estimate.
+the other two still carry the estimate. The output type and its flags:
+:mod:`emfusion.frontend.windows`.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import itertools
-from dataclasses import dataclass
 
 import numpy as np
 
 from emfusion.config import Config
 from emfusion.errors import DiveError
 from emfusion.frontend.lsq import legendre_columns, lstsq_qr, median0
+from emfusion.frontend.windows import (
+    FLAG_DROPPED,
+    FLAG_FEW,
+    FLAG_OUTLIERS,
+    FLAG_RESIDUAL,
+    FLAG_SATURATED,
+    FLAG_STUCK,
+    WindowedDemod,
+    join_windows,
+    one_window,
+)
 from emfusion.tones import tone_inflation
 
-FLAG_FEW = 1  # fewer than min_fill of the expected samples (gap, NaNs)
-FLAG_SATURATED = 2  # clipped samples in the window (dropped from their axis' fit; see axes)
-FLAG_RESIDUAL = 4  # residual std > residual_factor x the expected noise (model mismatch)
-FLAG_DROPPED = 8  # NaN or out-of-order samples were dropped (informational)
-FLAG_OUTLIERS = 16  # isolated spikes (> outlier_sigma x the expected noise) removed, refitted
-FLAG_STUCK = 32  # residual far below the sensor's noise: frozen / repeated values
-FLAGS = {"few": FLAG_FEW, "saturated": FLAG_SATURATED, "residual": FLAG_RESIDUAL,
-         "dropped": FLAG_DROPPED, "outliers": FLAG_OUTLIERS, "stuck": FLAG_STUCK}
-INVALID = FLAG_FEW | FLAG_RESIDUAL | FLAG_STUCK
 MAX_CURVED_INFLATION = 50.0  # tone variance inflation up to which the u^2 refit is used
 # an axis fitted on its unclipped samples alone is kept while its tones' variance is at most
 # this many times a whole window's (sigma^2 2 / n): the kept samples cluster between the
 # clipped peaks, and too few of them leave the fit ill-conditioned (metres of field)
 MAX_AXIS_INFLATION = 1000.0
-
-
-@dataclass
-class WindowedDemod:
-    """Per-window results (W windows).
-
-    t_ns (W,) window centre stamps; z (W, nc, 3) complex amplitude per coil and axis [T];
-    cov (W, 3, 2 nc, 2 nc) covariance of (Re z_1, Im z_1, Re z_2, ...) per axis [T^2];
-    sigma (W, 3) residual std per axis [T]; n (W,) samples fitted (the most of any usable
-    axis); flags (W,) uint16; axes (W, 3) bool: the axis was fitted (False: lost to
-    saturation; its z and cov are zero).
-    With ``ls_amplitude_slope``: dz (W, nc, 3) complex amplitude slope Z' per coil and axis
-    [T per half window: Z(t_end) - Z(t_c) of the linear model], cov_dz (W, 3, 2 nc, 2 nc)
-    its covariance and cov_zdz (W, 3, 2 nc, 2 nc) the centre-slope cross-covariance
-    (rows: centre (Re, Im) per coil, columns: slope) [T^2]; else None. psi_c (W, nc): the
-    reference phase psi (the pushed ``carrier_phase``) at the window centre [rad],
-    interpolated between the window's samples.
-    """
-
-    t_ns: np.ndarray
-    z: np.ndarray
-    cov: np.ndarray
-    sigma: np.ndarray
-    n: np.ndarray
-    flags: np.ndarray
-    axes: np.ndarray
-    dz: np.ndarray | None = None
-    cov_dz: np.ndarray | None = None
-    cov_zdz: np.ndarray | None = None
-    psi_c: np.ndarray | None = None
-
-    def __len__(self) -> int:
-        return len(self.t_ns)
-
-    @property
-    def valid(self) -> np.ndarray:
-        return ((self.flags & INVALID) == 0) & self.axes.any(axis=1)
-
-    @property
-    def cov_coil(self) -> np.ndarray:
-        """(W, nc, 3, 2, 2) covariance of (Re, Im) per coil and axis [T^2]."""
-        W, _, m, _ = self.cov.shape
-        nc = m // 2
-        out = np.empty((W, nc, 3, 2, 2))
-        for i in range(nc):
-            out[:, i] = self.cov[:, :, 2 * i:2 * i + 2, 2 * i:2 * i + 2]
-        return out
-
-    @staticmethod
-    def concatenate(parts: list[WindowedDemod]) -> WindowedDemod:
-        fields = ("t_ns", "z", "cov", "sigma", "n", "flags", "axes")
-        if all(p.dz is not None for p in parts):
-            fields += ("dz", "cov_dz", "cov_zdz")
-        if all(p.psi_c is not None for p in parts):
-            fields += ("psi_c",)
-        return WindowedDemod(**{f: np.concatenate([getattr(p, f) for p in parts]) for f in fields})
 
 
 class WindowedDemodulator:
@@ -255,7 +201,7 @@ class WindowedDemodulator:
                 outs.append(self._solve())
             self._cur = w
             self._buf.append((t[a:b], x[a:b], psi[a:b], acc[a:b], clip[a:b]))
-        return tuple(_join([o[f] for o in outs]) if outs else self._empty() for f in range(nf))
+        return tuple(join_windows([o[f] for o in outs]) if outs else self._empty() for f in range(nf))
 
     def _flush(self, pair: bool) -> tuple[WindowedDemod, ...]:
         nf = self._frames(pair)
@@ -365,7 +311,7 @@ class WindowedDemodulator:
             if n <= k + 1:
                 sl = (np.zeros((self.nc, 3), complex), np.zeros((3, m, m)),
                       np.zeros((3, m, m))) if ms else ()
-                return tuple(_window(tc, np.zeros((self.nc, 3), complex), np.zeros((3, m, m)),
+                return tuple(one_window(tc, np.zeros((self.nc, 3), complex), np.zeros((3, m, m)),
                                      np.zeros(3), n, f, *sl, fitted=False) for f in flags)
         tt, xx, pp = t[use], x[use], psi[use]
         trel = (tt - self.t0_ns).astype(float) * 1e-9
@@ -430,7 +376,7 @@ class WindowedDemodulator:
         if self.slope:  # the slope columns follow the tones in the same (Re, Im) order
             sl = (coef[m:2 * m:2] + 1j * coef[m + 1:2 * m:2],
                   var[:, None, None] * ata_inv[None, m:, m:], var[:, None, None] * ata_inv[None, :m, m:])
-        return _window(tc, z, cov, sigma, n, flags, *sl)
+        return one_window(tc, z, cov, sigma, n, flags, *sl)
 
     def _regular(self, tt: np.ndarray, trel: np.ndarray) -> np.ndarray:
         """Dive-relative times [s] of one window's samples: the line through stamp vs.
@@ -491,18 +437,6 @@ def clipped_samples(x: np.ndarray, level: float) -> np.ndarray:
         rail = np.sign(xf) * clip
         clip[1:-1] |= (rail[:-2] != 0) & (rail[:-2] == rail[2:])
     return clip
-
-
-def _window(tc: int, z: np.ndarray, cov: np.ndarray, sigma: np.ndarray, n: int,
-            flags: int, *slope: np.ndarray, fitted: bool = True) -> WindowedDemod:
-    """A one-window :class:`WindowedDemod`; ``slope``: (dz, cov_dz, cov_zdz) or nothing."""
-    return WindowedDemod(np.array([tc]), z[None], cov[None], sigma[None], np.array([n]),
-                         np.array([flags], np.uint16), np.full((1, 3), fitted),
-                         *(a[None] for a in slope))
-
-
-def _join(parts: list[WindowedDemod]) -> WindowedDemod:
-    return parts[0] if len(parts) == 1 else WindowedDemod.concatenate(parts)
 
 
 def demodulate_windows(cfg: Config, t_ns: np.ndarray, field: np.ndarray,

@@ -37,7 +37,7 @@ from emfusion.frontend.attitude import (
     so3_exp_batch,
     usable_imu,
 )
-from emfusion.frontend.demodulator import FLAG_SATURATED, WindowedDemod, WindowedDemodulator
+from emfusion.frontend.demodulator import WindowedDemodulator
 from emfusion.frontend.handshake import Handshake
 from emfusion.frontend.impulses import ImpulseFilter
 from emfusion.frontend.lockin import LockIn, as_chunk, lockin_batch
@@ -49,6 +49,7 @@ from emfusion.frontend.signs import (
     track_batch,
 )
 from emfusion.frontend.window_carrier import WindowCarrierTracker
+from emfusion.frontend.windows import FLAG_SATURATED, WindowedDemod
 from emfusion.geometry import rpy_to_matrix
 
 log = logging.getLogger(__name__)

@@ -14,7 +14,7 @@ import math
 import numpy as np
 
 from emfusion.errors import ArgumentError
-from emfusion.frontend.demodulator import FLAG_FEW, FLAG_RESIDUAL
+from emfusion.frontend.windows import FLAG_FEW, FLAG_RESIDUAL
 
 log = logging.getLogger(__name__)
 _INT64_MIN = int(np.iinfo(np.int64).min)
