@@ -236,24 +236,26 @@ def heave_state(params: HeaveParams, h: np.ndarray) -> np.ndarray:
     return np.concatenate([[h[1::2].sum()], h[0:-2:2], h[1:-2:2]])
 
 
-def _heave_error(PA, A0, kd0, kw0, kd1, kw1, km, this, values, jacobians):
+def _heave_error(parts, kd0, kw0, kd1, kw1, km, this, values, jacobians):
+    """A (z1 - m, H1) - Phi A (z0 - m, H0); ``parts`` from :func:`_heave_parts`."""
+    PA, A0, cz0, cz1, jw0, jw1, jm = parts
     T0 = values.atPose3(kd0).matrix()
     T1 = values.atPose3(kd1).matrix()
     m = values.atVector(km)[0] if km is not None else 0.0
-    x0 = np.concatenate([[T0[2, 3] - m], values.atVector(kw0)])
-    x1 = np.concatenate([[T1[2, 3] - m], values.atVector(kw1)])
+    e = (A0[:, 1:] @ values.atVector(kw1) - PA[:, 1:] @ values.atVector(kw0)
+         + cz1 * (T1[2, 3] - m) - cz0 * (T0[2, 3] - m))
     if jacobians is not None:
-        if km is not None:
-            jacobians[4] = (PA[:, :1] - A0[:, :1]).copy()
-        H0 = np.zeros((len(x0), 6))
-        H0[:, 3:] = -PA[:, :1] * T0[2, :3]  # d z / d v = row z of R_WD
-        H1 = np.zeros((len(x0), 6))
-        H1[:, 3:] = A0[:, :1] * T1[2, :3]
+        H0 = np.zeros((len(e), 6))
+        H0[:, 3:] = -cz0[:, None] * T0[2, :3]  # d z / d v = row z of R_WD
+        H1 = np.zeros((len(e), 6))
+        H1[:, 3:] = cz1[:, None] * T1[2, :3]
         jacobians[0] = H0
-        jacobians[1] = -PA[:, 1:].copy()
+        jacobians[1] = jw0
         jacobians[2] = H1
-        jacobians[3] = A0[:, 1:].copy()
-    return A0 @ x1 - PA @ x0
+        jacobians[3] = jw1
+        if km is not None:
+            jacobians[4] = jm
+    return e
 
 
 def make_heave_factor(key_d0: int, key_w0: int, key_d1: int, key_w1: int, dt: float,
@@ -268,20 +270,24 @@ def make_heave_factor(key_d0: int, key_w0: int, key_d1: int, key_w1: int, dt: fl
     """
     if not dt > 0:
         raise EstimationError(f"heave factor needs dt > 0, got {dt}")
-    PA, A, noise = _heave_parts(params.oscillators, float(dt))
-    fn = partial(_heave_error, PA, A, key_d0, key_w0, key_d1, key_w1, key_mean)
+    *parts, noise = _heave_parts(params.oscillators, float(dt))
+    fn = partial(_heave_error, parts, key_d0, key_w0, key_d1, key_w1, key_mean)
     keys = [key_d0, key_w0, key_d1, key_w1] + ([key_mean] if key_mean is not None else [])
     return gtsam.CustomFactor(noise, keys, fn)
 
 
 @lru_cache(maxsize=256)
 def _heave_parts(osc: tuple, dt: float) -> tuple:
-    """(Phi A, A (read-only), noise model of Q) of the heave factor over dt [s] (shared)."""
+    """(Phi A, A, their z columns, the constant Jacobians w.r.t. H_0, H_1 and m, the noise
+    model of Q) of the heave factor over dt [s] (read-only, shared by its factors)."""
     Phi, Q = sum_transition(osc, dt)
     A = state_map(len(osc))
     PA = Phi @ A
-    PA.setflags(write=False)
-    return PA, A, gtsam.noiseModel.Gaussian.Covariance(np.array(Q), False)  # keep correlations
+    out = [PA, A, PA[:, 0].copy(), A[:, 0].copy(), -PA[:, 1:], A[:, 1:].copy(),
+           PA[:, :1] - A[:, :1]]
+    for a in out:
+        a.setflags(write=False)
+    return (*out, gtsam.noiseModel.Gaussian.Covariance(np.array(Q), False))  # keep correlations
 
 
 def make_mean_depth_prior(key_mean: int, params: HeaveParams = HeaveParams(), mean: float = 0.0,
