@@ -319,10 +319,21 @@ def whole_process(dive: Path, repeats: int, base: str | None, out: Path) -> dict
                 print(cmd, name, runs[name][-1], flush=True)
         res[cmd] = {k: _median(v) for k, v in runs.items()}
         if base:  # the trees' estimates side by side
-            a = (out / f"{cmd}_this_0" / "estimates.tum").read_text()
-            b = (out / f"{cmd}_base_0" / "estimates.tum").read_text()
-            res[cmd]["same_estimates"] = a == b
+            res[cmd]["same_estimates"] = _tum_difference(out / f"{cmd}_this_0" / "estimates.tum",
+                                                         out / f"{cmd}_base_0" / "estimates.tum")
     return res
+
+
+def _tum_difference(a: Path, b: Path) -> str:
+    """'identical', the largest position difference of two TUM files of the same stamps, or
+    what differs."""
+    if a.read_bytes() == b.read_bytes():
+        return "identical"
+    ta, tb = np.loadtxt(a, ndmin=2), np.loadtxt(b, ndmin=2)
+    if ta.shape != tb.shape or not np.array_equal(ta[:, 0], tb[:, 0]):
+        return f"DIFFERENT ({len(ta)} against {len(tb)} rows or other stamps)"
+    d = float(np.abs(ta[:, 1:4] - tb[:, 1:4]).max())
+    return f"positions within {d:.1e} m, {len(ta)} rows"
 
 
 def _cpu_median(fn, repeats: int):
@@ -440,7 +451,7 @@ def whole_section(res: dict, cmd: str, commit: str, base_commit: str | None) -> 
     same = {c: res["whole"][c].get("same_estimates") for c in ("run", "smooth")}
     if any(v is not None for v in same.values()):
         lines += ["", "Estimates (estimates.tum) of this tree and the base: "
-                  + ", ".join(f"{c} {'identical' if v else 'DIFFERENT'}" for c, v in same.items())
+                  + ", ".join(f"{c} {v}" for c, v in same.items())
                   + "."]
     lines += ["", ("Targets: run >= 100x real time (<= 6 s), smooth <= 10 s, reading "
               ">= 300x real time (<= 2 s), peak memory <= 1 GB, bounded for run."), "",
