@@ -75,15 +75,16 @@ def _compare(per_coil, window, values, keys):
 
 
 @pytest.mark.parametrize("robust", ["huber", "cauchy", None])
-@pytest.mark.parametrize("with_q,scales,lost,models", [
-    (False, (), False, ("dipole",) * 3),
-    (False, (0, 2), True, ("dipole", "loop", "dipole")),
-    (True, (0, 1, 2), False, ("dipole",) * 3),
-    (True, (1,), True, ("loop", "dipole", "dipole")),
+@pytest.mark.parametrize("with_q,scales,lost,models,aligned", [
+    (False, (), False, ("dipole",) * 3, True),  # the default config: R_BM the identity
+    (False, (), False, ("dipole",) * 3, False),
+    (False, (0, 2), True, ("dipole", "loop", "dipole"), False),
+    (True, (0, 1, 2), False, ("dipole",) * 3, False),
+    (True, (1,), True, ("loop", "dipole", "dipole"), False),
 ])
-def test_window_factor_is_the_per_coil_factors(robust, with_q, scales, lost, models):
+def test_window_factor_is_the_per_coil_factors(robust, with_q, scales, lost, models, aligned):
     rng, v, covs = _case(7, scales, with_q, lost)
-    R_BM = None if with_q else gtsam.Rot3.Expmap([0.02, -0.03, 0.01])
+    R_BM = None if with_q or aligned else gtsam.Rot3.Expmap([0.02, -0.03, 0.01])
     ks = [S[i] if i in scales else None for i in range(3)]
     for outliers in (False, True):  # truth plus noise; then coil 0 far off (robust loss on)
         centre, slope_a = [], []
@@ -97,7 +98,6 @@ def test_window_factor_is_the_per_coil_factors(robust, with_q, scales, lost, mod
             z = pred.unwhitenedError(v) + rng.normal(size=3) * SIG
             centre.append(z + (40 * SIG if outliers and i == 0 else 0.0))
             slope_a.append(rng.normal(size=3) * 1e-6)
-        slope_b = [2.0 * s for s in slope_a]
         if with_q:
             ref = [make_calibration_factor(XA, DA, ks[i], Q, i, centre[i], covs[i], BEACON,
                                            model=models[i], robust=robust) for i in range(3)]
@@ -114,7 +114,7 @@ def test_window_factor_is_the_per_coil_factors(robust, with_q, scales, lost, mod
                  for i in range(3)]
         kw = {"key_misalignment": Q} if with_q else {"R_BM": R_BM}
         win = make_window_factor(XA, DA, terms, robust, None, **kw)
-        sterms = [CoilTerm(coil_model(BEACON, i, models[i]), slope_b[i], 4.0 * covs[i], ks[i])
+        sterms = [CoilTerm(coil_model(BEACON, i, models[i]), slope_a[i], covs[i], ks[i], span=2.0)
                   for i in range(3)]
         wins = make_window_slope_factor(XA, DA, XB, DB, sterms, robust, None, **kw)
         extra = [S[i] for i in scales] + ([Q] if with_q else [])
@@ -143,8 +143,11 @@ def test_window_factor_bad_input():
     f = coil_model(BEACON, 0, "dipole")
     with pytest.raises(EstimationError, match="no coil"):
         make_window_factor(XA, DA, [])
-    with pytest.raises(EstimationError, match="coil term 0: measurement must be 3 finite"):
-        make_window_factor(XA, DA, [CoilTerm(f, np.array([1.0, np.nan, 0.0]), SIG**2 * np.eye(3))])
+    with pytest.raises(EstimationError, match="coil 2: measurement must be 3 finite"):
+        make_window_factor(XA, DA, [CoilTerm(f, np.array([1.0, np.nan, 0.0]), SIG**2 * np.eye(3),
+                                             coil=2)])
+    with pytest.raises(EstimationError, match="coil 0: span must be > 0"):
+        make_window_slope_factor(XA, DA, XB, DB, [CoilTerm(f, np.zeros(3), SIG**2 * np.eye(3), span=0.0)])
     with pytest.raises(EstimationError, match="not positive definite"):
         make_window_factor(XA, DA, [CoilTerm(f, np.zeros(3), -np.eye(3))])
     with pytest.raises(EstimationError, match="unknown robust loss"):

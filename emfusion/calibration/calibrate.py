@@ -6,7 +6,7 @@ Procedure (:func:`calibrate`):
 1. the front end's windowed field measurements (frame M) and the smoother's fixed-lag
    pass with the configured (nominal) hardware give a linearisation point; the builder
    is wrapped so every field window handed to the graph is also recorded;
-2. the recorded graph is copied without its nominal dipole factors, which are replaced by
+2. the recorded graph is copied without its nominal field factors, which are replaced by
    :func:`emfusion.calibration.factors.make_calibration_factor` factors on the same
    keyframes with global variables S_i (Vector1 moment scale of coil i, prior N(1,
    ``scale_sigma``^2)) and Q = R_BM (Rot3, prior at the configured misalignment with

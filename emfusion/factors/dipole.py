@@ -58,17 +58,24 @@ def gaussian_noise(cov: np.ndarray, what: str) -> gtsam.noiseModel.Gaussian:
     return gtsam.noiseModel.Gaussian.Covariance(0.5 * (c + c.T), False)
 
 
-def robustify(noise: gtsam.noiseModel.Base, robust: str | None, k: float | None) -> gtsam.noiseModel.Base:
-    """Wrap ``noise`` in a Huber or Cauchy M-estimator (k in whitened units), or return it."""
+def m_estimator(robust: str | None, k: float | None):
+    """GTSAM's Huber or Cauchy M-estimator (k in whitened units; None: the 95 %-efficiency
+    default), or None for ``robust`` None."""
     if robust is None:
-        return noise
+        return None
     if robust not in ROBUST_DEFAULT_K:
         raise EstimationError(f"unknown robust loss {robust!r}; use 'huber', 'cauchy' or None")
     k = ROBUST_DEFAULT_K[robust] if k is None else float(k)
     if not k > 0:
         raise EstimationError(f"robust loss constant k must be > 0, got {k}")
     est = (gtsam.noiseModel.mEstimator.Huber if robust == "huber" else gtsam.noiseModel.mEstimator.Cauchy)
-    return gtsam.noiseModel.Robust.Create(est.Create(k), noise)
+    return est.Create(k)
+
+
+def robustify(noise: gtsam.noiseModel.Base, robust: str | None, k: float | None) -> gtsam.noiseModel.Base:
+    """Wrap ``noise`` in a Huber or Cauchy M-estimator (k in whitened units), or return it."""
+    est = m_estimator(robust, k)
+    return noise if est is None else gtsam.noiseModel.Robust.Create(est, noise)
 
 
 def coil_model(beacon: Beacon, coil_index: int, model: str | None = None):

@@ -18,7 +18,9 @@ with d_i = |R_i e_i| the factor returns
   per-coil factors' summed robust error (rho the M-estimator's loss).
 
 The Gauss-Newton system and the nonlinear error are therefore those of the per-coil
-factors (tested to round-off, tests/test_window_factor.py). Jacobians in GTSAM's Pose3
+factors (tested to round-off, tests/test_window_factor.py). With a robust loss the factor's
+``whitenedError`` / ``unwhitenedError`` are that error-only vector, neither the residual in
+T nor GTSAM's robust whitened error: diagnostics should evaluate the per-coil model. Jacobians in GTSAM's Pose3
 tangent order (rotation, translation) with A the magnetometer frame M:
 
     b_A = s R_AD B(r),  R_AD = R_MB R_BW R_WD,  r = R_WD^T (t_WB - t_WD)
@@ -34,7 +36,12 @@ import gtsam
 import numpy as np
 
 from emfusion.errors import EstimationError
-from emfusion.factors.dipole import ROBUST_DEFAULT_K, gaussian_noise, informative_rows
+from emfusion.factors.dipole import (
+    gaussian_noise,
+    informative_rows,
+    m_estimator,
+    magnetometer_from_body,
+)
 
 # [v]x = v @ _GEN reshaped: the three generators of so(3) side by side (3, 9)
 _GEN = np.array([[0, 0, 0, 0, 0, -1, 0, 1, 0],
@@ -45,25 +52,18 @@ _GEN = np.array([[0, 0, 0, 0, 0, -1, 0, 1, 0],
 @dataclass(frozen=True)
 class CoilTerm:
     """One coil of a window factor: its field function (:func:`~emfusion.factors.dipole.
-    coil_model`), measurement z (3,) [T, frame M] (a slope: span times the slope), its
-    covariance (3, 3) [T^2] and the key of its moment scale (None: the configured moment)."""
+    coil_model`), measurement z (3,) [T, frame M] and covariance (3, 3) [T^2] (an axis at
+    ``CLIPPED_VAR`` is left out), the key of its moment scale (None: the configured moment),
+    ``span``: the factor takes span * z with covariance span^2 cov (a slope over ``span``
+    half windows, :func:`~emfusion.factors.field_slope.slope_measurement`; 1 for a centre
+    value), and the beacon's coil index (for messages)."""
 
     field: object
     z: np.ndarray
     cov: np.ndarray
     key_scale: int | None = None
-
-
-def _estimator(robust: str | None, k: float | None):
-    if robust is None:
-        return None
-    if robust not in ROBUST_DEFAULT_K:
-        raise EstimationError(f"unknown robust loss {robust!r}; use 'huber', 'cauchy' or None")
-    k = ROBUST_DEFAULT_K[robust] if k is None else float(k)
-    if not k > 0:
-        raise EstimationError(f"robust loss constant k must be > 0, got {k}")
-    est = gtsam.noiseModel.mEstimator.Huber if robust == "huber" else gtsam.noiseModel.mEstimator.Cauchy
-    return est.Create(k)
+    span: float = 1.0
+    coil: int | None = None
 
 
 def _skew_stack(v: np.ndarray) -> np.ndarray:
@@ -82,14 +82,17 @@ class _Window:
         z = np.zeros(3 * n)
         keep, blocks = [], []
         for i, t in enumerate(terms):
+            name = f"{what}: coil {i if t.coil is None else t.coil}"
             zi = np.asarray(t.z, dtype=float).reshape(-1)
             if zi.shape != (3,) or not np.isfinite(zi).all():
-                raise EstimationError(f"{what}: coil term {i}: measurement must be 3 finite numbers, got {t.z!r}")
-            rows, c = informative_rows(t.cov, f"{what}: coil term {i}: every axis")
-            z[3 * i:3 * i + 3] = zi
+                raise EstimationError(f"{name}: measurement must be 3 finite numbers, got {t.z!r}")
+            if not t.span > 0:
+                raise EstimationError(f"{name}: span must be > 0, got {t.span}")
+            rows, c = informative_rows(t.cov, f"{name}: every axis")
+            z[3 * i:3 * i + 3] = t.span * zi
             r = np.arange(3) if rows is None else np.asarray(rows)
             keep.append(3 * i + r)
-            blocks.append(np.asarray(gaussian_noise(c, f"{what}: coil term {i}").R()))
+            blocks.append(np.asarray(gaussian_noise(t.span * t.span * c, name).R()))
         self.z = z
         self.keep = np.concatenate(keep)
         self.all_rows = len(self.keep) == 3 * n
@@ -103,7 +106,7 @@ class _Window:
             o += len(R)
         self.W = W
         self.sizes = np.array([len(R) for R in blocks], dtype=np.intp)
-        self.est = _estimator(robust, k)
+        self.est = m_estimator(robust, k)
         self.scale_keys = [t.key_scale for t in terms]
         self.dim = m
 
@@ -215,13 +218,6 @@ def _keys(base: list[int], terms: list[CoilTerm], key_misalignment: int | None) 
     return base + scale + ([] if key_misalignment is None else [key_misalignment])
 
 
-def _fixed_R_MB(R_BM: gtsam.Rot3 | None, key_misalignment) -> np.ndarray | None:
-    if key_misalignment is not None or R_BM is None:
-        return None
-    R = R_BM.matrix()
-    return None if np.allclose(R, np.eye(3), rtol=0.0, atol=1e-15) else np.ascontiguousarray(R.T)
-
-
 def make_window_factor(key_pose: int, key_dock: int, terms: list[CoilTerm],
                        robust: str | None = "huber", k: float | None = None,
                        R_BM: gtsam.Rot3 | None = None,
@@ -235,7 +231,7 @@ def make_window_factor(key_pose: int, key_dock: int, terms: list[CoilTerm],
     """
     w = _Window(terms, robust, k, "window field factor")
     w.columns(12, key_misalignment is not None)
-    R_MB = _fixed_R_MB(R_BM, key_misalignment)
+    R_MB = None if key_misalignment is not None else magnetometer_from_body(R_BM)
 
     def error(this, values, jacobians):
         return _centre_error(w, key_pose, key_dock, key_misalignment, R_MB, this, values, jacobians)
@@ -249,12 +245,12 @@ def make_window_slope_factor(key_pose_a: int, key_dock_a: int, key_pose_b: int, 
                              k: float | None = None, R_BM: gtsam.Rot3 | None = None,
                              key_misalignment: int | None = None) -> gtsam.CustomFactor:
     """Window-slope factor of one window's coils on (X_a, D_a, X_b, D_b[, S...][, Q]):
-    each term's z is span times its slope [T, M] and cov span^2 times the slope's
-    covariance (:func:`~emfusion.factors.field_slope.slope_measurement`); the rest as
+    each term's z is its slope [T, M per half window] and cov the slope's covariance, with
+    its ``span`` (:func:`~emfusion.factors.field_slope.slope_measurement`); the rest as
     :func:`make_window_factor`."""
     w = _Window(terms, robust, k, "window slope factor")
     w.columns(24, key_misalignment is not None)
-    R_MB = _fixed_R_MB(R_BM, key_misalignment)
+    R_MB = None if key_misalignment is not None else magnetometer_from_body(R_BM)
     keys = (key_pose_a, key_dock_a, key_pose_b, key_dock_b, key_misalignment)
 
     def error(this, values, jacobians):

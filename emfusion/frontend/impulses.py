@@ -23,7 +23,8 @@ from emfusion.config import Config
 
 
 def _median(x: np.ndarray) -> np.ndarray:
-    """np.median(x, axis=0) by one partition (the same values, a third of the time)."""
+    """np.median(x, axis=0) of finite x by one partition (the same values, a third of the
+    time; np.partition puts NaN last where np.median would return NaN)."""
     n = len(x)
     h = n // 2
     if n % 2:

@@ -5,7 +5,7 @@ window centres, so normally exactly there) if that keyframe is still inside the 
 magnetometer-frame window is screened by the gate (:func:`emfusion.smoother.reacquire.screen`)
 first. Its factors wait in the smoother's pending graph for the next iSAM2 update. With
 ``[frontend] slope_factors``, a window whose centre factors were added also gets
-window-slope factors (:mod:`emfusion.factors.field_slope`) from its start (or centre)
+a window-slope factor (:mod:`emfusion.factors.window`) from its start (or centre)
 keyframe to its end keyframe, for the same coils, once the end keyframe exists.
 Inputs stamped after the newest stamp made wait in the state's held list until a stamp
 reaches theirs (:func:`release`); windows and sightings ahead of the keyframes wait for

@@ -45,7 +45,7 @@ def S(i: int) -> int:
 
 
 class OnlineCalibration:
-    """The calibration variables of one smoother graph, their priors and field factors."""
+    """The calibration variables of one smoother graph, their priors and read-back."""
 
     def __init__(self, cfg: Config) -> None:
         self.cfg = cfg

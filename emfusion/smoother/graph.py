@@ -32,7 +32,6 @@ import gtsam
 import numpy as np
 
 from emfusion.config import Config
-from emfusion.errors import EstimationError
 from emfusion.factors.dipole import choose_model, coil_model, make_dipole_factor
 from emfusion.factors.heave import (
     HeaveParams,
@@ -198,7 +197,8 @@ class GraphBuilder:
                                               robust=self.p.robust, k=self.p.robust_k, frame="W",
                                               key_scale=self._scale_key(i)))
             else:
-                terms.append(CoilTerm(coil_model(beacon, i, model), b[i], ci, self._scale_key(i)))
+                terms.append(CoilTerm(coil_model(beacon, i, model), b[i], ci, self._scale_key(i),
+                                      coil=i))
         if terms:
             out.append(make_window_factor(X(k), D(k), terms, self.p.robust, self.p.robust_k,
                                           **self._misalignment()))
@@ -209,8 +209,6 @@ class GraphBuilder:
         """([the window-slope factor], coils in it) (slope (n, 3) [T], cov (n, 3, 3) [T^2], valid (n,); frame
         M) of the valid coils between keyframes ka and kb, ``span`` half windows apart; with
         calibration on the calibration variables too, as the field factors. ([], 0) if no coil."""
-        if not span > 0:
-            raise EstimationError(f"slope span must be > 0, got {span}")
         terms = []
         beacon = self.cfg.beacon
         cache: dict = {}
@@ -222,8 +220,8 @@ class GraphBuilder:
                 ci = ci + (self.p.slope_rel_floor**2 * float(slope[i] @ slope[i])) * np.eye(3)
             model = ("dipole" if beacon.model == "dipole"
                      else choose_model(r_hint, beacon, ci, self.p.loop_ratio, cache))
-            terms.append(CoilTerm(coil_model(beacon, i, model), span * np.asarray(slope[i], float),
-                                  span * span * ci, self._scale_key(i)))
+            terms.append(CoilTerm(coil_model(beacon, i, model), slope[i], ci, self._scale_key(i),
+                                  span=span, coil=i))
         if not terms:
             return [], 0
         return [make_window_slope_factor(X(ka), D(ka), X(kb), D(kb), terms, self.p.robust,
