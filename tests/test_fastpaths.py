@@ -1,6 +1,7 @@
 """Hot-path shortcuts of the online smoother against the straightforward computations they
 replace (speed work): the gate's NIS and fit, the anchor's joint marginal read in one
-piece, the IMU buffer's filtered extend, the saturation pre-check and depth from pressure."""
+piece, the IMU buffer's filtered extend, the saturation pre-check, depth from pressure and
+the median by one partition."""
 
 from __future__ import annotations
 
@@ -116,3 +117,13 @@ def test_saturation_precheck_and_depth_from_pressure():
     assert not saturated(np.zeros((0, 3)), 1.0)
     for p in (101325.0, 150000.25, 98000.0):
         assert depth_m(p, CFG.depth) == float(pressure_to_depth(p, CFG.depth))
+
+
+def test_median0_is_numpys_median():
+    """The demodulator's and the impulse filter's median by one partition."""
+    from emfusion.frontend.lsq import median0
+
+    rng = np.random.default_rng(3)
+    for n in (1, 2, 61, 399, 400):
+        x = np.abs(rng.normal(size=(n, 3)))
+        np.testing.assert_array_equal(median0(x), np.median(x, axis=0))

@@ -55,11 +55,3 @@ def test_spikes_removed_clean_samples_kept_and_chunking_irrelevant():
         parts = [f.push(tt, bb) for tt, bb in zip(np.split(t_ns, cuts), np.split(bs, cuts), strict=True)]
         np.testing.assert_array_equal(np.concatenate(parts), out)
 
-
-def test_median_is_numpys():
-    from emfusion.frontend.impulses import _median
-
-    rng = np.random.default_rng(3)
-    for n in (1, 2, 61, 399, 400):
-        x = np.abs(rng.normal(size=(n, 3)))
-        np.testing.assert_array_equal(_median(x), np.median(x, axis=0))

@@ -20,17 +20,7 @@ from __future__ import annotations
 import numpy as np
 
 from emfusion.config import Config
-
-
-def _median(x: np.ndarray) -> np.ndarray:
-    """np.median(x, axis=0) of finite x by one partition (the same values, a third of the
-    time; np.partition puts NaN last where np.median would return NaN)."""
-    n = len(x)
-    h = n // 2
-    if n % 2:
-        return np.partition(x, h, axis=0)[h]
-    p = np.partition(x, (h - 1, h), axis=0)
-    return (p[h - 1] + p[h]) / 2.0
+from emfusion.frontend.lsq import median0
 
 
 class ImpulseFilter:
@@ -106,7 +96,7 @@ class ImpulseFilter:
             e = np.abs(x - pred)
             spike = np.zeros(len(t), bool)
             if len(self._res) >= self.history:
-                scale = np.maximum(1.4826 * _median(self._res), self.floor)
+                scale = np.maximum(1.4826 * median0(self._res), self.floor)
                 spike = ok & (e > self.k * scale).any(axis=1)
                 if spike.sum() > self.max_per_block:  # not isolated: a change, not impulses
                     spike[:] = False
