@@ -152,3 +152,26 @@ def test_window_factor_bad_input():
         make_window_factor(XA, DA, [CoilTerm(f, np.zeros(3), -np.eye(3))])
     with pytest.raises(EstimationError, match="unknown robust loss"):
         make_window_factor(XA, DA, [CoilTerm(f, np.zeros(3), SIG**2 * np.eye(3))], robust="l1")
+
+
+@pytest.mark.parametrize("calibrate", [False, True])
+def test_builder_world_frame_windows_keep_one_factor_per_coil(calibrate):
+    """Fields the front end rotated into the handshake frame ("H", the lock-in chain) carry
+    no misalignment: the builder makes the world-frame dipole factor per coil (with the
+    coil's scale key when calibrating), a magnetometer-frame window one window factor."""
+    from emfusion.smoother.graph import GraphBuilder
+    from emfusion.smoother.keys import D, X
+    from emfusion.smoother.params import SmootherParams
+
+    builder = GraphBuilder(CFG, SmootherParams(calibrate=calibrate))
+    b = np.full((3, 3), 1e-6)
+    cov = np.tile(SIG**2 * np.eye(3), (3, 1, 1))
+    valid = np.array([True, False, True])
+    r = np.array([0.3, -0.2, 0.5])
+    fs, n = builder.field_factors(4, b, cov, valid, r, "H")
+    assert n == 2 and len(fs) == 2
+    for f, i in zip(fs, (0, 2), strict=True):
+        assert list(f.keys()) == [X(4), D(4)] + ([S[i]] if calibrate else [])
+    fm, nm = builder.field_factors(4, b, cov, valid, r, "M")
+    assert nm == 2 and len(fm) == 1
+    assert list(fm[0].keys()) == [X(4), D(4)] + ([S[0], S[2], Q] if calibrate else [])
