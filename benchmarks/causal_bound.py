@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from emfusion.calibration.bound_report import pos_std, rms, rmse_spread, summary
 from emfusion.calibration.crlb import fisher, position_bound
 from emfusion.calibration.errorstate import (
     ALL,
@@ -28,12 +29,8 @@ from emfusion.calibration.errorstate import (
     field_jacobian,
     hold_extended,
     path_from_truth,
-    pos_std,
-    rms,
-    rmse_spread,
     run,
     scaled_horizontal,
-    summary,
 )
 from emfusion.config import Config
 from emfusion.geometry import so3_exp
@@ -383,7 +380,7 @@ def report(rows, heave, sens, val, s: Sensors, cfg: Config) -> str:
     L += [f"| RMS | {mm(cf)} | | {mm(on)} | {on / cf:.2f} | {mm(os_)} | {mm(cs)} | {mm(ba)} | {ba / cs:.2f} | {mm(bs)} |",
           "", ("'one optimal dive': quantiles of ONE dive's RMSE for an estimator attaining the causal "
                "bound (its errors' cross-time covariance from the filter's error transitions; "
-               "errorstate.rmse_spread): the per-dive RMSE scatters because the descent error is slow. "
+               "bound_report.rmse_spread): the per-dive RMSE scatters because the descent error is slow. "
                "'reported std': RMS over time of the smoother's own sqrt(trace) position covariance."), "",
           "## Per segment (RMS over seeds; mm)", "",
           "| segment | causal bound | online measured | smoothing bound | batch measured |", "|---|---|---|---|---|"]

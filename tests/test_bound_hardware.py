@@ -11,6 +11,7 @@ import gtsam
 import numpy as np
 import pytest
 
+from emfusion.calibration import bound_report as br
 from emfusion.calibration import errorstate as es
 from emfusion.calibration.factors import make_calibration_factor
 from emfusion.config import load_config
@@ -41,7 +42,7 @@ def sensors(cfg=CFG, cam_times=None, **kw) -> es.Sensors:
 
 
 def bounds(path, s, cfg=CFG, mask=None):
-    return es.range_bin_bounds(path, es.run(path, s, cfg), s, BINS, mask)
+    return br.range_bin_bounds(path, es.run(path, s, cfg), s, BINS, mask)
 
 
 def test_hardware_states_layout_and_priors():
@@ -148,7 +149,7 @@ def test_bench_dive_within_priors_causal_bound():
     for k in (0.5, 1.0, 2.0):
         sk = dataclasses.replace(s, **{f: tuple(k * x for x in v) for f, v in hw.items()})
         res = es.run(path, sk, cfg, smooth=k == 1.0)
-        causal[k] = es.range_bin_bounds(path, res, sk, BINS, mask)
+        causal[k] = br.range_bin_bounds(path, res, sk, BINS, mask)
         if k == 1.0:
             sc_, mis = es.hardware_states(sk)
             idx = [i for i, *_ in sc_ + mis]

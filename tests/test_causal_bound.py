@@ -9,6 +9,7 @@ import math
 import numpy as np
 import pytest
 
+from emfusion.calibration import bound_report as br
 from emfusion.calibration import errorstate as es
 from emfusion.calibration.crlb import fisher, position_bound
 from emfusion.config import load_config
@@ -36,7 +37,7 @@ def imu_only(s: es.Sensors, T: float = 8.0) -> np.ndarray:
     path = static(T, 0.1)
     P0 = np.diag(np.r_[np.zeros(9), np.full(3, s.accel_b0**2), np.full(3, s.gyro_b0**2), 1.0])
     res = es.run(path, s, CFG, use=frozenset(), smooth=False, P0=P0)
-    return es.pos_std(path, res["Pf"], s)[-1]
+    return br.pos_std(path, res["Pf"], s)[-1]
 
 
 def test_imu_closed_forms():
@@ -62,7 +63,7 @@ def test_one_window_equals_crlb(r):
     one = static(s.window_s / 2, s.window_s / 2, r, so3_exp([0.1, -0.2, 2.5]))
     P0 = np.diag(np.r_[np.full(3, 100.0), np.zeros(3), np.full(3, 1e-20), np.zeros(6), 1.0])
     res = es.run(one, s, CFG, use=frozenset({"field"}), smooth=False, P0=P0)
-    got = np.linalg.norm(es.pos_std(one, res["Pf"], s)[-1])
+    got = np.linalg.norm(br.pos_std(one, res["Pf"], s)[-1])
     assert got == pytest.approx(position_bound(fisher(r, CFG, s.field_sigma), prior=np.full(3, 10.0)),
                                 rel=1e-6)
 
@@ -114,7 +115,7 @@ def test_rmse_spread_matches_monte_carlo():
     path = static(12.0, 0.1, r=(0.9, 0.4, -0.3))
     res = es.run(path, s, CFG, smooth=False)
     mask = np.ones(len(path.t), bool)
-    _, (q05, q50, q95), (m, v) = es.rmse_spread(path, res, s, mask, stride=1)
+    _, (q05, q50, q95), (m, v) = br.rmse_spread(path, res, s, mask, stride=1)
     rng = np.random.default_rng(3)
     Pf, A = res["Pf"], res["A"]
     e = rng.multivariate_normal(np.zeros(len(Pf[0])), Pf[0], 4000)

@@ -9,6 +9,7 @@ import math
 import numpy as np
 import pytest
 
+from emfusion.calibration import bound_report as br
 from emfusion.calibration import errorstate as es
 from emfusion.config import config_from_dict, load_config
 from emfusion.evaluation import RANGE_BINS_M, range_bin_nees, range_bin_stats
@@ -212,7 +213,7 @@ def _one_window(r, R, rng_t=math.inf, earth=(0.0, 0.0, 0.0)):
                         np.tile([0, 0, es.G], (2, 1)))
     P0 = np.diag(np.r_[np.full(3, 100.0), np.zeros(3), np.full(3, 1e-20), np.zeros(6), 1.0])
     res = es.run(path, s, CFG, use=frozenset({"field"}), smooth=False, P0=P0)
-    return es.pos_std(path, res["Pf"], s)[-1], s
+    return br.pos_std(path, res["Pf"], s)[-1], s
 
 
 def _fisher_bound(r, R, sigma, axes) -> float:

@@ -23,6 +23,7 @@ import dataclasses
 
 import numpy as np
 
+from emfusion.calibration import bound_report
 from emfusion.calibration import errorstate as es
 from emfusion.config import Config
 from emfusion.evaluation import RANGE_BINS_M, truth_index
@@ -77,5 +78,5 @@ def dive_bounds(dive, truth, cfg: Config, bins=RANGE_BINS_M,
     out = []
     for hw in (("known", "priors") if hardware == "both" else (hardware,)):
         sh = s if hw == "known" else dataclasses.replace(s, **es.hardware_priors(cfg))
-        out.append(es.range_bin_bounds(path, es.run(path, sh, cfg, use=use), sh, bins, keep))
+        out.append(bound_report.range_bin_bounds(path, es.run(path, sh, cfg, use=use), sh, bins, keep))
     return tuple(out) if hardware == "both" else out[0]
