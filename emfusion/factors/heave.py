@@ -238,11 +238,11 @@ def heave_state(params: HeaveParams, h: np.ndarray) -> np.ndarray:
 
 def _heave_error(parts, kd0, kw0, kd1, kw1, km, this, values, jacobians):
     """A (z1 - m, H1) - Phi A (z0 - m, H0); ``parts`` from :func:`_heave_parts`."""
-    PA, A0, cz0, cz1, jw0, jw1, jm = parts
+    cz0, cz1, jw0, jw1, jm = parts
     T0 = values.atPose3(kd0).matrix()
     T1 = values.atPose3(kd1).matrix()
     m = values.atVector(km)[0] if km is not None else 0.0
-    e = (A0[:, 1:] @ values.atVector(kw1) - PA[:, 1:] @ values.atVector(kw0)
+    e = (jw1 @ values.atVector(kw1) + jw0 @ values.atVector(kw0)
          + cz1 * (T1[2, 3] - m) - cz0 * (T0[2, 3] - m))
     if jacobians is not None:
         H0 = np.zeros((len(e), 6))
@@ -278,13 +278,12 @@ def make_heave_factor(key_d0: int, key_w0: int, key_d1: int, key_w1: int, dt: fl
 
 @lru_cache(maxsize=256)
 def _heave_parts(osc: tuple, dt: float) -> tuple:
-    """(Phi A, A, their z columns, the constant Jacobians w.r.t. H_0, H_1 and m, the noise
-    model of Q) of the heave factor over dt [s] (read-only, shared by its factors)."""
+    """(the z columns of Phi A and A, the constant Jacobians w.r.t. H_0, H_1 and m, the
+    noise model of Q) of the heave factor over dt [s] (read-only, shared by its factors)."""
     Phi, Q = sum_transition(osc, dt)
     A = state_map(len(osc))
     PA = Phi @ A
-    out = [PA, A, PA[:, 0].copy(), A[:, 0].copy(), -PA[:, 1:], A[:, 1:].copy(),
-           PA[:, :1] - A[:, :1]]
+    out = [PA[:, 0].copy(), A[:, 0].copy(), -PA[:, 1:], A[:, 1:].copy(), PA[:, :1] - A[:, :1]]
     for a in out:
         a.setflags(write=False)
     return (*out, gtsam.noiseModel.Gaussian.Covariance(np.array(Q), False))  # keep correlations

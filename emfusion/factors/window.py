@@ -34,6 +34,7 @@ from dataclasses import dataclass
 
 import gtsam
 import numpy as np
+from scipy.linalg import block_diag
 
 from emfusion.errors import EstimationError
 from emfusion.factors.dipole import (
@@ -42,6 +43,7 @@ from emfusion.factors.dipole import (
     m_estimator,
     magnetometer_from_body,
 )
+from emfusion.geometry import skew
 
 # [v]x = v @ _GEN reshaped: the three generators of so(3) side by side (3, 9)
 _GEN = np.array([[0, 0, 0, 0, 0, -1, 0, 1, 0],
@@ -74,7 +76,8 @@ def _skew_stack(v: np.ndarray) -> np.ndarray:
 class _Window:
     """Per-window constants shared by the callbacks: whitening, rows, keys, columns."""
 
-    def __init__(self, terms: list[CoilTerm], robust, k, what: str) -> None:
+    def __init__(self, terms: list[CoilTerm], robust, k, what: str, pose_keys: list[int],
+                 key_misalignment: int | None) -> None:
         if not terms:
             raise EstimationError(f"{what}: no coil to make a window factor of")
         self.fields = [t.field for t in terms]
@@ -96,28 +99,22 @@ class _Window:
         self.z = z
         self.keep = np.concatenate(keep)
         self.all_rows = len(self.keep) == 3 * n
-        m = len(self.keep)
-        W = np.zeros((m, m))  # block-diagonal square-root information of the kept rows
-        self.starts = np.zeros(n, dtype=np.intp)
-        o = 0
-        for i, R in enumerate(blocks):
-            W[o:o + len(R), o:o + len(R)] = R
-            self.starts[i] = o
-            o += len(R)
-        self.W = W
+        self.W = block_diag(*blocks)  # square-root information of the kept rows
+        self.dim = len(self.W)
         self.sizes = np.array([len(R) for R in blocks], dtype=np.intp)
+        self.starts = np.concatenate(([0], np.cumsum(self.sizes)[:-1]))
         self.est = m_estimator(robust, k)
         self.scale_keys = [t.key_scale for t in terms]
-        self.dim = m
-
-    def columns(self, base: int, has_q: bool) -> None:
-        """Lay out the Jacobian: ``base`` pose columns (12 per keyframe), one per distinct
-        scale key (coil i's rows), then Q's three."""
-        keys = list(dict.fromkeys(kk for kk in self.scale_keys if kk is not None))
-        self.scale_cols = [(3 * i, base + keys.index(kk)) for i, kk in enumerate(self.scale_keys)
+        # the factor's keys and its Jacobian's columns: the poses (6 each), one per distinct
+        # scale key (coil i's rows), then Q's three
+        scale = list(dict.fromkeys(kk for kk in self.scale_keys if kk is not None))
+        has_q = key_misalignment is not None
+        self.keys = list(pose_keys) + scale + ([key_misalignment] if has_q else [])
+        base = 6 * len(pose_keys)
+        self.scale_cols = [(3 * i, base + scale.index(kk)) for i, kk in enumerate(self.scale_keys)
                            if kk is not None]
-        self.q_col = base + len(keys) if has_q else None
-        self.widths = [6] * (base // 6) + [1] * len(keys) + ([3] if has_q else [])
+        self.q_col = base + len(scale) if has_q else None
+        self.widths = [6] * len(pose_keys) + [1] * len(scale) + ([3] if has_q else [])
         self.cols = sum(self.widths)
 
     def finish(self, e: np.ndarray, H: np.ndarray | None, jacobians) -> np.ndarray:
@@ -170,7 +167,7 @@ def _prediction(fields, values, kx, kd, QT, R_MB, scales, H, c0: int):
     Hv = H.reshape(len(fields), 3, -1)  # a view: coil, axis, column
     Hv[:, :, c0:c0 + 3] = Sb if R_MA is None else Sb @ R_MA
     Hv[:, :, c0 + 3:c0 + 6] = JA @ R_BD.T
-    Hv[:, :, c0 + 6:c0 + 9] = JA @ _skew_stack(r[None])[0] - Sb @ R_AD
+    Hv[:, :, c0 + 6:c0 + 9] = JA @ skew(r) - Sb @ R_AD
     Hv[:, :, c0 + 9:c0 + 12] = -JA
     return U, b, Sb
 
@@ -213,11 +210,6 @@ def _slope_error(w: _Window, keys, R_MB, this, values, jacobians):
     return w.finish(e, H, jacobians)
 
 
-def _keys(base: list[int], terms: list[CoilTerm], key_misalignment: int | None) -> list[int]:
-    scale = list(dict.fromkeys(t.key_scale for t in terms if t.key_scale is not None))
-    return base + scale + ([] if key_misalignment is None else [key_misalignment])
-
-
 def make_window_factor(key_pose: int, key_dock: int, terms: list[CoilTerm],
                        robust: str | None = "huber", k: float | None = None,
                        R_BM: gtsam.Rot3 | None = None,
@@ -229,15 +221,13 @@ def make_window_factor(key_pose: int, key_dock: int, terms: list[CoilTerm],
     identity), ignored when ``key_misalignment`` (Q = R_BM, Rot3) makes it a variable.
     Keys: X, D, the distinct scale keys in coil order, then Q.
     """
-    w = _Window(terms, robust, k, "window field factor")
-    w.columns(12, key_misalignment is not None)
+    w = _Window(terms, robust, k, "window field factor", [key_pose, key_dock], key_misalignment)
     R_MB = None if key_misalignment is not None else magnetometer_from_body(R_BM)
 
     def error(this, values, jacobians):
         return _centre_error(w, key_pose, key_dock, key_misalignment, R_MB, this, values, jacobians)
 
-    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(w.dim),
-                              _keys([key_pose, key_dock], terms, key_misalignment), error)
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(w.dim), w.keys, error)
 
 
 def make_window_slope_factor(key_pose_a: int, key_dock_a: int, key_pose_b: int, key_dock_b: int,
@@ -248,14 +238,12 @@ def make_window_slope_factor(key_pose_a: int, key_dock_a: int, key_pose_b: int, 
     each term's z is its slope [T, M per half window] and cov the slope's covariance, with
     its ``span`` (:func:`~emfusion.factors.field_slope.slope_measurement`); the rest as
     :func:`make_window_factor`."""
-    w = _Window(terms, robust, k, "window slope factor")
-    w.columns(24, key_misalignment is not None)
+    w = _Window(terms, robust, k, "window slope factor",
+                [key_pose_a, key_dock_a, key_pose_b, key_dock_b], key_misalignment)
     R_MB = None if key_misalignment is not None else magnetometer_from_body(R_BM)
     keys = (key_pose_a, key_dock_a, key_pose_b, key_dock_b, key_misalignment)
 
     def error(this, values, jacobians):
         return _slope_error(w, keys, R_MB, this, values, jacobians)
 
-    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(w.dim),
-                              _keys([key_pose_a, key_dock_a, key_pose_b, key_dock_b], terms,
-                                    key_misalignment), error)
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(w.dim), w.keys, error)
